@@ -1,0 +1,232 @@
+"""The ``ilcbench`` command: argument parsing only; the work is in :mod:`ilcbench.api`.
+
+Heavy libraries (numpy, numba, h5py, matplotlib, scipy) are imported inside the commands,
+so ``ilcbench --help`` answers at once.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from . import __version__
+
+app = typer.Typer(
+    name="ilcbench",
+    help="Run Iterative Learning Control experiments from YAML specs.\n\n"
+         "Examples:\n\n"
+         "  ilcbench run configs/wang_anticipatory.yaml\n\n"
+         "  ilcbench run configs/delchev_pdp.yaml law.gains.lv=4 --out /tmp/lv4\n\n"
+         "  ilcbench check configs/delchev_pdp.yaml\n\n"
+         "  ilcbench list",
+    no_args_is_help=True, add_completion=False, rich_markup_mode=None,
+    context_settings={"help_option_names": ["-h", "--help"]})
+
+_state = {"debug": False}
+
+SpecArg = Annotated[Path, typer.Argument(help="spec file (YAML), e.g. configs/delchev_pdp.yaml",
+                                          show_default=False)]
+OverridesArg = Annotated[list[str] | None, typer.Argument(
+    help="overrides KEY=VALUE with dotted keys and YAML values, e.g. law.gains.lp=4",
+    show_default=False)]
+
+
+def _version(value: bool):
+    if value:
+        typer.echo(f"ilcbench {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def main_options(
+    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True,
+                                          help="print the version and exit")] = False,
+    debug: Annotated[bool, typer.Option("--debug", help="show tracebacks of errors")] = False,
+):
+    _state["debug"] = debug
+
+
+def _fail(exc: BaseException) -> None:
+    from .errors import IlcbenchError
+
+    if _state["debug"]:
+        raise exc
+    if isinstance(exc, IlcbenchError):
+        typer.echo(f"error: {exc}" if "\n" not in str(exc) else str(exc), err=True)
+        raise typer.Exit(exc.exit_code)
+    if isinstance(exc, KeyboardInterrupt):
+        typer.echo("interrupted", err=True)
+        raise typer.Exit(130)
+    typer.echo(f"internal error: {type(exc).__name__}: {exc}\n(rerun with --debug for the "
+               f"traceback)", err=True)
+    raise typer.Exit(1)
+
+
+class _Progress:
+    """A progress bar on a terminal; nothing when output goes to a file or a pipe."""
+
+    def __init__(self, total: int, enabled: bool):
+        self.bar = None
+        if enabled and sys.stderr.isatty():
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                TextColumn,
+                TimeElapsedColumn,
+            )
+
+            self.bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(),
+                                MofNCompleteColumn(), TextColumn("{task.fields[err]}"),
+                                TimeElapsedColumn(), transient=True, console=None)
+            self.task = self.bar.add_task("iterations", total=total, err="")
+
+    def __enter__(self):
+        if self.bar:
+            self.bar.start()
+        return self
+
+    def __call__(self, i, row):
+        if self.bar:
+            self.bar.update(self.task, completed=i + 1, err=f"max error {row['max_error']:.3e}")
+
+    def __exit__(self, *exc):
+        if self.bar:
+            self.bar.stop()
+
+
+def _table(rows: list[dict], limit: int = 12) -> str:
+    lines = [f"{'iteration':>9}  {'max error':>12}  {'RMS error':>12}"]
+    shown = rows if len(rows) <= limit else rows[: limit // 2] + [None] + rows[-limit // 2:]
+    for r in shown:
+        lines.append(f"{'...':>9}" if r is None else
+                     f"{r['iteration']:>9d}  {r['max_error']:>12.4e}  {r['rms_error']:>12.4e}")
+    return "\n".join(lines)
+
+
+@app.command()
+def run(spec: SpecArg, overrides: OverridesArg = None,
+        out: Annotated[Path | None, typer.Option(
+            "--out", "-o", help="run directory (must not exist or be empty); default "
+            "results/<name>/<UTC time>-<spec hash>/")] = None,
+        quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no table, no progress")]
+        = False,
+        no_plots: Annotated[bool, typer.Option("--no-plots", help="skip the figures")] = False):
+    """Run one experiment and write its run directory.
+
+    Example: ilcbench run configs/delchev_pdp.yaml law.gains.lv=4 iterations=20
+    """
+    from . import api
+    from .spec import load
+
+    try:
+        total = load(spec, overrides or [])[0].iterations + 1
+        with _Progress(total, not quiet) as progress:
+            result = api.run(spec, overrides or [], out=out, progress=progress,
+                             argv=sys.argv, plots=not no_plots)
+    except BaseException as exc:  # noqa: BLE001 - every error leaves through _fail
+        if isinstance(exc, typer.Exit | SystemExit):
+            raise
+        _fail(exc)
+    if not quiet:
+        typer.echo(_table(result.metrics))
+    s = result.summary
+    if result.status == "completed":
+        trend = "monotone" if s.get("monotone") else (
+            f"not monotone (first rise at iteration {s.get('first_nonmonotone')})")
+        cond = f", condition {s['condition']:.4g}" if s.get("condition") is not None else ""
+        cyc = "; the error alternates (2-cycle)" if s.get("cycling") else ""
+        typer.echo(f"completed: e0 = {s['e0']:.4e}, e_final = {s['e_final']:.4e}, "
+                   f"{trend}{cond}{cyc}")
+        if result.message:
+            typer.echo(result.message)
+    else:
+        typer.echo(f"{result.status}: {result.message}", err=True)
+    typer.echo(f"run directory: {result.path}")
+    raise typer.Exit(result.exit_code)
+
+
+@app.command()
+def validate(spec: SpecArg, overrides: OverridesArg = None):
+    """Load and validate a spec (no simulation). Exit 0 if valid, 2 with every problem if not.
+
+    Example: ilcbench validate configs/wang_discrete.yaml
+    """
+    from . import api
+
+    try:
+        s = api.validate(spec, overrides or [])
+    except BaseException as exc:  # noqa: BLE001
+        _fail(exc)
+    typer.echo(f"{spec}: valid ({s.plant.kind}, {s.law.kind}, {s.iterations} iterations)")
+
+
+@app.command()
+def check(spec: SpecArg, overrides: OverridesArg = None,
+          as_json: Annotated[bool, typer.Option("--json", help="print the result as JSON")]
+          = False,
+          plot_dir: Annotated[Path, typer.Option(
+              "--plot-dir", help="where a condition curve (Delchev Fig. 4) is saved")]
+          = Path("results/check")):
+    """Evaluate the law's convergence condition for the spec's plant: value, worst point,
+    verdict (Wang 1998 (4), Wang 2000 (13)/(43), Delchev (11), lifted systems).
+
+    Example: ilcbench check configs/delchev_pdp.yaml --json
+    """
+    from . import api
+
+    try:
+        result = api.check(spec, overrides or [], plot_dir=plot_dir)
+    except BaseException as exc:  # noqa: BLE001
+        _fail(exc)
+    if as_json:
+        typer.echo(json.dumps(result, indent=2))
+        return
+    typer.echo(f"law:       {result['law']}")
+    typer.echo(f"condition: {result.get('condition')}  ({result.get('equation', '')})")
+    if result.get("value") is not None:
+        typer.echo(f"value:     {result['value']:.6g}"
+                   + (f"  (model set: {result['model_value']:.6g})"
+                      if result.get("model_value") is not None else ""))
+    if "spectral_radius" in result:
+        typer.echo(f"spectral radius: {result['spectral_radius']:.6g}")
+    if result.get("worst"):
+        typer.echo(f"worst at:  {result['worst']}")
+    typer.echo(f"verdict:   {result['verdict']}")
+    if result.get("note"):
+        typer.echo(f"note:      {result['note']}")
+    if result.get("plot"):
+        typer.echo(f"plot:      {result['plot']}")
+
+
+@app.command("list")
+def list_(as_json: Annotated[bool, typer.Option("--json", help="print as JSON")] = False):
+    """List registered plants (with parameter sets), references, feedback controllers, laws.
+
+    Example: ilcbench list
+    """
+    from . import api
+
+    cat = api.catalogue()
+    if as_json:
+        typer.echo(json.dumps(cat, indent=2))
+        return
+    for section, entries in cat.items():
+        typer.echo(f"{section}s:")
+        for name, entry in entries.items():
+            extra = ""
+            if entry.get("parameter_sets"):
+                extra = f"  [sets: {', '.join(entry['parameter_sets'])}]"
+            typer.echo(f"  {name:<22} {entry['title']}{extra}")
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

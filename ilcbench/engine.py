@@ -1,0 +1,214 @@
+"""The compiled closed-loop trial kernel: one numba loop over the trial grid.
+
+Per integration step of length hs = h / substeps the kernel evaluates, at each RK4 stage,
+
+    u = sat(u_ff(t) [+ A^(q) w(t)]) + fb(x, r(t))        (feed-forward + on-line feedback)
+    x' = f(t, x, u; p_true) + eta_k                       (plant + disturbance, Wang (36))
+
+Time-dependent inputs (feed-forward, reference, disturbance) are tabulated by numpy before the
+trial at every stage time, as arrays of shape (steps, 3, n) for the stage times t, t + hs/2 and
+t + hs (the last one a left limit, so a zero-order hold stays held up to the sample). The
+kernel itself only indexes, so one compiled loop serves every plant, controller and
+interpolation. ``cache=True`` keeps the machine code between runs, one specialisation per
+(plant, feedback) pair.
+
+Methods: 0 = classic RK4, 1 = forward Euler, 2 = discrete map (the plant's rhs returns x_{k+1}).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .jit import compiled, kernel
+
+METHODS = {"rk4": 0, "euler": 1, "map": 2}
+BLOWUP = 1e100  # a state this large means the trial has diverged (keeps inf/nan out of files)
+
+
+@kernel
+def _bad(x):
+    for v in x:
+        if not (abs(v) < BLOWUP):  # also true for nan
+            return True
+    return False
+
+
+@compiled
+def simulate(rhs, fb, inertia, bias, method, x0, h, substeps, uff, wff, sat, ref, dist, pt, pm,
+             gains, gear, xs, xdots, ufs, ufbs):
+    """Run one trial; fill xs, xdots, ufs, ufbs at the N+1 samples; return samples completed.
+
+    The stage evaluation is written once, inside the loop over RK4 stages, rather than as a
+    helper function: passing ~20 arrays to a helper costs numba an atomic reference-count
+    pair per array and call, which measured 3x the arithmetic of the 2-link arm.
+    """
+    steps = uff.shape[0]
+    nx = x0.shape[0]
+    nu = uff.shape[2]
+    n_samples = xs.shape[0]
+    hs = h / substeps
+    online = wff.shape[0] > 0
+    x = x0.copy()
+    xt = np.empty(nx)
+    K = np.empty((4, nx))
+    kout = np.empty(nx)
+    A = np.empty((nu, nu))  # scratch for A(q), h(q, qd) and computed-torque accelerations
+    hb = np.empty(nu)
+    ab = np.empty(nu)
+    uf = np.empty(nu)
+    ufb = np.empty(nu)
+    u = np.empty(nu)
+    for m in range(steps + 1):
+        last = m == steps          # one more stage-0 evaluation records the sample t = T
+        mm = steps - 1 if last else m
+        k = mm // substeps
+        t = m * hs
+        n_stages = 1 if (last or method != 0) else 4
+        for st in range(n_stages):
+            if st == 0:
+                slot = 2 if last else 0   # at t = T the inputs are left limits
+                tt = t
+                for i in range(nx):
+                    xt[i] = x[i]
+            elif st == 3:
+                slot = 2
+                tt = t + hs
+                for i in range(nx):
+                    xt[i] = x[i] + hs * K[2, i]
+            else:
+                slot = 1
+                tt = t + 0.5 * hs
+                for i in range(nx):
+                    xt[i] = x[i] + 0.5 * hs * K[st - 1, i]
+            # ---- u = sat(u_ff [+ A^(q) w]) + fb(x, r);  x' = f(t, x, u) + eta ----
+            for j in range(nu):
+                uf[j] = uff[mm, slot, j]
+            if online:  # Delchev's on-line reading: u_ff += A^(q(t)) w(t)
+                inertia(xt, pm, A)
+                for i in range(nu):
+                    acc = 0.0
+                    for j in range(nu):
+                        acc += A[i, j] * wff[mm, slot, j]
+                    uf[i] += acc
+            for j in range(nu):
+                if uf[j] > sat[j]:
+                    uf[j] = sat[j]
+                elif uf[j] < -sat[j]:
+                    uf[j] = -sat[j]
+            fb(xt, ref, mm, slot, pm, gains, gear, inertia, bias, A, hb, ab, ufb)
+            for j in range(nu):
+                u[j] = uf[j] + ufb[j]
+            rhs(tt, xt, u, pt, inertia, bias, A, hb, kout)
+            for i in range(nx):
+                K[st, i] = kout[i] + dist[k, i]
+            if st == 0 and (last or m % substeps == 0):
+                ks = n_samples - 1 if last else m // substeps
+                for i in range(nx):
+                    xs[ks, i] = x[i]
+                    if method == 2:  # discrete map: the difference quotient stands for x'
+                        xdots[ks, i] = np.nan if last else (K[0, i] - x[i]) / hs
+                    else:
+                        xdots[ks, i] = K[0, i]
+                for j in range(nu):
+                    ufs[ks, j] = uf[j]
+                    ufbs[ks, j] = ufb[j]
+        if last:
+            break
+        if method == 2:
+            for i in range(nx):
+                x[i] = K[0, i]
+        elif method == 1:
+            for i in range(nx):
+                x[i] += hs * K[0, i]
+        else:
+            for i in range(nx):
+                x[i] += hs / 6.0 * (K[0, i] + 2.0 * K[1, i] + 2.0 * K[2, i] + K[3, i])
+        if _bad(x):
+            return k + 1
+    return n_samples
+
+
+def stage_times(n: int, h: float, substeps: int) -> np.ndarray:
+    """Times (steps, 3) of the three RK4 stage slots of every integration step."""
+    hs = h / substeps
+    start = np.arange(n * substeps) * hs
+    return np.stack([start, start + 0.5 * hs, start + hs], axis=1)
+
+
+def tabulate(samples: np.ndarray, substeps: int, interpolation: str) -> np.ndarray:
+    """Sampled values (N+1, n) at every stage slot (N*substeps, 3, n).
+
+    ``hold``: the value of sample k over [t_k, t_{k+1}) including its left limit at t_{k+1}
+    (Wang 2000 eq. (41)); ``linear``: straight lines between samples.
+    """
+    N = samples.shape[0] - 1
+    steps = N * substeps
+    k = np.arange(steps) // substeps
+    if interpolation == "hold":
+        return np.repeat(samples[k][:, None, :], 3, axis=1)
+    frac = ((np.arange(steps) % substeps)[:, None] + np.array([0.0, 0.5, 1.0])) / substeps
+    lo, hi = samples[k][:, None, :], samples[k + 1][:, None, :]
+    return lo + (hi - lo) * frac[:, :, None]
+
+
+@dataclass
+class TrialData:
+    """What one trial recorded at the samples."""
+
+    x: np.ndarray       # (N+1, nx) state
+    xdot: np.ndarray    # (N+1, nx) state derivative (with the applied input)
+    u: np.ndarray       # (N+1, nu) feed-forward actually applied (after saturation)
+    u_fb: np.ndarray    # (N+1, nu) on-line feedback
+    completed: int      # samples completed; < N+1 if the state blew up
+
+    @property
+    def ok(self) -> bool:
+        return self.completed == self.x.shape[0]
+
+
+class Engine:
+    """Binds a plant and a feedback controller to the compiled kernel for one trial grid."""
+
+    def __init__(self, plant, feedback, reference, grid, method: str, substeps: int,
+                 interpolation: str, saturation: np.ndarray):
+        self.plant = plant
+        self.N = grid.n
+        self.h = grid.dt
+        self.substeps = substeps
+        self.method = METHODS["map"] if plant.time == "discrete" else METHODS[method]
+        self.interpolation = interpolation
+        self.sat = np.ascontiguousarray(saturation, dtype=np.float64)
+        self.rhs = plant.rhs
+        self.fb = feedback.kernel
+        self.gains = np.ascontiguousarray(feedback.gains(), dtype=np.float64)
+        self.gear = np.ascontiguousarray(plant.gear(plant.p_model), dtype=np.float64)
+        ts = stage_times(self.N, self.h, substeps)
+        p, v, a = reference.evaluate(ts.ravel())
+        self.ref = np.ascontiguousarray(np.concatenate([p, v, a], axis=1)
+                                        .reshape(ts.shape[0], 3, -1))
+        self._no_w = np.zeros((0, 3, plant.nu))
+
+    def run(self, u: np.ndarray, x0: np.ndarray, dist: np.ndarray,
+            w: np.ndarray | None = None) -> TrialData:
+        """One trial with feed-forward samples u (N+1, nu) [and on-line term w (N+1, nu)]."""
+        n1, nx, nu = self.N + 1, self.plant.nx, self.plant.nu
+        xs, xdots = np.full((n1, nx), np.nan), np.full((n1, nx), np.nan)
+        ufs, ufbs = np.full((n1, nu), np.nan), np.full((n1, nu), np.nan)
+        uff = np.ascontiguousarray(tabulate(u, self.substeps, self.interpolation))
+        wff = (self._no_w if w is None else
+               np.ascontiguousarray(tabulate(w, self.substeps, self.interpolation)))
+        done = simulate(self.rhs, self.fb, self.plant.inertia, self.plant.bias, self.method,
+                        np.ascontiguousarray(x0, dtype=np.float64), self.h, self.substeps,
+                        uff, wff, self.sat, self.ref, np.ascontiguousarray(dist), self.plant.p_true,
+                        self.plant.p_model, self.gains, self.gear, xs, xdots, ufs, ufbs)
+        return TrialData(xs, xdots, ufs, ufbs, int(done))
+
+
+def is_finite(a: np.ndarray) -> bool:
+    return bool(np.all(np.isfinite(a)))
+
+
+__all__ = ["Engine", "TrialData", "simulate", "tabulate", "stage_times", "math"]

@@ -1,0 +1,221 @@
+"""A validated spec bound to objects: plant, reference, feedback, law, engine, noise.
+
+``build`` also does the checks pydantic cannot: those that need the plant (gain shapes,
+channel names, Delta on the grid, the law/feedback needing a mechanical plant...). Every
+problem is reported with the spec line it concerns.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .engine import Engine
+from .errors import SpecError
+from .laws import Measured
+from .noise import NoiseGenerator
+from .registry import suggest
+from .spec import Source, Spec
+
+
+@dataclass
+class Experiment:
+    spec: Spec
+    plant: object
+    reference: object
+    feedback: object
+    law: object
+    engine: Engine
+    noise: NoiseGenerator
+    t: np.ndarray
+    yd: np.ndarray            # (N+1, ny) desired outputs
+    yd_dot: np.ndarray
+    pd: tuple                 # (p_d, p_d', p_d'') on the samples
+    x0: np.ndarray            # nominal initial state
+    tracked: list[int]
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def channels(self) -> list[str]:
+        return list(self.plant.output_names)
+
+    def trial(self, i: int, u: np.ndarray, w: np.ndarray | None):
+        """Run trial i with feed-forward u; return (TrialData, Measured, measured y)."""
+        plant, N = self.plant, self.engine.N
+        x0 = self.x0 + self.noise.draw("reset", "reset", i, (plant.nx,))
+        dist = self.noise.draw("disturbance", "disturbance", i, (N, plant.nx))
+        data = self.engine.run(u, x0, dist, w)
+        if not data.ok:
+            return data, None, None
+        return data, *self.measure(i, data)
+
+    def measure(self, i: int, data):
+        """What the learning law sees of a trial: outputs with noise, errors and rates."""
+        plant, n1 = self.plant, self.engine.N + 1
+        u_total = data.u + data.u_fb
+        y, ydot = plant.outputs(data.x, data.xdot, u_total, plant.p_true)
+        y = y + self.noise.draw("output", "output", i, (n1, plant.ny))
+        law = self.law
+        difference = getattr(law.spec, "derivative", "exact") == "difference"
+        if ydot is None or difference:
+            ydot = np.gradient(y, self.engine.h, axis=0)
+        else:
+            ydot = ydot + self.noise.draw("output", "rate", i, (n1, plant.ny))
+        m = Measured(t=self.t, h=self.engine.h, e=self.yd - y, edot=self.yd_dot - ydot, x=data.x)
+        if plant.mechanical:
+            p, v, a = plant.positions(data.x, data.xdot, u_total, plant.p_true)
+            shape = (n1, plant.npos)
+            p = p + self.noise.draw("output", "position", i, shape)
+            if difference:
+                v = np.gradient(p, self.engine.h, axis=0)
+                a = np.gradient(v, self.engine.h, axis=0)
+            else:
+                v = v + self.noise.draw("output", "position_rate", i, shape)
+                a = a + self.noise.draw("output", "position_acc", i, shape)
+            pd, vd, ad = self.pd
+            m.ep, m.ep_dot, m.ep_ddot = pd - p, vd - v, ad - a
+        return m, y
+
+
+def build(spec: Spec, source: Source) -> Experiment:
+    """Bind ``spec`` to objects; raise SpecError with every semantic problem found."""
+    from .catalogue import kinded_sections
+    from .plants import PlantProblems
+
+    reg = kinded_sections()
+    problems: list[tuple[tuple, str]] = []
+    warnings: list[str] = []
+
+    def fail(loc, msg):
+        problems.append((tuple(loc), msg))
+
+    def raise_if_any():
+        if problems:
+            raise SpecError([f"{source.where(loc)}: {_dotted(loc)}: {msg}"
+                             for loc, msg in problems])
+
+    try:
+        plant = reg["plant"].get(spec.plant.kind)(spec.plant)
+    except PlantProblems as exc:
+        problems.extend(exc.problems)
+        raise_if_any()
+    except ValueError as exc:
+        fail(("plant",), str(exc))
+        raise_if_any()
+
+    try:
+        reference = reg["reference"].get(spec.reference.kind)(spec.reference, source.base_dir)
+    except ValueError as exc:
+        fail(("reference",) + (("file",) if hasattr(spec.reference, "file") else ()), str(exc))
+        reference = None
+    if reference is not None and hasattr(reference, "path"):
+        # the resolved spec names the file absolutely, so a rerun from the run dir finds it
+        spec.reference.file = str(reference.path.resolve())
+    if reference is not None and reference.npos != plant.npos:
+        fail(("reference", "kind"), f"'{spec.reference.kind}' prescribes {reference.npos} "
+             f"position signal(s) but plant '{plant.kind}' has {plant.npos} "
+             f"({', '.join(plant.position_names)})")
+
+    fb_cls = reg["feedback"].get(spec.feedback.kind)
+    feedback = None
+    if fb_cls.needs_mechanical and not plant.mechanical:
+        fail(("feedback", "kind"), f"'{spec.feedback.kind}' feedback needs a mechanical plant; "
+             f"'{plant.kind}' is not")
+    else:
+        feedback = fb_cls(spec.feedback, plant)
+        try:
+            feedback.gains()
+        except ValueError as exc:
+            fail(("feedback", str(exc).split(":")[0]), str(exc).split(": ", 1)[-1])
+
+    law_cls = reg["law"].get(spec.law.kind)
+    law = None
+    if law_cls.needs_mechanical and not plant.mechanical:
+        fail(("law", "kind"), f"'{spec.law.kind}' needs a mechanical plant (A(q)); "
+             f"'{plant.kind}' is not")
+    else:
+        try:
+            law = law_cls(spec.law, plant, spec.grid)
+        except ValueError as exc:
+            name, _, msg = str(exc).partition(": ")
+            gains = getattr(spec.law, "gains", None)
+            if gains is not None and name in type(gains).model_fields:
+                fail(("law", "gains", name), msg)
+            elif name in type(spec.law).model_fields:
+                fail(("law", name), msg)
+            else:
+                fail(("law",), str(exc))
+
+    fixed = getattr(plant, "fixed_integrator", None)
+    method, substeps = spec.integrator.method, spec.integrator.substeps
+    if fixed is not None:
+        if "integrator" in _explicit(spec) and (method, substeps) != fixed:
+            fail(("integrator",), f"plant '{plant.kind}' is itself a discretisation "
+                 f"({fixed[0]}, {fixed[1]} step per sample); remove the integrator section")
+        method, substeps = fixed
+        # the resolved spec (spec.yaml of the run) says what really ran
+        spec.integrator = type(spec.integrator)(method=method, substeps=substeps)
+    if plant.time == "discrete":
+        substeps = 1
+
+    tracked_names = spec.metrics.channels or plant.tracked_default
+    tracked = []
+    for i, name in enumerate(tracked_names):
+        if name not in plant.output_names:
+            fail(("metrics", "channels", i), f"unknown channel '{name}'"
+                 f"{suggest(name, plant.output_names)}; {plant.kind} has: "
+                 f"{', '.join(plant.output_names)}")
+        else:
+            tracked.append(plant.output_names.index(name))
+
+    for section, names in (("disturbance", plant.state_names),
+                           ("output", plant.output_names), ("reset", plant.state_names)):
+        bound = getattr(spec.noise, section).bound
+        if isinstance(bound, list) and len(bound) != len(names):
+            fail(("noise", section, "bound"), f"expected a scalar or {len(names)} values "
+                 f"({', '.join(names)}), got {len(bound)}")
+
+    if spec.plant.x0 is not None and len(spec.plant.x0) != plant.nx:
+        fail(("plant", "x0"), f"expected {plant.nx} values ({', '.join(plant.state_names)}), "
+             f"got {len(spec.plant.x0)}")
+    if law is not None and getattr(law, "uses_rate", False) and plant.time == "discrete" \
+            and getattr(spec.law, "derivative", "exact") == "exact":
+        fail(("law", "derivative"), "a discrete-time plant has no output rate; "
+             "use derivative: difference")
+    if law is not None and np.any(np.isfinite(law.saturation)) and \
+            np.any(np.abs(law.u0) > law.saturation):
+        warnings.append("u0 exceeds the saturation sigma; it is clipped")
+    grid = spec.grid
+    if grid.h is not None and abs(grid.n * grid.h - grid.T) > 1e-9 * grid.T:
+        warnings.append(f"grid: T/h = {spec.grid.T / spec.grid.h:.6g} is not whole; "
+                        f"using N = {spec.grid.n} intervals, h = {spec.grid.dt:.9g} s")
+    if hasattr(reference, "t_range"):
+        lo, hi = reference.t_range
+        if lo > 0 or hi < spec.grid.T:
+            warnings.append(f"reference file covers [{lo:g}, {hi:g}] s, the trial [0, "
+                            f"{spec.grid.T:g}] s: outside it the spline extrapolates")
+    raise_if_any()
+
+    N, h = spec.grid.n, spec.grid.dt
+    t = np.arange(N + 1) * h
+    pd, vd, ad = reference.evaluate(t)
+    yd = plant.assemble(pd, vd)
+    yd_dot = plant.assemble(vd, ad)
+    x0 = (np.asarray(spec.plant.x0, float) if spec.plant.x0 is not None
+          else plant.desired_state(pd[0], vd[0], plant.p_true))
+    engine = Engine(plant, feedback, reference, spec.grid, method, substeps,
+                    law.interpolation, law.saturation)
+    return Experiment(spec=spec, plant=plant, reference=reference, feedback=feedback, law=law,
+                      engine=engine, noise=NoiseGenerator(spec.noise, spec.seed), t=t, yd=yd,
+                      yd_dot=yd_dot, pd=(pd, vd, ad), x0=x0, tracked=tracked, warnings=warnings)
+
+
+def _explicit(spec: Spec) -> set[str]:
+    return set(spec.model_fields_set)
+
+
+def _dotted(loc) -> str:
+    from .spec import _dotted as dotted
+
+    return dotted(loc)

@@ -1,0 +1,105 @@
+"""A restricted evaluator for reference expressions in ``t``: never ``eval``.
+
+Allowed: numbers, the names ``t``, ``pi``, ``e``, the arithmetic operators ``+ - * / ** %``,
+unary minus, and calls to the numpy functions in ``FUNCTIONS``. Anything else (attribute
+access, subscripts, lambdas, comprehensions, other names) is rejected before evaluation.
+"""
+
+from __future__ import annotations
+
+import ast
+import operator
+
+import numpy as np
+
+FUNCTIONS = {
+    name: getattr(np, name)
+    for name in ("sin", "cos", "tan", "arcsin", "arccos", "arctan", "sinh", "cosh", "tanh",
+                 "exp", "log", "log10", "sqrt", "abs", "sign", "minimum", "maximum", "heaviside")
+} | {"asin": np.arcsin, "acos": np.arccos, "atan": np.arctan, "min": np.minimum,
+     "max": np.maximum, "where": np.where, "clip": np.clip}
+CONSTANTS = {"pi": np.pi, "e": np.e}
+BINARY = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul,
+          ast.Div: operator.truediv, ast.Pow: operator.pow, ast.Mod: operator.mod}
+COMPARE = {ast.Lt: operator.lt, ast.LtE: operator.le, ast.Gt: operator.gt, ast.GtE: operator.ge}
+MAX_LENGTH = 2000
+
+
+class ExpressionError(ValueError):
+    pass
+
+
+def compile_expression(text: str):
+    """Parse ``text`` once; return a function of a numpy array ``t``."""
+    if not isinstance(text, str):
+        text = str(text)
+    if len(text) > MAX_LENGTH:
+        raise ExpressionError(f"expression longer than {MAX_LENGTH} characters")
+    try:
+        tree = ast.parse(text.strip(), mode="eval")
+    except SyntaxError as exc:
+        raise ExpressionError(f"cannot parse expression {text!r}: {exc.msg}") from None
+    _check(tree.body)
+
+    def evaluate(t):
+        t = np.asarray(t, dtype=float)
+        with np.errstate(all="ignore"):
+            value = _eval(tree.body, t)
+        return np.broadcast_to(np.asarray(value, dtype=float), t.shape).copy()
+
+    evaluate.text = text
+    return evaluate
+
+
+def _check(node) -> None:
+    if isinstance(node, ast.Constant):
+        if isinstance(node.value, bool) or not isinstance(node.value, int | float):
+            raise ExpressionError(f"only numbers are allowed as constants, not {node.value!r}")
+    elif isinstance(node, ast.Name):
+        if node.id != "t" and node.id not in CONSTANTS:
+            raise ExpressionError(f"unknown name '{node.id}': use t, pi, e or a function "
+                                  f"({', '.join(sorted(FUNCTIONS))})")
+    elif isinstance(node, ast.BinOp):
+        if type(node.op) not in BINARY:
+            raise ExpressionError(f"operator {type(node.op).__name__} is not allowed")
+        _check(node.left)
+        _check(node.right)
+    elif isinstance(node, ast.UnaryOp):
+        if not isinstance(node.op, ast.USub | ast.UAdd):
+            raise ExpressionError(f"operator {type(node.op).__name__} is not allowed")
+        _check(node.operand)
+    elif isinstance(node, ast.Compare):
+        if len(node.ops) != 1 or type(node.ops[0]) not in COMPARE:
+            raise ExpressionError("only single comparisons <, <=, >, >= are allowed")
+        _check(node.left)
+        _check(node.comparators[0])
+    elif isinstance(node, ast.Call):
+        if not isinstance(node.func, ast.Name) or node.func.id not in FUNCTIONS:
+            raise ExpressionError("only calls to " + ", ".join(sorted(FUNCTIONS)) + " are allowed")
+        if node.keywords:
+            raise ExpressionError("keyword arguments are not allowed")
+        for arg in node.args:
+            _check(arg)
+    else:
+        raise ExpressionError(f"{type(node).__name__} is not allowed in an expression")
+
+
+def _eval(node, t):
+    if isinstance(node, ast.Constant):
+        return float(node.value)
+    if isinstance(node, ast.Name):
+        return t if node.id == "t" else CONSTANTS[node.id]
+    if isinstance(node, ast.BinOp):
+        left, right = _eval(node.left, t), _eval(node.right, t)
+        if isinstance(node.op, ast.Pow) and np.max(np.abs(right)) > 1e3:
+            raise ExpressionError("exponent too large")
+        return BINARY[type(node.op)](left, right)
+    if isinstance(node, ast.UnaryOp):
+        value = _eval(node.operand, t)
+        return -value if isinstance(node.op, ast.USub) else value
+    if isinstance(node, ast.Compare):
+        return COMPARE[type(node.ops[0])](_eval(node.left, t),
+                                         _eval(node.comparators[0], t)).astype(float)
+    if isinstance(node, ast.Call):
+        return FUNCTIONS[node.func.id](*[_eval(a, t) for a in node.args])
+    raise ExpressionError(f"{type(node).__name__} is not allowed")  # unreachable after _check

@@ -1,0 +1,94 @@
+"""Delchev 2012's model-based PD-P learning law for robot manipulators.
+
+    u_{l+1} = u_l + L [e_l'' + Lv e_l' + Lp e_l],   L = A^(q)                         (2)
+
+with e = q_d - q and A^ the inertia matrix of the *model* parameter set (L = A^, section 2).
+Sufficient condition (5)/(11): ||I - A^(q) A(q)^-1|| < 1, independent of the gains.
+
+Where A^ is evaluated is ambiguous in the text (``inertia_at``):
+
+* ``previous`` (default): on the stored previous trial, A^(q_l(t)), as eq. (10) writes it.
+  The whole update is then computed off line between trials, as ILC usually is, and it is
+  the reading that reproduces the shapes of Delchev's Figs. 5-7 (see the README).
+* ``current``: on the current trial's measured state, on line, A^(q_{l+1}(t)), as the text
+  after (2) says (L = L(q_{l+1}(t))). The kernel multiplies the stored error term w_l(t) by
+  A^(q(t)) during the trial; the feed-forward actually applied is what is stored as u_{l+1}.
+
+e'' comes from the dynamics (the state derivative the trial recorded) with ``derivative:
+exact`` (default), or from central differences of the measured positions.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from pydantic import Field
+
+from ..jit import compiled
+from ..spec import LawSpec, StrictModel
+from . import LAWS
+from .base import Law
+
+
+def _per_joint(value, n, name):
+    arr = np.asarray(value, float)
+    if arr.ndim == 0:
+        return np.full(n, float(arr))
+    if arr.shape != (n,):
+        raise ValueError(f"{name}: expected a scalar or {n} values (one per joint)")
+    return arr
+
+
+@compiled
+def inertia_times(inertia, x, p, w, out):
+    """out[k] = A(q[k]; p) w[k] for every sample k (x = (q, qd) rows)."""
+    n = w.shape[1]
+    A = np.empty((n, n))
+    for k in range(x.shape[0]):
+        inertia(x[k], p, A)
+        for i in range(n):
+            s = 0.0
+            for j in range(n):
+                s += A[i, j] * w[k, j]
+            out[k, i] = s
+
+
+class PDPGains(StrictModel):
+    lp: float | list[float] = Field(0.0, description="Lp: gain on e (scalar or per joint)")
+    lv: float | list[float] = Field(0.0, description="Lv: gain on e' (scalar or per joint)")
+
+
+class PDPSpec(LawSpec):
+    gains: PDPGains = Field(default_factory=PDPGains)
+    inertia_at: Literal["previous", "current"] = Field(
+        "previous", description="evaluate A^ on the stored previous trial (eq. (10)) or on "
+        "the current trial, on line (text after eq. (2))")
+    derivative: Literal["exact", "difference"] = Field(
+        "exact", description="e', e'' from the recorded state and dynamics, or by differences")
+
+
+@LAWS.register("model_based_pdp")
+class ModelBasedPDP(Law):
+    __doc__ = __doc__
+    Spec = PDPSpec
+    title = "model-based PD-P, Delchev 2012 (2) with L = A^(q)"
+    equation = "u+ = u + A^(q) (e'' + Lv e' + Lp e)"
+    needs_mechanical = True
+
+    def __init__(self, spec: PDPSpec, plant, grid):
+        super().__init__(spec, plant, grid)
+        n = plant.npos
+        self.Lp, self.Lv = (_per_joint(getattr(spec.gains, k), n, k) for k in ("lp", "lv"))
+        self.online = spec.inertia_at == "current"
+        self.gear = plant.gear(plant.p_model)
+
+    def _update_impl(self, u, m):
+        # position-signal errors -> joint space (p = q / gear)
+        w = self.gear * (m.ep_ddot + self.Lv * m.ep_dot + self.Lp * m.ep)
+        if self.online:
+            return u, w
+        out = np.empty_like(w)
+        inertia_times(self.plant.inertia, np.ascontiguousarray(m.x), self.plant.p_model,
+                      np.ascontiguousarray(w), out)
+        return u + out, None

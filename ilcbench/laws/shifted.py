@@ -1,0 +1,247 @@
+"""The error-shift family of learning laws, one mechanism for all of them:
+
+    v_{i+1}(k) = (1 - gamma) u_i(k) + gamma u_0(k) + sum_terms G(k) s_i(min(k + s, N))
+
+where each term pairs a gain G with a measured signal s (the error e or its rate e') shifted
+by s samples; past the end of the trial the last sample is used, which is Wang 2000's
+end-of-trial rule (34). Saturation (10)/(42) is applied by :class:`~ilcbench.laws.base.Law`.
+
+Every registered law below is this mechanism with its paper's terms.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from pydantic import Field
+
+from ..spec import LawSpec, Matrix, StrictModel
+from . import LAWS
+from .base import Law, apply_gain, as_gain
+
+
+class ShiftedLaw(Law):
+    """Subclasses list ``terms``: (gain field, signal, shift in samples)."""
+
+    forgetting = 0.0
+
+    def __init__(self, spec, plant, grid):
+        super().__init__(spec, plant, grid)
+        self.delta_steps = self._delta_steps(spec)
+        n = self.N + 1
+        self.terms = [(as_gain(getattr(spec.gains, name), plant.nu, plant.ny, n, name),
+                       signal, shift) for name, signal, shift in self._terms()]
+
+    def _delta_steps(self, spec) -> int:
+        delta = getattr(spec, "delta", None)
+        if delta is None:
+            return 1
+        steps = delta / self.h
+        if abs(steps - round(steps)) > 1e-6 * max(1.0, steps) or round(steps) < 1:
+            raise ValueError(f"delta = {delta} s must be a whole number (>= 1) of grid steps "
+                             f"h = {self.h:.6g} s (delta/h = {steps:.6g})")
+        if round(steps) > self.N:
+            raise ValueError(f"delta = {delta} s is longer than the trial T = {self.N * self.h}")
+        return int(round(steps))
+
+    def _terms(self):
+        raise NotImplementedError
+
+    def signal(self, m, name):
+        if name == "e":
+            return m.e
+        if name == "edot":
+            return m.edot
+        if name == "ediff":  # Wang 2000 eq. (35): (e(t + Delta) - e(t)) / h
+            s = self.delta_steps
+            idx = np.minimum(np.arange(self.N + 1) + s, self.N)
+            return (m.e[idx] - m.e) / self.h
+        raise KeyError(name)
+
+    def _update_impl(self, u, m):
+        gamma = float(getattr(self.spec, "forgetting", 0.0) or 0.0)
+        v = (1.0 - gamma) * u + gamma * self.u0
+        idx0 = np.arange(self.N + 1)
+        for G, name, shift in self.terms:
+            idx = np.minimum(idx0 + shift, self.N)
+            v = v + apply_gain(G, self.signal(m, name)[idx])
+        return v, None
+
+
+class _Derivative(LawSpec):
+    derivative: Literal["exact", "difference"] = Field(
+        "exact", description="output rate measured exactly (plus output noise) or by "
+        "central differences of the measured outputs")
+
+
+class LGain(StrictModel):
+    L: Matrix = Field(description="learning gain: scalar, vector, inputs x channels matrix, "
+                      "or one matrix per sample")
+
+
+class PDGains(StrictModel):
+    lp: Matrix = Field(description="gain on the error")
+    ld: Matrix = Field(description="gain on the error rate")
+
+
+class PTypeSpec(LawSpec):
+    gains: LGain
+    forgetting: float = Field(0.0, ge=0, lt=1, description="forgetting factor gamma of (7)")
+
+
+@LAWS.register("p_type")
+class PType(ShiftedLaw):
+    """P-type ILC, Wang 2000 eq. (8), and eq. (7) with forgetting factor gamma in [0, 1):
+
+        u_{i+1}(t) = (1 - gamma) u_i(t) + gamma u_0(t) + L (y_d(t) - y_i(t))
+
+    Condition: none of Wang's applies to the non-causal pair (u_i(t), y_i(t)) (section 2.2);
+    for a linear plant ``ilcbench check`` evaluates the lifted system.
+    """
+
+    Spec = PTypeSpec
+    title = "P-type, Wang 2000 (8); with forgetting (7)"
+    equation = "u+ = (1-gamma) u + gamma u0 + L e(t)"
+
+    def _terms(self):
+        return [("L", "e", 0)]
+
+
+class DTypeSpec(_Derivative):
+    gains: LGain
+
+
+@LAWS.register("d_type")
+class DType(ShiftedLaw):
+    """D-type ILC, Wang 2000 eq. (5):  u_{i+1}(t) = u_i(t) + L (y_d'(t) - y_i'(t)).
+
+    Condition (Arimoto; Heinzinger et al. 1992): ||I - L g_x B|| <= rho < 1.
+    """
+
+    Spec = DTypeSpec
+    title = "D-type, Wang 2000 (5)"
+    equation = "u+ = u + L e'(t)"
+    uses_rate = True
+
+    def _terms(self):
+        return [("L", "edot", 0)]
+
+
+class NumericalDSpec(LawSpec):
+    gains: LGain
+    delta: float | None = Field(None, gt=0, description="Delta [s] (default: one grid step h)")
+
+
+@LAWS.register("numerical_d")
+class NumericalD(ShiftedLaw):
+    """Numerical D-type ILC, Wang 2000 eq. (35) (Remark 3), h the sample interval:
+
+        u_{i+1}(t) = u_i(t) + L (e_i(t + Delta) - e_i(t)) / h
+
+    Its division by h amplifies measurement noise: Wang's section-2 argument.
+    Condition: as D-type with the difference quotient, ||I - L/h int_t^{t+Delta} g_x B|| < 1.
+    """
+
+    Spec = NumericalDSpec
+    title = "numerical D-type, Wang 2000 (35)"
+    equation = "u+ = u + L (e(t+Delta) - e(t)) / h"
+
+    def _terms(self):
+        return [("L", "ediff", 0)]
+
+
+class PDTypeSpec(_Derivative):
+    gains: PDGains
+
+
+@LAWS.register("pd_type")
+class PDType(ShiftedLaw):
+    """PD-type ILC (Heinzinger et al. 1992, cited in Wang 2000 section 2.2):
+
+        u_{i+1}(t) = u_i(t) + lp e_i(t) + ld e_i'(t)
+
+    Condition: the D part's ||I - ld g_x B|| < 1.
+    """
+
+    Spec = PDTypeSpec
+    title = "PD-type (Heinzinger et al. 1992)"
+    equation = "u+ = u + lp e(t) + ld e'(t)"
+    uses_rate = True
+
+    def _terms(self):
+        return [("lp", "e", 0), ("ld", "edot", 0)]
+
+
+class AnticipatorySpec(LawSpec):
+    gains: LGain
+    delta: float = Field(gt=0, description="anticipation Delta [s], a whole number of steps h")
+
+
+@LAWS.register("anticipatory")
+class Anticipatory(ShiftedLaw):
+    """Anticipatory ILC, Wang 2000 eqs. (4)/(10), with the end-of-trial rule (34):
+
+        v_{i+1}(t) = u_i(t) + L (y_d(t + Delta) - y_i(t + Delta))      t <= T - Delta
+        v_{i+1}(t) = u_i(t) + L (y_d(T) - y_i(T))                       t >  T - Delta
+        u_{i+1}(t) = sat(v_{i+1}(t))
+
+    Condition (13): ||I - L int_t^{t+Delta} g_x(x) B(x) dmu|| <= rho < 1 for all x, t.
+    """
+
+    Spec = AnticipatorySpec
+    title = "anticipatory, Wang 2000 (10) + (34)"
+    equation = "u+ = sat(u + L e(t + Delta))"
+
+    def _terms(self):
+        return [("L", "e", self.delta_steps)]
+
+
+class SampledDataSpec(LawSpec):
+    gains: LGain
+    interpolation: Literal["hold", "linear"] | None = Field(
+        None, description="hold (default, eq. (41)); linear is not the paper's law")
+
+
+@LAWS.register("sampled_data")
+class SampledData(ShiftedLaw):
+    """Sampled-data anticipatory ILC, Wang 2000 eqs. (41)-(42); Delta = h, the sample interval:
+
+        u_i(t) = u_i(k Delta),  t in [k Delta, (k+1) Delta)                          (41)
+        v_{i+1}(k) = u_i(k) + L (y_d(k+1) - y_i(k+1)),  u_{i+1}(k) = sat(v_{i+1}(k))   (42)
+
+    Condition (43): ||I - L int_{k Delta}^{(k+1) Delta} g_x B dtau|| <= rho < 1.
+    u(N) is never applied (the hold of sample N starts at the end of the trial).
+    """
+
+    Spec = SampledDataSpec
+    title = "sampled-data anticipatory, Wang 2000 (41)-(42)"
+    equation = "u+(k) = sat(u(k) + L e(k+1)), held over [k, k+1)"
+    default_interpolation = "hold"
+
+    def _terms(self):
+        return [("L", "e", 1)]
+
+
+class OneStepSpec(LawSpec):
+    gains: LGain
+    interpolation: Literal["hold", "linear"] | None = None
+
+
+@LAWS.register("one_step")
+class OneStep(ShiftedLaw):
+    """One-step-ahead ILC for discrete-time plants, Wang 1998 eq. (3):
+
+        u_{i+1}(k) = u_i(k) + L(k) e_i(k+1)
+
+    Condition (4): ||I - L(k) A(k+1) B(x, k)|| <= rho < 1 for all (x, k).
+    u(n) is not needed (Remark 3).
+    """
+
+    Spec = OneStepSpec
+    title = "one-step-ahead (discrete), Wang 1998 (3)"
+    equation = "u+(k) = u(k) + L(k) e(k+1)"
+    default_interpolation = "hold"
+
+    def _terms(self):
+        return [("L", "e", 1)]

@@ -1,0 +1,57 @@
+"""Per-iteration error measures and the learning-transient diagnostics of a whole run."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def iteration_metrics(e: np.ndarray, channels: list[str], tracked: list[int]) -> dict:
+    """Metrics of one trial's error e (N+1, ny) over the tracked channels.
+
+    ``max_error`` is max over t of the Euclidean norm of the tracked error, Delchev's e_l^max;
+    ``rms_error`` the root mean square over t of that norm.
+    """
+    et = e[:, tracked]
+    norm = np.sqrt(np.sum(et**2, axis=1))
+    row = {"max_error": float(np.max(norm)), "rms_error": float(np.sqrt(np.mean(norm**2)))}
+    for j in tracked:
+        row[f"max_{channels[j]}"] = float(np.max(np.abs(e[:, j])))
+    for j in tracked:
+        row[f"rms_{channels[j]}"] = float(np.sqrt(np.mean(e[:, j] ** 2)))
+    return row
+
+
+def summarize(max_errors: list[float], status: str, condition: float | None = None,
+              rel_tol: float = 1e-9) -> dict:
+    """Learning-transient summary of the e_l^max sequence (Delchev's monotonicity question).
+
+    ``monotone``: e_l^max never rose by more than ``rel_tol`` relative; ``first_nonmonotone``:
+    the first iteration l with e_l^max > e_{l-1}^max. ``cycling``: the error alternates
+    up and down in the last iterations instead of converging (a stall in a 2-cycle).
+    """
+    e = np.asarray(max_errors, float)
+    out = {"e0": None, "e_final": None, "e_peak": None, "peak_ratio": None, "monotone": None,
+           "first_nonmonotone": None, "cycling": False, "iterations": int(len(e)) - 1,
+           "status": status, "condition": condition}
+    if len(e) == 0:
+        out["iterations"] = 0
+        return out
+    rises = np.nonzero(e[1:] > e[:-1] * (1 + rel_tol))[0]
+    out.update(e0=float(e[0]), e_final=float(e[-1]), e_peak=float(np.max(e)),
+               peak_ratio=float(np.max(e) / e[0]) if e[0] > 0 else None,
+               monotone=bool(len(rises) == 0),
+               first_nonmonotone=int(rises[0] + 1) if len(rises) else None,
+               cycling=is_cycling(e))
+    return out
+
+
+def is_cycling(e: np.ndarray, window: int = 8) -> bool:
+    """True when the last ``window`` steps of e alternate in sign and do not shrink."""
+    if len(e) < window + 2:
+        return False
+    tail = e[-(window + 1):]
+    d = np.diff(tail)
+    alternating = np.all(d[1:] * d[:-1] < 0)
+    # a converging oscillation shrinks; a cycle keeps its amplitude within 10 %
+    amp = np.abs(d)
+    return bool(alternating and amp[-1] > 0.5 * amp[0] and np.min(tail) > 0)

@@ -1,0 +1,237 @@
+"""What every plant supplies, and the dynamics shared by all mechanical plants.
+
+A plant is parameters as data (a named float64 vector, one for the real plant and one for the
+model the controller believes) plus functions the compiled trial kernel calls. Every kernel
+function has one signature family, as python-control's ``updfcn(t, x, u, params)``, writing
+into ``out`` so that the kernel never allocates inside its time loop:
+
+* ``rhs(t, x, u, p, inertia, bias, A, h, out)``: dx/dt (or x_{k+1} for a discrete plant);
+  A (n, n) and h (n,) are scratch buffers;
+* ``inertia(x, p, A)`` and ``bias(x, p, h)``: A(q) and h(q, qd) of a mechanical plant
+  A(q) qdd + h(q, qd) = u with x = (q, qd) (Coriolis, friction and gravity all in h).
+  Computed-torque feedback and model-based laws call them with the *model* parameters.
+
+Kernel functions index whole arrays instead of slicing them: in numba every array view costs
+about 50 ns, several times the arithmetic of a 2-link arm.
+
+Outputs are built from *position signals* p (what the reference prescribes) and their time
+derivatives: a mechanical plant with gear ratios n has p = q / n; its output channels are
+positions and, for some plants, velocities (``Plant.layout``).
+"""
+
+from __future__ import annotations
+
+from typing import ClassVar
+
+import numpy as np
+
+from ..errors import SpecError
+from ..jit import kernel
+from ..registry import suggest
+from ..spec import PlantSpec
+
+
+@kernel
+def solve_small(A, b, out, offset):
+    """Solve A out[offset:] = b for a small dense A by Gaussian elimination with pivoting.
+
+    A and b are overwritten. Written out by hand because LAPACK's call overhead dominates
+    for the 1x1 and 2x2 inertia matrices of the plants here.
+    """
+    n = b.shape[0]
+    for c in range(n):
+        piv = c
+        for r in range(c + 1, n):
+            if abs(A[r, c]) > abs(A[piv, c]):
+                piv = r
+        if piv != c:
+            for j in range(n):
+                A[c, j], A[piv, j] = A[piv, j], A[c, j]
+            b[c], b[piv] = b[piv], b[c]
+        for r in range(c + 1, n):
+            f = A[r, c] / A[c, c]
+            for j in range(c, n):
+                A[r, j] -= f * A[c, j]
+            b[r] -= f * b[c]
+    for r in range(n - 1, -1, -1):
+        s = b[r]
+        for j in range(r + 1, n):
+            s -= A[r, j] * out[offset + j]
+        out[offset + r] = s / A[r, r]
+
+
+@kernel
+def mechanical_rhs(t, x, u, p, inertia, bias, A, h, out):
+    """x = (q, qd):  qd' = A(q)^-1 (u - h(q, qd))."""
+    n = h.shape[0]
+    inertia(x, p, A)
+    bias(x, p, h)
+    for j in range(n):
+        h[j] = u[j] - h[j]
+        out[j] = x[n + j]
+    solve_small(A, h, out, n)
+
+
+@kernel
+def no_inertia(x, p, A):
+    """Stand-in for plants that are not mechanical (never called: validation forbids it)."""
+    A[:] = np.nan
+
+
+@kernel
+def no_bias(x, p, h):
+    h[:] = np.nan
+
+
+class Plant:
+    """Base class. Subclasses set the class attributes and the kernel functions."""
+
+    kind: ClassVar[str]
+    Spec: ClassVar[type[PlantSpec]] = PlantSpec
+    title: ClassVar[str] = ""
+    source: ClassVar[str] = ""
+    time: ClassVar[str] = "continuous"           # or "discrete": rhs returns x_{k+1}
+    mechanical: ClassVar[bool] = False
+    PARAMETERS: ClassVar[dict[str, str]] = {}     # name -> "unit: meaning", packing order
+    PARAMETER_SETS: ClassVar[dict[str, dict[str, float]]] = {}
+    DEFAULT_MODEL_SET: ClassVar[str | None] = "estimated"
+
+    rhs = staticmethod(mechanical_rhs)
+    inertia = staticmethod(no_inertia)
+    bias = staticmethod(no_bias)
+
+    state_names: tuple[str, ...] = ()
+    input_names: tuple[str, ...] = ()
+    position_names: tuple[str, ...] = ()
+    # output channel -> (position index, derivative order)
+    layout: tuple[tuple[str, int, int], ...] = ()
+
+    def __init__(self, spec: PlantSpec):
+        self.spec = spec
+        problems = []
+        true_set = self._set(spec.actual, "actual", problems)
+        model_name = spec.model or self.DEFAULT_MODEL_SET or spec.actual
+        if model_name not in self.PARAMETER_SETS and spec.model is None:
+            model_name = spec.actual
+        model_set = self._set(model_name, "model", problems)
+        for which, values in spec.overrides.items():
+            target = true_set if which == "actual" else model_set
+            for name, value in values.items():
+                if name not in self.PARAMETERS:
+                    problems.append((("plant", "overrides", which, name),
+                                     f"unknown parameter '{name}'{suggest(name, self.PARAMETERS)}"
+                                     f"; {self.kind} has: {', '.join(self.PARAMETERS)}"))
+                else:
+                    target[name] = float(value)
+        if problems:
+            raise PlantProblems(problems)
+        self.model_set_name = model_name
+        self.true_values = true_set
+        self.model_values = model_set
+        self.p_true = self.pack(true_set)
+        self.p_model = self.pack(model_set)
+        self._validate_values(problems)
+        if problems:
+            raise PlantProblems(problems)
+
+    def _set(self, name, which, problems) -> dict[str, float]:
+        if name not in self.PARAMETER_SETS:
+            problems.append((("plant", which), f"unknown parameter set '{name}'"
+                             f"{suggest(name, self.PARAMETER_SETS)}; {self.kind} has: "
+                             f"{', '.join(self.PARAMETER_SETS)}"))
+            return {}
+        return dict(self.PARAMETER_SETS[name])
+
+    def _validate_values(self, problems):
+        """Subclasses add physical checks (positive inertia, ...)."""
+
+    def pack(self, values: dict[str, float]) -> np.ndarray:
+        return np.array([values.get(k, np.nan) for k in self.PARAMETERS], dtype=np.float64)
+
+    # --- dimensions --------------------------------------------------------------------------
+    @property
+    def nx(self) -> int:
+        return len(self.state_names)
+
+    @property
+    def nu(self) -> int:
+        return len(self.input_names)
+
+    @property
+    def npos(self) -> int:
+        return len(self.position_names)
+
+    @property
+    def output_names(self) -> tuple[str, ...]:
+        return tuple(name for name, _, _ in self.layout)
+
+    @property
+    def ny(self) -> int:
+        return len(self.layout)
+
+    @property
+    def tracked_default(self) -> list[str]:
+        return [name for name, _, order in self.layout if order == 0]
+
+    # --- numpy-side maps (vectorised over the trial grid) ---------------------------------------
+    def gear(self, p: np.ndarray) -> np.ndarray:
+        """Gear ratios n (p = q / n) of a mechanical plant."""
+        return np.ones(self.npos)
+
+    def gear_index(self) -> np.ndarray:
+        return np.zeros(0, dtype=np.int64)
+
+    def positions(self, x, xdot, u, p):
+        """Position signals and their first two derivatives, each (samples, npos)."""
+        n = self.npos
+        g = self.gear(p)
+        return x[:, :n] / g, x[:, n:] / g, xdot[:, n:] / g
+
+    def assemble(self, pos, vel, acc=None):
+        """Output channels from position signals (and their derivatives, for y-dot)."""
+        signals = (pos, vel, acc)
+        return np.stack([signals[order][:, i] for _, i, order in self.layout], axis=1)
+
+    def outputs(self, x, xdot, u, p):
+        """(y, y-dot) on the grid: outputs and their exact time derivatives."""
+        pos, vel, acc = self.positions(x, xdot, u, p)
+        return self.assemble(pos, vel), self.assemble(vel, acc) if acc is not None else None
+
+    def desired_state(self, pd0, vd0, p) -> np.ndarray:
+        """State at which the desired trajectory starts (x_d(0), Assumption 4)."""
+        g = self.gear(p)
+        return np.concatenate([pd0 * g, vd0 * g])
+
+    # --- analysis helpers ---------------------------------------------------------------------
+    def input_gain(self, x, p) -> np.ndarray:
+        """B(x): dx/dt = f(x) + B(x) u (all plants here are affine in u)."""
+        n = self.npos
+        A = np.zeros((n, n))
+        self.inertia(np.ascontiguousarray(x, dtype=float), p, A)
+        B = np.zeros((self.nx, self.nu))
+        B[n:, :] = np.linalg.inv(A)
+        return B
+
+    def output_jacobian(self, x, p) -> np.ndarray:
+        """g_x: d y / d x."""
+        n = self.npos
+        g = self.gear(p)
+        G = np.zeros((self.ny, self.nx))
+        for row, (_, i, order) in enumerate(self.layout):
+            G[row, i + n * order] = 1.0 / g[i]
+        return G
+
+    def describe(self) -> dict:
+        return {"kind": self.kind, "actual": self.spec.actual, "model": self.model_set_name,
+                "true_values": self.true_values, "model_values": self.model_values}
+
+
+class PlantProblems(Exception):
+    """Semantic problems found while building a plant: list of (loc, message)."""
+
+    def __init__(self, problems):
+        self.problems = problems
+        super().__init__("; ".join(m for _, m in problems))
+
+
+__all__ = ["Plant", "PlantProblems", "mechanical_rhs", "solve_small", "SpecError"]

@@ -1,0 +1,144 @@
+"""Figures drawn from stored results only (``trials.h5`` and ``metrics.csv``), so they can be
+redrawn without simulating again. Made for reading: units on axes, log scales for errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+STYLE = {"figure.dpi": 110, "savefig.dpi": 150, "axes.grid": True, "grid.alpha": 0.3,
+         "axes.spines.top": False, "axes.spines.right": False, "font.size": 9,
+         "legend.frameon": False}
+COLORS = {"reference": "black", "first": "#1f77b4", "last": "#d62728", "max": "#d62728",
+          "rms": "#1f77b4"}
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    plt.rcParams.update(STYLE)
+    return plt
+
+
+def _unit(units: dict, name: str) -> str:
+    u = units.get(name)
+    return f" [{u}]" if u else ""
+
+
+def draw_run_plots(run_dir: Path) -> list[Path]:
+    import pandas as pd
+
+    from .storage import read_trials
+
+    run_dir = Path(run_dir)
+    data = read_trials(run_dir / "trials.h5")
+    metrics = pd.read_csv(run_dir / "metrics.csv")
+    attrs = data["attrs"]
+    units = json.loads(attrs.get("units", "{}") or "{}")
+    title = _title(attrs)
+    out = [convergence(metrics, attrs, units, title, run_dir / "plots" / "convergence.png"),
+           tracking(data, attrs, units, title, run_dir / "plots" / "tracking.png"),
+           inputs(data, attrs, units, title, run_dir / "plots" / "input.png")]
+    return out
+
+
+def _title(attrs) -> str:
+    import yaml
+
+    try:
+        spec = yaml.safe_load(attrs.get("spec", ""))
+        law = spec["law"]
+        gains = ", ".join(f"{k}={v}" for k, v in (law.get("gains") or {}).items())
+        return f"{spec['name']}: {law['kind']} ({gains}), {spec['plant']['kind']}"
+    except Exception:
+        return ""
+
+
+def convergence(metrics, attrs, units, title, path: Path) -> Path:
+    plt = _plt()
+    tracked = list(attrs.get("tracked_channels", []))
+    unit = _unit(units, tracked[0]) if tracked and len({units.get(c) for c in tracked}) == 1 else ""
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    it = metrics["iteration"]
+    ax.semilogy(it, metrics["max_error"], "o-", ms=3, color=COLORS["max"],
+                label=r"max error $e_l^{\max}$")
+    ax.semilogy(it, metrics["rms_error"], "s--", ms=3, color=COLORS["rms"], label="RMS error")
+    ax.set_xlabel("iteration $l$")
+    ax.set_ylabel(f"tracking error of {', '.join(tracked)}{unit}")
+    ax.set_title(title, fontsize=8)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def tracking(data, attrs, units, title, path: Path) -> Path:
+    plt = _plt()
+    names = list(attrs["output_channels"])
+    t, y, yd = data["time"], data["y"], data["reference"]
+    last = y.shape[0] - 1
+    fig, axes = plt.subplots(len(names), 1, figsize=(5.5, 1.9 * len(names) + 0.6), sharex=True,
+                             squeeze=False)
+    for j, (ax, name) in enumerate(zip(axes[:, 0], names, strict=True)):
+        ax.plot(t, yd[:, j], color=COLORS["reference"], lw=1.6, label="reference")
+        ax.plot(t, y[0, :, j], color=COLORS["first"], lw=1, ls="--", label="iteration 0")
+        if last > 0:
+            ax.plot(t, y[last, :, j], color=COLORS["last"], lw=1, label=f"iteration {last}")
+        ax.set_ylabel(f"{name}{_unit(units, name)}")
+    axes[0, 0].legend(ncol=3, fontsize=7)
+    axes[0, 0].set_title(title, fontsize=8)
+    axes[-1, 0].set_xlabel("time t [s]")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def inputs(data, attrs, units, title, path: Path) -> Path:
+    import numpy as np
+
+    plt = _plt()
+    names = list(attrs["input_channels"])
+    t, u, ufb = data["time"], data["u"], data["u_fb"]
+    last = u.shape[0] - 1
+    fig, axes = plt.subplots(len(names), 1, figsize=(5.5, 1.9 * len(names) + 0.6), sharex=True,
+                             squeeze=False)
+    for j, (ax, name) in enumerate(zip(axes[:, 0], names, strict=True)):
+        ax.plot(t, u[0, :, j], color=COLORS["first"], lw=1, ls="--", label="feed-forward, it. 0")
+        if last > 0:
+            ax.plot(t, u[last, :, j], color=COLORS["last"], lw=1,
+                    label=f"feed-forward, it. {last}")
+        if np.any(ufb[:, :, j] != 0):
+            ax.plot(t, ufb[last, :, j], color="gray", lw=0.8, ls=":",
+                    label=f"feedback, it. {last}")
+        ax.set_ylabel(f"{name}{_unit(units, name)}")
+    axes[0, 0].legend(ncol=2, fontsize=7)
+    axes[0, 0].set_title(title, fontsize=8)
+    axes[-1, 0].set_xlabel("time t [s]")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def condition_curve(result: dict, out_dir: Path, name: str) -> Path:
+    """Delchev's Fig. 4: ||I - A^(z) A(z)^-1|| over z = cos q2."""
+    plt = _plt()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / f"{name}_condition.png"
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ax.plot(result["curve"]["z"], result["curve"]["value"], color="#1f77b4")
+    ax.axhline(1.0, color="gray", ls="--", lw=0.8, label="bound 1")
+    ax.set_xlabel(r"$z = \cos q_2$")
+    ax.set_ylabel(r"$\|I - \hat A(z) A(z)^{-1}\|$")
+    ax.set_title(f"{result.get('equation', '')}: max {result['value']:.4f}", fontsize=8)
+    ax.set_ylim(0, max(1.1, max(result["curve"]["value"]) * 1.1))
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path

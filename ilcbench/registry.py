@@ -1,0 +1,69 @@
+"""Name -> class registries with "did you mean" suggestions and ``module:Class`` plugins.
+
+The spec's ``kind:`` picks a class from a registry, as SciPy's ``solve_ivp`` picks a solver
+from ``METHODS``. A kind of the form ``package.module:Class`` imports a user plugin (this runs
+that module's code, exactly as ``python -c "import package.module"`` would).
+"""
+
+from __future__ import annotations
+
+import difflib
+import importlib
+from collections.abc import Iterator
+from typing import Generic, TypeVar
+
+T = TypeVar("T")
+
+
+def suggest(name: str, choices) -> str:
+    """Return ``" (did you mean 'x'?)"`` for the closest choice, or an empty string."""
+    close = difflib.get_close_matches(str(name), [str(c) for c in choices], n=1, cutoff=0.6)
+    return f" (did you mean '{close[0]}'?)" if close else ""
+
+
+class Registry(Generic[T]):
+    def __init__(self, what: str):
+        self.what = what
+        self._items: dict[str, type[T]] = {}
+
+    def register(self, name: str):
+        def deco(cls: type[T]) -> type[T]:
+            if name in self._items:
+                raise ValueError(f"{self.what} {name!r} registered twice")
+            cls.kind = name
+            self._items[name] = cls
+            return cls
+
+        return deco
+
+    def __contains__(self, name: str) -> bool:
+        return name in self._items
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(sorted(self._items))
+
+    def items(self):
+        return sorted(self._items.items())
+
+    def get(self, name: str) -> type[T]:
+        """The class registered as ``name``, or a plugin ``module:Class``; KeyError with a hint."""
+        if name in self._items:
+            return self._items[name]
+        if ":" in name:
+            return self._load_plugin(name)
+        raise KeyError(f"unknown {self.what} '{name}'{suggest(name, self._items)}; "
+                       f"choose one of: {', '.join(self)}")
+
+    def _load_plugin(self, ref: str) -> type[T]:
+        module_name, _, attr = ref.partition(":")
+        try:
+            module = importlib.import_module(module_name)
+        except Exception as exc:  # any import failure is the user's plugin's problem
+            raise KeyError(f"cannot import plugin module '{module_name}': {exc}") from None
+        try:
+            cls = getattr(module, attr)
+        except AttributeError:
+            raise KeyError(f"plugin module '{module_name}' has no '{attr}'"
+                           f"{suggest(attr, dir(module))}") from None
+        cls.kind = ref
+        return cls
