@@ -7,9 +7,9 @@
 #
 # Assumptions where the paper is silent (see ilcbench/plants/single_link.py):
 # - plant parameters: "all parameters are unknown"; the `standard` set is a plausible
-#   lab link (n J = 0.07 kg m^2, back-EMF damping 0.3 N m s/rad) for which condition
-#   (43) holds with rho = 0.43 and the error falls by orders of magnitude in a few trials;
-# - saturation sigma = 5 N m (the reference needs up to ~2.8 N m, Assumption 1: b_ud < sigma);
+#   lab link (n J = 0.12 kg m^2, back-EMF damping 0.25 N m s/rad) for which condition
+#   (43) holds with rho = 0.17 and the error falls by orders of magnitude in a few trials;
+# - saturation sigma = 5 N m (the reference needs up to ~2.4 N m, Assumption 1: b_ud < sigma);
 # - the continuous plant is integrated with RK4 at 1 ms (50 steps per sample);
 # - the starting position: the paper says "vertically upwards" but (53) is a hanging
 #   pendulum; the equation is implemented as printed.

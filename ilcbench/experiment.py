@@ -64,18 +64,37 @@ class Experiment:
             ydot = ydot + self.noise.draw("output", "rate", i, (n1, plant.ny))
         m = Measured(t=self.t, h=self.engine.h, e=self.yd - y, edot=self.yd_dot - ydot, x=data.x)
         if plant.mechanical:
-            p, v, a = plant.positions(data.x, data.xdot, u_total, plant.p_true)
-            shape = (n1, plant.npos)
-            p = p + self.noise.draw("output", "position", i, shape)
-            if difference:
-                v = np.gradient(p, self.engine.h, axis=0)
-                a = np.gradient(v, self.engine.h, axis=0)
-            else:
-                v = v + self.noise.draw("output", "position_rate", i, shape)
-                a = a + self.noise.draw("output", "position_acc", i, shape)
-            pd, vd, ad = self.pd
-            m.ep, m.ep_dot, m.ep_ddot = pd - p, vd - v, ad - a
+            m.ep, m.ep_dot, m.ep_ddot = self._position_errors(i, data, u_total, y, difference)
         return m, y
+
+    def _position_errors(self, i, data, u_total, y, difference):
+        """Errors of the position signals and their two derivatives, as measured.
+
+        Where the plant outputs a position (or its rate) as a channel, the noisy channel is
+        used, so the law sees one consistent measurement; other derivatives are exact
+        (from the recorded state and dynamics) plus noise of the nearest channel's bound.
+        """
+        plant, n1, h = self.plant, self.engine.N + 1, self.engine.h
+        p, v, a = plant.positions(data.x, data.xdot, u_total, plant.p_true)
+        signals = [p.copy(), v.copy(), a.copy()]
+        bound = np.broadcast_to(np.asarray(self.spec.noise.output.bound, float), (plant.ny,))
+        by_order = {}
+        for col, (_, idx, order) in enumerate(plant.layout):
+            by_order[(idx, order)] = col
+        streams = ("position", "position_rate", "position_acc")
+        for order in range(3):
+            near = [by_order.get((idx, min(order, 1)), by_order[(idx, 0)])
+                    for idx in range(plant.npos)]
+            draw = self.noise.draw("output", streams[order], i, (n1, plant.npos), bound[near])
+            for idx in range(plant.npos):
+                col = by_order.get((idx, order))
+                signals[order][:, idx] = y[:, col] if col is not None else \
+                    signals[order][:, idx] + draw[:, idx]
+        if difference:
+            signals[1] = np.gradient(signals[0], h, axis=0)
+            signals[2] = np.gradient(signals[1], h, axis=0)
+        pd, vd, ad = self.pd
+        return pd - signals[0], vd - signals[1], ad - signals[2]
 
 
 def build(spec: Spec, source: Source) -> Experiment:
@@ -105,7 +124,8 @@ def build(spec: Spec, source: Source) -> Experiment:
         raise_if_any()
 
     try:
-        reference = reg["reference"].get(spec.reference.kind)(spec.reference, source.base_dir)
+        reference = reg["reference"].get(spec.reference.kind)(spec.reference, source.base_dir,
+                                                              spec.grid.dt)
     except ValueError as exc:
         fail(("reference",) + (("file",) if hasattr(spec.reference, "file") else ()), str(exc))
         reference = None

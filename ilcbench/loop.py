@@ -130,7 +130,7 @@ def _write_tables(run_dir: Path, rows: list[dict], status: str, condition) -> di
 
     if rows:
         storage.write_atomic(run_dir / "metrics.csv",
-                             pd.DataFrame(rows).to_csv(index=False, float_format="%.10g"))
+                             pd.DataFrame(rows).to_csv(index=False))
     summary = summarize([r["max_error"] for r in rows], status, condition)
     storage.write_json(run_dir / "summary.json", summary)
     return summary

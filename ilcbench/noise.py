@@ -18,13 +18,15 @@ class NoiseGenerator:
         self.spec = noise_spec
         self.seed = int(seed)
 
-    def draw(self, source: str, stream: str, trial: int, shape: tuple) -> np.ndarray:
+    def draw(self, source: str, stream: str, trial: int, shape: tuple,
+             bound: np.ndarray | None = None) -> np.ndarray:
         """A draw of ``source``'s noise (disturbance/output/reset) for ``trial``, bounded
-        componentwise by the spec's bound; zeros when the bound is 0."""
+        componentwise by the spec's bound (or ``bound``); zeros when the bound is 0."""
         src = getattr(self.spec, source)
         if not src.active:
             return np.zeros(shape)
-        bound = np.broadcast_to(np.asarray(src.bound, float), shape[-1:])
+        bound = np.broadcast_to(np.asarray(src.bound if bound is None else bound, float),
+                                shape[-1:])
         key = (STREAMS[stream], trial if src.mode == "fresh" else 0)
         rng = np.random.default_rng(np.random.SeedSequence(self.seed, spawn_key=key))
         if src.distribution == "uniform":

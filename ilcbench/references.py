@@ -8,7 +8,7 @@ outputs); the plant assembles the desired outputs y_d from them (e.g. Wang's y_d
 from __future__ import annotations
 
 from pathlib import Path
-from typing import ClassVar
+from typing import ClassVar, Literal
 
 import numpy as np
 from pydantic import Field, field_validator
@@ -25,8 +25,9 @@ class Reference:
     title: ClassVar[str] = ""
     npos: int = 1
 
-    def __init__(self, spec, base_dir: Path | None = None):
+    def __init__(self, spec, base_dir: Path | None = None, h: float | None = None):
         self.spec = spec
+        self.h = h  # the trial grid's sample interval
 
     def evaluate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(p_d, p_d', p_d'') at times t, each of shape (len(t), npos)."""
@@ -39,18 +40,38 @@ class Reference:
         raise NotImplementedError
 
 
+class WangSingleLinkSpec(ReferenceSpec):
+    rate: Literal["analytic", "euler"] = Field(
+        "analytic", description="desired link rate: d/dt of (55), or the forward difference "
+        "(theta_d(t+h) - theta_d(t))/h that an Euler-discretised plant can follow exactly")
+
+
 @REFERENCES.register("wang_single_link")
 class WangSingleLink(Reference):
     """Wang 2000 eq. (55) (= Wang 1998 eq. (28) at t = k Delta): theta_d = pi t^2/6 - pi t^3/27.
 
-    From 0 to pi/2 rad (90 degrees) in T = 3 s, at rest at both ends.
+    From 0 to pi/2 rad (90 degrees) in T = 3 s, at rest at both ends. The papers give no
+    desired rate: ``rate: analytic`` differentiates (55); ``rate: euler`` takes the forward
+    difference over the sample interval h, the only rate an Euler-discretised link
+    (Wang 1998 (23): x1(k+1) = x1(k) + h x2(k)) can follow, so that the target set of
+    assumption A1 is reachable and the error can converge to zero.
     """
 
+    Spec = WangSingleLinkSpec
     title = "Wang 2000 eq. (55): pi t^2/6 - pi t^3/27 rad"
+
+    @staticmethod
+    def _theta(t):
+        return np.pi * t**2 / 6 - np.pi * t**3 / 27
 
     def _evaluate_impl(self, t):
         pi = np.pi
-        return (pi * t**2 / 6 - pi * t**3 / 27, pi * t / 3 - pi * t**2 / 9, pi / 3 - 2 * pi * t / 9)
+        if self.spec.rate == "euler":
+            h = self.h
+            v = (self._theta(t + h) - self._theta(t)) / h
+            a = (self._theta(t + 2 * h) - 2 * self._theta(t + h) + self._theta(t)) / h**2
+            return self._theta(t), v, a
+        return self._theta(t), pi * t / 3 - pi * t**2 / 9, pi / 3 - 2 * pi * t / 9
 
 
 class WangScaraSpec(ReferenceSpec):
@@ -135,10 +156,10 @@ class Expression(Reference):
     Spec = ExpressionSpec
     title = "expressions in t"
 
-    def __init__(self, spec, base_dir=None):
+    def __init__(self, spec, base_dir=None, h=None):
         from .expressions import compile_expression
 
-        super().__init__(spec)
+        super().__init__(spec, base_dir, h)
         self.npos = len(spec.position)
         self.f = [compile_expression(s) for s in spec.position]
         self.fd = [compile_expression(s) for s in spec.velocity] if spec.velocity else None
@@ -168,11 +189,11 @@ class Csv(Reference):
     Spec = CsvSpec
     title = "samples from a CSV file (cubic spline)"
 
-    def __init__(self, spec, base_dir=None):
+    def __init__(self, spec, base_dir=None, h=None):
         import pandas as pd
         from scipy.interpolate import CubicSpline
 
-        super().__init__(spec)
+        super().__init__(spec, base_dir, h)
         path = Path(spec.file)
         if not path.is_absolute() and base_dir is not None:
             path = Path(base_dir) / path

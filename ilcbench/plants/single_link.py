@@ -15,21 +15,23 @@ Known reading of the texts (``../shared/papers/README.md``):
 * "All parameters are unknown" in both experiments. The ``standard`` set below is a
   plausible geared lab link chosen so that the paper's gains satisfy condition (43) with
   margin: with y = x/n, g_x B = (0, 1/(n J))^T, J = Jm + Jl/n^2, so (43) reads
-  ``|1 - l1 * Delta / (n J)| <= rho < 1`` with l1 the gain on the *rate* error. With
-  l1 = 2, Delta = 50 ms and n J = 0.07 kg m^2 that is rho = 0.43. (The printed (60) pairs
+  ``|1 - l1 * Delta / (n J)| <= rho < 1`` with l1 the gain on the *rate* error. (The printed (60) pairs
   the gain with the position channel and drops brackets; ilcbench evaluates (43) itself.)
+  With l1 = 2, Delta = 50 ms and n J = 0.12 kg m^2 that is rho = 0.17.
 * Condition (43) bounds only the diagonal of the lifted learning map ("Delta small
   enough" covers the rest): the damping decides whether the paper's gains also converge
   without transient growth. A torque held for one sample keeps moving an undamped link for
   the rest of the trial; with a lightly damped set (J/B ~ 1 s) the error grows to ~45 rad
   and never settles, although (43) holds. The ``standard`` set therefore has the damping of
-  a DC motor on a voltage amplifier (back-EMF): Bm + Bl/n^2 = 0.30 N m s/rad, a mechanical
-  time constant J/B = 23 ms, about half a sample. Then the position error falls from
-  1.57 rad to ~4e-3 rad within five trials, the paper's "converges nicely".
+  a DC motor on a voltage amplifier (back-EMF): Bm + Bl/n^2 = 0.25 N m s/rad, a mechanical
+  time constant J/B = 48 ms, about one sample. Then the position error falls from 1.57 rad
+  to ~3e-3 rad within five trials, the paper's "converges nicely", and the Euler
+  discretisation of Wang 1998 at Delta = 50 ms is stable (pole 1 - Delta B/J = -0.04; a
+  time constant below Delta/2 would make it unstable).
 * ``estimated`` differs from ``standard`` by 8-20 % per parameter, in the spirit of Delchev's
   Table 1, so that ``check`` can show what a designer who believes it would compute.
 
-Units: Jm + Jl/n^2 = 7.0e-3 kg m^2 on the motor side; the reference needs up to ~2.8 N m.
+Units: Jm + Jl/n^2 = 1.2e-2 kg m^2 on the motor side; the reference needs up to ~2.4 N m.
 
 Wang 1998's experiment is the Euler discretisation (23)-(24) of (21) with the sample interval
 Delta: ``x(k+1) = x(k) + Delta (f(x(k)) + B u(k))``. Its printed (23) garbles the sign of the
@@ -79,9 +81,9 @@ class SingleLink(Plant):
     mechanical = True
     PARAMETERS = PARAMS
     PARAMETER_SETS = {
-        "standard": {"Jm": 3.0e-3, "Bm": 0.28, "Jl": 0.40, "Bl": 2.0,
+        "standard": {"Jm": 4.0e-3, "Bm": 0.23, "Jl": 0.80, "Bl": 2.0,
                      "M": 2.0, "l": 0.20, "g": 9.81, "n": 10.0},
-        "estimated": {"Jm": 2.6e-3, "Bm": 0.25, "Jl": 0.45, "Bl": 2.4,
+        "estimated": {"Jm": 3.5e-3, "Bm": 0.20, "Jl": 0.90, "Bl": 2.4,
                       "M": 1.8, "l": 0.22, "g": 9.81, "n": 10.0},
     }
     inertia = staticmethod(inertia)

@@ -1,0 +1,51 @@
+"""Shared helpers: configs, quiet runs into temporary directories, reading results."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+CONFIGS = ROOT / "configs"
+
+
+def config(name: str) -> Path:
+    return CONFIGS / f"{name}.yaml"
+
+
+@pytest.fixture
+def run(tmp_path):
+    """run(config_name_or_path, *overrides) -> Result, into a fresh directory."""
+    from ilcbench import api
+
+    counter = iter(range(10_000))
+
+    def _run(spec, *overrides, plots=False):
+        path = spec if isinstance(spec, Path) or "/" in str(spec) else config(spec)
+        out = tmp_path / f"run{next(counter)}"
+        return api.run(path, list(overrides), out=out, plots=plots, argv=["test"])
+
+    return _run
+
+
+def cli(*args, cwd=None, timeout=300) -> subprocess.CompletedProcess:
+    """The real command in a subprocess (exit codes, stderr, no traceback)."""
+    env = dict(os.environ)
+    return subprocess.run([sys.executable, "-m", "ilcbench.cli", *map(str, args)],
+                          capture_output=True, text=True, cwd=cwd or ROOT, env=env,
+                          timeout=timeout)
+
+
+def read_json(path: Path) -> dict:
+    return json.loads(Path(path).read_text())
+
+
+def write_spec(tmp_path: Path, text: str, name: str = "spec.yaml") -> Path:
+    path = tmp_path / name
+    path.write_text(text)
+    return path

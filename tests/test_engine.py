@@ -1,0 +1,148 @@
+"""The compiled kernel against scipy's solve_ivp on the same plant and input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from ilcbench.engine import Engine, tabulate
+from ilcbench.feedback import FEEDBACK
+from ilcbench.plants import PLANTS
+from ilcbench.references import REFERENCES
+from ilcbench.spec import Grid
+
+
+def _engine(plant_kind, plant_opts, feedback_kind, fb_opts, ref_kind, T, h, substeps,
+            interpolation):
+    plant_cls = PLANTS.get(plant_kind)
+    plant = plant_cls(plant_cls.Spec(kind=plant_kind, **plant_opts))
+    fb_cls = FEEDBACK.get(feedback_kind)
+    fb = fb_cls(fb_cls.Spec(kind=feedback_kind, **fb_opts), plant)
+    ref_cls = REFERENCES.get(ref_kind)
+    grid = Grid(T=T, h=h)
+    ref = ref_cls(ref_cls.Spec(kind=ref_kind), None, grid.dt)
+    eng = Engine(plant, fb, ref, grid, "rk4", substeps, interpolation, np.full(plant.nu, np.inf))
+    return plant, ref, eng, grid
+
+
+def _rhs_python(plant, fb_gains=None, ref=None, u_of_t=None):
+    """A plain-Python right-hand side of the same closed loop, for solve_ivp."""
+    n = plant.npos
+
+    def f(t, x):
+        u = np.array(u_of_t(t), float)
+        if fb_gains is not None:  # computed torque, Delchev (3)
+            pd, vd, ad = (a[0] for a in ref.evaluate(np.array([t])))
+            A = np.zeros((n, n))
+            hv = np.zeros(n)
+            plant.inertia(x, plant.p_model, A)
+            plant.bias(x, plant.p_model, hv)
+            kp, kv = fb_gains[:n], fb_gains[n:]
+            u = u + A @ (ad + kv * (vd - x[n:]) + kp * (pd - x[:n])) + hv
+        A = np.zeros((n, n))
+        hv = np.zeros(n)
+        plant.inertia(x, plant.p_true, A)
+        plant.bias(x, plant.p_true, hv)
+        return np.concatenate([x[n:], np.linalg.solve(A, u - hv)])
+
+    return f
+
+
+def test_rk4_matches_solve_ivp_single_link():
+    plant, ref, eng, grid = _engine("single_link", {}, "none", {}, "wang_single_link", 3.0, 0.05,
+                                    20, "linear")
+    t = np.arange(grid.n + 1) * grid.dt
+    u = (1.5 * np.sin(2 * t) + 0.8)[:, None]      # a smooth input, linearly interpolated
+    data = eng.run(u, np.zeros(2), np.zeros((grid.n, 2)))
+
+    def u_of_t(s):
+        return [np.interp(s, t, u[:, 0])]
+
+    sol = solve_ivp(_rhs_python(plant, u_of_t=u_of_t), (0, 3.0), [0.0, 0.0], t_eval=t,
+                    rtol=1e-11, atol=1e-12, max_step=grid.dt / 4)
+    assert data.ok
+    np.testing.assert_allclose(data.x, sol.y.T, rtol=0, atol=2e-7)
+    # the recorded state derivative is the plant's own right-hand side at the samples
+    f = _rhs_python(plant, u_of_t=u_of_t)
+    np.testing.assert_allclose(data.xdot[:-1], np.array([f(s, x) for s, x in
+                                                         zip(t[:-1], data.x[:-1])]), atol=1e-9)
+
+
+def test_rk4_matches_solve_ivp_scara_computed_torque():
+    plant, ref, eng, grid = _engine("scara", {"friction": "tanh"}, "computed_torque",
+                                    {"kp": 1.0, "kv": 8.0}, "delchev", 2 * np.pi, 1e-2, 4,
+                                    "linear")
+    t = np.arange(grid.n + 1) * grid.dt
+    u = np.stack([0.05 * np.sin(t), 0.02 * np.cos(3 * t)], 1)
+    data = eng.run(u, np.zeros(4), np.zeros((grid.n, 4)))
+
+    def u_of_t(s):
+        return [np.interp(s, t, u[:, 0]), np.interp(s, t, u[:, 1])]
+
+    sol = solve_ivp(_rhs_python(plant, eng.gains, ref, u_of_t), (0, t[-1]), np.zeros(4),
+                    t_eval=t, rtol=1e-11, atol=1e-12, max_step=grid.dt / 4)
+    np.testing.assert_allclose(data.x, sol.y.T, rtol=0, atol=1e-7)
+
+
+def test_rk4_is_fourth_order():
+    """Halving the step divides the error by ~16."""
+    errs = []
+    for substeps in (2, 4, 8):
+        plant, ref, eng, grid = _engine("single_link", {}, "none", {}, "wang_single_link", 3.0,
+                                        0.05, substeps, "linear")
+        t = np.arange(grid.n + 1) * grid.dt
+        u = (1.5 * np.sin(2 * t) + 0.8)[:, None]
+        errs.append(eng.run(u, np.zeros(2), np.zeros((grid.n, 2))).x[-1])
+    ratio = np.abs(errs[0] - errs[2]) / np.abs(errs[1] - errs[2])
+    assert np.all((ratio > 12) & (ratio < 22)), ratio
+
+
+def test_zero_order_hold_is_held_to_the_sample():
+    """With ``hold`` the input over [t_k, t_k+1) is u(k): a linear plant integrates it exactly."""
+    from ilcbench.plants.linear import LinearSpec
+
+    plant = PLANTS.get("linear")(LinearSpec(kind="linear", A=[[0.0]], B=[[1.0]], C=[[1.0]]))
+    fb = FEEDBACK.get("none")(FEEDBACK.get("none").Spec(kind="none"), plant)
+    ref = REFERENCES.get("expression")(REFERENCES.get("expression").Spec(
+        kind="expression", position=["0*t"]), None, 0.1)
+    grid = Grid(T=1.0, h=0.1)
+    eng = Engine(plant, fb, ref, grid, "rk4", 3, "hold", np.full(1, np.inf))
+    u = np.arange(11.0)[:, None]
+    data = eng.run(u, np.zeros(1), np.zeros((10, 1)))
+    np.testing.assert_allclose(data.x[:, 0], np.concatenate([[0], np.cumsum(u[:-1, 0]) * 0.1]),
+                               atol=1e-12)
+
+
+def test_tabulate_hold_and_linear():
+    u = np.array([[0.0], [2.0], [4.0]])
+    held = tabulate(u, 2, "hold")
+    assert held.shape == (4, 3, 1)
+    np.testing.assert_array_equal(held[:, :, 0], [[0, 0, 0], [0, 0, 0], [2, 2, 2], [2, 2, 2]])
+    lin = tabulate(u, 2, "linear")
+    np.testing.assert_allclose(lin[:, :, 0], [[0, .5, 1], [1, 1.5, 2], [2, 2.5, 3], [3, 3.5, 4]])
+
+
+def test_blow_up_is_reported_not_stored():
+    plant, ref, eng, grid = _engine("single_link", {}, "none", {}, "wang_single_link", 3.0, 0.05,
+                                    1, "hold")
+    u = np.full((grid.n + 1, 1), 1e120)
+    data = eng.run(u, np.zeros(2), np.zeros((grid.n, 2)))
+    assert not data.ok and data.completed < grid.n + 1
+
+
+@pytest.mark.parametrize("kind", ["single_link", "single_link_discrete", "scara", "linear"])
+def test_every_plant_runs_a_trial(kind):
+    cls = PLANTS.get(kind)
+    opts = {"A": [[0, 1], [-1, -1]], "B": [[0], [1]], "C": [[1, 0]]} if kind == "linear" else {}
+    plant = cls(cls.Spec(kind=kind, **opts))
+    fb = FEEDBACK.get("none")(FEEDBACK.get("none").Spec(kind="none"), plant)
+    ref_kind = {"scara": "delchev"}.get(kind, "wang_single_link")
+    ref_cls = REFERENCES.get(ref_kind)
+    grid = Grid(T=1.0, h=0.01)
+    ref = ref_cls(ref_cls.Spec(kind=ref_kind), None, grid.dt)
+    method = "euler" if kind == "single_link_discrete" else "rk4"
+    eng = Engine(plant, fb, ref, grid, method, 1, "linear", np.full(plant.nu, np.inf))
+    data = eng.run(np.full((grid.n + 1, plant.nu), 0.01), np.zeros(plant.nx),
+                   np.zeros((grid.n, plant.nx)))
+    assert data.ok and np.all(np.isfinite(data.x))
