@@ -171,7 +171,11 @@ def check(spec: SpecArg, overrides: OverridesArg = None,
           = False,
           plot_dir: Annotated[Path, typer.Option(
               "--plot-dir", help="where a condition curve (Delchev Fig. 4) is saved")]
-          = Path("results/check")):
+          = Path("results/check"),
+          box_position: Annotated[float, typer.Option(
+              help="half-width of the state box around the reference, positions [rad]")] = 0.2,
+          box_rate: Annotated[float, typer.Option(
+              help="half-width of the state box, rates [rad/s]")] = 0.5):
     """Evaluate the law's convergence condition for the spec's plant: value, worst point,
     verdict (Wang 1998 (4), Wang 2000 (13)/(43), Delchev (11), lifted systems).
 
@@ -180,7 +184,8 @@ def check(spec: SpecArg, overrides: OverridesArg = None,
     from . import api
 
     try:
-        result = api.check(spec, overrides or [], plot_dir=plot_dir)
+        result = api.check(spec, overrides or [], plot_dir=plot_dir, box_position=box_position,
+                           box_rate=box_rate)
     except BaseException as exc:  # noqa: BLE001
         _fail(exc)
     if as_json:

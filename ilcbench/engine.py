@@ -131,6 +131,19 @@ def simulate(rhs, fb, inertia, bias, method, x0, h, substeps, uff, wff, sat, ref
     return n_samples
 
 
+_UNCACHED = []
+
+
+def uncached_simulate():
+    """A copy of :func:`simulate` that is never cached, for plugin plants: numba would key a
+    cached kernel by the plugin functions' types, not by their source (see ilcbench.jit)."""
+    if not _UNCACHED:
+        from numba import njit
+
+        _UNCACHED.append(njit(error_model="numpy")(simulate.py_func))
+    return _UNCACHED[0]
+
+
 def stage_times(n: int, h: float, substeps: int) -> np.ndarray:
     """Times (steps, 3) of the three RK4 stage slots of every integration step."""
     hs = h / substeps
@@ -190,6 +203,7 @@ class Engine:
         self.ref = np.ascontiguousarray(np.concatenate([p, v, a], axis=1)
                                         .reshape(ts.shape[0], 3, -1))
         self._no_w = np.zeros((0, 3, plant.nu))
+        self._simulate = uncached_simulate() if ":" in plant.kind else simulate
 
     def run(self, u: np.ndarray, x0: np.ndarray, dist: np.ndarray,
             w: np.ndarray | None = None) -> TrialData:
@@ -200,7 +214,7 @@ class Engine:
         uff = np.ascontiguousarray(tabulate(u, self.substeps, self.interpolation))
         wff = (self._no_w if w is None else
                np.ascontiguousarray(tabulate(w, self.substeps, self.interpolation)))
-        done = simulate(self.rhs, self.fb, self.plant.inertia, self.plant.bias, self.method,
+        done = self._simulate(self.rhs, self.fb, self.plant.inertia, self.plant.bias, self.method,
                         np.ascontiguousarray(x0, dtype=np.float64), self.h, self.substeps,
                         uff, wff, self.sat, self.ref, np.ascontiguousarray(dist), self.plant.p_true,
                         self.plant.p_model, self.gains, self.gear, xs, xdots, ufs, ufbs)

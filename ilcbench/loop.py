@@ -80,7 +80,7 @@ def run_loop(exp, run_dir: Path, meta: dict, progress=None, condition: float | N
             rows.append(row)
             meta["iterations_completed"] = i + 1
             if time.perf_counter() - last_csv > 0.5 or i == spec.iterations:
-                _write_tables(run_dir, rows, status, condition)
+                _write_tables(run_dir, rows, status, condition, spec)
                 last_csv = time.perf_counter()
             timings["write_s"] += time.perf_counter() - t2
             if progress is not None:
@@ -109,7 +109,7 @@ def run_loop(exp, run_dir: Path, meta: dict, progress=None, condition: float | N
     finally:
         writer.close()
     t4 = time.perf_counter()
-    summary = _write_tables(run_dir, rows, status, condition)
+    summary = _write_tables(run_dir, rows, status, condition, spec)
     timings["write_s"] += time.perf_counter() - t4
     if plots and rows:
         t5 = time.perf_counter()
@@ -125,12 +125,13 @@ def run_loop(exp, run_dir: Path, meta: dict, progress=None, condition: float | N
     return Result(run_dir, status, rows, summary, message, timings)
 
 
-def _write_tables(run_dir: Path, rows: list[dict], status: str, condition) -> dict:
+def _write_tables(run_dir: Path, rows: list[dict], status: str, condition, spec) -> dict:
     import pandas as pd
 
     if rows:
         storage.write_atomic(run_dir / "metrics.csv",
                              pd.DataFrame(rows).to_csv(index=False))
-    summary = summarize([r["max_error"] for r in rows], status, condition)
+    summary = summarize([r["max_error"] for r in rows], status, condition,
+                        spec.metrics.monotone_tolerance)
     storage.write_json(run_dir / "summary.json", summary)
     return summary

@@ -22,11 +22,11 @@ def iteration_metrics(e: np.ndarray, channels: list[str], tracked: list[int]) ->
 
 
 def summarize(max_errors: list[float], status: str, condition: float | None = None,
-              rel_tol: float = 1e-9, abs_tol: float = 1e-12) -> dict:
+              tolerance: float = 1e-6) -> dict:
     """Learning-transient summary of the e_l^max sequence (Delchev's monotonicity question).
 
-    ``monotone``: e_l^max never rose by more than ``rel_tol`` relative plus ``abs_tol`` times
-    e_0^max (round-off at a converged fixed point is no rise); ``first_nonmonotone``:
+    ``monotone``: e_l^max never rose by more than ``tolerance`` times e_0^max (wiggles at the
+    integrator's floor are no learning transient); ``first_nonmonotone``:
     the first iteration l with e_l^max > e_{l-1}^max. ``cycling``: the error alternates
     up and down in the last iterations instead of converging (a stall in a 2-cycle).
     """
@@ -37,7 +37,7 @@ def summarize(max_errors: list[float], status: str, condition: float | None = No
     if len(e) == 0:
         out["iterations"] = 0
         return out
-    rises = np.nonzero(e[1:] > e[:-1] * (1 + rel_tol) + abs_tol * e[0])[0]
+    rises = np.nonzero(e[1:] > e[:-1] + tolerance * e[0])[0]
     out.update(e0=float(e[0]), e_final=float(e[-1]), e_peak=float(np.max(e)),
                peak_ratio=float(np.max(e) / e[0]) if e[0] > 0 else None,
                monotone=bool(len(rises) == 0),

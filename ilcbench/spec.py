@@ -147,6 +147,9 @@ class Stop(StrictModel):
 class Metrics(StrictModel):
     channels: list[str] | None = Field(None, description="tracked output channels "
                                        "(default: the plant's position channels)")
+    monotone_tolerance: float = Field(
+        1e-6, ge=0, description="a rise of e_l^max smaller than this times e_0^max does not "
+        "count against monotone convergence (round-off at the floor of the integrator)")
 
 
 class Spec(StrictModel):

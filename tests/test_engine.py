@@ -65,8 +65,8 @@ def test_rk4_matches_solve_ivp_single_link():
     np.testing.assert_allclose(data.x, sol.y.T, rtol=0, atol=2e-7)
     # the recorded state derivative is the plant's own right-hand side at the samples
     f = _rhs_python(plant, u_of_t=u_of_t)
-    np.testing.assert_allclose(data.xdot[:-1], np.array([f(s, x) for s, x in
-                                                         zip(t[:-1], data.x[:-1])]), atol=1e-9)
+    expect = np.array([f(s, x) for s, x in zip(t[:-1], data.x[:-1], strict=True)])
+    np.testing.assert_allclose(data.xdot[:-1], expect, atol=1e-9)
 
 
 def test_rk4_matches_solve_ivp_scara_computed_torque():

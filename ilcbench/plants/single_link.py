@@ -15,7 +15,8 @@ Known reading of the texts (``../shared/papers/README.md``):
 * "All parameters are unknown" in both experiments. The ``standard`` set below is a
   plausible geared lab link chosen so that the paper's gains satisfy condition (43) with
   margin: with y = x/n, g_x B = (0, 1/(n J))^T, J = Jm + Jl/n^2, so (43) reads
-  ``|1 - l1 * Delta / (n J)| <= rho < 1`` with l1 the gain on the *rate* error. (The printed (60) pairs
+  ``|1 - l1 * Delta / (n J)| <= rho < 1`` with l1 the gain on the *rate* error.
+  (The printed (60) pairs
   the gain with the position channel and drops brackets; ilcbench evaluates (43) itself.)
   With l1 = 2, Delta = 50 ms and n J = 0.12 kg m^2 that is rho = 0.17.
 * Condition (43) bounds only the diagonal of the lifted learning map ("Delta small
