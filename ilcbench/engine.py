@@ -17,12 +17,11 @@ Methods: 0 = classic RK4, 1 = forward Euler, 2 = discrete map (the plant's rhs r
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from .jit import compiled, kernel
+from .jit import kernel, specialise
 
 METHODS = {"rk4": 0, "euler": 1, "map": 2}
 BLOWUP = 1e100  # a state this large means the trial has diverged (keeps inf/nan out of files)
@@ -36,10 +35,16 @@ def _bad(x):
     return False
 
 
-@compiled
-def simulate(rhs, fb, inertia, bias, method, x0, h, substeps, uff, wff, sat, ref, dist, pt, pm,
-             gains, gear, xs, xdots, ufs, ufbs):
+# Bound per (plant, feedback) pair by ilcbench.jit.specialise: the template's globals.
+rhs = fb = inertia = bias = None
+
+
+def simulate(method, x0, h, substeps, uff, wff, sat, ref, dist, pt, pm, gains, gear, xs, xdots,
+             ufs, ufbs):
     """Run one trial; fill xs, xdots, ufs, ufbs at the N+1 samples; return samples completed.
+
+    A template: ``rhs``, ``fb``, ``inertia`` and ``bias`` are globals bound by
+    :func:`ilcbench.jit.specialise` (see there why not arguments).
 
     The stage evaluation is written once, inside the loop over RK4 stages, rather than as a
     helper function: passing ~20 arrays to a helper costs numba an atomic reference-count
@@ -131,19 +136,6 @@ def simulate(rhs, fb, inertia, bias, method, x0, h, substeps, uff, wff, sat, ref
     return n_samples
 
 
-_UNCACHED = []
-
-
-def uncached_simulate():
-    """A copy of :func:`simulate` that is never cached, for plugin plants: numba would key a
-    cached kernel by the plugin functions' types, not by their source (see ilcbench.jit)."""
-    if not _UNCACHED:
-        from numba import njit
-
-        _UNCACHED.append(njit(error_model="numpy")(simulate.py_func))
-    return _UNCACHED[0]
-
-
 def stage_times(n: int, h: float, substeps: int) -> np.ndarray:
     """Times (steps, 3) of the three RK4 stage slots of every integration step."""
     hs = h / substeps
@@ -194,8 +186,6 @@ class Engine:
         self.method = METHODS["map"] if plant.time == "discrete" else METHODS[method]
         self.interpolation = interpolation
         self.sat = np.ascontiguousarray(saturation, dtype=np.float64)
-        self.rhs = plant.rhs
-        self.fb = feedback.kernel
         self.gains = np.ascontiguousarray(feedback.gains(), dtype=np.float64)
         self.gear = np.ascontiguousarray(plant.gear(plant.p_model), dtype=np.float64)
         ts = stage_times(self.N, self.h, substeps)
@@ -203,7 +193,10 @@ class Engine:
         self.ref = np.ascontiguousarray(np.concatenate([p, v, a], axis=1)
                                         .reshape(ts.shape[0], 3, -1))
         self._no_w = np.zeros((0, 3, plant.nu))
-        self._simulate = uncached_simulate() if ":" in plant.kind else simulate
+        # a plugin's source is not covered by the cache directory's hash: never cache it
+        plugin = ":" in plant.kind or ":" in getattr(feedback, "kind", "")
+        self._simulate = specialise(simulate, cache=not plugin, rhs=plant.rhs,
+                                    fb=feedback.kernel, inertia=plant.inertia, bias=plant.bias)
 
     def run(self, u: np.ndarray, x0: np.ndarray, dist: np.ndarray,
             w: np.ndarray | None = None) -> TrialData:
@@ -214,10 +207,10 @@ class Engine:
         uff = np.ascontiguousarray(tabulate(u, self.substeps, self.interpolation))
         wff = (self._no_w if w is None else
                np.ascontiguousarray(tabulate(w, self.substeps, self.interpolation)))
-        done = self._simulate(self.rhs, self.fb, self.plant.inertia, self.plant.bias, self.method,
-                        np.ascontiguousarray(x0, dtype=np.float64), self.h, self.substeps,
-                        uff, wff, self.sat, self.ref, np.ascontiguousarray(dist), self.plant.p_true,
-                        self.plant.p_model, self.gains, self.gear, xs, xdots, ufs, ufbs)
+        done = self._simulate(self.method, np.ascontiguousarray(x0, dtype=np.float64), self.h,
+                              self.substeps, uff, wff, self.sat, self.ref,
+                              np.ascontiguousarray(dist), self.plant.p_true, self.plant.p_model,
+                              self.gains, self.gear, xs, xdots, ufs, ufbs)
         return TrialData(xs, xdots, ufs, ufbs, int(done))
 
 
@@ -225,4 +218,4 @@ def is_finite(a: np.ndarray) -> bool:
     return bool(np.all(np.isfinite(a)))
 
 
-__all__ = ["Engine", "TrialData", "simulate", "tabulate", "stage_times", "math"]
+__all__ = ["Engine", "TrialData", "simulate", "tabulate", "stage_times"]

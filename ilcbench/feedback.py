@@ -12,20 +12,20 @@ from typing import ClassVar
 import numpy as np
 from pydantic import Field
 
-from .jit import kernel
+from .jit import inlined
 from .registry import Registry
 from .spec import FeedbackSpec
 
 FEEDBACK: Registry = Registry("feedback controller")
 
 
-@kernel
+@inlined
 def fb_none(x, ref, m, slot, pm, gains, gear, inertia, bias, A, h, a, out):
     for j in range(out.shape[0]):
         out[j] = 0.0
 
 
-@kernel
+@inlined
 def fb_pd(x, ref, m, slot, pm, gains, gear, inertia, bias, A, h, a, out):
     """u_fb = Kp (p_d - p) + Kv (p_d' - p'),  p = q / gear   (Wang 2000 eq. (63))."""
     n = out.shape[0]
@@ -34,7 +34,7 @@ def fb_pd(x, ref, m, slot, pm, gains, gear, inertia, bias, A, h, a, out):
                   + gains[n + j] * (ref[m, slot, n + j] - x[n + j] / gear[j]))
 
 
-@kernel
+@inlined
 def fb_computed_torque(x, ref, m, slot, pm, gains, gear, inertia, bias, A, h, a, out):
     """u_c = A^(q)[q_d'' + Kv (q_d' - q') + Kp (q_d - q)] + h^(q, q')   (Delchev eq. (3))."""
     n = out.shape[0]

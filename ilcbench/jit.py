@@ -9,6 +9,10 @@ arguments, not by the source of the functions inlined into it, so editing a plan
 leave stale machine code in the cache. The cache therefore lives in a directory named by a
 hash of ilcbench's own sources (``~/.cache/ilcbench/numba-<hash>``, or ``$ILCBENCH_CACHE``),
 set before numba is imported, and plugin plants run an uncached copy of the kernel.
+
+The trial kernel is a template specialised per (plant, feedback) pair by :func:`specialise`,
+which binds their functions as globals: passing them as arguments would make numba's cache
+key depend on their addresses, so a cached kernel would never be found again.
 """
 
 from __future__ import annotations
@@ -35,10 +39,41 @@ def configure_cache() -> None:
 
 configure_cache()
 
+import types  # noqa: E402
+
 from numba import njit  # noqa: E402  (after the cache directory is set)
 
 kernel = njit(cache=True, inline="always", error_model="numpy")
-"""Decorator for functions the trial kernel calls."""
+"""Decorator for leaf functions the trial kernel calls (plant dynamics, helpers)."""
 
-compiled = njit(cache=True, error_model="numpy")
-"""Decorator for compiled entry points called from Python."""
+inlined = njit(inline="always", error_model="numpy")
+"""Decorator for kernel functions that take other kernel functions as arguments (mechanical
+dynamics, feedback laws). Never cached on their own: numba keys such a cache entry by the
+argument functions' addresses, so it would miss in every new process and grow the cache."""
+
+_SPECIALISED: dict = {}
+
+
+def specialise(template, cache: bool = True, **functions):
+    """Compile ``template`` with ``functions`` bound as its *globals*, not its arguments.
+
+    A compiled function that receives jitted functions as arguments cannot be cached across
+    processes (the cache key holds their addresses). Binding them as globals of a copy of the
+    template, under a name unique to the combination, gives a cache entry of its own per
+    combination that a new process finds again.
+    """
+    key = (template, cache) + tuple(sorted((k, id(v)) for k, v in functions.items()))
+    if key not in _SPECIALISED:
+        labels = sorted(f"{k}={v.py_func.__module__}.{v.py_func.__qualname__}"
+                        for k, v in functions.items())
+        digest = hashlib.sha256("|".join(labels).encode()).hexdigest()[:12]
+        name = f"{template.__name__}__{digest}"
+        env = dict(template.__globals__)
+        env.update(functions)
+        fn = types.FunctionType(template.__code__, env, name, template.__defaults__,
+                                template.__closure__)
+        fn.__qualname__ = name
+        fn.__module__ = template.__module__
+        fn.__doc__ = template.__doc__
+        _SPECIALISED[key] = njit(cache=cache, error_model="numpy")(fn)
+    return _SPECIALISED[key]

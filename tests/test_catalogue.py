@@ -21,7 +21,8 @@ def test_every_config_runs_and_writes_a_run_directory(run, name):
     assert r.status == "completed", r.message
     assert {f.name for f in r.path.iterdir()} >= {"spec.yaml", "meta.json", "trials.h5",
                                                   "metrics.csv", "summary.json"}
-    assert r.summary["condition"] is not None
+    # every law but P-type on a nonlinear plant has a condition of the papers to evaluate
+    assert (r.summary["condition"] is None) == name.endswith("p_type")
 
 
 @pytest.mark.parametrize("law, gains", [("one_step", "law.gains.L=3"),

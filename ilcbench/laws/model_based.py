@@ -25,7 +25,7 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
-from ..jit import compiled
+from ..jit import specialise
 from ..spec import LawSpec, StrictModel
 from . import LAWS
 from .base import Law
@@ -40,9 +40,12 @@ def _per_joint(value, n, name):
     return arr
 
 
-@compiled
-def inertia_times(inertia, x, p, w, out):
-    """out[k] = A(q[k]; p) w[k] for every sample k (x = (q, qd) rows)."""
+inertia = None  # bound per plant by ilcbench.jit.specialise
+
+
+def inertia_times(x, p, w, out):
+    """out[k] = A(q[k]; p) w[k] for every sample k (x = (q, qd) rows); ``inertia`` is bound
+    as a global by :func:`ilcbench.jit.specialise`."""
     n = w.shape[1]
     A = np.empty((n, n))
     for k in range(x.shape[0]):
@@ -82,6 +85,8 @@ class ModelBasedPDP(Law):
         self.Lp, self.Lv = (_per_joint(getattr(spec.gains, k), n, k) for k in ("lp", "lv"))
         self.online = spec.inertia_at == "current"
         self.gear = plant.gear(plant.p_model)
+        self._inertia_times = specialise(inertia_times, cache=":" not in plant.kind,
+                                         inertia=plant.inertia)
 
     def _update_impl(self, u, m):
         # position-signal errors -> joint space (p = q / gear)
@@ -89,6 +94,6 @@ class ModelBasedPDP(Law):
         if self.online:
             return u, w
         out = np.empty_like(w)
-        inertia_times(self.plant.inertia, np.ascontiguousarray(m.x), self.plant.p_model,
-                      np.ascontiguousarray(w), out)
+        self._inertia_times(np.ascontiguousarray(m.x), self.plant.p_model,
+                            np.ascontiguousarray(w), out)
         return u + out, None

@@ -26,7 +26,7 @@ from typing import ClassVar
 import numpy as np
 
 from ..errors import SpecError
-from ..jit import kernel
+from ..jit import inlined, kernel
 from ..registry import suggest
 from ..spec import PlantSpec
 
@@ -60,7 +60,7 @@ def solve_small(A, b, out, offset):
         out[offset + r] = s / A[r, r]
 
 
-@kernel
+@inlined
 def mechanical_rhs(t, x, u, p, inertia, bias, A, h, out):
     """x = (q, qd):  qd' = A(q)^-1 (u - h(q, qd))."""
     n = h.shape[0]

@@ -19,13 +19,13 @@ from typing import Literal
 import numpy as np
 from pydantic import Field, model_validator
 
-from ..jit import kernel
+from ..jit import inlined
 from ..spec import PlantSpec
 from . import PLANTS
 from .base import Plant
 
 
-@kernel
+@inlined
 def linear_rhs(t, x, u, p, inertia, bias, A, h, out):
     """out = A x + B u with p = (A row-major, B row-major)."""
     nx = x.shape[0]
