@@ -51,12 +51,15 @@ def main_options(
 
 
 def _fail(exc: BaseException) -> None:
-    from .errors import IlcbenchError
+    from .errors import IlcbenchError, SpecError
 
     if _state["debug"]:
         raise exc
+    if isinstance(exc, SpecError):  # one `file:line: field: message` line per problem
+        typer.echo(str(exc), err=True)
+        raise typer.Exit(exc.exit_code)
     if isinstance(exc, IlcbenchError):
-        typer.echo(f"error: {exc}" if "\n" not in str(exc) else str(exc), err=True)
+        typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(exc.exit_code)
     if isinstance(exc, KeyboardInterrupt):
         typer.echo("interrupted", err=True)
