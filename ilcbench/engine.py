@@ -188,15 +188,23 @@ class Engine:
         self.sat = np.ascontiguousarray(saturation, dtype=np.float64)
         self.gains = np.ascontiguousarray(feedback.gains(), dtype=np.float64)
         self.gear = np.ascontiguousarray(plant.gear(plant.p_model), dtype=np.float64)
-        ts = stage_times(self.N, self.h, substeps)
-        p, v, a = reference.evaluate(ts.ravel())
-        self.ref = np.ascontiguousarray(np.concatenate([p, v, a], axis=1)
-                                        .reshape(ts.shape[0], 3, -1))
+        self.reference = reference
+        self._ref = None   # tabulated on the first trial: validation never pays for it
         self._no_w = np.zeros((0, 3, plant.nu))
         # a plugin's source is not covered by the cache directory's hash: never cache it
         plugin = ":" in plant.kind or ":" in getattr(feedback, "kind", "")
         self._simulate = specialise(simulate, cache=not plugin, rhs=plant.rhs,
                                     fb=feedback.kernel, inertia=plant.inertia, bias=plant.bias)
+
+    @property
+    def ref(self) -> np.ndarray:
+        """(p_d, p_d', p_d'') at every stage time, (steps, 3, 3 npos); the same every trial."""
+        if self._ref is None:
+            ts = stage_times(self.N, self.h, self.substeps)
+            p, v, a = self.reference.evaluate(ts.ravel())
+            self._ref = np.ascontiguousarray(np.concatenate([p, v, a], axis=1)
+                                             .reshape(ts.shape[0], 3, -1))
+        return self._ref
 
     def run(self, u: np.ndarray, x0: np.ndarray, dist: np.ndarray,
             w: np.ndarray | None = None) -> TrialData:

@@ -18,6 +18,11 @@ from .noise import NoiseGenerator
 from .registry import suggest
 from .spec import Source, Spec
 
+# Per trial, memory is about 10 arrays of samples x channels and the stage tables of
+# steps x 3 x (3 positions + 2 inputs) doubles (~0.2 kB per step for the 2-link arm):
+MAX_SAMPLES = 10_000_000   # samples per trial
+MAX_STEPS = 10_000_000     # integration steps per trial (samples x substeps)
+
 
 @dataclass
 class Experiment:
@@ -121,6 +126,12 @@ def build(spec: Spec, source: Source) -> Experiment:
         raise_if_any()
     except ValueError as exc:
         fail(("plant",), str(exc))
+        raise_if_any()
+
+    steps = spec.grid.n * spec.integrator.substeps
+    if spec.grid.n > MAX_SAMPLES or steps > MAX_STEPS:   # before anything allocates per sample
+        fail(("grid",), f"{spec.grid.n} samples x {spec.integrator.substeps} substeps = {steps} "
+             f"integration steps; the limits are {MAX_SAMPLES} samples and {MAX_STEPS} steps")
         raise_if_any()
 
     try:

@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import datetime as dt
 import json
+import signal
+import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,6 +36,22 @@ class Result:
     @property
     def exit_code(self) -> int:
         return {"completed": 0, "diverged": 1, "failed": 1, "interrupted": 130}[self.status]
+
+
+@contextmanager
+def _uninterrupted():
+    """Ctrl-C inside waits until the block is done: an iteration is stored whole or not."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    hits = []
+    previous = signal.signal(signal.SIGINT, lambda *_: hits.append(True))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if hits:
+        raise KeyboardInterrupt
 
 
 def _now() -> str:
@@ -76,12 +95,15 @@ def run_loop(exp, run_dir: Path, meta: dict, progress=None, condition: float | N
                 break
             row = {"iteration": i, **iteration_metrics(m.e, exp.channels, exp.tracked)}
             t2 = time.perf_counter()
-            writer.append({"u": data.u, "u_fb": data.u_fb, "y": y, "e": m.e, "x": data.x})
-            rows.append(row)
-            meta["iterations_completed"] = i + 1
-            if time.perf_counter() - last_csv > 0.5 or i == spec.iterations:
-                _write_tables(run_dir, rows, status, condition, spec)
-                last_csv = time.perf_counter()
+            with _uninterrupted():
+                writer.append({"u": data.u, "u_fb": data.u_fb, "y": y, "e": m.e, "x": data.x})
+                rows.append(row)
+                meta["iterations_completed"] = len(rows)
+                if time.perf_counter() - last_csv > 0.5 or i == spec.iterations:
+                    # progress on disk at most twice a second: tables and meta.json (running)
+                    _write_tables(run_dir, rows, "running", condition, spec)
+                    storage.write_json(run_dir / "meta.json", meta)
+                    last_csv = time.perf_counter()
             timings["write_s"] += time.perf_counter() - t2
             if progress is not None:
                 progress(i, row)

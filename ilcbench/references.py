@@ -76,7 +76,8 @@ class WangSingleLink(Reference):
 
 class WangScaraSpec(ReferenceSpec):
     f: float = Field(244.0, gt=0, description="sensing/control frequency [Hz]")
-    theta0: list[float] = Field([0.5, 1.786], description="initial joint angles [rad]")
+    theta0: list[float] = Field([0.5, 1.786], min_length=2, max_length=2,
+                                description="initial joint angles [rad]")
 
 
 @REFERENCES.register("wang_scara")

@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -24,6 +24,7 @@ from .errors import SpecError
 from .registry import suggest
 
 Number = float
+Positive = Annotated[float, Field(gt=0)]
 Matrix = float | list[float] | list[list[float]] | list[list[list[float]]]
 
 
@@ -62,18 +63,11 @@ class FeedbackSpec(KindedSpec):
 
 
 class LawSpec(KindedSpec):
-    saturation: float | list[float] | None = Field(
-        None, gt=0, description="sigma: the learned input is clipped to [-sigma, sigma]")
+    saturation: Positive | list[Positive] | None = Field(
+        None, description="sigma: the learned input is clipped to [-sigma, sigma]")
     interpolation: Literal["hold", "linear"] | None = Field(
         None, description="how the feed-forward is applied between grid samples")
     u0: float | list[float] = Field(0.0, description="initial feed-forward input u_0")
-
-    @model_validator(mode="after")
-    def _positive_saturation(self):
-        s = self.saturation
-        if isinstance(s, list) and any(v <= 0 for v in s):
-            raise ValueError("saturation values must be > 0")
-        return self
 
 
 class Grid(StrictModel):
@@ -339,9 +333,9 @@ def _messages(exc: ValidationError, model: type[BaseModel], prefix: tuple, sourc
     out = []
     seen = set()
     for err in exc.errors(include_url=False):
-        loc = tuple(p for p in err["loc"] if not (isinstance(p, str) and "[" in p))
-        # Drop pydantic's union-branch labels ("float", "list[float]"): they are not fields.
-        loc = tuple(p for p in loc if not (isinstance(p, str) and p in _TYPE_LABELS))
+        # Drop pydantic's union-branch labels ("float", "list[float]", "constrained-float"):
+        # they are not fields.
+        loc = tuple(p for p in err["loc"] if not _is_type_label(p))
         full = prefix + loc
         kind = err["type"]
         if kind == "extra_forbidden":
@@ -369,8 +363,12 @@ def _messages(exc: ValidationError, model: type[BaseModel], prefix: tuple, sourc
     return out
 
 
-_TYPE_LABELS = {"float", "int", "str", "bool", "list[float]", "list[list[float]]",
-                "list[list[list[float]]]", "function-after", "literal", "none"}
+_TYPE_LABELS = {"float", "int", "str", "bool", "literal", "none"}
+
+
+def _is_type_label(part) -> bool:
+    return isinstance(part, str) and (part in _TYPE_LABELS or "[" in part
+                                      or part.startswith(("constrained-", "function-")))
 
 
 def _short(value) -> str:

@@ -39,10 +39,11 @@ class ShiftedLaw(Law):
             return 1
         steps = delta / self.h
         if abs(steps - round(steps)) > 1e-6 * max(1.0, steps) or round(steps) < 1:
-            raise ValueError(f"delta = {delta} s must be a whole number (>= 1) of grid steps "
-                             f"h = {self.h:.6g} s (delta/h = {steps:.6g})")
+            raise ValueError(f"delta: delta = {delta} s must be a whole number (>= 1) of grid "
+                             f"steps h = {self.h:.6g} s (delta/h = {steps:.6g})")
         if round(steps) > self.N:
-            raise ValueError(f"delta = {delta} s is longer than the trial T = {self.N * self.h}")
+            raise ValueError(f"delta: delta = {delta} s is longer than the trial "
+                             f"T = {self.N * self.h:g} s")
         return int(round(steps))
 
     def _terms(self):
