@@ -72,7 +72,7 @@ def _fail(exc: BaseException) -> None:
 class _Progress:
     """A progress bar on a terminal; nothing when output goes to a file or a pipe."""
 
-    def __init__(self, total: int, enabled: bool):
+    def __init__(self, total: int, enabled: bool, what: str = "iterations"):
         self.bar = None
         if enabled and sys.stderr.isatty():
             from rich.progress import (
@@ -86,7 +86,7 @@ class _Progress:
             self.bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(),
                                 MofNCompleteColumn(), TextColumn("{task.fields[err]}"),
                                 TimeElapsedColumn(), transient=True, console=None)
-            self.task = self.bar.add_task("iterations", total=total, err="")
+            self.task = self.bar.add_task(what, total=total, err="")
 
     def __enter__(self):
         if self.bar:
@@ -96,6 +96,10 @@ class _Progress:
     def __call__(self, i, row):
         if self.bar:
             self.bar.update(self.task, completed=i + 1, err=f"max error {row['max_error']:.3e}")
+
+    def set(self, done, total):
+        if self.bar:
+            self.bar.update(self.task, completed=done, total=total)
 
     def __exit__(self, *exc):
         if self.bar:
@@ -151,6 +155,89 @@ def run(spec: SpecArg, overrides: OverridesArg = None,
         typer.echo(f"{result.status}: {result.message}", err=True)
     typer.echo(f"run directory: {result.path}")
     raise typer.Exit(result.exit_code)
+
+
+def _sweep_table(rows: list[dict], keys: list[str]) -> str:
+    def num(v, fmt="10.3e"):
+        return format(v, fmt) if isinstance(v, float) and v == v else "-".rjust(10)
+
+    lines = [f"{'combination':<30} {'status':<10} {'e0':>10} {'e_final':>10} {'peak/e0':>10} "
+             f"monotone"]
+    for r in rows:
+        label = ", ".join(f"{k.split('.')[-1]}={r[k]}" for k in keys)[:30]
+        lines.append(f"{label:<30} {r['status']:<10} {num(r.get('e0'))} {num(r.get('e_final'))} "
+                     f"{num(r.get('peak_ratio'), '10.3f')} {r.get('monotone')}")
+    return "\n".join(lines)
+
+
+@app.command()
+def sweep(spec: SpecArg,
+          assignments: Annotated[list[str] | None, typer.Argument(
+              help="KEY=VALUES: a,b,c | linspace(a,b,n) | logspace(a,b,n) | range(a,b,step); "
+                   "several keys make a grid", show_default=False)] = None,
+          out: Annotated[Path | None, typer.Option(
+              "--out", "-o", help="sweep directory; default results/<name>/sweep-<UTC time>")]
+          = None,
+          workers: Annotated[int | None, typer.Option(
+              "--workers", "-j", help="worker processes (default: all cores)")] = None,
+          zipped: Annotated[bool, typer.Option(
+              "--zip", help="pair the keys' values instead of a full grid")] = False,
+          resume: Annotated[Path | None, typer.Option(
+              "--resume", help="finish an interrupted sweep in this directory")] = None,
+          dry_run: Annotated[bool, typer.Option("--dry-run", help="list the combinations")]
+          = False,
+          override: Annotated[list[str] | None, typer.Option(
+              "--set", help="a fixed KEY=VALUE override for every combination")] = None,
+          run_plots: Annotated[bool, typer.Option(
+              "--run-plots", help="also draw each run's figures")] = False):
+    """Run a grid of experiments in parallel and tabulate them in results.csv.
+
+    Example: ilcbench sweep configs/delchev_pdp_matched.yaml law.gains.lp=1,2,4,8 law.gains.lv=0
+    """
+    import datetime as dt
+
+    from . import sweep as sw
+
+    try:
+        if resume is not None:
+            import yaml
+
+            info = yaml.safe_load((resume / "sweep.yaml").read_text()) \
+                if (resume / "sweep.yaml").exists() else None
+            if info is None:
+                from .errors import UsageError
+
+                raise UsageError(f"--resume {resume}: no sweep.yaml there")
+            plan = sw.plan(info["spec"], [], info["overrides"], info["zip"], grid=info["grid"])
+            out = resume
+        else:
+            plan = sw.plan(spec, assignments or [], override or [], zipped)
+        if dry_run:
+            for line in sw.dry_run_lines(plan):
+                typer.echo(line)
+            typer.echo(f"{len(plan.combos)} combination(s)")
+            return
+        if out is None:
+            from .spec import load
+
+            name = load(spec, override or [])[0].name
+            stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
+            out = Path("results") / name / f"sweep-{stamp}"
+        with _Progress(len(plan.combos), True, "runs") as progress:
+            result = sw.run_sweep(plan, out, workers=workers, resume=resume is not None,
+                                  progress=progress.set if progress.bar else None,
+                                  plots=run_plots)
+        from .plots import sweep_plots
+
+        sweep_plots(out)
+    except BaseException as exc:  # noqa: BLE001
+        if isinstance(exc, typer.Exit | SystemExit):
+            raise
+        _fail(exc)
+    rows = result["results"]
+    typer.echo(_sweep_table(rows, list(plan.grid)))
+    typer.echo(f"sweep directory: {out} ({len(rows)} runs, {result['failed']} failed)")
+    raise typer.Exit(1 if result["failed"] else 0)
 
 
 @app.command()

@@ -142,3 +142,95 @@ def condition_curve(result: dict, out_dir: Path, name: str) -> Path:
     fig.savefig(path)
     plt.close(fig)
     return path
+
+
+def sweep_plots(sweep_dir: Path) -> list[Path]:
+    """Curve families (Delchev Figs. 6-7) and, for two swept keys, heat maps."""
+    import pandas as pd
+    import yaml
+
+    sweep_dir = Path(sweep_dir)
+    info = yaml.safe_load((sweep_dir / "sweep.yaml").read_text())
+    results = pd.read_csv(sweep_dir / "results.csv")
+    keys = list(info["grid"])
+    (sweep_dir / "plots").mkdir(exist_ok=True)
+    out = [sweep_curves(sweep_dir, results, keys, sweep_dir / "plots" / "curves.png")]
+    if len(keys) == 2 and not info.get("zip"):
+        for metric in ("e_final", "peak_ratio"):
+            out.append(sweep_heatmap(results, keys, metric,
+                                     sweep_dir / "plots" / f"heatmap_{metric}.png"))
+    return out
+
+
+def _label(row, keys) -> str:
+    return ", ".join(f"{k.split('.')[-1]}={row[k]}" for k in keys)
+
+
+def sweep_curves(sweep_dir, results, keys, path: Path) -> Path:
+    import pandas as pd
+
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 3.8))
+    cmap = plt.get_cmap("viridis")
+    n = max(1, len(results) - 1)
+    for i, row in results.iterrows():
+        metrics_path = sweep_dir / row["run"] / "metrics.csv"
+        if not metrics_path.exists():
+            continue
+        m = pd.read_csv(metrics_path)
+        style = "-" if row.get("monotone") in (True, "True") else "--"
+        ax.semilogy(m["iteration"], m["max_error"], style, marker="o", ms=2.5, lw=1.2,
+                    color=cmap(i / n), label=_label(row, keys))
+    ax.set_xlabel("iteration $l$")
+    ax.set_ylabel(r"max tracking error $e_l^{\max}$")
+    ax.set_title("dashed: not monotone", fontsize=8)
+    ax.legend(fontsize=7, ncol=2 if len(results) > 6 else 1)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def _tick(value) -> str:
+    return f"{value:g}" if isinstance(value, int | float) else str(value)
+
+
+def sweep_heatmap(results, keys, metric, path: Path) -> Path:
+    import numpy as np
+
+    plt = _plt()
+    from matplotlib.colors import LogNorm
+
+    xs, ys = list(dict.fromkeys(results[keys[0]])), list(dict.fromkeys(results[keys[1]]))
+    grid = np.full((len(ys), len(xs)), np.nan)
+    mono = np.zeros_like(grid, dtype=bool)
+    for _, row in results.iterrows():
+        i, j = ys.index(row[keys[1]]), xs.index(row[keys[0]])
+        value = row[metric]
+        grid[i, j] = np.nan if value is None or value != value else float(value)
+        mono[i, j] = row.get("monotone") in (True, "True")
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    positive = grid[np.isfinite(grid) & (grid > 0)]
+    norm = LogNorm(positive.min(), positive.max()) if positive.size and \
+        positive.max() > positive.min() else None
+    image = ax.imshow(grid, origin="lower", cmap="viridis", norm=norm, aspect="auto")
+    for i in range(len(ys)):
+        for j in range(len(xs)):
+            if np.isfinite(grid[i, j]):
+                ax.text(j, i, f"{grid[i, j]:.2g}" + ("" if mono[i, j] else "\nnot mono."),
+                        ha="center", va="center", fontsize=6,
+                        color="white" if not mono[i, j] else "black")
+            if not mono[i, j]:
+                ax.add_patch(plt.Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, hatch="//",
+                                           edgecolor="red", lw=0))
+    ax.set_xticks(range(len(xs)), [_tick(x) for x in xs])
+    ax.set_yticks(range(len(ys)), [_tick(y) for y in ys])
+    ax.set_xlabel(keys[0])
+    ax.set_ylabel(keys[1])
+    label = {"e_final": "final max error $e^{\\max}$", "peak_ratio": "peak / initial error"}
+    fig.colorbar(image, ax=ax, label=label.get(metric, metric))
+    ax.set_title(f"{metric}; hatched red: not monotone", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path

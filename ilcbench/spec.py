@@ -146,6 +146,15 @@ class Metrics(StrictModel):
         "count against monotone convergence (round-off at the floor of the integrator)")
 
 
+class SweepSection(StrictModel):
+    """A gain grid stored with the spec; ``ilcbench sweep SPEC`` uses it (``run`` ignores it)."""
+
+    grid: dict[str, list | str] = Field(
+        default_factory=dict, description="dotted key -> values: a list, 'a,b,c', "
+        "'linspace(a,b,n)', 'logspace(a,b,n)' or 'range(a,b,step)'")
+    zip: bool = Field(False, description="pair the keys' values instead of a full grid")
+
+
 class Spec(StrictModel):
     name: str = Field(pattern=r"^[A-Za-z0-9_.\-]+$")
     description: str = ""
@@ -160,6 +169,7 @@ class Spec(StrictModel):
     iterations: int = Field(ge=0, le=100_000, description="learning updates; trials 0..iterations")
     stop: Stop = Field(default_factory=Stop)
     metrics: Metrics = Field(default_factory=Metrics)
+    sweep: SweepSection | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """The fully resolved spec as plain data (what ``spec.yaml`` of a run holds)."""

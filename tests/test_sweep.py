@@ -1,0 +1,134 @@
+"""Issue 6: sweeps over gain grids, worker-independent results, failures and resume."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import h5py
+import pandas as pd
+import pytest
+from conftest import ROOT, cli, config
+
+from ilcbench import sweep as sw
+from ilcbench.errors import UsageError
+
+
+@pytest.mark.parametrize("text, values", [
+    ("0.3,0.6,0.9,2", [0.3, 0.6, 0.9, 2]),
+    ("linspace(0,8,5)", [0.0, 2.0, 4.0, 6.0, 8.0]),
+    ("logspace(0,2,3)", [1.0, 10.0, 100.0]),
+    ("range(1,9,2)", [1, 3, 5, 7]),
+    ("[[1, 2]],[[3, 4]]", [[[1, 2]], [[3, 4]]]),
+    ("hold,linear", ["hold", "linear"]),
+    ("4", [4]),
+])
+def test_parse_values(text, values):
+    assert sw.parse_values(text) == values
+
+
+@pytest.mark.parametrize("text", ["linspace(0,1)", "range(0,1,0)", "linspace(a,b,c)"])
+def test_parse_values_errors(text):
+    with pytest.raises(UsageError):
+        sw.parse_values(text)
+
+
+def test_grid_and_zip():
+    grid = {"a": [1, 2], "b": [3, 4]}
+    assert sw.combinations(grid, False) == [{"a": 1, "b": 3}, {"a": 1, "b": 4},
+                                            {"a": 2, "b": 3}, {"a": 2, "b": 4}]
+    assert sw.combinations(grid, True) == [{"a": 1, "b": 3}, {"a": 2, "b": 4}]
+    with pytest.raises(UsageError, match="same number of values"):
+        sw.combinations({"a": [1, 2], "b": [3]}, True)
+
+
+def test_seed_depends_on_the_combination_not_its_position():
+    assert sw.combination_seed(0, {"k": 2}) == sw.combination_seed(0, {"k": 2})
+    assert sw.combination_seed(0, {"k": 2}) != sw.combination_seed(0, {"k": 3})
+    assert sw.combination_seed(0, {"k": 2}) != sw.combination_seed(1, {"k": 2})
+
+
+def _arrays(run_dir):
+    with h5py.File(run_dir / "trials.h5") as f:
+        return {k: f["iterations"][k][()].tobytes() for k in f["iterations"]}
+
+
+def test_results_do_not_depend_on_the_number_of_workers(tmp_path):
+    args = [config("wang_anticipatory_noisy"), "noise.output.bound=[1e-3,1e-2],[2e-3,2e-2]",
+            "law.gains.L=[[2,2]],[[1,1]]", "--set", "iterations=3"]
+    for workers in (1, 2):
+        proc = cli("sweep", *args, "--workers", workers, "--out", tmp_path / f"w{workers}")
+        assert proc.returncode == 0, proc.stderr
+    a, b = (pd.read_csv(tmp_path / f"w{w}" / "results.csv") for w in (1, 2))
+    pd.testing.assert_frame_equal(a, b)
+    assert len(a) == 4 and set(a["status"]) == {"completed"}
+    for run in a["run"]:
+        assert _arrays(tmp_path / "w1" / run) == _arrays(tmp_path / "w2" / run)
+    assert (tmp_path / "w1" / "plots" / "curves.png").exists()
+    assert (tmp_path / "w1" / "plots" / "heatmap_e_final.png").exists()
+
+
+def test_a_failing_combination_is_a_row_and_exit_1(tmp_path):
+    proc = cli("sweep", config("wang_anticipatory"), "law.gains.L=[[2,2]],[[2,2,2]]",
+               "--set", "iterations=2", "--workers", "1", "--out", tmp_path / "f")
+    assert proc.returncode == 1
+    rows = pd.read_csv(tmp_path / "f" / "results.csv")
+    assert list(rows["status"]) == ["completed", "failed"]
+    assert "gain matrix must be 1x2" in rows["error"][1]
+    assert "1 failed" in proc.stdout
+
+
+def test_diverged_combination_is_a_result_not_a_failure(tmp_path):
+    proc = cli("sweep", config("wang_anticipatory"), "law.gains.L=[[2,2]],[[40,40]]",
+               "--set", "iterations=3", "--set", "law.saturation=1e6", "--set",
+               "stop.divergence=10", "--workers", "1", "--out", tmp_path / "d")
+    assert proc.returncode == 0, proc.stderr
+    rows = pd.read_csv(tmp_path / "d" / "results.csv")
+    assert list(rows["status"]) == ["completed", "diverged"]
+
+
+def test_dry_run_and_spec_sweep_section(tmp_path):
+    text = config("wang_discrete").read_text() + \
+        "sweep:\n  grid: {law.gains.L: '[[1,2]],[[2,2]]', iterations: 'range(1,3,1)'}\n"
+    path = tmp_path / "s.yaml"
+    path.write_text(text)
+    proc = cli("sweep", path, "--dry-run")
+    assert proc.returncode == 0 and "4 combination(s)" in proc.stdout
+    assert "000-L=" in proc.stdout
+
+
+def test_bad_sweep_values_exit_2(tmp_path):
+    proc = cli("sweep", config("wang_discrete"), "law.gains.L=linspace(1,2)")
+    assert proc.returncode == 2 and "linspace(a, b, n)" in proc.stderr
+    proc = cli("sweep", config("wang_discrete"), "iterations=1,x")
+    assert proc.returncode == 2 and "iterations" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_resume_after_a_kill_gives_the_uninterrupted_table(tmp_path):
+    args = ["sweep", str(config("delchev_pdp_matched")), "law.gains.lv=0,1,2,4,8,16",
+            "--set", "iterations=6", "--workers", "1"]
+    full = cli(*args, "--out", tmp_path / "full")
+    assert full.returncode == 0, full.stderr
+    proc = subprocess.Popen([sys.executable, "-m", "ilcbench.cli", *args, "--out",
+                             str(tmp_path / "cut")], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)
+    runs = tmp_path / "cut" / "runs"
+    t0 = time.time()
+    while time.time() - t0 < 120:
+        done = [d for d in runs.glob("*") if (d / "summary.json").exists() and
+                json.loads((d / "meta.json").read_text()).get("status") == "completed"] \
+            if runs.exists() else []
+        if len(done) >= 2:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.communicate()
+    assert not (tmp_path / "cut" / "results.csv").exists()
+    resumed = cli("sweep", config("delchev_pdp_matched"), "--resume", tmp_path / "cut")
+    assert resumed.returncode == 0, resumed.stderr
+    a = pd.read_csv(tmp_path / "full" / "results.csv")
+    b = pd.read_csv(tmp_path / "cut" / "results.csv")
+    pd.testing.assert_frame_equal(a, b)
