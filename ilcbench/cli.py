@@ -298,6 +298,30 @@ def check(spec: SpecArg, overrides: OverridesArg = None,
         typer.echo(f"plot:      {result['plot']}")
 
 
+@app.command()
+def report(dirs: Annotated[list[Path], typer.Argument(help="run or sweep directories",
+                                                      show_default=False)],
+           out: Annotated[Path | None, typer.Option(
+               "--out", "-o", help="report directory (default: results/report-<UTC time>)")]
+           = None):
+    """Write report.html (self-contained) and report.md from stored results; no simulation.
+
+    Example: ilcbench report results/delchev_pdp/20261212-083000-1a2b3c4d
+    """
+    import datetime as dt
+
+    from .report import build
+
+    if out is None:
+        out = Path("results") / ("report-" + dt.datetime.now(dt.UTC)
+                                 .strftime("%Y%m%d-%H%M%S"))
+    try:
+        html_path, md_path = build(dirs, out)
+    except BaseException as exc:  # noqa: BLE001
+        _fail(exc)
+    typer.echo(f"report: {html_path}\nmarkdown: {md_path}")
+
+
 @app.command("list")
 def list_(as_json: Annotated[bool, typer.Option("--json", help="print as JSON")] = False):
     """List registered plants (with parameter sets), references, feedback controllers, laws.

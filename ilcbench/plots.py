@@ -28,21 +28,72 @@ def _unit(units: dict, name: str) -> str:
     return f" [{u}]" if u else ""
 
 
-def draw_run_plots(run_dir: Path) -> list[Path]:
+def draw_run_plots(run_dir: Path, plot_dir: Path | None = None,
+                   error_over_time: bool = False) -> list[Path]:
     import pandas as pd
 
     from .storage import read_trials
 
     run_dir = Path(run_dir)
+    plot_dir = Path(plot_dir) if plot_dir else run_dir / "plots"
+    plot_dir.mkdir(parents=True, exist_ok=True)
     data = read_trials(run_dir / "trials.h5")
     metrics = pd.read_csv(run_dir / "metrics.csv")
     attrs = data["attrs"]
     units = json.loads(attrs.get("units", "{}") or "{}")
     title = _title(attrs)
-    out = [convergence(metrics, attrs, units, title, run_dir / "plots" / "convergence.png"),
-           tracking(data, attrs, units, title, run_dir / "plots" / "tracking.png"),
-           inputs(data, attrs, units, title, run_dir / "plots" / "input.png")]
+    out = [convergence(metrics, attrs, units, title, plot_dir / "convergence.png"),
+           tracking(data, attrs, units, title, plot_dir / "tracking.png"),
+           inputs(data, attrs, units, title, plot_dir / "input.png")]
+    if error_over_time:
+        out.append(errors_over_time(data, attrs, units, title, plot_dir / "error.png"))
     return out
+
+
+def errors_over_time(data, attrs, units, title, path: Path) -> Path:
+    """|e(t)| of the tracked channels, first, middle and last iteration, log scale."""
+    import numpy as np
+
+    plt = _plt()
+    names = list(attrs["output_channels"])
+    tracked = [names.index(c) for c in attrs.get("tracked_channels", names)]
+    t, e = data["time"], data["e"]
+    last = e.shape[0] - 1
+    fig, ax = plt.subplots(figsize=(5.5, 3.4))
+    for it, color in ((0, COLORS["first"]), (last // 2, "#2ca02c"), (last, COLORS["last"])):
+        if it > last or (it == last // 2 and it in (0, last)):
+            continue
+        norm = np.sqrt(np.sum(e[it][:, tracked] ** 2, axis=1))
+        ax.semilogy(t, np.maximum(norm, 1e-300), color=color, lw=1, label=f"iteration {it}")
+    unit = _unit(units, names[tracked[0]]) if tracked else ""
+    ax.set_xlabel("time t [s]")
+    ax.set_ylabel(f"|e(t)| of {', '.join(names[j] for j in tracked)}{unit}")
+    ax.set_title(title, fontsize=8)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def overlay(runs: list[tuple[str, Path]], path: Path) -> Path:
+    """Convergence curves of several runs on one axis (consistent colours by position)."""
+    import pandas as pd
+
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 3.8))
+    cmap = plt.get_cmap("tab10")
+    for i, (label, run_dir) in enumerate(runs):
+        m = pd.read_csv(Path(run_dir) / "metrics.csv")
+        ax.semilogy(m["iteration"], m["max_error"], "o-", ms=2.5, lw=1.2, color=cmap(i % 10),
+                    label=label)
+    ax.set_xlabel("iteration $l$")
+    ax.set_ylabel(r"max tracking error $e_l^{\max}$")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
 
 
 def _title(attrs) -> str:
@@ -144,21 +195,21 @@ def condition_curve(result: dict, out_dir: Path, name: str) -> Path:
     return path
 
 
-def sweep_plots(sweep_dir: Path) -> list[Path]:
+def sweep_plots(sweep_dir: Path, plot_dir: Path | None = None) -> list[Path]:
     """Curve families (Delchev Figs. 6-7) and, for two swept keys, heat maps."""
     import pandas as pd
     import yaml
 
     sweep_dir = Path(sweep_dir)
+    plot_dir = Path(plot_dir) if plot_dir else sweep_dir / "plots"
     info = yaml.safe_load((sweep_dir / "sweep.yaml").read_text())
     results = pd.read_csv(sweep_dir / "results.csv")
     keys = list(info["grid"])
-    (sweep_dir / "plots").mkdir(exist_ok=True)
-    out = [sweep_curves(sweep_dir, results, keys, sweep_dir / "plots" / "curves.png")]
+    plot_dir.mkdir(parents=True, exist_ok=True)
+    out = [sweep_curves(sweep_dir, results, keys, plot_dir / "curves.png")]
     if len(keys) == 2 and not info.get("zip"):
         for metric in ("e_final", "peak_ratio"):
-            out.append(sweep_heatmap(results, keys, metric,
-                                     sweep_dir / "plots" / f"heatmap_{metric}.png"))
+            out.append(sweep_heatmap(results, keys, metric, plot_dir / f"heatmap_{metric}.png"))
     return out
 
 
