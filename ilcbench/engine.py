@@ -5,11 +5,11 @@ Per integration step of length hs = h / substeps the kernel evaluates, at each R
     u = sat(u_ff(t) [+ A^(q) w(t)]) + fb(x, r(t))        (feed-forward + on-line feedback)
     x' = f(t, x, u; p_true) + eta_k                       (plant + disturbance, Wang (36))
 
-Time-dependent inputs (feed-forward, reference, disturbance) are tabulated by numpy before the
-trial at every stage time, as arrays of shape (steps, 3, n) for the stage times t, t + hs/2 and
-t + hs (the last one a left limit, so a zero-order hold stays held up to the sample). The
-kernel itself only indexes, so one compiled loop serves every plant, controller and
-interpolation. ``cache=True`` keeps the machine code between runs, one specialisation per
+The feed-forward is given at the samples and interpolated inside the kernel (``hold``: u(k)
+over [t_k, t_k+1) up to its left limit at t_k+1, Wang 2000 (41); ``linear``: straight lines).
+The reference is tabulated once per experiment at the three stage times t, t + hs/2 and
+t + hs of every step, as an array (steps, 3, 3 npos); the disturbance is held over each
+sample. ``cache=True`` keeps the machine code between runs, one specialisation per
 (plant, feedback) pair.
 
 Methods: 0 = classic RK4, 1 = forward Euler, 2 = discrete map (the plant's rhs returns x_{k+1}).
@@ -39,8 +39,8 @@ def _bad(x):
 rhs = fb = inertia = bias = None
 
 
-def simulate(method, x0, h, substeps, uff, wff, sat, ref, dist, pt, pm, gains, gear, xs, xdots,
-             ufs, ufbs):
+def simulate(method, linear, x0, h, substeps, uff, wff, sat, ref, dist, pt, pm, gains, gear, xs,
+             xdots, ufs, ufbs):
     """Run one trial; fill xs, xdots, ufs, ufbs at the N+1 samples; return samples completed.
 
     A template: ``rhs``, ``fb``, ``inertia`` and ``bias`` are globals bound by
@@ -50,10 +50,10 @@ def simulate(method, x0, h, substeps, uff, wff, sat, ref, dist, pt, pm, gains, g
     helper function: passing ~20 arrays to a helper costs numba an atomic reference-count
     pair per array and call, which measured 3x the arithmetic of the 2-link arm.
     """
-    steps = uff.shape[0]
-    nx = x0.shape[0]
-    nu = uff.shape[2]
     n_samples = xs.shape[0]
+    steps = (n_samples - 1) * substeps
+    nx = x0.shape[0]
+    nu = uff.shape[1]
     hs = h / substeps
     online = wff.shape[0] > 0
     x = x0.copy()
@@ -89,14 +89,15 @@ def simulate(method, x0, h, substeps, uff, wff, sat, ref, dist, pt, pm, gains, g
                 for i in range(nx):
                     xt[i] = x[i] + 0.5 * hs * K[st - 1, i]
             # ---- u = sat(u_ff [+ A^(q) w]) + fb(x, r);  x' = f(t, x, u) + eta ----
+            frac = ((mm % substeps) + 0.5 * slot) / substeps if linear else 0.0
             for j in range(nu):
-                uf[j] = uff[mm, slot, j]
+                uf[j] = uff[k, j] + frac * (uff[k + 1, j] - uff[k, j])
             if online:  # Delchev's on-line reading: u_ff += A^(q(t)) w(t)
                 inertia(xt, pm, A)
                 for i in range(nu):
                     acc = 0.0
                     for j in range(nu):
-                        acc += A[i, j] * wff[mm, slot, j]
+                        acc += A[i, j] * (wff[k, j] + frac * (wff[k + 1, j] - wff[k, j]))
                     uf[i] += acc
             for j in range(nu):
                 if uf[j] > sat[j]:
@@ -143,22 +144,6 @@ def stage_times(n: int, h: float, substeps: int) -> np.ndarray:
     return np.stack([start, start + 0.5 * hs, start + hs], axis=1)
 
 
-def tabulate(samples: np.ndarray, substeps: int, interpolation: str) -> np.ndarray:
-    """Sampled values (N+1, n) at every stage slot (N*substeps, 3, n).
-
-    ``hold``: the value of sample k over [t_k, t_{k+1}) including its left limit at t_{k+1}
-    (Wang 2000 eq. (41)); ``linear``: straight lines between samples.
-    """
-    N = samples.shape[0] - 1
-    steps = N * substeps
-    k = np.arange(steps) // substeps
-    if interpolation == "hold":
-        return np.repeat(samples[k][:, None, :], 3, axis=1)
-    frac = ((np.arange(steps) % substeps)[:, None] + np.array([0.0, 0.5, 1.0])) / substeps
-    lo, hi = samples[k][:, None, :], samples[k + 1][:, None, :]
-    return lo + (hi - lo) * frac[:, :, None]
-
-
 @dataclass
 class TrialData:
     """What one trial recorded at the samples."""
@@ -190,7 +175,7 @@ class Engine:
         self.gear = np.ascontiguousarray(plant.gear(plant.p_model), dtype=np.float64)
         self.reference = reference
         self._ref = None   # tabulated on the first trial: validation never pays for it
-        self._no_w = np.zeros((0, 3, plant.nu))
+        self._no_w = np.zeros((0, plant.nu))
         # a plugin's source is not covered by the cache directory's hash: never cache it
         plugin = ":" in plant.kind or ":" in getattr(feedback, "kind", "")
         self._simulate = specialise(simulate, cache=not plugin, rhs=plant.rhs,
@@ -208,14 +193,16 @@ class Engine:
 
     def run(self, u: np.ndarray, x0: np.ndarray, dist: np.ndarray,
             w: np.ndarray | None = None) -> TrialData:
-        """One trial with feed-forward samples u (N+1, nu) [and on-line term w (N+1, nu)]."""
+        """One trial with feed-forward samples u (N+1, nu) [and on-line term w (N+1, nu)].
+
+        With ``hold`` the last sample u(N) is never applied (its interval starts at T)."""
         n1, nx, nu = self.N + 1, self.plant.nx, self.plant.nu
         xs, xdots = np.full((n1, nx), np.nan), np.full((n1, nx), np.nan)
         ufs, ufbs = np.full((n1, nu), np.nan), np.full((n1, nu), np.nan)
-        uff = np.ascontiguousarray(tabulate(u, self.substeps, self.interpolation))
-        wff = (self._no_w if w is None else
-               np.ascontiguousarray(tabulate(w, self.substeps, self.interpolation)))
-        done = self._simulate(self.method, np.ascontiguousarray(x0, dtype=np.float64), self.h,
+        uff = np.ascontiguousarray(u, dtype=np.float64)
+        wff = self._no_w if w is None else np.ascontiguousarray(w, dtype=np.float64)
+        done = self._simulate(self.method, self.interpolation == "linear",
+                              np.ascontiguousarray(x0, dtype=np.float64), self.h,
                               self.substeps, uff, wff, self.sat, self.ref,
                               np.ascontiguousarray(dist), self.plant.p_true, self.plant.p_model,
                               self.gains, self.gear, xs, xdots, ufs, ufbs)
@@ -226,4 +213,4 @@ def is_finite(a: np.ndarray) -> bool:
     return bool(np.all(np.isfinite(a)))
 
 
-__all__ = ["Engine", "TrialData", "simulate", "tabulate", "stage_times"]
+__all__ = ["Engine", "TrialData", "simulate", "stage_times"]

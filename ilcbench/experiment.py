@@ -40,6 +40,7 @@ class Experiment:
     x0: np.ndarray            # nominal initial state
     tracked: list[int]
     warnings: list[str] = field(default_factory=list)
+    _no_dist: np.ndarray | None = None
 
     @property
     def channels(self) -> list[str]:
@@ -50,6 +51,10 @@ class Experiment:
         plant, N = self.plant, self.engine.N
         x0 = self.x0 + self.noise.draw("reset", "reset", i, (plant.nx,))
         dist = self.noise.draw("disturbance", "disturbance", i, (N, plant.nx))
+        if np.ndim(dist) == 0:            # no disturbance: one array of zeros for every trial
+            if self._no_dist is None:
+                self._no_dist = np.zeros((N, plant.nx))
+            dist = self._no_dist
         data = self.engine.run(u, x0, dist, w)
         if not data.ok:
             return data, None, None
@@ -59,7 +64,8 @@ class Experiment:
         """What the learning law sees of a trial: outputs with noise, errors and rates."""
         plant, n1 = self.plant, self.engine.N + 1
         u_total = data.u + data.u_fb
-        y, ydot = plant.outputs(data.x, data.xdot, u_total, plant.p_true)
+        signals = plant.positions(data.x, data.xdot, u_total, plant.p_true)
+        y, ydot = plant.outputs(signals)
         y = y + self.noise.draw("output", "output", i, (n1, plant.ny))
         law = self.law
         difference = getattr(law.spec, "derivative", "exact") == "difference"
@@ -69,10 +75,10 @@ class Experiment:
             ydot = ydot + self.noise.draw("output", "rate", i, (n1, plant.ny))
         m = Measured(t=self.t, h=self.engine.h, e=self.yd - y, edot=self.yd_dot - ydot, x=data.x)
         if plant.mechanical:
-            m.ep, m.ep_dot, m.ep_ddot = self._position_errors(i, data, u_total, y, difference)
+            m.ep, m.ep_dot, m.ep_ddot = self._position_errors(i, signals, y, difference)
         return m, y
 
-    def _position_errors(self, i, data, u_total, y, difference):
+    def _position_errors(self, i, signals, y, difference):
         """Errors of the position signals and their two derivatives, as measured.
 
         Where the plant outputs a position (or its rate) as a channel, the noisy channel is
@@ -80,8 +86,7 @@ class Experiment:
         (from the recorded state and dynamics) plus noise of the nearest channel's bound.
         """
         plant, n1, h = self.plant, self.engine.N + 1, self.engine.h
-        p, v, a = plant.positions(data.x, data.xdot, u_total, plant.p_true)
-        signals = [p.copy(), v.copy(), a.copy()]
+        signals = list(signals)
         bound = np.broadcast_to(np.asarray(self.spec.noise.output.bound, float), (plant.ny,))
         by_order = {}
         for col, (_, idx, order) in enumerate(plant.layout):
@@ -91,10 +96,12 @@ class Experiment:
             near = [by_order.get((idx, min(order, 1)), by_order[(idx, 0)])
                     for idx in range(plant.npos)]
             draw = self.noise.draw("output", streams[order], i, (n1, plant.npos), bound[near])
+            measured = signals[order] + draw          # a new array: positions() stays
             for idx in range(plant.npos):
                 col = by_order.get((idx, order))
-                signals[order][:, idx] = y[:, col] if col is not None else \
-                    signals[order][:, idx] + draw[:, idx]
+                if col is not None:
+                    measured[:, idx] = y[:, col]
+            signals[order] = measured
         if difference:
             signals[1] = np.gradient(signals[0], h, axis=0)
             signals[2] = np.gradient(signals[1], h, axis=0)

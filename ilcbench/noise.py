@@ -21,10 +21,11 @@ class NoiseGenerator:
     def draw(self, source: str, stream: str, trial: int, shape: tuple,
              bound: np.ndarray | None = None) -> np.ndarray:
         """A draw of ``source``'s noise (disturbance/output/reset) for ``trial``, bounded
-        componentwise by the spec's bound (or ``bound``); zeros when the bound is 0."""
+        componentwise by the spec's bound (or ``bound``); 0.0 when the bound is 0 (adding it
+        costs nothing)."""
         src = getattr(self.spec, source)
         if not src.active:
-            return np.zeros(shape)
+            return 0.0
         bound = np.broadcast_to(np.asarray(src.bound if bound is None else bound, float),
                                 shape[-1:])
         key = (STREAMS[stream], trial if src.mode == "fresh" else 0)

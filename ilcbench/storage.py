@@ -100,7 +100,10 @@ def make_run_dir(out: str | Path | None, spec_name: str, spec_yaml: str,
 
 
 class TrialWriter:
-    """/time, /reference and /iterations/{u,u_fb,y,e,x}, one chunk per iteration."""
+    """/time, /reference and /iterations/{u,u_fb,y,e,x}, one chunk per iteration.
+
+    gzip (level 1, with byte shuffling) because every HDF5 tool reads it; higher levels
+    measured no smaller on these trajectories, only slower."""
 
     FIELDS = ("u", "u_fb", "y", "e", "x")
 
@@ -118,7 +121,7 @@ class TrialWriter:
             width = dims[name]
             self.ds[name] = grp.create_dataset(
                 name, shape=(0, n, width), maxshape=(None, n, width), dtype="f8",
-                chunks=(1, n, width), compression="gzip", compression_opts=4, shuffle=True)
+                chunks=(1, n, width), compression="gzip", compression_opts=1, shuffle=True)
         for key, value in attrs.items():
             self.file.attrs[key] = value
         self.file.attrs["schema_version"] = SCHEMA_VERSION

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from ilcbench.engine import Engine, tabulate
+from ilcbench.engine import Engine
 from ilcbench.feedback import FEEDBACK
 from ilcbench.plants import PLANTS
 from ilcbench.references import REFERENCES
@@ -114,13 +114,22 @@ def test_zero_order_hold_is_held_to_the_sample():
                                atol=1e-12)
 
 
-def test_tabulate_hold_and_linear():
-    u = np.array([[0.0], [2.0], [4.0]])
-    held = tabulate(u, 2, "hold")
-    assert held.shape == (4, 3, 1)
-    np.testing.assert_array_equal(held[:, :, 0], [[0, 0, 0], [0, 0, 0], [2, 2, 2], [2, 2, 2]])
-    lin = tabulate(u, 2, "linear")
-    np.testing.assert_allclose(lin[:, :, 0], [[0, .5, 1], [1, 1.5, 2], [2, 2.5, 3], [3, 3.5, 4]])
+def test_linear_interpolation_between_samples():
+    """With ``linear`` the input is the straight line between samples: an integrator x' = u
+    then reaches the trapezoid rule's value exactly (RK4 is exact for a linear-in-t rhs)."""
+    from ilcbench.plants.linear import LinearSpec
+
+    plant = PLANTS.get("linear")(LinearSpec(kind="linear", A=[[0.0]], B=[[1.0]], C=[[1.0]]))
+    fb = FEEDBACK.get("none")(FEEDBACK.get("none").Spec(kind="none"), plant)
+    ref = REFERENCES.get("expression")(REFERENCES.get("expression").Spec(
+        kind="expression", position=["0*t"]), None, 0.1)
+    grid = Grid(T=1.0, h=0.1)
+    eng = Engine(plant, fb, ref, grid, "rk4", 3, "linear", np.full(1, np.inf))
+    u = (np.arange(11.0) ** 2)[:, None]
+    data = eng.run(u, np.zeros(1), np.zeros((10, 1)))
+    trapezoid = np.concatenate([[0], np.cumsum(0.5 * (u[1:, 0] + u[:-1, 0]) * 0.1)])
+    np.testing.assert_allclose(data.x[:, 0], trapezoid, atol=1e-12)
+    np.testing.assert_allclose(data.u[:, 0], u[:, 0])     # recorded at the samples
 
 
 def test_blow_up_is_reported_not_stored():

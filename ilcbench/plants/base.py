@@ -36,9 +36,17 @@ def solve_small(A, b, out, offset):
     """Solve A out[offset:] = b for a small dense A by Gaussian elimination with pivoting.
 
     A and b are overwritten. Written out by hand because LAPACK's call overhead dominates
-    for the 1x1 and 2x2 inertia matrices of the plants here.
+    for the 1x1 and 2x2 inertia matrices of the plants here; those two have closed forms.
     """
     n = b.shape[0]
+    if n == 1:
+        out[offset] = b[0] / A[0, 0]
+        return
+    if n == 2:
+        det = A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]
+        out[offset] = (A[1, 1] * b[0] - A[0, 1] * b[1]) / det
+        out[offset + 1] = (A[0, 0] * b[1] - A[1, 0] * b[0]) / det
+        return
     for c in range(n):
         piv = c
         for r in range(c + 1, n):
@@ -192,10 +200,12 @@ class Plant:
         signals = (pos, vel, acc)
         return np.stack([signals[order][:, i] for _, i, order in self.layout], axis=1)
 
-    def outputs(self, x, xdot, u, p):
-        """(y, y-dot) on the grid: outputs and their exact time derivatives."""
-        pos, vel, acc = self.positions(x, xdot, u, p)
-        return self.assemble(pos, vel), self.assemble(vel, acc) if acc is not None else None
+    def outputs(self, signals):
+        """(y, y-dot) on the grid from the position signals (p, p', p'') of ``positions``."""
+        pos, vel, acc = signals
+        ydot = None if vel is None or (acc is None and any(o for _, _, o in self.layout)) \
+            else self.assemble(vel, acc)
+        return self.assemble(pos, vel), ydot
 
     def desired_state(self, pd0, vd0, p) -> np.ndarray:
         """State at which the desired trajectory starts (x_d(0), Assumption 4)."""

@@ -123,10 +123,6 @@ class Linear(Plant):
         vel = xdot @ self.C.T if self.time == "continuous" else None
         return pos, vel, None
 
-    def outputs(self, x, xdot, u, p):
-        pos, vel, _ = self.positions(x, xdot, u, p)
-        return pos, vel
-
     def desired_state(self, pd0, vd0, p):
         return np.zeros(self.nx)
 

@@ -69,15 +69,10 @@ def _coriolis_viscous(x, p, h):
 
 
 @kernel
-def _sign(v):
-    return 1.0 if v > 0.0 else (-1.0 if v < 0.0 else 0.0)
-
-
-@kernel
 def bias_sign(x, p, h):
     _coriolis_viscous(x, p, h)
-    h[0] += p[FC1] * _sign(x[2])
-    h[1] += p[FC2] * _sign(x[3])
+    h[0] += p[FC1] * np.sign(x[2])
+    h[1] += p[FC2] * np.sign(x[3])
 
 
 @kernel
