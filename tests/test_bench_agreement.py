@@ -1,0 +1,28 @@
+"""The benchmark compares like with like: the solve_ivp baseline, the hand-written numba
+floor and ilcbench's engine compute the same Delchev trials (on a short horizon here)."""
+
+from __future__ import annotations
+
+import sys
+
+import pytest
+from conftest import ROOT, config
+
+from ilcbench import api
+
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import baseline_scipy  # noqa: E402
+import floor_numba  # noqa: E402
+
+N, T = 400, 1.0
+
+
+def test_baseline_floor_and_engine_agree(tmp_path):
+    r = api.run(config("delchev_pdp"), ["grid.h=null", f"grid.N={N}", f"grid.T={T}",
+                                        "iterations=2"], out=tmp_path / "r", plots=False)
+    ilc = [m["max_error"] for m in r.metrics]
+    floor, _ = floor_numba.run(iterations=2, N=N, T=T)
+    base, _ = baseline_scipy.run(iterations=2, N=N, T=T)
+    assert floor == pytest.approx(ilc, rel=1e-10)      # the same RK4, to round-off
+    assert f"{base[0]:.4g}" == f"{ilc[0]:.4g}"          # iteration 0 to 4 significant digits
+    assert base == pytest.approx(ilc, rel=1e-3)         # RK45 (rtol 1e-8) vs fixed-step RK4
