@@ -14,7 +14,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 import baseline_scipy  # noqa: E402
 import floor_numba  # noqa: E402
 
-N, T = 400, 1.0
+N, T = 1000, 1.0     # the experiment's 1 ms step, on a shorter trial
 
 
 def test_baseline_floor_and_engine_agree(tmp_path):
@@ -24,5 +24,7 @@ def test_baseline_floor_and_engine_agree(tmp_path):
     floor, _ = floor_numba.run(iterations=2, N=N, T=T)
     base, _ = baseline_scipy.run(iterations=2, N=N, T=T)
     assert floor == pytest.approx(ilc, rel=1e-10)      # the same RK4, to round-off
-    assert f"{base[0]:.4g}" == f"{ilc[0]:.4g}"          # iteration 0 to 4 significant digits
-    assert base == pytest.approx(ilc, rel=1e-3)         # RK45 (rtol 1e-8) vs fixed-step RK4
+    # RK45 (rtol 1e-8) vs fixed-step RK4 near the sign(qd) switch at rest: ~5e-5 relative here;
+    # on the full trial `make bench` checks the 4 significant digits of e_0 (0.08617 both)
+    assert base[0] == pytest.approx(ilc[0], rel=2e-4)
+    assert base == pytest.approx(ilc, rel=1e-3)
