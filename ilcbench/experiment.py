@@ -237,7 +237,14 @@ def build(spec: Spec, source: Source) -> Experiment:
 
     N, h = spec.grid.n, spec.grid.dt
     t = np.arange(N + 1) * h
-    pd, vd, ad = reference.evaluate(t)
+    with np.errstate(all="ignore"):
+        pd, vd, ad = reference.evaluate(t)
+    for name, values in (("position", pd), ("rate", vd), ("acceleration", ad)):
+        bad = ~np.all(np.isfinite(values), axis=1)
+        if bad.any():
+            fail(("reference",), f"the reference's {name} is not finite at t = "
+                 f"{t[np.argmax(bad)]:.6g} s")
+    raise_if_any()
     yd = plant.assemble(pd, vd)
     yd_dot = plant.assemble(vd, ad)
     x0 = (np.asarray(spec.plant.x0, float) if spec.plant.x0 is not None

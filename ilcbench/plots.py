@@ -206,7 +206,9 @@ def sweep_plots(sweep_dir: Path, plot_dir: Path | None = None) -> list[Path]:
     results = pd.read_csv(sweep_dir / "results.csv")
     keys = list(info["grid"])
     plot_dir.mkdir(parents=True, exist_ok=True)
-    out = [sweep_curves(sweep_dir, results, keys, plot_dir / "curves.png")]
+    fixed = " ".join(o for o in info.get("overrides") or [] if not o.startswith("iterations"))
+    title = f"{Path(info['spec']).stem}" + (f": {fixed}" if fixed else "")
+    out = [sweep_curves(sweep_dir, results, keys, plot_dir / "curves.png", title)]
     if len(keys) == 2 and not info.get("zip"):
         for metric in ("e_final", "peak_ratio"):
             out.append(sweep_heatmap(results, keys, metric, plot_dir / f"heatmap_{metric}.png"))
@@ -217,7 +219,7 @@ def _label(row, keys) -> str:
     return ", ".join(f"{k.split('.')[-1]}={row[k]}" for k in keys)
 
 
-def sweep_curves(sweep_dir, results, keys, path: Path) -> Path:
+def sweep_curves(sweep_dir, results, keys, path: Path, title: str = "") -> Path:
     import pandas as pd
 
     plt = _plt()
@@ -234,7 +236,7 @@ def sweep_curves(sweep_dir, results, keys, path: Path) -> Path:
                     color=cmap(i / n), label=_label(row, keys))
     ax.set_xlabel("iteration $l$")
     ax.set_ylabel(r"max tracking error $e_l^{\max}$")
-    ax.set_title("dashed: not monotone", fontsize=8)
+    ax.set_title(f"{title} (dashed: not monotone)", fontsize=8)
     ax.legend(fontsize=7, ncol=2 if len(results) > 6 else 1)
     fig.tight_layout()
     fig.savefig(path)

@@ -345,9 +345,13 @@ def _messages(exc: ValidationError, model: type[BaseModel], prefix: tuple, sourc
     for err in exc.errors(include_url=False):
         # Drop pydantic's union-branch labels ("float", "list[float]", "constrained-float"):
         # they are not fields.
-        loc = tuple(p for p in err["loc"] if not _is_type_label(p))
-        full = prefix + loc
         kind = err["type"]
+        raw = tuple(err["loc"])
+        # an unknown key's name is the user's, whatever it looks like: never strip it
+        keep_last = kind == "extra_forbidden" and raw
+        loc = tuple(p for p in (raw[:-1] if keep_last else raw) if not _is_type_label(p))
+        loc = loc + raw[-1:] if keep_last else loc
+        full = prefix + loc
         if kind == "extra_forbidden":
             parent = _model_at(model, loc[:-1])
             if parent is None and full[:-1] in kinds:

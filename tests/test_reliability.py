@@ -91,6 +91,14 @@ def test_expression_errors_in_specs(tmp_path):
         api.prepare(path)
 
 
+def test_non_finite_reference_is_a_spec_error(tmp_path):
+    text = GOOD.replace("kind: wang_single_link",
+                        "kind: expression\n  position: ['1/(t - 1)']")
+    with pytest.raises(SpecError, match=r"reference: the reference's position is not finite "
+                                        r"at t = 1 s"):
+        api.prepare(write_spec(tmp_path, text))
+
+
 def test_unwritable_output_is_a_clear_error():
     proc = cli("run", config("wang_discrete"), "--out", "/dev/null/run", "--no-plots")
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
