@@ -155,12 +155,17 @@ def build(spec: Spec, source: Source) -> Experiment:
              f"position signal(s) but plant '{plant.kind}' has {plant.npos} "
              f"({', '.join(plant.position_names)})")
 
+    def fits_plant(section: str, cls, what: str) -> bool:
+        """Feedback laws and model-based laws need A(q): a mechanical plant."""
+        if cls.needs_mechanical and not plant.mechanical:
+            fail((section, "kind"), f"'{getattr(spec, section).kind}' {what} needs a mechanical "
+                 f"plant (A(q) qdd + h = u); '{plant.kind}' is not")
+            return False
+        return True
+
     fb_cls = reg["feedback"].get(spec.feedback.kind)
     feedback = None
-    if fb_cls.needs_mechanical and not plant.mechanical:
-        fail(("feedback", "kind"), f"'{spec.feedback.kind}' feedback needs a mechanical plant; "
-             f"'{plant.kind}' is not")
-    else:
+    if fits_plant("feedback", fb_cls, "feedback"):
         feedback = fb_cls(spec.feedback, plant)
         try:
             feedback.gains()
@@ -169,10 +174,7 @@ def build(spec: Spec, source: Source) -> Experiment:
 
     law_cls = reg["law"].get(spec.law.kind)
     law = None
-    if law_cls.needs_mechanical and not plant.mechanical:
-        fail(("law", "kind"), f"'{spec.law.kind}' needs a mechanical plant (A(q)); "
-             f"'{plant.kind}' is not")
-    else:
+    if fits_plant("law", law_cls, "learning law"):
         try:
             law = law_cls(spec.law, plant, spec.grid)
         except ValueError as exc:

@@ -70,10 +70,7 @@ def errors_over_time(data, attrs, units, title, path: Path) -> Path:
     ax.set_ylabel(f"|e(t)| of {', '.join(names[j] for j in tracked)}{unit}")
     ax.set_title(title, fontsize=8)
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def overlay(runs: list[tuple[str, Path]], path: Path) -> Path:
@@ -90,10 +87,7 @@ def overlay(runs: list[tuple[str, Path]], path: Path) -> Path:
     ax.set_xlabel("iteration $l$")
     ax.set_ylabel(r"max tracking error $e_l^{\max}$")
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def _title(attrs) -> str:
@@ -121,44 +115,54 @@ def convergence(metrics, attrs, units, title, path: Path) -> Path:
     ax.set_ylabel(f"tracking error of {', '.join(tracked)}{unit}")
     ax.set_title(title, fontsize=8)
     ax.legend()
+    return _save(fig, path)
+
+
+def _save(fig, path: Path) -> Path:
     fig.tight_layout()
     fig.savefig(path)
+    import matplotlib.pyplot as plt
+
     plt.close(fig)
     return path
 
 
-def tracking(data, attrs, units, title, path: Path) -> Path:
+def _per_channel(t, names, units, title, path: Path, draw, legend_columns) -> Path:
+    """One panel per channel sharing the time axis; ``draw(ax, j)`` plots channel j."""
     plt = _plt()
-    names = list(attrs["output_channels"])
-    t, y, yd = data["time"], data["y"], data["reference"]
-    last = y.shape[0] - 1
     fig, axes = plt.subplots(len(names), 1, figsize=(5.5, 1.9 * len(names) + 0.6), sharex=True,
                              squeeze=False)
     for j, (ax, name) in enumerate(zip(axes[:, 0], names, strict=True)):
+        draw(ax, j)
+        ax.set_ylabel(f"{name}{_unit(units, name)}")
+    axes[0, 0].legend(ncol=legend_columns, fontsize=7)
+    axes[0, 0].set_title(title, fontsize=8)
+    axes[-1, 0].set_xlabel("time t [s]")
+    return _save(fig, path)
+
+
+def tracking(data, attrs, units, title, path: Path) -> Path:
+    """Reference and outputs of the first and last iteration, one panel per output."""
+    t, y, yd = data["time"], data["y"], data["reference"]
+    last = y.shape[0] - 1
+
+    def draw(ax, j):
         ax.plot(t, yd[:, j], color=COLORS["reference"], lw=1.6, label="reference")
         ax.plot(t, y[0, :, j], color=COLORS["first"], lw=1, ls="--", label="iteration 0")
         if last > 0:
             ax.plot(t, y[last, :, j], color=COLORS["last"], lw=1, label=f"iteration {last}")
-        ax.set_ylabel(f"{name}{_unit(units, name)}")
-    axes[0, 0].legend(ncol=3, fontsize=7)
-    axes[0, 0].set_title(title, fontsize=8)
-    axes[-1, 0].set_xlabel("time t [s]")
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+
+    return _per_channel(t, list(attrs["output_channels"]), units, title, path, draw, 3)
 
 
 def inputs(data, attrs, units, title, path: Path) -> Path:
+    """Learned feed-forward of the first and last iteration (and the feedback), per input."""
     import numpy as np
 
-    plt = _plt()
-    names = list(attrs["input_channels"])
     t, u, ufb = data["time"], data["u"], data["u_fb"]
     last = u.shape[0] - 1
-    fig, axes = plt.subplots(len(names), 1, figsize=(5.5, 1.9 * len(names) + 0.6), sharex=True,
-                             squeeze=False)
-    for j, (ax, name) in enumerate(zip(axes[:, 0], names, strict=True)):
+
+    def draw(ax, j):
         ax.plot(t, u[0, :, j], color=COLORS["first"], lw=1, ls="--", label="feed-forward, it. 0")
         if last > 0:
             ax.plot(t, u[last, :, j], color=COLORS["last"], lw=1,
@@ -166,14 +170,8 @@ def inputs(data, attrs, units, title, path: Path) -> Path:
         if np.any(ufb[:, :, j] != 0):
             ax.plot(t, ufb[last, :, j], color="gray", lw=0.8, ls=":",
                     label=f"feedback, it. {last}")
-        ax.set_ylabel(f"{name}{_unit(units, name)}")
-    axes[0, 0].legend(ncol=2, fontsize=7)
-    axes[0, 0].set_title(title, fontsize=8)
-    axes[-1, 0].set_xlabel("time t [s]")
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+
+    return _per_channel(t, list(attrs["input_channels"]), units, title, path, draw, 2)
 
 
 def condition_curve(result: dict, out_dir: Path, name: str) -> Path:
@@ -189,10 +187,7 @@ def condition_curve(result: dict, out_dir: Path, name: str) -> Path:
     ax.set_title(f"{result.get('equation', '')}: max {result['value']:.4f}", fontsize=8)
     ax.set_ylim(0, max(1.1, max(result["curve"]["value"]) * 1.1))
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def sweep_plots(sweep_dir: Path, plot_dir: Path | None = None) -> list[Path]:
@@ -238,10 +233,7 @@ def sweep_curves(sweep_dir, results, keys, path: Path, title: str = "") -> Path:
     ax.set_ylabel(r"max tracking error $e_l^{\max}$")
     ax.set_title(f"{title} (dashed: not monotone)", fontsize=8)
     ax.legend(fontsize=7, ncol=2 if len(results) > 6 else 1)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def _tick(value) -> str:
@@ -283,7 +275,4 @@ def sweep_heatmap(results, keys, metric, path: Path) -> Path:
     label = {"e_final": "final max error $e^{\\max}$", "peak_ratio": "peak / initial error"}
     fig.colorbar(image, ax=ax, label=label.get(metric, metric))
     ax.set_title(f"{metric}; hatched red: not monotone", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(fig, path)

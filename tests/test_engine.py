@@ -98,16 +98,21 @@ def test_rk4_is_fourth_order():
     assert np.all((ratio > 12) & (ratio < 22)), ratio
 
 
-def test_zero_order_hold_is_held_to_the_sample():
-    """With ``hold`` the input over [t_k, t_k+1) is u(k): a linear plant integrates it exactly."""
+def _integrator(interpolation):
+    """An engine for the plant x' = u (T = 1 s, h = 0.1 s, 3 RK4 steps per sample)."""
     from ilcbench.plants.linear import LinearSpec
 
     plant = PLANTS.get("linear")(LinearSpec(kind="linear", A=[[0.0]], B=[[1.0]], C=[[1.0]]))
     fb = FEEDBACK.get("none")(FEEDBACK.get("none").Spec(kind="none"), plant)
     ref = REFERENCES.get("expression")(REFERENCES.get("expression").Spec(
         kind="expression", position=["0*t"]), None, 0.1)
-    grid = Grid(T=1.0, h=0.1)
-    eng = Engine(plant, fb, ref, grid, "rk4", 3, "hold", np.full(1, np.inf))
+    return Engine(plant, fb, ref, Grid(T=1.0, h=0.1), "rk4", 3, interpolation,
+                  np.full(1, np.inf))
+
+
+def test_zero_order_hold_is_held_to_the_sample():
+    """With ``hold`` the input over [t_k, t_k+1) is u(k): a linear plant integrates it exactly."""
+    eng = _integrator("hold")
     u = np.arange(11.0)[:, None]
     data = eng.run(u, np.zeros(1), np.zeros((10, 1)))
     np.testing.assert_allclose(data.x[:, 0], np.concatenate([[0], np.cumsum(u[:-1, 0]) * 0.1]),
@@ -117,14 +122,7 @@ def test_zero_order_hold_is_held_to_the_sample():
 def test_linear_interpolation_between_samples():
     """With ``linear`` the input is the straight line between samples: an integrator x' = u
     then reaches the trapezoid rule's value exactly (RK4 is exact for a linear-in-t rhs)."""
-    from ilcbench.plants.linear import LinearSpec
-
-    plant = PLANTS.get("linear")(LinearSpec(kind="linear", A=[[0.0]], B=[[1.0]], C=[[1.0]]))
-    fb = FEEDBACK.get("none")(FEEDBACK.get("none").Spec(kind="none"), plant)
-    ref = REFERENCES.get("expression")(REFERENCES.get("expression").Spec(
-        kind="expression", position=["0*t"]), None, 0.1)
-    grid = Grid(T=1.0, h=0.1)
-    eng = Engine(plant, fb, ref, grid, "rk4", 3, "linear", np.full(1, np.inf))
+    eng = _integrator("linear")
     u = (np.arange(11.0) ** 2)[:, None]
     data = eng.run(u, np.zeros(1), np.zeros((10, 1)))
     trapezoid = np.concatenate([[0], np.cumsum(0.5 * (u[1:, 0] + u[:-1, 0]) * 0.1)])
