@@ -214,3 +214,23 @@ def test_mechanical_only_feedback_on_linear_plant_is_refused(tmp_path):
 
     with pytest.raises(SpecError, match="feedback.kind: 'pd' feedback needs a mechanical plant"):
         api.prepare(config("linear_discrete"), ["feedback={kind: pd, kp: 1}"])
+
+
+def test_check_json_and_plot(tmp_path):
+    import json
+
+    proc = cli("check", config("delchev_pdp"), "--json", "--plot-dir", tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout)
+    assert result["verdict"] == "satisfied" and len(result["curve"]["z"]) == 401
+    assert (tmp_path / "delchev_pdp_condition.png").exists()
+    proc = cli("check", config("wang_scara"), "--box-position", "0", "--box-rate", "0")
+    assert proc.returncode == 0 and "value:     0.987" in proc.stdout
+
+
+def test_discrete_plant_reruns_from_its_resolved_spec(run):
+    """The resolved spec records the integrator the discretisation fixes, and reruns."""
+    a = run("wang_discrete", "iterations=2")
+    assert "method: euler" in (a.path / "spec.yaml").read_text()
+    b = run(a.path / "spec.yaml")
+    assert [m["max_error"] for m in a.metrics] == [m["max_error"] for m in b.metrics]
