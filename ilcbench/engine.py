@@ -209,8 +209,4 @@ class Engine:
         return TrialData(xs, xdots, ufs, ufbs, int(done))
 
 
-def is_finite(a: np.ndarray) -> bool:
-    return bool(np.all(np.isfinite(a)))
-
-
 __all__ = ["Engine", "TrialData", "simulate", "stage_times"]

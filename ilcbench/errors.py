@@ -19,9 +19,3 @@ class SpecError(IlcbenchError):
 
 class UsageError(IlcbenchError):
     """A command-line mistake that is not inside a spec (bad directory, bad sweep value...)."""
-
-
-class RunFailed(Exception):
-    """A run that started but could not complete (exit code 1)."""
-
-    exit_code = 1

@@ -12,7 +12,6 @@ Problems read ``file:line: field.path: message``; a misspelt key or kind gets a 
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -23,7 +22,6 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from .errors import SpecError
 from .registry import suggest
 
-Number = float
 Positive = Annotated[float, Field(gt=0)]
 Matrix = float | list[float] | list[list[float]] | list[list[list[float]]]
 
@@ -458,7 +456,3 @@ def load(path: str | Path, overrides: list[str] | None = None) -> tuple[Spec, So
     data, source = read_spec_file(path)
     data = apply_overrides(data, overrides or [], source)
     return validate(data, source), source
-
-
-def is_finite(x) -> bool:
-    return isinstance(x, int | float) and math.isfinite(x)

@@ -25,7 +25,6 @@ from typing import ClassVar
 
 import numpy as np
 
-from ..errors import SpecError
 from ..jit import inlined, kernel
 from ..registry import suggest
 from ..spec import PlantSpec
@@ -186,9 +185,6 @@ class Plant:
         """Gear ratios n (p = q / n) of a mechanical plant."""
         return np.ones(self.npos)
 
-    def gear_index(self) -> np.ndarray:
-        return np.zeros(0, dtype=np.int64)
-
     def positions(self, x, xdot, u, p):
         """Position signals and their first two derivatives, each (samples, npos)."""
         n = self.npos
@@ -231,10 +227,6 @@ class Plant:
             G[row, i + n * order] = 1.0 / g[i]
         return G
 
-    def describe(self) -> dict:
-        return {"kind": self.kind, "actual": self.spec.actual, "model": self.model_set_name,
-                "true_values": self.true_values, "model_values": self.model_values}
-
 
 class PlantProblems(Exception):
     """Semantic problems found while building a plant: list of (loc, message)."""
@@ -244,4 +236,4 @@ class PlantProblems(Exception):
         super().__init__("; ".join(m for _, m in problems))
 
 
-__all__ = ["Plant", "PlantProblems", "mechanical_rhs", "solve_small", "SpecError"]
+__all__ = ["Plant", "PlantProblems", "mechanical_rhs", "solve_small"]

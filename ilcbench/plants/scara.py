@@ -133,6 +133,3 @@ class Scara(Plant):
 
     def gear(self, p):
         return np.array([p[N1], p[N2]])
-
-    def gear_index(self):
-        return np.array([N1, N2], dtype=np.int64)

@@ -107,9 +107,6 @@ class SingleLink(Plant):
     def gear(self, p):
         return np.array([p[GEAR]])
 
-    def gear_index(self):
-        return np.array([GEAR], dtype=np.int64)
-
 
 class DiscreteSpec(PlantSpec):
     pass
