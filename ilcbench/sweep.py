@@ -120,6 +120,7 @@ class Plan:
     zipped: bool
     combos: list[dict]
     seed: int
+    name: str = "sweep"
 
     def overrides(self, combo: dict) -> list[str]:
         extra = [f"{k}={json.dumps(v)}" for k, v in combo.items()]
@@ -130,21 +131,28 @@ def plan(spec_path, assignments: list[str], overrides: list[str], zipped: bool,
          grid: dict[str, list] | None = None) -> Plan:
     """The combinations a sweep will run: ``grid``, else CLI assignments, else the spec's
     ``sweep:`` section."""
-    from .spec import load
+    from .spec import apply_overrides, load, read_spec_file
 
-    spec, _ = load(spec_path, overrides)
+    # The base spec may be valid only once a combination fills it in (e.g. grid.N swept with
+    # grid.h=null), so its sweep: section and seed are read before validation.
+    data, source = read_spec_file(spec_path)
+    data = apply_overrides(data, overrides, source)
     grid = dict(grid) if grid else parse_assignments(assignments)
-    if not grid and spec.sweep is not None:
-        grid = {k: parse_values(v) for k, v in spec.sweep.grid.items()}
-        zipped = zipped or spec.sweep.zip
+    section = data.get("sweep") if isinstance(data.get("sweep"), dict) else None
+    if not grid and section:
+        grid = {k: parse_values(v) for k, v in (section.get("grid") or {}).items()}
+        zipped = zipped or bool(section.get("zip"))
     if not grid:
         raise UsageError("nothing to sweep: give KEY=VALUES (e.g. law.gains.lp=1,2,4,8) or a "
                          "sweep: section in the spec")
     combos = combinations(grid, zipped)
     # validate every combination before starting anything (all problems at once)
-    for combo in combos:
-        load(spec_path, overrides + [f"{k}={json.dumps(v)}" for k, v in combo.items()])
-    return Plan(Path(spec_path), list(overrides), grid, zipped, combos, spec.seed)
+    seeds = {load(spec_path, overrides + [f"{k}={json.dumps(v)}" for k, v in c.items()])[0].seed
+             for c in combos}
+    seed = seeds.pop() if len(seeds) == 1 else int(data.get("seed", 0) or 0)
+    name = load(spec_path, overrides + [f"{k}={json.dumps(v)}" for k, v in
+                                        combos[0].items()])[0].name
+    return Plan(Path(spec_path), list(overrides), grid, zipped, combos, seed, name)
 
 
 def _run_one(args) -> dict:

@@ -132,3 +132,11 @@ def test_resume_after_a_kill_gives_the_uninterrupted_table(tmp_path):
     a = pd.read_csv(tmp_path / "full" / "results.csv")
     b = pd.read_csv(tmp_path / "cut" / "results.csv")
     pd.testing.assert_frame_equal(a, b)
+
+
+def test_a_base_spec_completed_by_the_grid(tmp_path):
+    """grid.N swept with grid.h=null: the base spec alone is invalid, each combination valid."""
+    proc = cli("sweep", config("wang_discrete"), "grid.N=30,60", "--set", "grid.h=null",
+               "--set", "iterations=1", "--workers", "1", "--out", tmp_path / "g")
+    assert proc.returncode == 0, proc.stderr
+    assert list(pd.read_csv(tmp_path / "g" / "results.csv")["grid.N"]) == [30, 60]
