@@ -259,12 +259,14 @@ def sweep_heatmap(results, keys, metric, path: Path) -> Path:
     norm = LogNorm(positive.min(), positive.max()) if positive.size and \
         positive.max() > positive.min() else None
     image = ax.imshow(grid, origin="lower", cmap="viridis", norm=norm, aspect="auto")
+    ax.grid(False)
     for i in range(len(ys)):
         for j in range(len(xs)):
             if np.isfinite(grid[i, j]):
-                ax.text(j, i, f"{grid[i, j]:.2g}" + ("" if mono[i, j] else "\nnot mono."),
-                        ha="center", va="center", fontsize=6,
-                        color="white" if not mono[i, j] else "black")
+                r, g, b, _ = image.cmap(image.norm(grid[i, j]))
+                ink = "black" if 0.3 * r + 0.6 * g + 0.1 * b > 0.5 else "white"
+                ax.text(j, i, f"{grid[i, j]:.2g}", ha="center", va="center", fontsize=6,
+                        color=ink, rotation=90 if len(xs) > 6 else 0)
             if not mono[i, j]:
                 ax.add_patch(plt.Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, hatch="//",
                                            edgecolor="red", lw=0))
