@@ -148,11 +148,8 @@ def run_loop(exp, run_dir: Path, meta: dict, progress=None, condition: float | N
 
 
 def _write_tables(run_dir: Path, rows: list[dict], status: str, condition, spec) -> dict:
-    import pandas as pd
-
     if rows:
-        storage.write_atomic(run_dir / "metrics.csv",
-                             pd.DataFrame(rows).to_csv(index=False))
+        storage.write_metrics(run_dir / "metrics.csv", rows)
     summary = summarize([r["max_error"] for r in rows], status, condition,
                         spec.metrics.monotone_tolerance)
     storage.write_json(run_dir / "summary.json", summary)

@@ -9,6 +9,9 @@ from pathlib import Path
 STYLE = {"figure.dpi": 110, "savefig.dpi": 150, "axes.grid": True, "grid.alpha": 0.3,
          "axes.spines.top": False, "axes.spines.right": False, "font.size": 9,
          "legend.frameon": False}
+# margins of the single-axis (5.5 x 3.6 in) and per-channel run figures
+SINGLE = {"left": 0.14, "right": 0.97, "bottom": 0.14, "top": 0.91}
+PANELS = {"left": 0.15, "right": 0.97, "bottom": 0.09, "top": 0.93, "hspace": 0.12}
 COLORS = {"reference": "black", "first": "#1f77b4", "last": "#d62728", "max": "#d62728",
           "rms": "#1f77b4"}
 
@@ -30,15 +33,13 @@ def _unit(units: dict, name: str) -> str:
 
 def draw_run_plots(run_dir: Path, plot_dir: Path | None = None,
                    error_over_time: bool = False) -> list[Path]:
-    import pandas as pd
-
-    from .storage import read_trials
+    from .storage import read_metrics, read_trials
 
     run_dir = Path(run_dir)
     plot_dir = Path(plot_dir) if plot_dir else run_dir / "plots"
     plot_dir.mkdir(parents=True, exist_ok=True)
     data = read_trials(run_dir / "trials.h5")
-    metrics = pd.read_csv(run_dir / "metrics.csv")
+    metrics = read_metrics(run_dir / "metrics.csv")
     attrs = data["attrs"]
     units = json.loads(attrs.get("units", "{}") or "{}")
     title = _title(attrs)
@@ -75,13 +76,13 @@ def errors_over_time(data, attrs, units, title, path: Path) -> Path:
 
 def overlay(runs: list[tuple[str, Path]], path: Path) -> Path:
     """Convergence curves of several runs on one axis (consistent colours by position)."""
-    import pandas as pd
+    from .storage import read_metrics
 
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 3.8))
     cmap = plt.get_cmap("tab10")
     for i, (label, run_dir) in enumerate(runs):
-        m = pd.read_csv(Path(run_dir) / "metrics.csv")
+        m = read_metrics(Path(run_dir) / "metrics.csv")
         ax.semilogy(m["iteration"], m["max_error"], "o-", ms=2.5, lw=1.2, color=cmap(i % 10),
                     label=label)
     ax.set_xlabel("iteration $l$")
@@ -115,11 +116,16 @@ def convergence(metrics, attrs, units, title, path: Path) -> Path:
     ax.set_ylabel(f"tracking error of {', '.join(tracked)}{unit}")
     ax.set_title(title, fontsize=8)
     ax.legend()
-    return _save(fig, path)
+    return _save(fig, path, SINGLE)
 
 
-def _save(fig, path: Path) -> Path:
-    fig.tight_layout()
+def _save(fig, path: Path, margins: dict | None = None) -> Path:
+    """Fixed margins for the run figures (tight_layout would draw each figure twice: half of
+    the plotting time); measured layouts elsewhere."""
+    if margins is None:
+        fig.tight_layout()
+    else:
+        fig.subplots_adjust(**margins)
     fig.savefig(path)
     import matplotlib.pyplot as plt
 
@@ -138,7 +144,8 @@ def _per_channel(t, names, units, title, path: Path, draw, legend_columns) -> Pa
     axes[0, 0].legend(ncol=legend_columns, fontsize=7)
     axes[0, 0].set_title(title, fontsize=8)
     axes[-1, 0].set_xlabel("time t [s]")
-    return _save(fig, path)
+    bottom = min(0.3, 0.5 / fig.get_size_inches()[1])       # ~0.5 in for the time axis
+    return _save(fig, path, PANELS | {"bottom": bottom, "top": 1 - 0.3 / fig.get_size_inches()[1]})
 
 
 def tracking(data, attrs, units, title, path: Path) -> Path:
@@ -215,7 +222,7 @@ def _label(row, keys) -> str:
 
 
 def sweep_curves(sweep_dir, results, keys, path: Path, title: str = "") -> Path:
-    import pandas as pd
+    from .storage import read_metrics
 
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 3.8))
@@ -225,7 +232,7 @@ def sweep_curves(sweep_dir, results, keys, path: Path, title: str = "") -> Path:
         metrics_path = sweep_dir / row["run"] / "metrics.csv"
         if not metrics_path.exists():
             continue
-        m = pd.read_csv(metrics_path)
+        m = read_metrics(metrics_path)
         style = "-" if row.get("monotone") in (True, "True") else "--"
         ax.semilogy(m["iteration"], m["max_error"], style, marker="o", ms=2.5, lw=1.2,
                     color=cmap(i / n), label=_label(row, keys))

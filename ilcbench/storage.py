@@ -57,6 +57,31 @@ def _jsonable(obj):
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
 
 
+def write_metrics(path: Path, rows: list[dict]) -> None:
+    """metrics.csv, atomically; floats as repr (they read back exactly). No pandas: the run
+    path should not pay for importing it."""
+    import csv
+    import io
+
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=list(rows[0]), lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    write_atomic(path, buffer.getvalue())
+
+
+def read_metrics(path: Path) -> dict[str, np.ndarray]:
+    """metrics.csv as columns of floats (``iteration`` as integers)."""
+    import csv
+
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    columns = {k: np.array([float(r[k]) for r in rows]) for k in rows[0]} if rows else {}
+    if "iteration" in columns:
+        columns["iteration"] = columns["iteration"].astype(int)
+    return columns
+
+
 def spec_hash(spec_yaml: str) -> str:
     return hashlib.sha256(spec_yaml.encode()).hexdigest()[:8]
 
