@@ -18,7 +18,7 @@ from pathlib import Path
 
 import yaml
 
-from .errors import UsageError
+from .errors import SpecError, UsageError
 
 FUNCTION = re.compile(r"^\s*(linspace|logspace|range)\s*\((.*)\)\s*$")
 RESULT_COLUMNS = ("e0", "e_final", "e_peak", "peak_ratio", "monotone", "first_nonmonotone",
@@ -146,13 +146,19 @@ def plan(spec_path, assignments: list[str], overrides: list[str], zipped: bool,
         raise UsageError("nothing to sweep: give KEY=VALUES (e.g. law.gains.lp=1,2,4,8) or a "
                          "sweep: section in the spec")
     combos = combinations(grid, zipped)
-    # validate every combination before starting anything (all problems at once)
-    seeds = {load(spec_path, overrides + [f"{k}={json.dumps(v)}" for k, v in c.items()])[0].seed
-             for c in combos}
+    # validate every combination before starting anything: all problems at once, each once
+    specs, problems = [], []
+    for combo in combos:
+        try:
+            specs.append(load(spec_path, overrides + [f"{k}={json.dumps(v)}"
+                                                      for k, v in combo.items()])[0])
+        except SpecError as exc:
+            problems += [m for m in exc.problems if m not in problems]
+    if problems:
+        raise SpecError(problems)
+    seeds = {s.seed for s in specs}
     seed = seeds.pop() if len(seeds) == 1 else int(data.get("seed", 0) or 0)
-    name = load(spec_path, overrides + [f"{k}={json.dumps(v)}" for k, v in
-                                        combos[0].items()])[0].name
-    return Plan(Path(spec_path), list(overrides), grid, zipped, combos, seed, name)
+    return Plan(Path(spec_path), list(overrides), grid, zipped, combos, seed, specs[0].name)
 
 
 def _run_one(args) -> dict:
