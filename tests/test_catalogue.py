@@ -234,3 +234,14 @@ def test_discrete_plant_reruns_from_its_resolved_spec(run):
     assert "method: euler" in (a.path / "spec.yaml").read_text()
     b = run(a.path / "spec.yaml")
     assert [m["max_error"] for m in a.metrics] == [m["max_error"] for m in b.metrics]
+
+
+@pytest.mark.parametrize("N, stalls", [(6260, True), (6265, False)])
+def test_literal_delchev_stalls_when_the_reversal_falls_on_a_sample(run, N, stalls):
+    """Literal Table 1, linear interpolation: a 2-cycle near 2.5e-3 when t = pi is a sample
+    (even N), convergence to ~2e-5 otherwise; ``cycling`` in summary.json tells them apart."""
+    r = run("delchev_pdp", "grid.h=null", f"grid.N={N}")
+    assert r.summary["cycling"] is stalls
+    assert (r.summary["e_final"] > 1e-3) is stalls
+    if not stalls:
+        assert r.summary["e_final"] < 3e-5
