@@ -53,8 +53,10 @@ def main_options(
 def _fail(exc: BaseException) -> None:
     from .errors import IlcbenchError, SpecError
 
-    if _state["debug"]:
-        raise exc
+    if _state["debug"]:   # the traceback first; the exit code stays the contract's
+        import traceback
+
+        traceback.print_exception(exc)
     if isinstance(exc, SpecError):  # one `file:line: field: message` line per problem
         typer.echo(str(exc), err=True)
         raise typer.Exit(exc.exit_code)

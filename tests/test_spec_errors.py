@@ -131,3 +131,9 @@ def test_cli_bad_spec_exits_2_without_traceback(tmp_path):
         assert proc.returncode == 2, proc.stderr
         assert "Traceback" not in proc.stderr
         assert f"{path}:" in proc.stderr and "did you mean 'sampled_data'" in proc.stderr
+
+
+def test_debug_shows_a_traceback_and_keeps_the_exit_code(tmp_path):
+    path = write_spec(tmp_path, GOOD.replace("iterations: 30", "iterations: x"))
+    proc = cli("--debug", "validate", path)
+    assert proc.returncode == 2 and "Traceback" in proc.stderr
