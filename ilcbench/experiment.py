@@ -135,6 +135,12 @@ def build(spec: Spec, source: Source) -> Experiment:
         fail(("plant",), str(exc))
         raise_if_any()
 
+    for name in ("rhs", "inertia", "bias"):   # plugins: the kernel cannot run plain Python
+        if not hasattr(getattr(plant, name), "py_func"):
+            fail(("plant", "kind"), f"'{plant.kind}' {name} is a plain Python function; "
+                 f"decorate it with @ilcbench.jit.kernel (see examples/damped_pendulum.py)")
+    raise_if_any()
+
     steps = spec.grid.n * spec.integrator.substeps
     if spec.grid.n > MAX_SAMPLES or steps > MAX_STEPS:   # before anything allocates per sample
         fail(("grid",), f"{spec.grid.n} samples x {spec.integrator.substeps} substeps = {steps} "

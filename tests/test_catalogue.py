@@ -245,3 +245,17 @@ def test_literal_delchev_stalls_when_the_reversal_falls_on_a_sample(run, N, stal
     assert (r.summary["e_final"] > 1e-3) is stalls
     if not stalls:
         assert r.summary["e_final"] < 3e-5
+
+
+def test_plugin_with_plain_python_functions_is_a_spec_error(tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(ROOT / "tests"))
+    text = (ROOT / "examples" / "pendulum.yaml").read_text().replace(
+        "damped_pendulum:DampedPendulum", "_plain_python_plant:Bad").replace(
+        "model: estimated", "model: standard").replace("L: [[2.0, 1.0]]", "L: [[2.0]]")
+    path = tmp_path / "p.yaml"
+    path.write_text(text)
+    from ilcbench.errors import SpecError
+
+    with pytest.raises(SpecError, match=r"plant\.kind: '_plain_python_plant:Bad' inertia is a "
+                                        r"plain Python function; decorate it"):
+        api.prepare(path)
