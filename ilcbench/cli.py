@@ -336,8 +336,10 @@ def list_(as_json: Annotated[bool, typer.Option("--json", help="print as JSON")]
     if as_json:
         typer.echo(json.dumps(cat, indent=2))
         return
+    headings = {"plant": "plants", "reference": "references", "law": "learning laws",
+                "feedback": "feedback controllers"}
     for section, entries in cat.items():
-        typer.echo(f"{section}s:")
+        typer.echo(f"{headings.get(section, section)}:")
         for name, entry in entries.items():
             extra = ""
             if entry.get("parameter_sets"):
