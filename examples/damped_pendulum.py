@@ -8,9 +8,10 @@ The interface (see ``ilcbench/plants/base.py``):
 
 * subclass :class:`ilcbench.plants.base.Plant`; ``mechanical = True`` for A(q) qdd + h = u;
 * ``PARAMETERS`` (name -> "unit: meaning", packing order) and ``PARAMETER_SETS``;
-* numba kernel functions ``inertia(x, p, A)`` and ``bias(x, p, h)`` decorated with
-  ``ilcbench.jit.kernel`` (a mechanical plant's dynamics are then ``mechanical_rhs``), or
-  your own ``rhs(t, x, u, p, inertia, bias, A, h, out)`` for a non-mechanical plant;
+* numba kernel functions ``inertia(x, p)`` and ``bias(x, p)`` decorated with
+  ``ilcbench.jit.kernel``, returning tuples: A(q) row by row (n*n values) and h(q, qd)
+  (n values); a mechanical plant's dynamics then follow. A non-mechanical plant gives its
+  own ``rhs(t, x, u, p, inertia, bias, A, h, out)`` (``ilcbench.jit.inlined``) instead;
 * names: ``state_names``, ``input_names``, ``position_names`` and ``layout`` (output channel
   -> (position index, derivative order)); ``units`` for plot labels.
 """
@@ -27,13 +28,13 @@ G_ACC = 9.81
 
 
 @kernel
-def inertia(x, p, A):
-    A[0, 0] = p[M] * p[L] * p[L]
+def inertia(x, p):
+    return (p[M] * p[L] * p[L],)
 
 
 @kernel
-def bias(x, p, h):
-    h[0] = p[B] * x[1] + p[M] * G_ACC * p[L] * math.sin(x[0])
+def bias(x, p):
+    return (p[B] * x[1] + p[M] * G_ACC * p[L] * math.sin(x[0]),)
 
 
 

@@ -98,10 +98,8 @@ def delchev_curve(plant, points: int = 401):
     for i, zi in enumerate(z):
         x = np.zeros(plant.nx)
         x[1] = np.arccos(zi)
-        A = np.zeros((2, 2))
-        Ah = np.zeros((2, 2))
-        plant.inertia(x, plant.p_true, A)
-        plant.inertia(x, plant.p_model, Ah)
+        A = np.array(plant.inertia(x, plant.p_true)).reshape(2, 2)
+        Ah = np.array(plant.inertia(x, plant.p_model)).reshape(2, 2)
         values[i] = np.linalg.norm(np.eye(2) - Ah @ np.linalg.inv(A), 2)
     return z, values
 

@@ -93,11 +93,11 @@ def simulate(method, linear, x0, h, substeps, uff, wff, sat, ref, dist, pt, pm, 
             for j in range(nu):
                 uf[j] = uff[k, j] + frac * (uff[k + 1, j] - uff[k, j])
             if online:  # Delchev's on-line reading: u_ff += A^(q(t)) w(t)
-                inertia(xt, pm, A)
+                Ah = inertia(xt, pm)
                 for i in range(nu):
                     acc = 0.0
                     for j in range(nu):
-                        acc += A[i, j] * (wff[k, j] + frac * (wff[k + 1, j] - wff[k, j]))
+                        acc += Ah[i * nu + j] * (wff[k, j] + frac * (wff[k + 1, j] - wff[k, j]))
                     uf[i] += acc
             for j in range(nu):
                 if uf[j] > sat[j]:

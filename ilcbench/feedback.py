@@ -38,16 +38,16 @@ def fb_pd(x, ref, m, slot, pm, gains, gear, inertia, bias, A, h, a, out):
 def fb_computed_torque(x, ref, m, slot, pm, gains, gear, inertia, bias, A, h, a, out):
     """u_c = A^(q)[q_d'' + Kv (q_d' - q') + Kp (q_d - q)] + h^(q, q')   (Delchev eq. (3))."""
     n = out.shape[0]
-    inertia(x, pm, A)
-    bias(x, pm, h)
+    Ah = inertia(x, pm)       # A^(q), row by row
+    hh = bias(x, pm)
     for j in range(n):
         a[j] = (gear[j] * ref[m, slot, 2 * n + j]
                 + gains[n + j] * (gear[j] * ref[m, slot, n + j] - x[n + j])
                 + gains[j] * (gear[j] * ref[m, slot, j] - x[j]))
     for i in range(n):
-        s = h[i]
+        s = hh[i]
         for j in range(n):
-            s += A[i, j] * a[j]
+            s += Ah[i * n + j] * a[j]
         out[i] = s
 
 

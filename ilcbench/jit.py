@@ -30,11 +30,14 @@ def _source_hash() -> str:
 
 
 def configure_cache() -> None:
-    if "NUMBA_CACHE_DIR" in os.environ:
-        return
-    base = os.environ.get("ILCBENCH_CACHE") or os.path.join(
-        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "ilcbench")
-    os.environ["NUMBA_CACHE_DIR"] = os.path.join(base, f"numba-{_source_hash()}")
+    if "NUMBA_CACHE_DIR" not in os.environ:
+        base = os.environ.get("ILCBENCH_CACHE") or os.path.join(
+            os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "ilcbench")
+        os.environ["NUMBA_CACHE_DIR"] = os.path.join(base, f"numba-{_source_hash()}")
+    import sys
+
+    if "numba" in sys.modules:   # numba read its configuration before we could set it
+        sys.modules["numba"].config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]
 
 
 configure_cache()

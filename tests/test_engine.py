@@ -34,16 +34,12 @@ def _rhs_python(plant, fb_gains=None, ref=None, u_of_t=None):
         u = np.array(u_of_t(t), float)
         if fb_gains is not None:  # computed torque, Delchev (3)
             pd, vd, ad = (a[0] for a in ref.evaluate(np.array([t])))
-            A = np.zeros((n, n))
-            hv = np.zeros(n)
-            plant.inertia(x, plant.p_model, A)
-            plant.bias(x, plant.p_model, hv)
+            A = np.array(plant.inertia(x, plant.p_model)).reshape(n, n)
+            hv = np.array(plant.bias(x, plant.p_model))
             kp, kv = fb_gains[:n], fb_gains[n:]
             u = u + A @ (ad + kv * (vd - x[n:]) + kp * (pd - x[:n])) + hv
-        A = np.zeros((n, n))
-        hv = np.zeros(n)
-        plant.inertia(x, plant.p_true, A)
-        plant.bias(x, plant.p_true, hv)
+        A = np.array(plant.inertia(x, plant.p_true)).reshape(n, n)
+        hv = np.array(plant.bias(x, plant.p_true))
         return np.concatenate([x[n:], np.linalg.solve(A, u - hv)])
 
     return f

@@ -47,13 +47,12 @@ def inertia_times(x, p, w, out):
     """out[k] = A(q[k]; p) w[k] for every sample k (x = (q, qd) rows); ``inertia`` is bound
     as a global by :func:`ilcbench.jit.specialise`."""
     n = w.shape[1]
-    A = np.empty((n, n))
     for k in range(x.shape[0]):
-        inertia(x[k], p, A)
+        A = inertia(x[k], p)
         for i in range(n):
             s = 0.0
             for j in range(n):
-                s += A[i, j] * w[k, j]
+                s += A[i * n + j] * w[k, j]
             out[k, i] = s
 
 

@@ -52,34 +52,30 @@ ALPHA, BETA, CHI, D1, D2, FC1, FC2, N1, N2, EPS = range(10)
 
 
 @kernel
-def inertia(x, p, A):
+def inertia(x, p):
     c = math.cos(x[1])
-    A[0, 0] = p[ALPHA] + 2.0 * p[BETA] * c
-    A[0, 1] = p[CHI] + p[BETA] * c
-    A[1, 0] = A[0, 1]
-    A[1, 1] = p[CHI]
+    off = p[CHI] + p[BETA] * c
+    return (p[ALPHA] + 2.0 * p[BETA] * c, off, off, p[CHI])
 
 
 @kernel
-def _coriolis_viscous(x, p, h):
+def _coriolis_viscous(x, p):
     s = math.sin(x[1])
     qd1, qd2 = x[2], x[3]
-    h[0] = -p[BETA] * s * (2.0 * qd1 * qd2 + qd2 * qd2) + p[D1] * qd1
-    h[1] = p[BETA] * qd1 * qd1 * s + p[D2] * qd2
+    return (-p[BETA] * s * (2.0 * qd1 * qd2 + qd2 * qd2) + p[D1] * qd1,
+            p[BETA] * qd1 * qd1 * s + p[D2] * qd2)
 
 
 @kernel
-def bias_sign(x, p, h):
-    _coriolis_viscous(x, p, h)
-    h[0] += p[FC1] * np.sign(x[2])
-    h[1] += p[FC2] * np.sign(x[3])
+def bias_sign(x, p):
+    h = _coriolis_viscous(x, p)
+    return (h[0] + p[FC1] * np.sign(x[2]), h[1] + p[FC2] * np.sign(x[3]))
 
 
 @kernel
-def bias_tanh(x, p, h):
-    _coriolis_viscous(x, p, h)
-    h[0] += p[FC1] * math.tanh(x[2] / p[EPS])
-    h[1] += p[FC2] * math.tanh(x[3] / p[EPS])
+def bias_tanh(x, p):
+    h = _coriolis_viscous(x, p)
+    return (h[0] + p[FC1] * math.tanh(x[2] / p[EPS]), h[1] + p[FC2] * math.tanh(x[3] / p[EPS]))
 
 
 def _table1(alpha, beta, chi, d1, d2, fc1, fc2):

@@ -65,14 +65,15 @@ JM, BM, JL, BL, MASS, ELL, GRAV, GEAR = range(8)
 
 
 @kernel
-def inertia(x, p, A):
-    A[0, 0] = p[JM] + p[JL] / (p[GEAR] * p[GEAR])
+def inertia(x, p):
+    return (p[JM] + p[JL] / (p[GEAR] * p[GEAR]),)
 
 
 @kernel
-def bias(x, p, h):
+def bias(x, p):
     n = p[GEAR]
-    h[0] = (p[BM] + p[BL] / (n * n)) * x[1] + p[MASS] * p[GRAV] * p[ELL] / n * math.sin(x[0] / n)
+    return ((p[BM] + p[BL] / (n * n)) * x[1]
+            + p[MASS] * p[GRAV] * p[ELL] / n * math.sin(x[0] / n),)
 
 
 @PLANTS.register("single_link")
