@@ -428,26 +428,19 @@ def validate(data: dict, source: Source) -> Spec:
         except ValidationError as exc:
             problems += _messages(exc, model, (section,), source, kinds)
             failed.add(section)
+    # a section that failed in stage 1 stands in as an unvalidated object of its base class,
+    # so stage 2 reports only the other problems
+    for section in failed:
+        resolved[section] = Spec.model_fields[section].annotation.model_construct(
+            kind="(invalid)")
     try:
-        spec = Spec.model_validate({k: v for k, v in resolved.items() if k not in failed}
-                                   | {k: _placeholder(k) for k in failed})
+        spec = Spec.model_validate(resolved)
     except ValidationError as exc:
-        problems += [m for m in _messages(exc, Spec, (), source, kinds)
-                     if not any(f": {f}" in m.split(": ", 1)[-1][:len(f) + 2] for f in failed)]
+        problems += _messages(exc, Spec, (), source, kinds)
         spec = None
     if problems:
         raise SpecError(problems)
     return spec
-
-
-def _placeholder(section: str):
-    """Stand-in for a section that already failed, so stage 2 reports only other problems."""
-    from . import catalogue
-
-    base = {"plant": PlantSpec, "reference": ReferenceSpec, "law": LawSpec,
-            "feedback": FeedbackSpec}[section]
-    assert section in catalogue.kinded_sections()
-    return base.model_construct(kind="(invalid)")
 
 
 def load(path: str | Path, overrides: list[str] | None = None) -> tuple[Spec, Source]:
