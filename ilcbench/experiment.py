@@ -136,7 +136,11 @@ def build(spec: Spec, source: Source) -> Experiment:
         raise_if_any()
 
     for name in ("rhs", "inertia", "bias"):   # plugins: the kernel cannot run plain Python
-        if not hasattr(getattr(plant, name), "py_func"):
+        fn = getattr(plant, name)
+        if fn is None:
+            fail(("plant", "kind"), f"'{plant.kind}' has no {name}: set mechanical = True and "
+                 f"give inertia and bias, or give an rhs (see examples/damped_pendulum.py)")
+        elif not hasattr(fn, "py_func"):
             fail(("plant", "kind"), f"'{plant.kind}' {name} is a plain Python function; "
                  f"decorate it with @ilcbench.jit.kernel (see examples/damped_pendulum.py)")
     raise_if_any()
