@@ -7,6 +7,7 @@ problem is reported with the spec line it concerns.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -41,6 +42,20 @@ class Experiment:
     tracked: list[int]
     warnings: list[str] = field(default_factory=list)
     _no_dist: np.ndarray | None = None
+
+    @functools.cached_property
+    def _channel_map(self):
+        """Per derivative order: (position index, output column) pairs the plant measures
+        directly, and the noise bound of each position's nearest output channel."""
+        plant = self.plant
+        bound = np.broadcast_to(np.asarray(self.spec.noise.output.bound, float), (plant.ny,))
+        col = {(idx, order): c for c, (_, idx, order) in enumerate(plant.layout)}
+        out = []
+        for order in range(3):
+            near = [col.get((idx, min(order, 1)), col[(idx, 0)]) for idx in range(plant.npos)]
+            out.append(([(idx, col[(idx, order)]) for idx in range(plant.npos)
+                         if (idx, order) in col], bound[near]))
+        return out
 
     @property
     def channels(self) -> list[str]:
@@ -87,20 +102,13 @@ class Experiment:
         """
         plant, n1, h = self.plant, self.engine.N + 1, self.engine.h
         signals = list(signals)
-        bound = np.broadcast_to(np.asarray(self.spec.noise.output.bound, float), (plant.ny,))
-        by_order = {}
-        for col, (_, idx, order) in enumerate(plant.layout):
-            by_order[(idx, order)] = col
         streams = ("position", "position_rate", "position_acc")
         for order in range(3):
-            near = [by_order.get((idx, min(order, 1)), by_order[(idx, 0)])
-                    for idx in range(plant.npos)]
-            draw = self.noise.draw("output", streams[order], i, (n1, plant.npos), bound[near])
+            columns, bounds = self._channel_map[order]
+            draw = self.noise.draw("output", streams[order], i, (n1, plant.npos), bounds)
             measured = signals[order] + draw          # a new array: positions() stays
-            for idx in range(plant.npos):
-                col = by_order.get((idx, order))
-                if col is not None:
-                    measured[:, idx] = y[:, col]
+            for idx, col in columns:
+                measured[:, idx] = y[:, col]
             signals[order] = measured
         if difference:
             signals[1] = np.gradient(signals[0], h, axis=0)

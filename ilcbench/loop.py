@@ -131,7 +131,8 @@ def run_loop(exp, run_dir: Path, meta: dict, progress=None, condition: float | N
     finally:
         writer.close()
     t4 = time.perf_counter()
-    summary = _write_tables(run_dir, rows, status, condition, spec)
+    if rows:
+        storage.write_metrics(run_dir / "metrics.csv", rows)
     timings["write_s"] += time.perf_counter() - t4
     if plots and rows:
         t5 = time.perf_counter()
@@ -141,16 +142,18 @@ def run_loop(exp, run_dir: Path, meta: dict, progress=None, condition: float | N
             status = "interrupted"
         timings["plot_s"] = time.perf_counter() - t5
     meta.update(status=status, end=_now(), message=message)
-    summary["status"] = status
+    summary = _summary(rows, status, condition, spec)
     storage.write_json(run_dir / "summary.json", summary)
     storage.write_json(run_dir / "meta.json", meta)
     return Result(run_dir, status, rows, summary, message, timings)
 
 
-def _write_tables(run_dir: Path, rows: list[dict], status: str, condition, spec) -> dict:
-    if rows:
-        storage.write_metrics(run_dir / "metrics.csv", rows)
-    summary = summarize([r["max_error"] for r in rows], status, condition,
-                        spec.metrics.monotone_tolerance)
-    storage.write_json(run_dir / "summary.json", summary)
-    return summary
+def _summary(rows: list[dict], status: str, condition, spec) -> dict:
+    return summarize([r["max_error"] for r in rows], status, condition,
+                     spec.metrics.monotone_tolerance, spec.stop.tolerance)
+
+
+def _write_tables(run_dir: Path, rows: list[dict], status: str, condition, spec) -> None:
+    """Progress while the run goes on: metrics.csv and a summary with status ``running``."""
+    storage.write_metrics(run_dir / "metrics.csv", rows)
+    storage.write_json(run_dir / "summary.json", _summary(rows, status, condition, spec))

@@ -22,18 +22,20 @@ def iteration_metrics(e: np.ndarray, channels: list[str], tracked: list[int]) ->
 
 
 def summarize(max_errors: list[float], status: str, condition: float | None = None,
-              tolerance: float = 1e-6) -> dict:
+              tolerance: float = 1e-6, stop_tolerance: float | None = None) -> dict:
     """Learning-transient summary of the e_l^max sequence (Delchev's monotonicity question).
 
     ``monotone``: e_l^max never rose by more than ``tolerance`` times e_0^max (wiggles at the
     integrator's floor are no learning transient); ``first_nonmonotone``:
     the first iteration l with e_l^max > e_{l-1}^max. ``cycling``: the error alternates
     up and down in the last iterations instead of converging (a stall in a 2-cycle).
+    ``iterations_to_tolerance``: the first iteration with e_l^max <= the spec's stop
+    tolerance (None without one, or if never reached).
     """
     e = np.asarray(max_errors, float)
     out = {"e0": None, "e_final": None, "e_peak": None, "peak_ratio": None, "monotone": None,
            "first_nonmonotone": None, "cycling": False, "iterations": int(len(e)) - 1,
-           "status": status, "condition": condition}
+           "iterations_to_tolerance": None, "status": status, "condition": condition}
     if len(e) == 0:
         out["iterations"] = 0
         return out
@@ -43,6 +45,9 @@ def summarize(max_errors: list[float], status: str, condition: float | None = No
                monotone=bool(len(rises) == 0),
                first_nonmonotone=int(rises[0] + 1) if len(rises) else None,
                cycling=is_cycling(e))
+    if stop_tolerance is not None:
+        hit = np.nonzero(e <= stop_tolerance)[0]
+        out["iterations_to_tolerance"] = int(hit[0]) if len(hit) else None
     return out
 
 

@@ -9,6 +9,7 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import yaml
 
 from .errors import UsageError
@@ -64,8 +65,8 @@ def _brief(spec: dict) -> list[list]:
     gains = law.get("gains") or {}
     fb = spec.get("feedback") or {"kind": "none"}
     noise = spec.get("noise") or {}
-    noisy = [f"{k} {v['bound']}" for k, v in noise.items() if v and v.get("bound") not in
-             (0, 0.0, None) and v.get("bound") != [0.0] * len(v.get("bound") or [])]
+    noisy = [f"{k} {v['bound']}" for k, v in noise.items()
+             if v and any(b > 0 for b in np.atleast_1d(v.get("bound") or 0))]
     plant = spec["plant"]
     return [
         ["plant", f"{plant['kind']} (actual: {plant.get('actual')}, model: {plant.get('model')})"],

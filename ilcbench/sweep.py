@@ -174,24 +174,7 @@ def _run_one(args) -> dict:
         raise
     except Exception as exc:  # a combination that raises is a result, not a sweep failure
         summary = {"status": "failed", "error": f"{type(exc).__name__}: {exc}"}
-    summary["iterations_to_tolerance"] = _iterations_to_tolerance(out, spec_path, overrides)
     return summary
-
-
-def _iterations_to_tolerance(out, spec_path, overrides):
-    import pandas as pd
-
-    from .spec import load
-
-    try:
-        tol = load(spec_path, overrides)[0].stop.tolerance
-        if tol is None:
-            return None
-        m = pd.read_csv(Path(out) / "metrics.csv")
-        hit = m.index[m["max_error"] <= tol]
-        return int(m["iteration"][hit[0]]) if len(hit) else None
-    except Exception:
-        return None
 
 
 def is_complete(run_dir: Path) -> bool:
@@ -230,7 +213,8 @@ def run_sweep(p: Plan, out: Path, workers: int | None = None, resume: bool = Fal
     for index, combo in enumerate(p.combos):
         run_dir = runs / run_name(index, combo)
         if resume and is_complete(run_dir):
-            rows[index] = _row_from_disk(index, combo, run_dir, p)
+            rows[index] = _row(index, combo, json.loads((run_dir / "summary.json").read_text()),
+                               run_dir)
             continue
         if run_dir.exists():
             shutil.rmtree(run_dir)   # an incomplete run of an interrupted sweep: run it again
@@ -268,13 +252,6 @@ def _row(index, combo, summary, run_dir) -> dict:
     row["error"] = summary.get("error", "")
     row["run"] = f"runs/{run_dir.name}"
     return row
-
-
-def _row_from_disk(index, combo, run_dir, p):
-    summary = json.loads((run_dir / "summary.json").read_text())
-    summary["iterations_to_tolerance"] = _iterations_to_tolerance(
-        run_dir, p.spec_path, p.overrides(combo))
-    return _row(index, combo, summary, run_dir)
 
 
 def _cell(value):

@@ -140,3 +140,16 @@ def test_a_base_spec_completed_by_the_grid(tmp_path):
                "--set", "iterations=1", "--workers", "1", "--out", tmp_path / "g")
     assert proc.returncode == 0, proc.stderr
     assert list(pd.read_csv(tmp_path / "g" / "results.csv")["grid.N"]) == [30, 60]
+
+
+def test_iterations_to_tolerance_comes_from_each_run_summary(tmp_path):
+    proc = cli("sweep", config("wang_discrete"), "law.gains.L=[[2,2]],[[1,1]]", "--set",
+               "stop.tolerance=1e-6", "--workers", "1", "--out", tmp_path / "t")
+    assert proc.returncode == 0, proc.stderr
+    rows = pd.read_csv(tmp_path / "t" / "results.csv")
+    for _, row in rows.iterrows():
+        summary = json.loads((tmp_path / "t" / row["run"] / "summary.json").read_text())
+        assert summary["iterations_to_tolerance"] == row["iterations_to_tolerance"]
+        metrics = pd.read_csv(tmp_path / "t" / row["run"] / "metrics.csv")
+        assert metrics["max_error"].iloc[-1] <= 1e-6
+        assert row["iterations_to_tolerance"] == metrics["iteration"].iloc[-1]
