@@ -1,147 +1,218 @@
-"""Convergence conditions of the papers, evaluated for a spec's law on its plant.
+"""Convergence conditions: the shared machinery the laws and plants use to answer theirs.
 
-* Wang 2000 (13)/(43), Wang 1998 (4), D-type: rho = max ||I - L M(x, t)|| with
-  M = int_t^{t+Delta} g_x B dtau (anticipatory, sampled-data), h g_x B (one-step on an
-  Euler-discretised plant: A(k+1) B(x, k)), g_x B (D-type), (1/h) int g_x B (eq. (35)),
-  over the reference trajectory and a box of states around it. Verdict: rho < 1.
-* Delchev 2012 (5)/(11): ||I - A^(z) A(z)^-1|| over z = cos q2 in [-1, 1] (his Fig. 4).
-* Linear plants: the lifted error map e_{i+1} = (I - P Q) e_i, with Q probed from the law
-  itself; spectral radius < 1 means asymptotic, largest singular value < 1 monotonic
-  convergence (in the 2-norm over the trial).
+A law owns its theory: ``law.condition(exp)`` evaluates the paper's condition for it, and a
+plant that knows better (a linear plant's exact lifted system) answers ``plant.condition(exp)``
+first. Both return a :class:`Condition`. This module evaluates, vectorised over states:
 
-The box is +-``box_position`` on position states and +-``box_rate`` on rate states.
+* Wang 2000 (13)/(43), Wang 1998 (4), D-type: rho = max ||I - L M(x, t)|| with M the
+  law's input-output gain over one learning shift (:func:`shift_condition`), over the
+  reference trajectory and a box of states around it;
+* Delchev 2012 (5)/(11): ||I - A^(q) A(q)^-1|| (:func:`inertia_condition`);
+* linear plants: the lifted error map e_{i+1} = (I - P Q) e_i (:func:`lifted_condition`).
+
+``condition_of`` memoises per (plant, reference, grid, integrator, law): a sweep over
+feedback gains, noise or seeds evaluates it once.
 """
 
 from __future__ import annotations
 
+import json
+from dataclasses import asdict, dataclass, field
+
 import numpy as np
 
-RATE_LAWS_D = {"d_type": "L", "pd_type": "ld"}
-SHIFT_LAWS = {"anticipatory", "sampled_data", "one_step", "numerical_d"}
+VERDICTS = ("satisfied", "violated", "asymptotic only", "not applicable")
 
 
-def check(exp, box_position: float = 0.2, box_rate: float = 0.5, samples: int = 200) -> dict:
-    plant, law = exp.plant, exp.law
-    kind = law.kind
-    if plant.kind == "linear":
-        return lifted_check(exp)
-    if kind == "model_based_pdp":
-        return delchev_check(exp)
-    if kind in SHIFT_LAWS or kind in RATE_LAWS_D:
-        return shift_check(exp, box_position, box_rate, samples)
-    return {"law": kind, "condition": None, "value": None, "verdict": "unknown",
-            "note": "no sufficient condition of the papers applies to this law on a "
-                    "nonlinear plant (Wang 2000 section 2.2 for P-type)"}
+@dataclass
+class Condition:
+    """A convergence condition evaluated for one experiment."""
+
+    name: str                  # the quantity, e.g. "||I - L int g_x B||"
+    equation: str              # where it comes from, e.g. "Wang 2000 (43)"
+    verdict: str               # one of VERDICTS
+    value: float | None = None
+    reason: str = ""           # why this verdict (always given for 'not applicable')
+    worst: dict | None = None  # where the value is reached
+    details: dict = field(default_factory=dict)   # model_value, spectral radius, curve, ...
+
+    def __post_init__(self):
+        if self.verdict not in VERDICTS:
+            raise ValueError(f"verdict {self.verdict!r} is not one of {VERDICTS}")
+
+    @property
+    def holds(self) -> bool:
+        return self.verdict == "satisfied"
+
+    @classmethod
+    def not_applicable(cls, reason: str, name: str = "none", equation: str = "") -> Condition:
+        return cls(name=name, equation=equation, verdict="not applicable", reason=reason)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
 
 
-def _gxb(plant, x, p):
-    return plant.output_jacobian(x, p) @ plant.input_gain(x, p)
+def below_one(value: float) -> str:
+    return "satisfied" if value < 1 else "violated"
 
 
-def shift_check(exp, box_position, box_rate, samples) -> dict:
-    plant, law, h = exp.plant, exp.law, exp.engine.h
-    kind = law.kind
-    N = exp.engine.N
+# --- memo ----------------------------------------------------------------------------------
+
+_MEMO: dict = {}
+CONDITION_SECTIONS = ("plant", "reference", "grid", "integrator", "law")
+
+
+def condition_of(exp, **options) -> Condition:
+    """The experiment's condition: the plant's own if it has one, else the law's. Memoised
+    on the spec sections it depends on (not feedback, noise, seed or iterations)."""
+    spec = exp.spec.to_dict()
+    key = json.dumps([{s: spec[s] for s in CONDITION_SECTIONS}, options], sort_keys=True)
+    if ":" in exp.plant.kind or ":" in exp.law.kind:
+        key = None                      # a plugin's code may change between calls
+    if key is not None and key in _MEMO:
+        return _MEMO[key]
+    result = exp.plant.condition(exp, **options)
+    if result is None or result.verdict == "not applicable":
+        law_result = exp.law.condition(exp, **options)
+        if result is None or law_result.verdict != "not applicable":
+            result = law_result
+    if key is not None:
+        if len(_MEMO) > 64:
+            _MEMO.clear()
+        _MEMO[key] = result
+    return result
+
+
+# --- states -------------------------------------------------------------------------------
+
+
+def reference_states(exp) -> np.ndarray:
+    """x_d(t_k) along the reference, (N+1, nx)."""
+    plant = exp.plant
     pd, vd, _ = exp.pd
-    xd = np.array([plant.desired_state(pd[k], vd[k], plant.p_true) for k in range(N + 1)])
+    g = plant.gear(plant.p_true)
     n = plant.npos
-    offsets = np.array(np.meshgrid(*[[-1.0, 0.0, 1.0]] * plant.nx)).reshape(plant.nx, -1).T
+    if plant.nx != 2 * n:
+        return np.zeros((len(pd), plant.nx))
+    return np.concatenate([pd * g, vd * g], axis=1)
+
+
+def box_offsets(plant, box_position: float, box_rate: float) -> np.ndarray:
+    """Corners, edge midpoints and centre of the box around a state: (3^nx, nx)."""
+    n = plant.npos
+    unit = np.array(np.meshgrid(*[[-1.0, 0.0, 1.0]] * plant.nx)).reshape(plant.nx, -1).T
     half = np.array([box_position] * n + [box_rate] * (plant.nx - n))
-    if kind in RATE_LAWS_D:
-        gain_name, steps, name, eq = RATE_LAWS_D[kind], 0, "||I - L g_x B||", \
-            "Arimoto / Heinzinger et al. 1992 (D-type)"
-    else:
-        gain_name, steps = "L", max(1, law.delta_steps if kind != "sampled_data" else 1)
-        name = {"anticipatory": "||I - L int_t^{t+Delta} g_x B||",
-                "sampled_data": "||I - L int_{kD}^{(k+1)D} g_x B||",
-                "one_step": "||I - L(k) A(k+1) B(x,k)||",
-                "numerical_d": "||I - (L/h) int_t^{t+Delta} g_x B||"}[kind]
-        eq = {"anticipatory": "Wang 2000 (13)", "sampled_data": "Wang 2000 (43)",
-              "one_step": "Wang 1998 (4)", "numerical_d": "Wang 2000 (35) via (13)"}[kind]
-    from .laws.base import as_gain
+    return unit * half
 
-    G = as_gain(getattr(law.spec.gains, gain_name), plant.nu, plant.ny, N + 1, gain_name)
-    ks = np.unique(np.linspace(0, N - 1 if N > 1 else 0, min(samples, N)).astype(int))
-    results = {}
+
+def _samples(N: int, samples: int) -> np.ndarray:
+    return np.unique(np.linspace(0, N - 1 if N > 1 else 0, min(samples, max(N, 1))).astype(int))
+
+
+# --- the papers' conditions -----------------------------------------------------------------
+
+
+def shift_condition(exp, G: np.ndarray, form: str, steps: int, name: str, equation: str,
+                    box_position: float = 0.2, box_rate: float = 0.5,
+                    samples: int = 200) -> Condition:
+    """rho = max_{k, x} ||I - G(k) M(x, k)||_2 over the reference and a box around it.
+
+    ``form``: ``rate``, M = g_x B (D-type); ``euler``, M = h g_x B (one step of an
+    Euler-discretised plant: A(k+1) B(x, k)); ``integral``, M = int_t^{t+steps h} g_x B
+    (trapezoid along the desired path, Wang (13)/(43)); ``difference``, that integral / h
+    (the numerical D-type (35)).
+    """
+    plant, h, N = exp.plant, exp.engine.h, exp.engine.N
+    xd = reference_states(exp)
+    offsets = box_offsets(plant, box_position, box_rate)
+    ks = _samples(N, samples)
+    k2 = np.minimum(ks + steps, N)
+    values = {}
     for label, p in (("true", plant.p_true), ("model", plant.p_model)):
-        worst, where = -np.inf, None
-        for k in ks:
-            for off in offsets:
-                x0 = xd[k] + off * half
-                if kind in RATE_LAWS_D:
-                    M = _gxb(plant, x0, p)
-                elif kind == "one_step" or getattr(plant, "fixed_integrator", None):
-                    M = h * _gxb(plant, x0, p)     # Euler: A(k+1) B(x, k) = g_x h B(x)
-                else:  # trapezoid along the desired path over [t, t + Delta]
-                    k2 = min(k + steps, N)
-                    x1 = xd[k2] + off * half
-                    M = 0.5 * (_gxb(plant, x0, p) + _gxb(plant, x1, p)) * steps * h
-                    if kind == "numerical_d":
-                        M = M / h
-                rho = np.linalg.norm(np.eye(plant.nu) - G[k] @ M, 2)
-                if rho > worst:
-                    worst, where = rho, (float(exp.t[k]), x0.tolist())
-        results[label] = (float(worst), where)
-    value, (t_worst, x_worst) = results["true"]
-    return {"law": kind, "condition": name, "equation": eq, "value": value,
-            "model_value": results["model"][0],
-            "worst": {"t": t_worst, "x": x_worst},
-            "verdict": "satisfied" if value < 1 else "violated",
-            "box": {"position": box_position, "rate": box_rate},
-            "note": "value on the true parameter set; model_value is what a designer who "
-                    "believes the model set computes"}
+        X0 = (xd[ks][:, None, :] + offsets[None]).reshape(-1, plant.nx)
+        M = plant.gxb_batch(X0, p)                                   # (K*O, ny, nu)
+        if form == "euler":
+            M = h * M
+        elif form in ("integral", "difference"):
+            X1 = (xd[k2][:, None, :] + offsets[None]).reshape(-1, plant.nx)
+            M = 0.5 * (M + plant.gxb_batch(X1, p)) * steps * h
+            if form == "difference":
+                M = M / h
+        Gk = np.repeat(G[ks], len(offsets), axis=0)                  # (K*O, nu, ny)
+        E = np.eye(plant.nu)[None] - Gk @ M
+        rho = np.linalg.norm(E, 2, axis=(1, 2))
+        j = int(np.argmax(rho))
+        values[label] = (float(rho[j]), {"t": float(exp.t[ks[j // len(offsets)]]),
+                                         "x": X0[j].tolist()})
+    value, worst = values["true"]
+    return Condition(name=name, equation=equation, verdict=below_one(value), value=value,
+                     worst=worst, reason="the value on the actual parameter set; model_value "
+                     "is what a designer who believes the model set computes",
+                     details={"model_value": values["model"][0],
+                              "box": {"position": box_position, "rate": box_rate}})
 
 
-def delchev_curve(plant, points: int = 401):
-    z = np.linspace(-1.0, 1.0, points)
-    values = np.empty(points)
-    for i, zi in enumerate(z):
-        x = np.zeros(plant.nx)
-        x[1] = np.arccos(zi)
-        A = np.array(plant.inertia(x, plant.p_true)).reshape(2, 2)
-        Ah = np.array(plant.inertia(x, plant.p_model)).reshape(2, 2)
-        values[i] = np.linalg.norm(np.eye(2) - Ah @ np.linalg.inv(A), 2)
-    return z, values
-
-
-def delchev_check(exp) -> dict:
-    z, values = delchev_curve(exp.plant)
+def inertia_condition(exp, **_) -> Condition:
+    """Delchev 2012 (5)/(11): max ||I - A^(q) A(q)^-1|| over the plant's configurations
+    (for the two-link arm: z = cos q2 in [-1, 1], his Fig. 4)."""
+    plant = exp.plant
+    n = plant.npos
+    axis, X = plant.inertia_configurations(exp)
+    A = plant.inertia_batch(X, plant.p_true).reshape(-1, n, n)
+    Ah = plant.inertia_batch(X, plant.p_model).reshape(-1, n, n)
+    values = np.linalg.norm(np.eye(n)[None] - Ah @ np.linalg.inv(A), 2, axis=(1, 2))
     i = int(np.argmax(values))
-    return {"law": exp.law.kind, "condition": "||I - A^(z) A(z)^-1||, z = cos q2",
-            "equation": "Delchev 2012 (5)/(11)", "value": float(values[i]),
-            "worst": {"z": float(z[i])}, "verdict": "satisfied" if values[i] < 1 else "violated",
-            "curve": {"z": z.tolist(), "value": values.tolist()},
-            "note": "independent of the learning and feedback gains (Delchev section 4)"}
+    name = "||I - A^(q) A(q)^-1||"
+    details = {}
+    if axis is not None:
+        label, coords = axis
+        name += f", {label}"
+        worst = {label.split(" ")[0]: float(coords[i])}
+        details["curve"] = {"axis": label, label.split(" ")[0]: coords.tolist(),
+                            "value": values.tolist()}
+    else:
+        worst = {"x": X[i].tolist()}
+    return Condition(name=name, equation="Delchev 2012 (5)/(11)",
+                     verdict=below_one(float(values[i])), value=float(values[i]), worst=worst,
+                     reason="independent of the learning and feedback gains (Delchev "
+                            "section 4)", details=details)
 
 
-def lifted_check(exp, max_size: int = 3000) -> dict:
+def lifted_condition(exp, max_size: int = 3000) -> Condition:
+    """The lifted error map E = (1 - gamma) I - P Q of a linear plant and a law linear in the
+    error samples: largest singular value < 1, monotone convergence in the 2-norm; spectral
+    radius < 1, asymptotic convergence only."""
     plant, law = exp.plant, exp.law
     N, h = exp.engine.N, exp.engine.h
-    out = {"law": law.kind, "condition": "lifted I - P Q", "equation": "e_{i+1} = (I - PQ) e_i"}
-    if getattr(law, "uses_rate", False) or law.kind not in SHIFT_LAWS | {"p_type"}:
-        return out | {"value": None, "verdict": "unknown",
-                      "note": "the lifted check covers laws that use the error samples only"}
+    name, equation = "lifted ||(1 - gamma) I - P Q||", "e_{i+1} = (I - PQ) e_i"
+    if not getattr(law, "lifted", False):
+        return Condition.not_applicable("the lifted check covers laws linear in the error "
+                                        "samples (not rate-based laws)", name, equation)
     if N * plant.ny > max_size:
-        return out | {"value": None, "verdict": "unknown",
-                      "note": f"lifted system too large ({N * plant.ny} > {max_size})"}
+        return Condition.not_applicable(f"lifted system too large ({N * plant.ny} > "
+                                        f"{max_size})", name, equation)
     P = plant.lifted(N, h)
     Q = lifted_law(law, plant, N, h, exp.t)
     gamma = float(getattr(law.spec, "forgetting", 0.0) or 0.0)   # Wang (7)
     E = (1.0 - gamma) * np.eye(N * plant.ny) - P @ Q
     rho = float(np.max(np.abs(np.linalg.eigvals(E))))
     norm = float(np.linalg.norm(E, 2))
-    verdict = "monotonic" if norm < 1 else ("asymptotic" if rho < 1 else "none")
+    verdict = "satisfied" if norm < 1 else ("asymptotic only" if rho < 1 else "violated")
     exact = plant.time == "discrete" or law.interpolation == "hold"
-    return out | {"value": norm, "spectral_radius": rho, "norm": norm, "verdict": verdict,
-                  "exact": exact, "note": "norm = largest singular value (monotonic in the "
-                  "2-norm if < 1); spectral radius < 1: asymptotic convergence"
-                  + ("" if exact else "; P uses a zero-order hold, the law interpolates "
-                     "linearly, so this is an approximation")}
+    reason = ("largest singular value < 1: monotone convergence in the 2-norm" if norm < 1
+              else "spectral radius < 1 but largest singular value >= 1: the error converges "
+                   "only asymptotically, with transient growth" if rho < 1
+              else "spectral radius >= 1: the error does not converge")
+    if not exact:
+        reason += ("; P uses a zero-order hold, the law interpolates linearly, so this is an "
+                   "approximation")
+    return Condition(name=name, equation=equation, verdict=verdict, value=norm, reason=reason,
+                     details={"norm": norm, "spectral_radius": rho, "exact": exact})
 
 
 def lifted_law(law, plant, N: int, h: float, t) -> np.ndarray:
     """Q with du(0..N-1) = Q e(1..N), probed from the law's own update (it is linear in e)."""
-    from .laws import Measured
+    from .measurement import Measured
 
     ny, nu = plant.ny, plant.nu
     Q = np.zeros((N * nu, N * ny))
@@ -149,7 +220,7 @@ def lifted_law(law, plant, N: int, h: float, t) -> np.ndarray:
 
     def response(e):
         m = Measured(t=t, h=h, e=e, edot=np.zeros_like(e), x=np.zeros((N + 1, plant.nx)))
-        return law._update_impl(zeros_u, m)[0][:N].ravel()
+        return law._update_impl(zeros_u, m)[:N, :nu].ravel()
 
     offset = response(np.zeros((N + 1, ny)))   # the gamma u_0 term of (7), if any
     for col in range(N * ny):

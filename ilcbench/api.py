@@ -1,78 +1,163 @@
 """Python entry points: what the CLI calls, and what a notebook or script should call.
 
-    >>> from ilcbench import api
-    >>> result = api.run("configs/wang_anticipatory.yaml", ["law.gains.L=[[1, 2]]"])
-    >>> result.summary["e_final"]
+    >>> import ilcbench
+    >>> res = ilcbench.simulate("configs/wang_anticipatory.yaml", ["law.gains.L=[[1, 2]]"])
+    >>> res.summary["e_final"]
+
+A spec is a path to a YAML file, a dict of the same content, or a validated
+:class:`~ilcbench.schema.Spec`; overrides are ``dotted.key=value`` strings.
 """
 
 from __future__ import annotations
 
+import functools
 import platform
 import subprocess
 import sys
+import time
 from importlib import metadata
 from pathlib import Path
 
-from . import __version__
 from .errors import SpecError
-from .spec import Spec, load
+from .version import __version__
 
 
-def prepare(path: str | Path, overrides: list[str] | None = None):
-    """Load, validate and build a spec: (Spec, Source, Experiment). SpecError on problems."""
+def _load(spec, overrides):
+    from .schema import Spec
+    from .spec import load, load_data
+
+    if isinstance(spec, Spec):
+        spec = spec.to_dict()
+    if isinstance(spec, dict):
+        return load_data(spec, name=str(spec.get("name", "spec")), overrides=overrides)
+    return load(spec, overrides)
+
+
+def prepare(spec, overrides: list[str] | None = None):
+    """Load, validate and build: the :class:`~ilcbench.experiment.Experiment` (its ``spec``
+    is the resolved one). SpecError lists every problem."""
     from .experiment import build
 
-    spec, source = load(path, overrides)
-    return spec, source, build(spec, source)
+    return build(*_load(spec, overrides or []))
 
 
-def validate(path: str | Path, overrides: list[str] | None = None) -> Spec:
-    return prepare(path, overrides)[0]
+def validate(spec, overrides: list[str] | None = None):
+    """Validate and build without simulating; the experiment (with its ``warnings``)."""
+    return prepare(spec, overrides)
 
 
-def check(path: str | Path, overrides: list[str] | None = None, plot_dir: Path | None = None,
-          **kwargs) -> dict:
-    """The law's convergence condition on this plant (see :mod:`ilcbench.analysis`)."""
-    from .analysis import check as analyse
-
-    spec, _, exp = prepare(path, overrides)
-    result = analyse(exp, **kwargs)
-    if plot_dir is not None and "curve" in result:
+def check(spec, overrides: list[str] | None = None, plot_dir: Path | None = None,
+          **options):
+    """The convergence condition for this law and plant, an
+    :class:`~ilcbench.analysis.Condition`; with ``plot_dir``, its curve (if it has one) is
+    saved there and named in ``details['plot']``."""
+    exp = prepare(spec, overrides)
+    condition = exp.condition(**options)
+    if plot_dir is not None and "curve" in condition.details:
         from .plots import condition_curve
 
-        result["plot"] = str(condition_curve(result, Path(plot_dir), spec.name))
+        condition.details["plot"] = str(condition_curve(condition, Path(plot_dir),
+                                                        exp.spec.name))
+    return condition
+
+
+def _timed_condition(exp):
+    """The condition and the seconds it took; an analysis failure never costs the run."""
+    t0 = time.perf_counter()
+    try:
+        condition = exp.condition()
+    except Exception as exc:  # noqa: BLE001 - reported as the condition's reason
+        from .analysis import Condition
+
+        condition = Condition.not_applicable(f"the analysis failed: {type(exc).__name__}: "
+                                             f"{exc}")
+    return condition, time.perf_counter() - t0
+
+
+def simulate(spec, overrides: list[str] | None = None, progress=None, keep: bool = True):
+    """Run an experiment in memory and write nothing: a :class:`~ilcbench.results.Result`
+    with metrics, summary, condition and (``keep``) every iteration's trajectories."""
+    from .loop import TrialsKeeper, run_loop
+    from .results import channel_info
+
+    exp = prepare(spec, overrides)
+    condition, seconds = _timed_condition(exp)
+    result = run_loop(exp, [TrialsKeeper()] if keep else [], progress=progress,
+                      condition=condition, timings={"condition_s": seconds})
+    result.info = channel_info(exp)
     return result
 
 
-def run(path: str | Path, overrides: list[str] | None = None, out: str | Path | None = None,
+def run(spec, overrides: list[str] | None = None, out: str | Path | None = None,
         argv: list[str] | None = None, progress=None, results_root: str | Path = "results",
         plots: bool = True):
-    """Run one experiment and write its run directory; return a :class:`loop.Result`."""
+    """Run one experiment, streaming it into a run directory (``out``, or a new one under
+    ``results_root``); return its :class:`~ilcbench.results.Result` (``result.path``)."""
     from . import storage
-    from .analysis import check as analyse
     from .loop import run_loop
+    from .results import channel_info
 
-    spec, source, exp = prepare(path, overrides)
-    spec_yaml = spec.to_yaml()
-    run_dir = storage.make_run_dir(out, spec.name, spec_yaml, results_root)
-    storage.write_atomic(run_dir / "spec.yaml", _spec_header(path, overrides) + spec_yaml)
-    try:
-        condition = analyse(exp).get("value")
-    except Exception:  # an analysis failure must never cost the run
-        condition = None
-    meta = run_metadata(argv, spec, path)
-    return run_loop(exp, run_dir, meta, progress=progress, condition=condition, plots=plots)
+    exp = prepare(spec, overrides)
+    spec_yaml = exp.spec.to_yaml()
+    run_dir = storage.make_run_dir(out, exp.spec.name, spec_yaml, results_root)
+    condition, seconds = _timed_condition(exp)
+    writer = storage.RunWriter(run_dir, run_metadata(argv, exp.spec, spec),
+                               _spec_header(spec, overrides) + spec_yaml)
+    result = run_loop(exp, [writer], progress=progress, condition=condition,
+                      timings={"condition_s": seconds})
+    result.info = channel_info(exp)
+    if plots and len(result.max_errors):
+        t0 = time.perf_counter()
+        try:
+            from .plots import draw_run_plots
+
+            draw_run_plots(result, run_dir / "plots")
+        except KeyboardInterrupt:
+            result.status = "interrupted"
+            result.message = "interrupted while drawing the figures; every iteration is kept"
+        except Exception as exc:  # noqa: BLE001 - a figure never costs the run
+            result.warnings.append(f"the figures failed: {type(exc).__name__}: {exc}")
+        result.timings["plot_s"] = time.perf_counter() - t0
+        _finalise_plots(writer, result)
+    return result
 
 
-def _spec_header(path, overrides) -> str:
-    lines = [f"# Resolved spec written by ilcbench {__version__} from {path}"]
-    if overrides:
-        lines.append(f"# with overrides: {' '.join(overrides)}")
+def _finalise_plots(writer, result) -> None:
+    from .signals import deferred_signals
+
+    with deferred_signals(reraise=False):
+        try:
+            writer.update_meta(status=result.status, message=result.message,
+                               timings=result.timings, warnings=result.warnings)
+            if result.summary.get("status") != result.status:
+                result.summary["status"] = result.status
+                from .storage import write_json
+
+                write_json(writer.dir / "summary.json", result.summary)
+        except OSError as exc:
+            result.warnings.append(f"could not record the figures' timing: {exc}")
+
+
+def load_result(path: str | Path):
+    """A run directory read back as a :class:`~ilcbench.results.Result`."""
+    from .results import Result
+
+    return Result.from_dir(path)
+
+
+def _spec_header(spec, overrides) -> str:
+    import json
+
+    source = spec if isinstance(spec, str | Path) else "a spec given as data"
+    lines = [f"# Resolved spec written by ilcbench {__version__} from {json.dumps(str(source))}"]
+    # one comment line per override, JSON-quoted: a newline in a value stays inside the line
+    lines += [f"# override: {json.dumps(str(o))}" for o in overrides or []]
     lines.append("# `ilcbench run <this file>` reproduces the run bit for bit.\n")
     return "\n".join(lines) + "\n"
 
 
-def run_metadata(argv, spec: Spec, path) -> dict:
+@functools.cache
+def _versions() -> dict:
     versions = {"python": platform.python_version()}
     for pkg in ("numpy", "scipy", "numba", "llvmlite", "h5py", "pydantic", "pandas",
                 "matplotlib", "pyyaml", "typer"):
@@ -80,11 +165,17 @@ def run_metadata(argv, spec: Spec, path) -> dict:
             versions[pkg] = metadata.version(pkg)
         except metadata.PackageNotFoundError:
             pass
-    return {"ilcbench_version": __version__, "versions": versions, "git": _git_info(),
-            "argv": list(argv if argv is not None else sys.argv), "spec_file": str(path),
-            "seed": spec.seed, "platform": platform.platform(), "schema_version": 1}
+    return versions
 
 
+def run_metadata(argv, spec, source) -> dict:
+    return {"ilcbench_version": __version__, "versions": _versions(), "git": _git_info(),
+            "argv": list(argv if argv is not None else sys.argv),
+            "spec_file": str(source) if isinstance(source, str | Path) else None,
+            "seed": spec.seed, "platform": platform.platform(), "schema_version": 2}
+
+
+@functools.cache
 def _git_info() -> dict:
     root = Path(__file__).resolve().parent.parent
     try:
@@ -101,11 +192,13 @@ def _git_info() -> dict:
 
 
 def catalogue() -> dict:
-    """Everything a spec can name: plants (with parameter sets), references, feedback, laws."""
-    from .catalogue import kinded_sections
+    """Everything a spec can name: plants (with parameter sets), references, feedback, laws;
+    and the example configs shipped with ilcbench."""
+    from .shipped import shipped_configs
+    from .spec import SECTIONS
 
     out = {}
-    for section, registry in kinded_sections().items():
+    for section, registry in SECTIONS.items():
         entries = {}
         for name, cls in registry.items():
             entry = {"title": getattr(cls, "title", ""), "source": getattr(cls, "source", "")}
@@ -116,7 +209,9 @@ def catalogue() -> dict:
                 entry["equation"] = getattr(cls, "equation", "")
             entries[name] = entry
         out[section] = entries
+    out["config"] = shipped_configs()
     return out
 
 
-__all__ = ["run", "check", "validate", "prepare", "catalogue", "SpecError"]
+__all__ = ["simulate", "run", "check", "validate", "prepare", "load_result", "catalogue",
+           "SpecError"]

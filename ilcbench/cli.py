@@ -13,7 +13,7 @@ from typing import Annotated
 
 import typer
 
-from . import __version__
+from .version import __version__
 
 app = typer.Typer(
     name="ilcbench",
@@ -22,7 +22,9 @@ app = typer.Typer(
          "  ilcbench run configs/wang_anticipatory.yaml\n\n"
          "  ilcbench run configs/delchev_pdp.yaml law.gains.lv=4 --out /tmp/lv4\n\n"
          "  ilcbench check configs/delchev_pdp.yaml\n\n"
-         "  ilcbench list",
+         "  ilcbench sweep configs/delchev_pdp_matched.yaml law.gains.lv=1,2,4,8\n\n"
+         "  ilcbench list\n\n"
+         "Installed without a clone? `ilcbench examples .` copies the configs here.",
     no_args_is_help=True, add_completion=False, rich_markup_mode=None,
     context_settings={"help_option_names": ["-h", "--help"]})
 
@@ -52,7 +54,10 @@ def main_options(
 
 def _fail(exc: BaseException) -> None:
     from .errors import IlcbenchError, SpecError
+    from .signals import Terminated
 
+    if isinstance(exc, typer.Exit | SystemExit):
+        raise exc
     if _state["debug"]:   # the traceback first; the exit code stays the contract's
         import traceback
 
@@ -66,9 +71,24 @@ def _fail(exc: BaseException) -> None:
     if isinstance(exc, KeyboardInterrupt):
         typer.echo("interrupted", err=True)
         raise typer.Exit(130)
+    if isinstance(exc, Terminated):
+        typer.echo("terminated", err=True)
+        raise typer.Exit(143)
+    if isinstance(exc, OSError):   # the machine refused: a full disk, a read-only directory
+        import errno
+
+        what = "no space left on device" if exc.errno == errno.ENOSPC else \
+            (exc.strerror or str(exc))
+        typer.echo(f"error: {what}" + (f": {exc.filename}" if exc.filename else ""), err=True)
+        raise typer.Exit(1)
     typer.echo(f"internal error: {type(exc).__name__}: {exc}\n(rerun with --debug for the "
                f"traceback)", err=True)
     raise typer.Exit(1)
+
+
+def _warn(warnings) -> None:
+    for w in warnings:
+        typer.echo(f"warning: {w}", err=True)
 
 
 class _Progress:
@@ -108,12 +128,15 @@ class _Progress:
             self.bar.stop()
 
 
-def _table(rows: list[dict], limit: int = 12) -> str:
+def _table(columns: dict, limit: int = 12) -> str:
     lines = [f"{'iteration':>9}  {'max error':>12}  {'RMS error':>12}"]
-    shown = rows if len(rows) <= limit else rows[: limit // 2] + [None] + rows[-limit // 2:]
+    n = len(columns.get("iteration", ()))
+    shown = list(range(n)) if n <= limit else \
+        list(range(limit // 2)) + [None] + list(range(n - limit // 2, n))
     for r in shown:
         lines.append(f"{'...':>9}" if r is None else
-                     f"{r['iteration']:>9d}  {r['max_error']:>12.4e}  {r['rms_error']:>12.4e}")
+                     f"{int(columns['iteration'][r]):>9d}  {columns['max_error'][r]:>12.4e}  "
+                     f"{columns['rms_error'][r]:>12.4e}")
     return "\n".join(lines)
 
 
@@ -130,24 +153,23 @@ def run(spec: SpecArg, overrides: OverridesArg = None,
     Example: ilcbench run configs/delchev_pdp.yaml law.gains.lv=4 iterations=20
     """
     from . import api
-    from .spec import load
 
     try:
-        total = load(spec, overrides or [])[0].iterations + 1
-        with _Progress(total, not quiet) as progress:
+        exp = api.prepare(spec, overrides or [])      # validated once here, warnings shown
+        _warn(exp.warnings)
+        with _Progress(exp.spec.iterations + 1, not quiet) as progress:
             result = api.run(spec, overrides or [], out=out, progress=progress,
                              argv=sys.argv, plots=not no_plots)
     except BaseException as exc:  # noqa: BLE001 - every error leaves through _fail
-        if isinstance(exc, typer.Exit | SystemExit):
-            raise
         _fail(exc)
     if not quiet:
-        typer.echo(_table(result.metrics))
+        typer.echo(_table(result.columns))
     s = result.summary
     if result.status == "completed":
         trend = "monotone" if s.get("monotone") else (
             f"not monotone (first rise at iteration {s.get('first_nonmonotone')})")
-        cond = f", condition {s['condition']:.4g}" if s.get("condition") is not None else ""
+        cond = (f", condition {s['condition']:.4g} ({s['condition_verdict']})"
+                if s.get("condition") is not None else "")
         cyc = "; the error alternates (2-cycle)" if s.get("cycling") else ""
         typer.echo(f"completed: e0 = {s['e0']:.4e}, e_final = {s['e_final']:.4e}, "
                    f"{trend}{cond}{cyc}")
@@ -155,6 +177,7 @@ def run(spec: SpecArg, overrides: OverridesArg = None,
             typer.echo(result.message)
     else:
         typer.echo(f"{result.status}: {result.message}", err=True)
+    _warn(w for w in result.warnings if w not in exp.warnings)
     typer.echo(f"run directory: {result.path}")
     raise typer.Exit(result.exit_code)
 
@@ -173,7 +196,8 @@ def _sweep_table(rows: list[dict], keys: list[str]) -> str:
 
 
 @app.command()
-def sweep(spec: SpecArg,
+def sweep(spec: Annotated[Path | None, typer.Argument(
+              help="spec file (YAML); not needed with --resume", show_default=False)] = None,
           assignments: Annotated[list[str] | None, typer.Argument(
               help="KEY=VALUES: a,b,c | linspace(a,b,n) | logspace(a,b,n) | range(a,b,step); "
                    "several keys make a grid", show_default=False)] = None,
@@ -181,13 +205,14 @@ def sweep(spec: SpecArg,
               "--out", "-o", help="sweep directory; default results/<name>/sweep-<UTC time>")]
           = None,
           workers: Annotated[int | None, typer.Option(
-              "--workers", "-j", help="worker processes (default: all cores)")] = None,
+              "--workers", "-j", min=1, help="worker processes (default: all cores)")] = None,
           zipped: Annotated[bool, typer.Option(
               "--zip", help="pair the keys' values instead of a full grid")] = False,
           resume: Annotated[Path | None, typer.Option(
-              "--resume", help="finish an interrupted sweep in this directory")] = None,
-          dry_run: Annotated[bool, typer.Option("--dry-run", help="list the combinations")]
-          = False,
+              "--resume", help="finish the interrupted sweep in this directory (no SPEC "
+                               "needed)")] = None,
+          dry_run: Annotated[bool, typer.Option(
+              "--dry-run", help="validate every combination and list them")] = False,
           override: Annotated[list[str] | None, typer.Option(
               "--set", help="a fixed KEY=VALUE override for every combination")] = None,
           run_plots: Annotated[bool, typer.Option(
@@ -195,49 +220,66 @@ def sweep(spec: SpecArg,
     """Run a grid of experiments in parallel and tabulate them in results.csv.
 
     Example: ilcbench sweep configs/delchev_pdp_matched.yaml law.gains.lp=1,2,4,8 law.gains.lv=0
+
+    Resume an interrupted sweep: ilcbench sweep --resume results/NAME/sweep-TIME
     """
     import datetime as dt
 
     from . import sweep as sw
+    from .errors import UsageError
 
     try:
         if resume is not None:
-            import yaml
-
-            info = yaml.safe_load((resume / "sweep.yaml").read_text()) \
-                if (resume / "sweep.yaml").exists() else None
-            if info is None:
-                from .errors import UsageError
-
-                raise UsageError(f"--resume {resume}: no sweep.yaml there")
-            plan = sw.plan(info["spec"], [], info["overrides"], info["zip"], grid=info["grid"])
+            if spec is not None and "=" in str(spec):   # SPEC is optional with --resume
+                assignments = [str(spec), *(assignments or [])]
+            if assignments or override:
+                raise UsageError("--resume takes the grid from the sweep directory; give no "
+                                 "KEY=VALUES or --set with it")
+            plan = sw.plan_resume(resume)
             out = resume
         else:
+            if spec is None:
+                raise UsageError("give a SPEC (or --resume DIR)")
             plan = sw.plan(spec, assignments or [], override or [], zipped)
+        _warn(plan.warnings)
         if dry_run:
             for line in sw.dry_run_lines(plan):
                 typer.echo(line)
-            typer.echo(f"{len(plan.combos)} combination(s)")
+            typer.echo(f"{len(plan.combos)} combination(s), each validated")
             return
-        if out is None:
-            from .spec import load
+        from .storage import _os_failure, new_directory
 
-            name = load(spec, override or [])[0].name
-            stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
-            out = Path("results") / name / f"sweep-{stamp}"
+        try:
+            if out is None:
+                stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
+                out = new_directory(Path("results") / plan.name, f"sweep-{stamp}")
+            elif resume is None:
+                if out.exists() and (not out.is_dir() or any(out.iterdir())):
+                    raise UsageError(f"--out {out}: exists and is not an empty directory; use "
+                                     f"--resume {out} to finish an interrupted sweep")
+                out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise _os_failure(out, exc) from None
         with _Progress(len(plan.combos), True, "runs") as progress:
             result = sw.run_sweep(plan, out, workers=workers, resume=resume is not None,
                                   progress=progress.set if progress.bar else None,
                                   plots=run_plots)
         from .plots import sweep_plots
 
-        sweep_plots(out)
+        try:
+            sweep_plots(out)
+        except Exception as exc:  # noqa: BLE001 - a figure never costs the sweep
+            _warn([f"the sweep figures failed: {type(exc).__name__}: {exc}"])
+    except sw.SweepInterrupted as stop:
+        done = stop.result["results"]
+        typer.echo(f"{stop.status}: {len(done)} of {len(plan.combos)} combination(s) completed "
+                   f"and in {out}/results.csv", err=True)
+        typer.echo(f"resume with: ilcbench sweep --resume {out}", err=True)
+        raise typer.Exit(130 if stop.status == "interrupted" else 143) from None
     except BaseException as exc:  # noqa: BLE001
-        if isinstance(exc, typer.Exit | SystemExit):
-            raise
         _fail(exc)
     rows = result["results"]
-    typer.echo(_sweep_table(rows, list(plan.grid)))
+    typer.echo(_sweep_table(rows, [k for k in plan.grid if k != "seed"]))
     typer.echo(f"sweep directory: {out} ({len(rows)} runs, {result['failed']} failed)")
     raise typer.Exit(1 if result["failed"] else 0)
 
@@ -251,9 +293,11 @@ def validate(spec: SpecArg, overrides: OverridesArg = None):
     from . import api
 
     try:
-        s = api.validate(spec, overrides or [])
+        exp = api.validate(spec, overrides or [])
     except BaseException as exc:  # noqa: BLE001
         _fail(exc)
+    _warn(exp.warnings)
+    s = exp.spec
     typer.echo(f"{spec}: valid ({s.plant.kind}, {s.law.kind}, {s.iterations} iterations)")
 
 
@@ -271,33 +315,37 @@ def check(spec: SpecArg, overrides: OverridesArg = None,
     """Evaluate the law's convergence condition for the spec's plant: value, worst point,
     verdict (Wang 1998 (4), Wang 2000 (13)/(43), Delchev (11), lifted systems).
 
+    Exit 0 when the condition is satisfied, 1 when it is violated or not established
+    ('asymptotic only', 'not applicable'), 2 on a bad spec.
+
     Example: ilcbench check configs/delchev_pdp.yaml --json
     """
     from . import api
 
     try:
-        result = api.check(spec, overrides or [], plot_dir=plot_dir, box_position=box_position,
-                           box_rate=box_rate)
+        c = api.check(spec, overrides or [], plot_dir=plot_dir, box_position=box_position,
+                      box_rate=box_rate)
     except BaseException as exc:  # noqa: BLE001
         _fail(exc)
     if as_json:
-        typer.echo(json.dumps(result, indent=2))
-        return
-    typer.echo(f"law:       {result['law']}")
-    typer.echo(f"condition: {result.get('condition')}  ({result.get('equation', '')})")
-    if result.get("value") is not None:
-        typer.echo(f"value:     {result['value']:.6g}"
-                   + (f"  (model set: {result['model_value']:.6g})"
-                      if result.get("model_value") is not None else ""))
-    if "spectral_radius" in result:
-        typer.echo(f"spectral radius: {result['spectral_radius']:.6g}")
-    if result.get("worst"):
-        typer.echo(f"worst at:  {result['worst']}")
-    typer.echo(f"verdict:   {result['verdict']}")
-    if result.get("note"):
-        typer.echo(f"note:      {result['note']}")
-    if result.get("plot"):
-        typer.echo(f"plot:      {result['plot']}")
+        typer.echo(json.dumps(c.to_dict(), indent=2))
+        raise typer.Exit(0 if c.holds else 1)
+    d = c.details
+    typer.echo(f"condition: {c.name}  ({c.equation})" if c.equation else
+               f"condition: {c.name}")
+    if c.value is not None:
+        typer.echo(f"value:     {c.value:.6g}"
+                   + (f"  (model set: {d['model_value']:.6g})" if "model_value" in d else ""))
+    if "spectral_radius" in d:
+        typer.echo(f"spectral radius: {d['spectral_radius']:.6g}")
+    if c.worst:
+        typer.echo(f"worst at:  {c.worst}")
+    typer.echo(f"verdict:   {c.verdict}")
+    if c.reason:
+        typer.echo(f"reason:    {c.reason}")
+    if d.get("plot"):
+        typer.echo(f"plot:      {d['plot']}")
+    raise typer.Exit(0 if c.holds else 1)
 
 
 @app.command()
@@ -337,18 +385,49 @@ def list_(as_json: Annotated[bool, typer.Option("--json", help="print as JSON")]
         typer.echo(json.dumps(cat, indent=2))
         return
     headings = {"plant": "plants", "reference": "references", "law": "learning laws",
-                "feedback": "feedback controllers"}
+                "feedback": "feedback controllers",
+                "config": "shipped configs (`ilcbench examples DIR` copies them)"}
     for section, entries in cat.items():
         typer.echo(f"{headings.get(section, section)}:")
         for name, entry in entries.items():
             extra = ""
             if entry.get("parameter_sets"):
                 extra = f"  [sets: {', '.join(entry['parameter_sets'])}]"
-            typer.echo(f"  {name:<22} {entry['title']}{extra}")
+            typer.echo(f"  {name:<26} {entry.get('title') or entry.get('description')}{extra}")
+
+
+@app.command()
+def examples(target: Annotated[Path, typer.Argument(help="directory to copy into",
+                                                    show_default=False)] = Path(".")):
+    """Copy the shipped configs and the example plugin into TARGET/configs and
+    TARGET/examples (existing files are kept). Results of runs go to ./results/.
+
+    Example: ilcbench examples . && ilcbench run configs/wang_anticipatory.yaml
+    """
+    from .shipped import copy_examples
+
+    try:
+        written = copy_examples(target)
+    except BaseException as exc:  # noqa: BLE001
+        _fail(exc)
+    typer.echo(f"copied {len(written)} file(s) into {target}/configs and {target}/examples")
+    typer.echo(f"next: ilcbench run {target}/configs/wang_anticipatory.yaml")
 
 
 def main() -> None:
-    app()
+    """The console entry point: SIGTERM raises like Ctrl-C does, and an interrupt at any
+    moment (even while loading) exits 130 without a traceback."""
+    from . import signals
+
+    signals.install()
+    try:
+        app()
+    except KeyboardInterrupt:
+        sys.stderr.write("interrupted\n")
+        sys.exit(130)
+    except signals.Terminated:
+        sys.stderr.write("terminated\n")
+        sys.exit(143)
 
 
 if __name__ == "__main__":

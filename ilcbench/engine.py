@@ -2,15 +2,17 @@
 
 Per integration step of length hs = h / substeps the kernel evaluates, at each RK4 stage,
 
-    u = sat(u_ff(t) [+ A^(q) w(t)]) + fb(x, r(t))        (feed-forward + on-line feedback)
+    u = sat(ff(drive, t, x)) + fb(x, r(t))              (feed-forward + on-line feedback)
     x' = f(t, x, u; p_true) + eta_k                       (plant + disturbance, Wang (36))
 
-The feed-forward is given at the samples and interpolated inside the kernel (``hold``: u(k)
-over [t_k, t_k+1) up to its left limit at t_k+1, Wang 2000 (41); ``linear``: straight lines).
+The law's drive is given at the samples; its input stage ``ff`` interpolates it inside the
+kernel (``hold``: u(k) over [t_k, t_k+1) up to its left limit at t_k+1, Wang 2000 (41);
+``linear``: straight lines) and, for a law with an on-line part, adds it.
 The reference is tabulated once per experiment at the three stage times t, t + hs/2 and
 t + hs of every step, as an array (steps, 3, 3 npos); the disturbance is held over each
 sample. ``cache=True`` keeps the machine code between runs, one specialisation per
-(plant, feedback) pair.
+(plant, feedback, input stage); it is loaded on the first trial, so building an experiment
+(validation, sweep planning) never pays for it.
 
 Methods: 0 = classic RK4, 1 = forward Euler, 2 = discrete map (the plant's rhs returns x_{k+1}).
 """
@@ -35,15 +37,15 @@ def _bad(x):
     return False
 
 
-# Bound per (plant, feedback) pair by ilcbench.jit.specialise: the template's globals.
-rhs = fb = inertia = bias = None
+# Bound per (plant, feedback, input stage) by ilcbench.jit.specialise: the template's globals.
+rhs = fb = ff = inertia = bias = None
 
 
-def simulate(method, linear, x0, h, substeps, uff, wff, sat, ref, dist, pt, pm, gains, gear, xs,
+def simulate(method, linear, x0, h, substeps, drive, sat, ref, dist, pt, pm, gains, gear, xs,
              xdots, ufs, ufbs):
     """Run one trial; fill xs, xdots, ufs, ufbs at the N+1 samples; return samples completed.
 
-    A template: ``rhs``, ``fb``, ``inertia`` and ``bias`` are globals bound by
+    A template: ``rhs``, ``fb``, ``ff``, ``inertia`` and ``bias`` are globals bound by
     :func:`ilcbench.jit.specialise` (see there why not arguments).
 
     The stage evaluation is written once, inside the loop over RK4 stages, rather than as a
@@ -53,9 +55,8 @@ def simulate(method, linear, x0, h, substeps, uff, wff, sat, ref, dist, pt, pm, 
     n_samples = xs.shape[0]
     steps = (n_samples - 1) * substeps
     nx = x0.shape[0]
-    nu = uff.shape[1]
+    nu = ufs.shape[1]
     hs = h / substeps
-    online = wff.shape[0] > 0
     x = x0.copy()
     xt = np.empty(nx)
     K = np.empty((4, nx))
@@ -88,17 +89,9 @@ def simulate(method, linear, x0, h, substeps, uff, wff, sat, ref, dist, pt, pm, 
                 tt = t + 0.5 * hs
                 for i in range(nx):
                     xt[i] = x[i] + 0.5 * hs * K[st - 1, i]
-            # ---- u = sat(u_ff [+ A^(q) w]) + fb(x, r);  x' = f(t, x, u) + eta ----
+            # ---- u = sat(ff(drive)) + fb(x, r);  x' = f(t, x, u) + eta ----
             frac = ((mm % substeps) + 0.5 * slot) / substeps if linear else 0.0
-            for j in range(nu):
-                uf[j] = uff[k, j] + frac * (uff[k + 1, j] - uff[k, j])
-            if online:  # Delchev's on-line reading: u_ff += A^(q(t)) w(t)
-                Ah = inertia(xt, pm)
-                for i in range(nu):
-                    acc = 0.0
-                    for j in range(nu):
-                        acc += Ah[i * nu + j] * (wff[k, j] + frac * (wff[k + 1, j] - wff[k, j]))
-                    uf[i] += acc
+            ff(xt, drive, k, frac, pm, inertia, uf)
             for j in range(nu):
                 if uf[j] > sat[j]:
                     uf[j] = sat[j]
@@ -160,11 +153,14 @@ class TrialData:
 
 
 class Engine:
-    """Binds a plant and a feedback controller to the compiled kernel for one trial grid."""
+    """Binds a plant, a feedback controller and a law's input stage to the compiled kernel
+    for one trial grid."""
 
     def __init__(self, plant, feedback, reference, grid, method: str, substeps: int,
-                 interpolation: str, saturation: np.ndarray):
+                 interpolation: str, saturation: np.ndarray, input_stage):
         self.plant = plant
+        self.feedback = feedback
+        self.input_stage = input_stage
         self.N = grid.n
         self.h = grid.dt
         self.substeps = substeps
@@ -175,11 +171,15 @@ class Engine:
         self.gear = np.ascontiguousarray(plant.gear(plant.p_model), dtype=np.float64)
         self.reference = reference
         self._ref = None   # tabulated on the first trial: validation never pays for it
-        self._no_w = np.zeros((0, plant.nu))
+
+    @property
+    def kernel(self):
+        """The compiled trial (loaded from numba's cache, or compiled, on first use)."""
         # a plugin's source is not covered by the cache directory's hash: never cache it
-        plugin = ":" in plant.kind or ":" in getattr(feedback, "kind", "")
-        self._simulate = specialise(simulate, cache=not plugin, rhs=plant.rhs,
-                                    fb=feedback.kernel, inertia=plant.inertia, bias=plant.bias)
+        plugin = ":" in self.plant.kind or ":" in getattr(self.feedback, "kind", "")
+        return specialise(simulate, cache=not plugin, rhs=self.plant.rhs,
+                          fb=self.feedback.kernel, ff=self.input_stage,
+                          inertia=self.plant.inertia, bias=self.plant.bias)
 
     @property
     def ref(self) -> np.ndarray:
@@ -191,21 +191,17 @@ class Engine:
                                              .reshape(ts.shape[0], 3, -1))
         return self._ref
 
-    def run(self, u: np.ndarray, x0: np.ndarray, dist: np.ndarray,
-            w: np.ndarray | None = None) -> TrialData:
-        """One trial with feed-forward samples u (N+1, nu) [and on-line term w (N+1, nu)].
-
-        With ``hold`` the last sample u(N) is never applied (its interval starts at T)."""
+    def run(self, drive: np.ndarray, x0: np.ndarray, dist: np.ndarray) -> TrialData:
+        """One trial with the law's drive samples (N+1, columns): the feed-forward, plus any
+        on-line part. With ``hold`` the last sample (N) is never applied (it starts at T)."""
         n1, nx, nu = self.N + 1, self.plant.nx, self.plant.nu
         xs, xdots = np.full((n1, nx), np.nan), np.full((n1, nx), np.nan)
         ufs, ufbs = np.full((n1, nu), np.nan), np.full((n1, nu), np.nan)
-        uff = np.ascontiguousarray(u, dtype=np.float64)
-        wff = self._no_w if w is None else np.ascontiguousarray(w, dtype=np.float64)
-        done = self._simulate(self.method, self.interpolation == "linear",
-                              np.ascontiguousarray(x0, dtype=np.float64), self.h,
-                              self.substeps, uff, wff, self.sat, self.ref,
-                              np.ascontiguousarray(dist), self.plant.p_true, self.plant.p_model,
-                              self.gains, self.gear, xs, xdots, ufs, ufbs)
+        done = self.kernel(self.method, self.interpolation == "linear",
+                           np.ascontiguousarray(x0, dtype=np.float64), self.h,
+                           self.substeps, np.ascontiguousarray(drive, dtype=np.float64),
+                           self.sat, self.ref, np.ascontiguousarray(dist), self.plant.p_true,
+                           self.plant.p_model, self.gains, self.gear, xs, xdots, ufs, ufbs)
         return TrialData(xs, xdots, ufs, ufbs, int(done))
 
 

@@ -12,9 +12,10 @@ from typing import ClassVar
 import numpy as np
 from pydantic import Field
 
+from .errors import Invalid
 from .jit import inlined
 from .registry import Registry
-from .spec import FeedbackSpec
+from .schema import FeedbackSpec
 
 FEEDBACK: Registry = Registry("feedback controller")
 
@@ -82,7 +83,7 @@ class _WithGains(Feedback):
             if g.ndim == 0:
                 g = np.full(n, float(g))
             if g.shape != (n,):
-                raise ValueError(f"{name}: expected a scalar or {n} values, got {g.size}")
+                raise Invalid.at(name, f"expected a scalar or {n} values, got {g.size}")
             out.append(g)
         return np.concatenate(out)
 

@@ -7,8 +7,13 @@ division checks): together about 3x faster per stage than plain ``@njit`` on the
 Inlining has a cost: numba keys a cached ``simulate`` by the *types* of its function
 arguments, not by the source of the functions inlined into it, so editing a plant would
 leave stale machine code in the cache. The cache therefore lives in a directory named by a
-hash of ilcbench's own sources (``~/.cache/ilcbench/numba-<hash>``, or ``$ILCBENCH_CACHE``),
-set before numba is imported, and plugin plants run an uncached copy of the kernel.
+hash of the sources that are compiled (the modules that import this one, and this one), so
+that editing ``cli.py`` recompiles nothing: ``~/.cache/ilcbench/numba-<hash>``, or
+``$ILCBENCH_CACHE/numba-<hash>``. Plugin plants run an uncached copy of the kernel.
+
+The one piece of global state this module sets, on import: ``numba.config.CACHE_DIR``, unless
+``NUMBA_CACHE_DIR`` is set in the environment (then numba's own setting wins). It changes no
+environment variable.
 
 The trial kernel is a template specialised per (plant, feedback) pair by :func:`specialise`,
 which binds their functions as globals: passing them as arguments would make numba's cache
@@ -22,29 +27,36 @@ import os
 from pathlib import Path
 
 
-def _source_hash() -> str:
+def kernel_sources() -> list[Path]:
+    """The package's files whose code numba compiles: this module and those importing it."""
+    package = Path(__file__).parent
+    marks = ("from ..jit import", "from .jit import", "from ilcbench.jit import")
+    return [p for p in sorted(package.rglob("*.py"))
+            if p.name == "jit.py" and p.parent == package
+            or any(m in p.read_text(encoding="utf-8") for m in marks)]
+
+
+def source_hash() -> str:
     digest = hashlib.sha256()
-    for path in sorted(Path(__file__).parent.rglob("*.py")):
+    for path in kernel_sources():
+        digest.update(path.relative_to(Path(__file__).parent).as_posix().encode())
         digest.update(path.read_bytes())
     return digest.hexdigest()[:12]
 
 
-def configure_cache() -> None:
-    if "NUMBA_CACHE_DIR" not in os.environ:
-        base = os.environ.get("ILCBENCH_CACHE") or os.path.join(
-            os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "ilcbench")
-        os.environ["NUMBA_CACHE_DIR"] = os.path.join(base, f"numba-{_source_hash()}")
-    import sys
+def cache_dir() -> str:
+    base = os.environ.get("ILCBENCH_CACHE") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "ilcbench")
+    return os.path.join(base, f"numba-{source_hash()}")
 
-    if "numba" in sys.modules:   # numba read its configuration before we could set it
-        sys.modules["numba"].config.CACHE_DIR = os.environ["NUMBA_CACHE_DIR"]
-
-
-configure_cache()
 
 import types  # noqa: E402
 
-from numba import njit  # noqa: E402  (after the cache directory is set)
+import numba  # noqa: E402
+from numba import njit  # noqa: E402
+
+if "NUMBA_CACHE_DIR" not in os.environ:
+    numba.config.CACHE_DIR = cache_dir()
 
 kernel = njit(cache=True, inline="always", error_model="numpy")
 """Decorator for leaf functions the trial kernel calls (plant dynamics, helpers)."""

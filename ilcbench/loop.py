@@ -1,117 +1,106 @@
-"""The iteration loop: trial -> metrics -> store -> stop rules -> learning update.
+"""The iteration loop: trial -> metrics -> observers -> stop rules -> learning update.
 
-Every completed iteration is on disk before the next trial starts. A trial whose state
-blows up, or whose error exceeds the divergence bound, ends the run with status
-``diverged``; Ctrl-C ends it with ``interrupted``; both keep every completed iteration.
+The loop owns no file. It produces a :class:`~ilcbench.results.Result` in memory and tells
+its observers about each iteration: the run writer (:mod:`ilcbench.storage`) streams it to a
+run directory, a keeper holds trajectories in memory, a progress bar counts. Every observer's
+``finish`` is called in a ``finally``, whatever ended the loop: completion, divergence, a
+failing law, Ctrl-C or SIGTERM (see :mod:`ilcbench.signals`).
 """
 
 from __future__ import annotations
 
-import datetime as dt
-import json
-import signal
-import threading
 import time
-from contextlib import contextmanager
-from dataclasses import dataclass, field
-from pathlib import Path
+from array import array
+from dataclasses import dataclass
 
 import numpy as np
 
-from . import storage
+from .laws.base import LawContractError, NonFiniteUpdate
 from .metrics import iteration_metrics, summarize
+from .results import Result
+from .signals import Terminated, deferred_signals
 
 
 @dataclass
-class Result:
-    """A finished (or stopped) run: where it is and what it measured."""
+class IterationRecord:
+    """One completed iteration: its trajectories and its row of metrics."""
 
-    path: Path
-    status: str
-    metrics: list[dict]
-    summary: dict
-    message: str = ""
-    timings: dict = field(default_factory=dict)
-
-    @property
-    def exit_code(self) -> int:
-        return {"completed": 0, "diverged": 1, "failed": 1, "interrupted": 130}[self.status]
+    i: int
+    arrays: dict        # u (applied feed-forward), u_fb, y, e, x: each (N+1, n)
+    row: dict
 
 
-@contextmanager
-def _uninterrupted():
-    """Ctrl-C inside waits until the block is done: an iteration is stored whole or not."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    hits = []
-    previous = signal.signal(signal.SIGINT, lambda *_: hits.append(True))
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)
-    if hits:
-        raise KeyboardInterrupt
+class Observer:
+    """What the loop calls; subclasses override what they need."""
+
+    def start(self, exp) -> None: ...
+
+    def iteration(self, record: IterationRecord) -> None: ...
+
+    def finish(self, result: Result) -> None: ...
 
 
-def _now() -> str:
-    return dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
+class TrialsKeeper(Observer):
+    """Keeps the trajectories of every iteration in memory (``ilcbench.simulate``)."""
+
+    def __init__(self):
+        self.iterations, self.arrays = [], {}
+
+    def iteration(self, record):
+        self.iterations.append(record.i)
+        for name, value in record.arrays.items():
+            self.arrays.setdefault(name, []).append(value)
+
+    def finish(self, result):
+        from .results import Trials
+
+        exp = result.experiment
+        result.trials = Trials.from_experiment(
+            exp, self.iterations, {k: np.stack(v) for k, v in self.arrays.items()})
 
 
-def run_loop(exp, run_dir: Path, meta: dict, progress=None, condition: float | None = None,
-             plots: bool = True) -> Result:
-    from .plots import draw_run_plots
-
+def run_loop(exp, observers=(), progress=None, condition=None, timings=None) -> Result:
     spec = exp.spec
-    timings = {"simulate_s": 0.0, "update_s": 0.0, "write_s": 0.0, "plot_s": 0.0}
-    meta.update(status="running", start=_now(), iterations_completed=0, timings=timings,
-                warnings=exp.warnings)
-    storage.write_json(run_dir / "meta.json", meta)
-    t0 = time.perf_counter()
-    spec_yaml = spec.to_yaml()
-    plant = exp.plant
-    writer = storage.TrialWriter(
-        run_dir / "trials.h5", exp.t, exp.yd,
-        {"u": plant.nu, "u_fb": plant.nu, "y": plant.ny, "e": plant.ny, "x": plant.nx},
-        {"spec": spec_yaml, "output_channels": list(plant.output_names),
-         "input_channels": list(plant.input_names), "state_channels": list(plant.state_names),
-         "tracked_channels": [plant.output_names[j] for j in exp.tracked],
-         "units": json.dumps(getattr(plant, "units", {})), "h": exp.engine.h})
-    timings["write_s"] += time.perf_counter() - t0
-    rows: list[dict] = []
+    timings = {"simulate_s": 0.0, "update_s": 0.0, "write_s": 0.0, "plot_s": 0.0} | \
+        (timings or {})
+    result = Result(spec=spec, experiment=exp, condition=condition, timings=timings,
+                    warnings=list(exp.warnings))
+    columns: dict[str, array] = {}
     status, message = "completed", ""
-    u, w = exp.law.initial_input(), None
-    last_csv = 0.0
     try:
+        for obs in observers:
+            obs.start(exp)
+        drive = exp.law.initial_drive()
         for i in range(spec.iterations + 1):
             t1 = time.perf_counter()
-            data, m, y = exp.trial(i, u, w)
+            data, m, y = exp.trial(i, drive)
             timings["simulate_s"] += time.perf_counter() - t1
             if m is None:
                 status = "diverged"
                 message = (f"iteration {i}: the state became non-finite or exceeded "
-                           f"{1e100:g} at t = {exp.t[min(data.completed, len(exp.t) - 1)]:.4g} s; "
-                           f"iterations 0..{i - 1} are kept")
+                           f"{1e100:g} at t = {exp.t[min(data.completed, len(exp.t) - 1)]:.4g} s"
+                           f"; iterations 0..{i - 1} are kept")
                 break
             row = {"iteration": i, **iteration_metrics(m.e, exp.channels, exp.tracked)}
+            record = IterationRecord(i, {"u": data.u, "u_fb": data.u_fb, "y": y, "e": m.e,
+                                         "x": data.x}, row)
             t2 = time.perf_counter()
-            with _uninterrupted():
-                writer.append({"u": data.u, "u_fb": data.u_fb, "y": y, "e": m.e, "x": data.x})
-                rows.append(row)
-                meta["iterations_completed"] = len(rows)
-                if time.perf_counter() - last_csv > 0.5 or i == spec.iterations:
-                    # progress on disk at most twice a second: tables and meta.json (running)
-                    _write_tables(run_dir, rows, "running", condition, spec)
-                    storage.write_json(run_dir / "meta.json", meta)
-                    last_csv = time.perf_counter()
+            with deferred_signals():      # an iteration is stored whole, or not at all
+                for obs in observers:
+                    obs.iteration(record)
+                for key, value in row.items():
+                    columns.setdefault(key, array("d")).append(value)
             timings["write_s"] += time.perf_counter() - t2
             if progress is not None:
                 progress(i, row)
-            if not np.isfinite(row["max_error"]) or row["max_error"] > spec.stop.divergence:
+            bound = spec.stop.divergence
+            if not np.isfinite(row["max_error"]) or (bound is not None and
+                                                     row["max_error"] > bound):
                 status = "diverged"
-                message = (f"iteration {i}: max error {row['max_error']:.4g} exceeds the "
-                           f"divergence bound {spec.stop.divergence:g}; iterations 0..{i} "
-                           f"are kept")
+                why = (f"exceeds the divergence bound {bound:g}" if bound is not None
+                       and np.isfinite(row["max_error"]) else "is not finite")
+                message = (f"iteration {i}: max error {row['max_error']:.4g} {why}; "
+                           f"iterations 0..{i} are kept")
                 break
             if spec.stop.tolerance is not None and row["max_error"] <= spec.stop.tolerance:
                 message = f"iteration {i}: max error {row['max_error']:.4g} <= tolerance"
@@ -119,41 +108,48 @@ def run_loop(exp, run_dir: Path, meta: dict, progress=None, condition: float | N
             if i == spec.iterations:
                 break
             t3 = time.perf_counter()
-            u, w = exp.law.update(data.u, m)
+            try:
+                drive = exp.law.update(data.u, m)
+            except NonFiniteUpdate as exc:
+                status, message = "diverged", f"iteration {i}: {exc}; iterations 0..{i} are kept"
+                break
             timings["update_s"] += time.perf_counter() - t3
     except KeyboardInterrupt:
         status = "interrupted"
-        message = f"interrupted after {len(rows)} completed iteration(s); all are kept"
-    except Exception as exc:  # a bug or a plugin error: keep what we have, then report
-        status = "failed"
-        message = f"{type(exc).__name__}: {exc}"
-        meta["error"] = message
+        message = f"interrupted after {_count(columns)} completed iteration(s); all are kept"
+    except Terminated:
+        status = "terminated"
+        message = f"terminated after {_count(columns)} completed iteration(s); all are kept"
+    except LawContractError as exc:
+        status, message = "failed", str(exc)
+    except Exception as exc:  # a bug, a plugin error or the disk: keep what we have, report
+        status, message = "failed", _describe(exc)
     finally:
-        writer.close()
-    t4 = time.perf_counter()
-    if rows:
-        storage.write_metrics(run_dir / "metrics.csv", rows)
-    timings["write_s"] += time.perf_counter() - t4
-    if plots and rows:
-        t5 = time.perf_counter()
-        try:
-            draw_run_plots(run_dir)
-        except KeyboardInterrupt:
-            status = "interrupted"
-        timings["plot_s"] = time.perf_counter() - t5
-    meta.update(status=status, end=_now(), message=message)
-    summary = _summary(rows, status, condition, spec)
-    storage.write_json(run_dir / "summary.json", summary)
-    storage.write_json(run_dir / "meta.json", meta)
-    return Result(run_dir, status, rows, summary, message, timings)
+        result.columns = columns
+        result.status, result.message = status, message
+        result.summary = summarize(np.asarray(columns.get("max_error", [])), status,
+                                   condition, spec.metrics.monotone_tolerance,
+                                   spec.stop.tolerance)
+        with deferred_signals(reraise=False):
+            for obs in observers:
+                try:
+                    obs.finish(result)
+                except Exception as exc:    # finishing one observer must not stop the others
+                    if result.status == "completed":
+                        result.status = "failed"
+                    result.message = (result.message + "; " if result.message else "") + \
+                        _describe(exc)
+                    result.summary["status"] = result.status
+    return result
 
 
-def _summary(rows: list[dict], status: str, condition, spec) -> dict:
-    return summarize([r["max_error"] for r in rows], status, condition,
-                     spec.metrics.monotone_tolerance, spec.stop.tolerance)
+def _count(columns) -> int:
+    return len(columns.get("iteration", ()))
 
 
-def _write_tables(run_dir: Path, rows: list[dict], status: str, condition, spec) -> None:
-    """Progress while the run goes on: metrics.csv and a summary with status ``running``."""
-    storage.write_metrics(run_dir / "metrics.csv", rows)
-    storage.write_json(run_dir / "summary.json", _summary(rows, status, condition, spec))
+def _describe(exc: BaseException) -> str:
+    import errno
+
+    if isinstance(exc, OSError) and exc.errno == errno.ENOSPC:
+        return f"no space left on device while writing {exc.filename or 'the results'}"
+    return f"{type(exc).__name__}: {exc}"

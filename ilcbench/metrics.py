@@ -5,6 +5,12 @@ from __future__ import annotations
 import numpy as np
 
 
+def metric_names(channels: list[str], tracked: list[int]) -> list[str]:
+    """The columns of metrics.csv, in order."""
+    return (["iteration", "max_error", "rms_error"] + [f"max_{channels[j]}" for j in tracked]
+            + [f"rms_{channels[j]}" for j in tracked])
+
+
 def iteration_metrics(e: np.ndarray, channels: list[str], tracked: list[int]) -> dict:
     """Metrics of one trial's error e (N+1, ny) over the tracked channels.
 
@@ -21,23 +27,28 @@ def iteration_metrics(e: np.ndarray, channels: list[str], tracked: list[int]) ->
     return row
 
 
-def summarize(max_errors: list[float], status: str, condition: float | None = None,
-              tolerance: float = 1e-6, stop_tolerance: float | None = None) -> dict:
+def summarize(max_errors, status: str, condition=None, tolerance: float = 1e-6,
+              stop_tolerance: float | None = None) -> dict:
     """Learning-transient summary of the e_l^max sequence (Delchev's monotonicity question).
 
-    ``monotone``: e_l^max never rose by more than ``tolerance`` times e_0^max (wiggles at the
-    integrator's floor are no learning transient); ``first_nonmonotone``:
-    the first iteration l with e_l^max > e_{l-1}^max. ``cycling``: the error alternates
-    up and down in the last iterations instead of converging (a stall in a 2-cycle).
-    ``iterations_to_tolerance``: the first iteration with e_l^max <= the spec's stop
-    tolerance (None without one, or if never reached).
+    ``monotone``: e_l^max never rose by more than ``monotone_tolerance`` times e_0^max from
+    one iteration to the next (wiggles at the integrator's floor are no learning transient);
+    ``first_nonmonotone``: the first iteration l with such a rise. ``cycling``: the error
+    alternates up and down in the last iterations instead of converging (a stall in a
+    2-cycle). ``iterations_to_tolerance``: the first iteration with e_l^max <= the spec's
+    stop tolerance (None without one, or if never reached). ``trials``: trials run (iteration
+    0 is the first); ``iterations``: learning updates between them. ``condition``: the
+    convergence condition's value, with its verdict and equation.
     """
     e = np.asarray(max_errors, float)
     out = {"e0": None, "e_final": None, "e_peak": None, "peak_ratio": None, "monotone": None,
-           "first_nonmonotone": None, "cycling": False, "iterations": int(len(e)) - 1,
-           "iterations_to_tolerance": None, "status": status, "condition": condition}
+           "first_nonmonotone": None, "cycling": False, "trials": int(len(e)),
+           "iterations": max(0, int(len(e)) - 1), "iterations_to_tolerance": None,
+           "monotone_tolerance": tolerance, "status": status,
+           "condition": None if condition is None else condition.value,
+           "condition_verdict": None if condition is None else condition.verdict,
+           "condition_equation": None if condition is None else condition.equation}
     if len(e) == 0:
-        out["iterations"] = 0
         return out
     rises = np.nonzero(e[1:] > e[:-1] + tolerance * e[0])[0]
     out.update(e0=float(e[0]), e_final=float(e[-1]), e_peak=float(np.max(e)),

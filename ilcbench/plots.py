@@ -31,47 +31,64 @@ def _unit(units: dict, name: str) -> str:
     return f" [{u}]" if u else ""
 
 
-def draw_run_plots(run_dir: Path, plot_dir: Path | None = None,
-                   error_over_time: bool = False) -> list[Path]:
-    from .storage import read_metrics, read_trials
-
-    run_dir = Path(run_dir)
-    plot_dir = Path(plot_dir) if plot_dir else run_dir / "plots"
+def draw_run_plots(result, plot_dir: Path, error_over_time: bool = False) -> list[Path]:
+    """The run figures of a :class:`~ilcbench.results.Result` as PNG files in ``plot_dir``:
+    convergence, and (where trajectories were kept) tracking and input."""
+    plot_dir = Path(plot_dir)
     plot_dir.mkdir(parents=True, exist_ok=True)
-    data = read_trials(run_dir / "trials.h5")
-    metrics = read_metrics(run_dir / "metrics.csv")
-    attrs = data["attrs"]
-    units = json.loads(attrs.get("units", "{}") or "{}")
-    title = _title(attrs)
-    out = [convergence(metrics, attrs, units, title, plot_dir / "convergence.png"),
-           tracking(data, attrs, units, title, plot_dir / "tracking.png"),
-           inputs(data, attrs, units, title, plot_dir / "input.png")]
-    if error_over_time:
-        out.append(errors_over_time(data, attrs, units, title, plot_dir / "error.png"))
+    out = [_save(convergence_figure(result), plot_dir / "convergence.png", SINGLE)]
+    trials = result.trials
+    if trials is not None and len(trials.iterations):
+        out.append(_save(tracking_figure(result), plot_dir / "tracking.png", "keep"))
+        out.append(_save(input_figure(result), plot_dir / "input.png", "keep"))
+        if error_over_time:
+            out.append(_save(error_figure(result), plot_dir / "error.png"))
     return out
 
 
-def errors_over_time(data, attrs, units, title, path: Path) -> Path:
-    """|e(t)| of the tracked channels, first, middle and last iteration, log scale."""
+def _info(result) -> dict:
+    return result.info or (result.trials.info if result.trials is not None else {})
+
+
+def error_floor(values, decades: float = 12.0) -> float:
+    """A log axis's floor for |e(t)|: ``decades`` below the largest value, or at the
+    smallest positive value if that is higher. An error that is exactly zero somewhere (at
+    t = 0 of a noise-free run) then does not stretch the axis to 1e-300."""
+    import numpy as np
+
+    values = np.asarray(values, float)
+    positive = values[np.isfinite(values) & (values > 0)]
+    if positive.size == 0:
+        return 1e-300
+    return float(max(positive.min(), positive.max() * 10.0 ** -decades))
+
+
+def error_figure(result):
+    """|e(t)| of the tracked channels, first, middle and last kept iteration, log scale."""
     import numpy as np
 
     plt = _plt()
-    names = list(attrs["output_channels"])
-    tracked = [names.index(c) for c in attrs.get("tracked_channels", names)]
-    t, e = data["time"], data["e"]
+    trials, info = result.trials, _info(result)
+    names = list(info["output_channels"])
+    tracked = [names.index(c) for c in info.get("tracked_channels", names)]
+    t, e = trials.time, trials["e"]
     last = e.shape[0] - 1
+    picks = [(0, COLORS["first"]), (last // 2, "#2ca02c"), (last, COLORS["last"])]
+    shown = [(it, c) for it, c in picks if not (it == last // 2 and it in (0, last))]
+    norms = {it: np.sqrt(np.sum(e[it][:, tracked] ** 2, axis=1)) for it, _ in shown}
+    floor = error_floor(np.concatenate(list(norms.values())))
     fig, ax = plt.subplots(figsize=(5.5, 3.4))
-    for it, color in ((0, COLORS["first"]), (last // 2, "#2ca02c"), (last, COLORS["last"])):
-        if it > last or (it == last // 2 and it in (0, last)):
-            continue
-        norm = np.sqrt(np.sum(e[it][:, tracked] ** 2, axis=1))
-        ax.semilogy(t, np.maximum(norm, 1e-300), color=color, lw=1, label=f"iteration {it}")
-    unit = _unit(units, names[tracked[0]]) if tracked else ""
+    for it, color in shown:
+        ax.semilogy(t, np.maximum(norms[it], floor), color=color, lw=1,
+                    label=f"iteration {trials.iterations[it]}")
+    top = max(float(np.nanmax(v)) for v in norms.values())
+    ax.set_ylim(floor * 0.8, max(top, floor) * 1.5)
+    unit = _unit(info.get("units", {}), names[tracked[0]]) if tracked else ""
     ax.set_xlabel("time t [s]")
     ax.set_ylabel(f"|e(t)| of {', '.join(names[j] for j in tracked)}{unit}")
-    ax.set_title(title, fontsize=8)
+    ax.set_title(_title(result), fontsize=8)
     ax.legend(fontsize=7)
-    return _save(fig, path)
+    return fig
 
 
 def overlay(runs: list[tuple[str, Path]], path: Path) -> Path:
@@ -91,11 +108,9 @@ def overlay(runs: list[tuple[str, Path]], path: Path) -> Path:
     return _save(fig, path)
 
 
-def _title(attrs) -> str:
-    import yaml
-
+def _title(result) -> str:
     try:
-        spec = yaml.safe_load(attrs.get("spec", ""))
+        spec = result.spec_dict
         law = spec["law"]
         gains = ", ".join(f"{k}={v}" for k, v in (law.get("gains") or {}).items())
         return f"{spec['name']}: {law['kind']} ({gains}), {spec['plant']['kind']}"
@@ -103,20 +118,25 @@ def _title(attrs) -> str:
         return ""
 
 
-def convergence(metrics, attrs, units, title, path: Path) -> Path:
+def convergence_figure(result):
+    """Max and RMS tracking error per iteration, log scale."""
     plt = _plt()
-    tracked = list(attrs.get("tracked_channels", []))
-    unit = _unit(units, tracked[0]) if tracked and len({units.get(c) for c in tracked}) == 1 else ""
+    info = _info(result)
+    units = info.get("units", {})
+    tracked = list(info.get("tracked_channels", []))
+    unit = _unit(units, tracked[0]) if tracked and len({units.get(c) for c in tracked}) == 1 \
+        else ""
     fig, ax = plt.subplots(figsize=(5.5, 3.6))
-    it = metrics["iteration"]
-    ax.semilogy(it, metrics["max_error"], "o-", ms=3, color=COLORS["max"],
+    it = result.columns.get("iteration", [])
+    ax.semilogy(it, result.columns.get("max_error", []), "o-", ms=3, color=COLORS["max"],
                 label=r"max error $e_l^{\max}$")
-    ax.semilogy(it, metrics["rms_error"], "s--", ms=3, color=COLORS["rms"], label="RMS error")
+    ax.semilogy(it, result.columns.get("rms_error", []), "s--", ms=3, color=COLORS["rms"],
+                label="RMS error")
     ax.set_xlabel("iteration $l$")
     ax.set_ylabel(f"tracking error of {', '.join(tracked)}{unit}")
-    ax.set_title(title, fontsize=8)
+    ax.set_title(_title(result), fontsize=8)
     ax.legend()
-    return _save(fig, path, SINGLE)
+    return fig
 
 
 def _save(fig, path: Path, margins: dict | None = None) -> Path:
@@ -124,7 +144,7 @@ def _save(fig, path: Path, margins: dict | None = None) -> Path:
     the plotting time); measured layouts elsewhere."""
     if margins is None:
         fig.tight_layout()
-    else:
+    elif margins != "keep":          # "keep": the figure set its own margins
         fig.subplots_adjust(**margins)
     fig.savefig(path)
     import matplotlib.pyplot as plt
@@ -133,7 +153,7 @@ def _save(fig, path: Path, margins: dict | None = None) -> Path:
     return path
 
 
-def _per_channel(t, names, units, title, path: Path, draw, legend_columns) -> Path:
+def _per_channel(names, units, title, draw, legend_columns):
     """One panel per channel sharing the time axis; ``draw(ax, j)`` plots channel j."""
     plt = _plt()
     fig, axes = plt.subplots(len(names), 1, figsize=(5.5, 1.9 * len(names) + 0.6), sharex=True,
@@ -145,54 +165,72 @@ def _per_channel(t, names, units, title, path: Path, draw, legend_columns) -> Pa
     axes[0, 0].set_title(title, fontsize=8)
     axes[-1, 0].set_xlabel("time t [s]")
     bottom = min(0.3, 0.5 / fig.get_size_inches()[1])       # ~0.5 in for the time axis
-    return _save(fig, path, PANELS | {"bottom": bottom, "top": 1 - 0.3 / fig.get_size_inches()[1]})
+    fig.subplots_adjust(**(PANELS | {"bottom": bottom,
+                                     "top": 1 - 0.3 / fig.get_size_inches()[1]}))
+    return fig
 
 
-def tracking(data, attrs, units, title, path: Path) -> Path:
-    """Reference and outputs of the first and last iteration, one panel per output."""
-    t, y, yd = data["time"], data["y"], data["reference"]
+def tracking_figure(result):
+    """Reference and outputs of the first and last kept iteration, one panel per output."""
+    trials, info = result.trials, _info(result)
+    t, y, yd = trials.time, trials["y"], trials.reference
     last = y.shape[0] - 1
 
     def draw(ax, j):
         ax.plot(t, yd[:, j], color=COLORS["reference"], lw=1.6, label="reference")
-        ax.plot(t, y[0, :, j], color=COLORS["first"], lw=1, ls="--", label="iteration 0")
+        ax.plot(t, y[0, :, j], color=COLORS["first"], lw=1, ls="--",
+                label=f"iteration {trials.iterations[0]}")
         if last > 0:
-            ax.plot(t, y[last, :, j], color=COLORS["last"], lw=1, label=f"iteration {last}")
+            ax.plot(t, y[last, :, j], color=COLORS["last"], lw=1,
+                    label=f"iteration {trials.iterations[last]}")
 
-    return _per_channel(t, list(attrs["output_channels"]), units, title, path, draw, 3)
+    return _per_channel(list(info["output_channels"]), info.get("units", {}), _title(result),
+                        draw, 3)
 
 
-def inputs(data, attrs, units, title, path: Path) -> Path:
-    """Learned feed-forward of the first and last iteration (and the feedback), per input."""
+def input_figure(result):
+    """Learned feed-forward of the first and last kept iteration (and the feedback)."""
     import numpy as np
 
-    t, u, ufb = data["time"], data["u"], data["u_fb"]
+    trials, info = result.trials, _info(result)
+    u, ufb = trials["u"], trials["u_fb"]
+    t = trials.time
     last = u.shape[0] - 1
+    first_it, last_it = trials.iterations[0], trials.iterations[last]
 
     def draw(ax, j):
-        ax.plot(t, u[0, :, j], color=COLORS["first"], lw=1, ls="--", label="feed-forward, it. 0")
+        ax.plot(t, u[0, :, j], color=COLORS["first"], lw=1, ls="--",
+                label=f"feed-forward, it. {first_it}")
         if last > 0:
             ax.plot(t, u[last, :, j], color=COLORS["last"], lw=1,
-                    label=f"feed-forward, it. {last}")
+                    label=f"feed-forward, it. {last_it}")
         if np.any(ufb[:, :, j] != 0):
             ax.plot(t, ufb[last, :, j], color="gray", lw=0.8, ls=":",
-                    label=f"feedback, it. {last}")
+                    label=f"feedback, it. {last_it}")
 
-    return _per_channel(t, list(attrs["input_channels"]), units, title, path, draw, 2)
+    return _per_channel(list(info["input_channels"]), info.get("units", {}), _title(result),
+                        draw, 2)
 
 
-def condition_curve(result: dict, out_dir: Path, name: str) -> Path:
-    """Delchev's Fig. 4: ||I - A^(z) A(z)^-1|| over z = cos q2."""
+FIGURES = {"convergence": convergence_figure, "tracking": tracking_figure,
+           "input": input_figure, "error": error_figure}
+
+
+def condition_curve(condition, out_dir: Path, name: str) -> Path:
+    """A condition's curve over the plant's configurations (Delchev's Fig. 4: ||I - A^(z)
+    A(z)^-1|| over z = cos q2)."""
     plt = _plt()
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / f"{name}_condition.png"
+    curve = condition.details["curve"]
+    key = curve["axis"].split(" ")[0]
     fig, ax = plt.subplots(figsize=(5, 3.2))
-    ax.plot(result["curve"]["z"], result["curve"]["value"], color="#1f77b4")
+    ax.plot(curve[key], curve["value"], color="#1f77b4")
     ax.axhline(1.0, color="gray", ls="--", lw=0.8, label="bound 1")
-    ax.set_xlabel(r"$z = \cos q_2$")
-    ax.set_ylabel(r"$\|I - \hat A(z) A(z)^{-1}\|$")
-    ax.set_title(f"{result.get('equation', '')}: max {result['value']:.4f}", fontsize=8)
-    ax.set_ylim(0, max(1.1, max(result["curve"]["value"]) * 1.1))
+    ax.set_xlabel(r"$z = \cos q_2$" if curve["axis"] == "z = cos q2" else curve["axis"])
+    ax.set_ylabel(r"$\|I - \hat A A^{-1}\|$")
+    ax.set_title(f"{condition.equation}: max {condition.value:.4f}", fontsize=8)
+    ax.set_ylim(0, max(1.1, max(curve["value"]) * 1.1))
     ax.legend()
     return _save(fig, path)
 

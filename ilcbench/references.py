@@ -13,8 +13,9 @@ from typing import ClassVar, Literal
 import numpy as np
 from pydantic import Field, field_validator
 
+from .errors import Invalid
 from .registry import Registry
-from .spec import ReferenceSpec
+from .schema import ReferenceSpec
 
 REFERENCES: Registry = Registry("reference")
 
@@ -28,6 +29,9 @@ class Reference:
     def __init__(self, spec, base_dir: Path | None = None, h: float | None = None):
         self.spec = spec
         self.h = h  # the trial grid's sample interval
+
+    def resolved_spec(self):
+        return self.spec
 
     def evaluate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(p_d, p_d', p_d'') at times t, each of shape (len(t), npos)."""
@@ -190,6 +194,10 @@ class Csv(Reference):
     Spec = CsvSpec
     title = "samples from a CSV file (cubic spline)"
 
+    def resolved_spec(self):
+        """The file named absolutely, so that a rerun from the run directory finds it."""
+        return self.spec.model_copy(update={"file": str(self.path.resolve())})
+
     def __init__(self, spec, base_dir=None, h=None):
         import pandas as pd
         from scipy.interpolate import CubicSpline
@@ -202,18 +210,18 @@ class Csv(Reference):
         try:
             frame = pd.read_csv(path)
         except FileNotFoundError:
-            raise ValueError(f"reference file '{path}' does not exist") from None
+            raise Invalid.at("file", f"reference file '{path}' does not exist") from None
         except Exception as exc:
-            raise ValueError(f"cannot read reference file '{path}': {exc}") from None
+            raise Invalid.at("file", f"cannot read reference file '{path}': {exc}") from None
         if spec.time_column not in frame.columns or frame.shape[1] < 2:
-            raise ValueError(f"'{path}' needs a '{spec.time_column}' column and at least one "
+            raise Invalid.at("file", f"'{path}' needs a '{spec.time_column}' column and at least one "
                              f"signal column (has: {', '.join(map(str, frame.columns))})")
         t = frame[spec.time_column].to_numpy(float)
         values = frame.drop(columns=[spec.time_column]).to_numpy(float)
         if not (np.all(np.isfinite(t)) and np.all(np.isfinite(values))):
-            raise ValueError(f"'{path}' has empty or non-numeric cells")
+            raise Invalid.at("file", f"'{path}' has empty or non-numeric cells")
         if len(t) < 4 or np.any(np.diff(t) <= 0):
-            raise ValueError(f"'{path}': need >= 4 rows with strictly increasing time")
+            raise Invalid.at("file", f"'{path}': need >= 4 rows with strictly increasing time")
         self.npos = values.shape[1]
         self.t_range = (t[0], t[-1])
         self.spline = CubicSpline(t, values, axis=0)

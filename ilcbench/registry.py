@@ -22,8 +22,9 @@ def suggest(name: str, choices) -> str:
 
 
 class Registry(Generic[T]):
-    def __init__(self, what: str):
+    def __init__(self, what: str, base: type | None = None):
         self.what = what
+        self.base = base        # a plugin must subclass it (set once the base class exists)
         self._items: dict[str, type[T]] = {}
 
     def register(self, name: str):
@@ -58,12 +59,18 @@ class Registry(Generic[T]):
         module_name, _, attr = ref.partition(":")
         try:
             module = importlib.import_module(module_name)
-        except Exception as exc:  # any import failure is the user's plugin's problem
-            raise KeyError(f"cannot import plugin module '{module_name}': {exc}") from None
+        except BaseException as exc:  # any import failure (even SystemExit) is the plugin's
+            if isinstance(exc, KeyboardInterrupt):
+                raise
+            raise KeyError(f"cannot import plugin module '{module_name}': "
+                           f"{type(exc).__name__}: {exc}") from None
         try:
             cls = getattr(module, attr)
         except AttributeError:
             raise KeyError(f"plugin module '{module_name}' has no '{attr}'"
                            f"{suggest(attr, dir(module))}") from None
+        if self.base is not None and not (isinstance(cls, type) and issubclass(cls, self.base)):
+            raise KeyError(f"'{ref}' is not a {self.what} class: a plugin subclasses "
+                           f"{self.base.__module__}.{self.base.__qualname__}")
         cls.kind = ref
         return cls

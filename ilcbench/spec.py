@@ -1,185 +1,45 @@
-"""The experiment spec: pydantic models, YAML loading with line numbers, KEY=VALUE overrides.
+"""Loading a spec: YAML with line numbers and budgets, KEY=VALUE overrides, validation.
 
 Validation runs in two stages so that every problem is reported at once with its line:
 
 1. each *kinded* section (``plant``, ``reference``, ``law``, ``feedback``) is validated by the
    model of the class its ``kind:`` names (plugins included);
-2. the whole document is validated by :class:`Spec`, with the sections of stage 1 already
-   objects.
+2. the whole document is validated by :class:`~ilcbench.schema.Spec`, with the sections of
+   stage 1 already objects.
 
-Problems read ``file:line: field.path: message``; a misspelt key or kind gets a suggestion.
+Problems read ``file:line: field.path: message`` (or ``override 'k=v': field: message``); a
+misspelt key or kind gets a suggestion. The models themselves live in :mod:`ilcbench.schema`.
+
+Hostile input is refused before it costs anything: a spec (or an override value) larger than
+``MAX_BYTES``, nested deeper than ``MAX_DEPTH``, or expanding through YAML aliases to more than
+``MAX_NODES`` nodes (a "billion laughs" bomb), or holding a recursive alias.
 """
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Any
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ValidationError
 
 from .errors import SpecError
+from .feedback import FEEDBACK
+from .laws import LAWS
+from .plants import PLANTS
+from .references import REFERENCES
 from .registry import suggest
+from .schema import Spec
 
-Positive = Annotated[float, Field(gt=0)]
-Matrix = float | list[float] | list[list[float]] | list[list[list[float]]]
+SECTIONS = {"plant": PLANTS, "reference": REFERENCES, "law": LAWS, "feedback": FEEDBACK}
+"""Every registry a spec's ``kind:`` can name, by spec section."""
 
-
-class StrictModel(BaseModel):
-    """Unknown keys are errors; NaN and infinity are not numbers a spec may contain."""
-
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=False)
-
-
-class KindedSpec(StrictModel):
-    kind: str
-
-
-# --------------------------------------------------------------------------------------------
-# Sections shared by every experiment
-# --------------------------------------------------------------------------------------------
-
-
-class PlantSpec(KindedSpec):
-    """Which plant, which parameter set is the real robot and which the controller believes."""
-
-    actual: str = Field("standard", description="parameter set simulated as the real plant")
-    model: str | None = Field(None, description="parameter set the controller and model-based "
-                              "laws believe (default: the plant's estimated set, if it has one)")
-    overrides: dict[Literal["actual", "model"], dict[str, float]] = Field(
-        default_factory=dict, description="per-parameter changes to either set")
-    x0: list[float] | None = Field(None, description="initial state (default: desired state)")
-
-
-class ReferenceSpec(KindedSpec):
-    pass
-
-
-class FeedbackSpec(KindedSpec):
-    pass
-
-
-class LawSpec(KindedSpec):
-    saturation: Positive | list[Positive] | None = Field(
-        None, description="sigma: the learned input is clipped to [-sigma, sigma]")
-    interpolation: Literal["hold", "linear"] | None = Field(
-        None, description="how the feed-forward is applied between grid samples")
-    u0: float | list[float] = Field(0.0, description="initial feed-forward input u_0")
-
-
-class Grid(StrictModel):
-    """The trial grid: horizon T and either the sample interval h or the number of intervals N.
-
-    A given h is rounded so that N = T/h is a whole number (the actual h is T/N).
-    """
-
-    T: float = Field(gt=0, description="trial length [s]")
-    h: float | None = Field(None, gt=0, description="sample interval [s]")
-    N: int | None = Field(None, gt=0, description="number of sample intervals")
-
-    @model_validator(mode="after")
-    def _one_of(self):
-        if (self.h is None) == (self.N is None):
-            raise ValueError("give exactly one of 'h' (sample interval) or 'N' (intervals)")
-        if self.h is not None and self.h > self.T:
-            raise ValueError(f"h = {self.h} is longer than the trial T = {self.T}")
-        return self
-
-    @property
-    def n(self) -> int:
-        return self.N if self.N is not None else max(1, round(self.T / self.h))
-
-    @property
-    def dt(self) -> float:
-        return self.T / self.n
-
-
-class Integrator(StrictModel):
-    method: Literal["rk4", "euler"] = "rk4"
-    substeps: int = Field(1, ge=1, le=10_000, description="integration steps per sample")
-
-
-class NoiseSource(StrictModel):
-    bound: float | list[float] = Field(0.0, description="bound b (scalar or per component)")
-    distribution: Literal["uniform", "normal"] = Field(
-        "uniform", description="uniform on [-b, b], or normal with std b/3 clipped to [-b, b]")
-    mode: Literal["fresh", "fixed"] = Field(
-        "fresh", description="a new draw every trial, or the same draw in every trial")
-
-    @model_validator(mode="after")
-    def _non_negative(self):
-        b = self.bound if isinstance(self.bound, list) else [self.bound]
-        if any(v < 0 for v in b):
-            raise ValueError("noise bounds must be >= 0")
-        return self
-
-    @property
-    def active(self) -> bool:
-        b = self.bound if isinstance(self.bound, list) else [self.bound]
-        return any(v > 0 for v in b)
-
-
-class Noise(StrictModel):
-    """Wang 2000 eqs. (36)-(37) and Assumption 4': disturbance eta, noise xi, reset error."""
-
-    disturbance: NoiseSource = Field(default_factory=NoiseSource,
-                                     description="state disturbance eta, held over each sample")
-    output: NoiseSource = Field(default_factory=NoiseSource,
-                                description="output measurement noise xi at each sample")
-    reset: NoiseSource = Field(default_factory=NoiseSource,
-                               description="initial-state reset error x_i(0) - x_d(0)")
-
-
-class Stop(StrictModel):
-    tolerance: float | None = Field(None, ge=0, description="stop once max_error <= tolerance")
-    divergence: float = Field(1e3, gt=0, description="max_error above this means diverged")
-
-
-class Metrics(StrictModel):
-    channels: list[str] | None = Field(None, description="tracked output channels "
-                                       "(default: the plant's position channels)")
-    monotone_tolerance: float = Field(
-        1e-6, ge=0, description="a rise of e_l^max smaller than this times e_0^max does not "
-        "count against monotone convergence (round-off at the floor of the integrator)")
-
-
-class SweepSection(StrictModel):
-    """A gain grid stored with the spec; ``ilcbench sweep SPEC`` uses it (``run`` ignores it)."""
-
-    grid: dict[str, list | str] = Field(
-        default_factory=dict, description="dotted key -> values: a list, 'a,b,c', "
-        "'linspace(a,b,n)', 'logspace(a,b,n)' or 'range(a,b,step)'")
-    zip: bool = Field(False, description="pair the keys' values instead of a full grid")
-
-
-class Spec(StrictModel):
-    name: str = Field(pattern=r"^[A-Za-z0-9_.\-]+$")
-    description: str = ""
-    plant: PlantSpec
-    reference: ReferenceSpec
-    grid: Grid
-    integrator: Integrator = Field(default_factory=Integrator)
-    law: LawSpec
-    feedback: FeedbackSpec = Field(default_factory=lambda: FeedbackSpec(kind="none"))
-    noise: Noise = Field(default_factory=Noise)
-    seed: int = Field(0, ge=0)
-    iterations: int = Field(ge=0, le=100_000, description="learning updates; trials 0..iterations")
-    stop: Stop = Field(default_factory=Stop)
-    metrics: Metrics = Field(default_factory=Metrics)
-    sweep: SweepSection | None = None
-
-    def to_dict(self) -> dict[str, Any]:
-        """The fully resolved spec as plain data (what ``spec.yaml`` of a run holds)."""
-        return self.model_dump(mode="json", serialize_as_any=True)
-
-    def to_yaml(self) -> str:
-        return yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=None)
-
-
-# --------------------------------------------------------------------------------------------
-# Loading: text -> (data, where each path stands) -> Spec
-# --------------------------------------------------------------------------------------------
+MAX_BYTES = 1 << 20      # a spec file or override value (1 MiB parses in about 2 s)
+MAX_NODES = 250_000      # YAML nodes after expanding aliases
+MAX_DEPTH = 50           # nesting of mappings and lists
+_Loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)   # libyaml when present: 2x faster
 
 
 @dataclass
@@ -195,31 +55,64 @@ class Source:
         loc = tuple(loc)
         for n in range(len(loc), -1, -1):
             if loc[:n] in self.overrides:
-                return f"override '{self.overrides[loc[:n]]}'"
+                return f"override '{_short_text(self.overrides[loc[:n]])}'"
             if loc[:n] in self.lines:
                 return f"{self.name}:{self.lines[loc[:n]]}"
         return f"{self.name}:1"
 
 
-def _walk(node, path: tuple, lines: dict, problems: list, src: str) -> None:
+def _short_text(text: str, limit: int = 80) -> str:
+    text = text.replace("\n", "\\n")
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+class _Budget:
+    """Counts nodes as a walk expands aliases; refuses bombs, deep nesting and cycles."""
+
+    def __init__(self, name: str):
+        self.name, self.nodes = name, 0
+
+    def refuse(self, node, why: str):
+        raise SpecError([f"{self.name}:{node.start_mark.line + 1}: {why}"])
+
+    def visit(self, node, depth: int, path_ids: set):
+        self.nodes += 1
+        if self.nodes > MAX_NODES:
+            self.refuse(node, f"the spec expands to more than {MAX_NODES} YAML nodes (aliases "
+                              f"repeated inside aliases?); refused")
+        if depth > MAX_DEPTH:
+            self.refuse(node, f"nested more than {MAX_DEPTH} levels deep; refused")
+        if id(node) in path_ids:
+            self.refuse(node, "a recursive alias (a node that contains itself); refused")
+
+
+def _walk(node, path: tuple, lines: dict, problems: list, budget: _Budget,
+          path_ids: frozenset = frozenset()) -> None:
+    budget.visit(node, len(path), path_ids)
     lines.setdefault(path, node.start_mark.line + 1)
-    if isinstance(node, yaml.MappingNode):
-        seen = set()
-        for key_node, value_node in node.value:
-            key = key_node.value
-            if key in seen:
-                problems.append(f"{src}:{key_node.start_mark.line + 1}: "
-                                f"{_dotted(path + (key,))}: duplicate key")
-            seen.add(key)
-            lines[path + (key,)] = key_node.start_mark.line + 1
-            _walk(value_node, path + (key,), lines, problems, src)
-    elif isinstance(node, yaml.SequenceNode):
-        for i, item in enumerate(node.value):
-            _walk(item, path + (i,), lines, problems, src)
+    if isinstance(node, yaml.MappingNode | yaml.SequenceNode):
+        inner = path_ids | {id(node)}
+        if isinstance(node, yaml.MappingNode):
+            seen = set()
+            for key_node, value_node in node.value:
+                key = key_node.value
+                if key in seen:
+                    problems.append(f"{budget.name}:{key_node.start_mark.line + 1}: "
+                                    f"{_dotted(path + (key,))}: duplicate key")
+                seen.add(key)
+                lines.setdefault(path + (key,), key_node.start_mark.line + 1)
+                _walk(value_node, path + (key,), lines, problems, budget, inner)
+        else:
+            for i, item in enumerate(node.value):
+                _walk(item, path + (i,), lines, problems, budget, inner)
 
 
-def parse_yaml(text: str | bytes, name: str) -> tuple[dict, Source]:
-    """Safely parse YAML text (no object construction) and record each path's line."""
+def parse_yaml(text: str | bytes, name: str, document: bool = True) -> tuple[Any, Source]:
+    """Safely parse YAML text (no object construction), within the budgets, recording each
+    path's line. ``document``: the text is a whole spec (a mapping), not a value."""
+    if len(text) > MAX_BYTES:
+        raise SpecError([f"{name}:1: {len(text)} bytes; a spec (or a value) may have at most "
+                         f"{MAX_BYTES} (give large arrays in a file)"])
     if isinstance(text, bytes):
         if b"\x00" in text:
             raise SpecError([f"{name}:1: not a text file (it contains NUL bytes)"])
@@ -228,10 +121,15 @@ def parse_yaml(text: str | bytes, name: str) -> tuple[dict, Source]:
         except UnicodeDecodeError as exc:
             raise SpecError([f"{name}:1: not UTF-8 text ({exc.reason})"]) from None
     source = Source(name)
+    problems: list[str] = []
     try:
-        loader = yaml.SafeLoader(text)
+        loader = _Loader(text)
         try:
             node = loader.get_single_node()
+            if node is not None:
+                _walk(node, (), source.lines, problems, _Budget(name))
+                if problems:
+                    raise SpecError(problems)
             data = loader.construct_document(node) if node is not None else None
         finally:
             loader.dispose()
@@ -241,72 +139,90 @@ def parse_yaml(text: str | bytes, name: str) -> tuple[dict, Source]:
         raise SpecError([f"{name}:{line}: malformed YAML: {exc.problem or exc}"]) from None
     except yaml.YAMLError as exc:
         raise SpecError([f"{name}:1: malformed YAML: {exc}"]) from None
+    except RecursionError:
+        raise SpecError([f"{name}:1: nested more than {MAX_DEPTH} levels deep; refused"]) \
+            from None
+    except (ValueError, OverflowError) as exc:   # e.g. an integer of 5000 digits
+        raise SpecError([f"{name}:1: unreadable value: {exc}"]) from None
+    if not document:
+        return data, source
     if data is None:
         raise SpecError([f"{name}:1: the spec is empty"])
     if not isinstance(data, dict):
         raise SpecError([f"{name}:1: a spec is a mapping of keys (name:, plant:, law:, ...), "
                          f"not a {type(data).__name__}"])
-    problems: list[str] = []
-    _walk(node, (), source.lines, problems, name)
-    if problems:
-        raise SpecError(problems)
     return data, source
 
 
 def read_spec_file(path: str | Path) -> tuple[dict, Source]:
     path = Path(path)
     try:
+        size = path.stat().st_size
+        if size > MAX_BYTES:    # refused before reading a byte of it
+            raise SpecError([f"{path}:1: {size} bytes; a spec may have at most {MAX_BYTES}"])
         raw = path.read_bytes()
     except IsADirectoryError:
         raise SpecError([f"{path}: is a directory; give a spec file (or DIR/spec.yaml)"]) from None
     except OSError as exc:
-        raise SpecError([f"{path}: cannot read: {exc.strerror}"]) from None
+        raise SpecError([f"{path}: cannot read: {exc.strerror or exc}"]) from None
     data, source = parse_yaml(raw, str(path))
     source.base_dir = path.parent
     return data, source
 
 
-def apply_overrides(data: dict, overrides: list[str], source: Source) -> dict:
-    """Apply ``dotted.path=value`` overrides (values parsed as YAML) to a copy of ``data``."""
-    import copy
+def _path_part(part: str):
+    """A dotted-path component: an index if it is ASCII digits, else a key."""
+    return int(part) if part.isascii() and part.isdigit() else part
 
+
+def apply_overrides(data: dict, overrides: list[str], source: Source) -> dict:
+    """Apply ``dotted.path=value`` overrides (values parsed as YAML) to a copy of ``data``.
+
+    Every key an override creates is recorded as coming from that override, so a problem with
+    it (a misspelt ``lawx.gains=4``) names the override, not a line of the file."""
     data = copy.deepcopy(data)
     problems = []
     for text in overrides:
-        key, sep, value_text = text.partition("=")
+        key, sep, value_text = str(text).partition("=")
         key = key.strip()
+        label = f"override '{_short_text(str(text))}'"
         if not sep or not key:
-            problems.append(f"override '{text}': expected KEY=VALUE, e.g. law.gains.lp=4")
+            problems.append(f"{label}: expected KEY=VALUE, e.g. law.gains.lp=4")
+            continue
+        parts = tuple(_path_part(p) for p in key.split("."))
+        if any(p == "" for p in parts):
+            problems.append(f"{label}: '{key}' has an empty component")
             continue
         try:
-            value = yaml.safe_load(value_text) if value_text.strip() else None
-        except yaml.YAMLError as exc:
-            problems.append(f"override '{text}': value is not valid YAML: {exc}")
+            value = parse_yaml(value_text, label, document=False)[0] \
+                if value_text.strip() else None
+        except SpecError as exc:
+            problems.append(f"{label}: value is not valid YAML: "
+                            + exc.problems[0].split(": ", 1)[-1])
             continue
-        parts = tuple(int(p) if p.isdigit() else p for p in key.split("."))
         node: Any = data
         ok = True
-        for i, part in enumerate(parts[:-1]):
+        for i, part in enumerate(parts):
+            last = i == len(parts) - 1
             if isinstance(node, dict):
-                node = node.setdefault(part, {})
+                if part not in node:
+                    source.overrides.setdefault(parts[: i + 1], text)
+                if last:
+                    node[part] = value
+                else:
+                    node = node.setdefault(part, {})
             elif isinstance(node, list) and isinstance(part, int) and part < len(node):
-                node = node[part]
+                if last:
+                    node[part] = value
+                else:
+                    node = node[part]
             else:
-                problems.append(f"override '{text}': '{_dotted(parts[: i + 1])}' "
-                                f"is not a mapping")
+                problems.append(f"{label}: '{_dotted(parts[:i])}' is not a mapping"
+                                if i else f"{label}: cannot set '{key}'")
                 ok = False
                 break
-        if not ok:
-            continue
-        last = parts[-1]
-        if isinstance(node, dict):
-            node[last] = value
-        elif isinstance(node, list) and isinstance(last, int) and last < len(node):
-            node[last] = value
-        else:
-            problems.append(f"override '{text}': cannot set '{key}'")
-            continue
-        source.overrides[parts] = text
+        if ok:
+            source.overrides[parts] = text
     if problems:
         raise SpecError(problems)
     return data
@@ -390,13 +306,11 @@ def _short(value) -> str:
 
 def validate(data: dict, source: Source) -> Spec:
     """Validate plain data into a :class:`Spec`; raise SpecError listing every problem."""
-    from . import catalogue
-
     problems: list[str] = []
     resolved = dict(data)
     failed: set[str] = set()
     kinds: dict[tuple, type[BaseModel]] = {}
-    for section, registry in catalogue.kinded_sections().items():
+    for section, registry in SECTIONS.items():
         node = data.get(section)
         if node is None:
             continue
@@ -417,11 +331,6 @@ def validate(data: dict, source: Source) -> Spec:
             failed.add(section)
             continue
         model = getattr(cls, "Spec", None)
-        if not (isinstance(model, type) and issubclass(model, BaseModel)):
-            problems.append(f"{source.where((section, 'kind'))}: {section}.kind: "
-                            f"'{node['kind']}' has no Spec model (see the plugin docs)")
-            failed.add(section)
-            continue
         kinds[(section,)] = model
         try:
             resolved[section] = model.model_validate({**node, "kind": cls.kind})
@@ -438,6 +347,9 @@ def validate(data: dict, source: Source) -> Spec:
     except ValidationError as exc:
         problems += _messages(exc, Spec, (), source, kinds)
         spec = None
+    except RecursionError:
+        problems.append(f"{source.name}:1: nested too deeply to validate")
+        spec = None
     if problems:
         raise SpecError(problems)
     return spec
@@ -445,7 +357,15 @@ def validate(data: dict, source: Source) -> Spec:
 
 def load(path: str | Path, overrides: list[str] | None = None) -> tuple[Spec, Source]:
     """Read, override and validate a spec file. Semantic checks against the plant come later
-    (:func:`ilcbench.api.build`)."""
+    (:func:`ilcbench.experiment.build`)."""
     data, source = read_spec_file(path)
+    data = apply_overrides(data, overrides or [], source)
+    return validate(data, source), source
+
+
+def load_data(data: dict, name: str = "spec", base_dir: Path | None = None,
+              overrides: list[str] | None = None) -> tuple[Spec, Source]:
+    """Validate a spec given as data (a worker's resolved spec, a notebook's dict)."""
+    source = Source(name, base_dir=Path(base_dir) if base_dir else Path())
     data = apply_overrides(data, overrides or [], source)
     return validate(data, source), source

@@ -1,35 +1,49 @@
-"""The run directory: atomic small files and an HDF5 file written iteration by iteration.
+"""The run directory: atomic small files, a streamed metrics table and an HDF5 file written
+iteration by iteration, all by one observer of the loop (:class:`RunWriter`).
 
-``trials.h5`` is opened in SWMR mode (HDF5's single-writer/multiple-reader), which keeps the
+``trials.h5`` is written in SWMR mode (HDF5's single-writer/multiple-reader), which keeps the
 file consistent on disk after every flush: a run killed with ``kill -9`` leaves a file that
-opens and holds every iteration flushed before the kill. Small files are written to a
-temporary file and renamed, so they are either the old or the new version, never half.
+holds every iteration flushed before the kill (readers here repair its "open for writing"
+flags, see :func:`read_trials`). Small files are written to a temporary file and renamed,
+so they are either the old or the new version, never half. ``metrics.csv`` is appended and
+flushed one row per iteration; a reader drops a torn last line.
+
+While a run goes on it holds an exclusive lock on ``.lock`` in its directory; a directory
+whose ``meta.json`` says ``running`` but whose lock is free belongs to a process that is gone:
+its status reads as ``killed``.
 """
 
 from __future__ import annotations
 
 import datetime as dt
 import errno
+import fcntl
 import hashlib
 import json
 import os
-import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
 
-from .errors import UsageError
+from .errors import EnvironmentFailure, UsageError
+from .loop import Observer
+from .results import TRAJECTORIES, Trials
 
-SCHEMA_VERSION = 1
-_UMASK = os.umask(0)
-os.umask(_UMASK)
+SCHEMA_VERSION = 2
+LOCK = ".lock"
+
+
+# --- small files ----------------------------------------------------------------------------
 
 
 def write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to a temporary file beside ``path``, fsync, rename over ``path``."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{time.monotonic_ns()}.tmp")
     try:
-        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; results are meant to be shared
+        # mode 0o666 minus the umask, as any new file; results are meant to be shared
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             fh.write(text)
             fh.flush()
@@ -54,31 +68,66 @@ def _jsonable(obj):
         return obj.tolist()
     if isinstance(obj, Path):
         return str(obj)
+    if hasattr(obj, "to_dict"):
+        return obj.to_dict()
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
 
 
-def write_metrics(path: Path, rows: list[dict]) -> None:
-    """metrics.csv, atomically; floats as repr (they read back exactly). No pandas: the run
-    path should not pay for importing it."""
-    import csv
-    import io
+def read_json(path: Path) -> dict:
+    """A JSON file of a run or sweep; a missing or damaged one is a clear error."""
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise EnvironmentFailure(f"{path}: missing") from None
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise EnvironmentFailure(f"{path}: damaged ({type(exc).__name__}: {exc})") from None
+    if not isinstance(data, dict):
+        raise EnvironmentFailure(f"{path}: damaged (not a JSON object)")
+    return data
 
-    buffer = io.StringIO()
-    writer = csv.DictWriter(buffer, fieldnames=list(rows[0]), lineterminator="\n")
-    writer.writeheader()
-    writer.writerows(rows)
-    write_atomic(path, buffer.getvalue())
+
+def read_spec_yaml(path: Path) -> dict:
+    import yaml
+
+    try:
+        data = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise EnvironmentFailure(f"{path}: missing") from None
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
+        raise EnvironmentFailure(f"{path}: damaged ({type(exc).__name__})") from None
+    if not isinstance(data, dict):
+        raise EnvironmentFailure(f"{path}: damaged (not a spec)")
+    return data
+
+
+def csv_line(values) -> str:
+    """One CSV line; floats as repr (they read back exactly)."""
+    return ",".join("" if v is None else repr(v) if isinstance(v, float) else str(v)
+                    for v in values) + "\n"
 
 
 def read_metrics(path: Path) -> dict[str, np.ndarray]:
-    """metrics.csv as columns of floats (``iteration`` as integers)."""
-    import csv
-
-    with open(path, newline="") as fh:
-        rows = list(csv.DictReader(fh))
-    columns = {k: np.array([float(r[k]) for r in rows]) for k in rows[0]} if rows else {}
-    if "iteration" in columns:
-        columns["iteration"] = columns["iteration"].astype(int)
+    """metrics.csv as columns of floats (``iteration`` as integers). A torn last line (a
+    process killed while appending it) is dropped; anything else damaged is an error."""
+    try:
+        lines = Path(path).read_text(encoding="utf-8").splitlines()
+    except FileNotFoundError:
+        raise EnvironmentFailure(f"{path}: missing") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise EnvironmentFailure(f"{path}: damaged ({exc})") from None
+    if not lines:
+        raise EnvironmentFailure(f"{path}: empty (no header)")
+    header = lines[0].split(",")
+    if header[:2] != ["iteration", "max_error"]:
+        raise EnvironmentFailure(f"{path}: damaged (unexpected header)")
+    rows = [line.split(",") for line in lines[1:]]
+    if rows and len(rows[-1]) != len(header):
+        rows.pop()                              # torn by a kill while appending
+    try:
+        columns = {name: np.array([float(r[j]) for r in rows]) for j, name in enumerate(header)}
+    except (ValueError, IndexError):
+        raise EnvironmentFailure(f"{path}: damaged (a row is not numbers)") from None
+    columns["iteration"] = columns["iteration"].astype(int)
     return columns
 
 
@@ -86,13 +135,37 @@ def spec_hash(spec_yaml: str) -> str:
     return hashlib.sha256(spec_yaml.encode()).hexdigest()[:8]
 
 
+# --- directories ----------------------------------------------------------------------------
+
+
+def _os_failure(where, exc: OSError) -> EnvironmentFailure:
+    reason = "no space left on device" if exc.errno == errno.ENOSPC else \
+        (exc.strerror or str(exc))
+    return EnvironmentFailure(f"cannot write results to '{where}': {reason}")
+
+
+def new_directory(base: Path, name: str) -> Path:
+    """Claim ``base/name`` (or ``name-2``, ``-3``, ...) atomically with mkdir: two processes
+    never get the same one."""
+    base.mkdir(parents=True, exist_ok=True)
+    for n in range(1, 10_000):
+        path = base / (name if n == 1 else f"{name}-{n}")
+        try:
+            path.mkdir()
+            return path
+        except FileExistsError:
+            continue
+    raise UsageError(f"{base}: no free directory name for {name}")
+
+
 def make_run_dir(out: str | Path | None, spec_name: str, spec_yaml: str,
                  root: str | Path = "results") -> Path:
     """``--out`` as given (must not exist or be empty), else a new timestamped directory."""
+    where = out if out is not None else root
     try:
         if out is not None:
             path = Path(out)
-            if path.exists():
+            if path.exists() or path.is_symlink():
                 if not path.is_dir():
                     raise UsageError(f"--out {path}: exists and is not a directory")
                 if any(path.iterdir()):
@@ -101,45 +174,156 @@ def make_run_dir(out: str | Path | None, spec_name: str, spec_yaml: str,
             path.mkdir(parents=True, exist_ok=True)
         else:
             stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
-            base = Path(root) / spec_name
-            base.mkdir(parents=True, exist_ok=True)
-            name = f"{stamp}-{spec_hash(spec_yaml)}"
-            for n in range(1, 10_000):   # two runs in the same second: -2, -3, ...
-                path = base / (name if n == 1 else f"{name}-{n}")
-                try:
-                    path.mkdir()
-                    break
-                except FileExistsError:
-                    continue
+            path = new_directory(Path(root) / spec_name, f"{stamp}-{spec_hash(spec_yaml)}")
         (path / "plots").mkdir(exist_ok=True)
-        probe = path / ".write-test"
-        probe.write_text("")
-        probe.unlink()
         return path
     except UsageError:
         raise
     except OSError as exc:
-        where = out if out is not None else root
-        reason = "disk is full" if exc.errno == errno.ENOSPC else (exc.strerror or str(exc))
-        raise UsageError(f"cannot write results to '{where}': {reason}") from None
+        raise _os_failure(where, exc) from None
+
+
+# --- the writer -----------------------------------------------------------------------------
+
+
+class RunWriter(Observer):
+    """Streams a run into its directory; ``finish`` always writes the final files."""
+
+    def __init__(self, run_dir: Path, meta: dict, spec_text: str):
+        self.dir = Path(run_dir)
+        self.meta = meta
+        self.spec_text = spec_text
+        self.trials = None
+        self.metrics = None
+        self.lock = None
+        self.last_progress = 0.0
+        self.count = 0
+
+    def start(self, exp):
+        from .results import channel_info
+
+        self.lock = open(self.dir / LOCK, "w")
+        fcntl.flock(self.lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        write_atomic(self.dir / "spec.yaml", self.spec_text)
+        self.meta.update(status="running", start=_now(), pid=os.getpid(),
+                         host=os.uname().nodename, iterations_completed=0,
+                         channels=channel_info(exp), warnings=exp.warnings)
+        write_json(self.dir / "meta.json", self.meta)
+        plant = exp.plant
+        self.trials = TrialWriter(
+            self.dir / "trials.h5", exp.t, exp.yd,
+            {"u": plant.nu, "u_fb": plant.nu, "y": plant.ny, "e": plant.ny, "x": plant.nx},
+            {"spec": exp.spec.to_yaml(), "output_channels": list(plant.output_names),
+             "input_channels": list(plant.input_names),
+             "state_channels": list(plant.state_names),
+             "tracked_channels": [plant.output_names[j] for j in exp.tracked],
+             "units": json.dumps(getattr(plant, "units", {})), "h": exp.engine.h},
+            units=getattr(plant, "units", {}))
+        from .metrics import metric_names
+
+        self.metrics = open(self.dir / "metrics.csv", "w", encoding="utf-8")
+        self.metrics.write(",".join(metric_names(exp.channels, exp.tracked)) + "\n")
+        self.metrics.flush()
+
+    def iteration(self, record):
+        self.trials.append(record.arrays)
+        self.metrics.write(csv_line(record.row.values()))
+        self.metrics.flush()
+        self.count += 1
+        self.meta["iterations_completed"] = self.count
+        now = time.perf_counter()
+        if now - self.last_progress > 0.5:     # progress on disk at most twice a second
+            write_json(self.dir / "meta.json", self.meta)
+            self.last_progress = now
+
+    def finish(self, result):
+        """Close the data files and write summary.json and meta.json, whatever happened;
+        the first failure is re-raised after every file was tried."""
+        errors = []
+        for close in (self._close_trials, self._close_metrics):
+            try:
+                close()
+            except Exception as exc:
+                errors.append(exc)
+        result.path = self.dir
+        self.meta.update(status=result.status, end=_now(), message=result.message,
+                         iterations_completed=self.count, timings=result.timings,
+                         condition=result.condition)
+        for name, data in (("summary.json", result.summary), ("meta.json", self.meta)):
+            try:
+                write_json(self.dir / name, data)
+            except Exception as exc:
+                errors.append(exc)
+        self.release()
+        if errors:
+            raise errors[0]
+
+    def update_meta(self, **changes) -> None:
+        self.meta.update(changes)
+        write_json(self.dir / "meta.json", self.meta)
+
+    def release(self):
+        if self.lock is not None:
+            try:
+                os.unlink(self.dir / LOCK)
+            except OSError:
+                pass
+            self.lock.close()
+            self.lock = None
+
+    def _close_trials(self):
+        if self.trials is not None:
+            self.trials.close()
+
+    def _close_metrics(self):
+        if self.metrics is not None:
+            self.metrics.close()
+            self.metrics = None
+
+
+def _now() -> str:
+    return dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
+
+
+def run_status(run_dir: Path, meta: dict) -> str:
+    """The status of a run directory: ``killed`` when meta.json says running but no process
+    holds its lock any more."""
+    status = meta.get("status", "unknown")
+    if status != "running":
+        return status
+    lock = Path(run_dir) / LOCK
+    try:
+        with open(lock) as fh:
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                return "running"            # its writer holds the lock: alive
+            return "killed"
+    except OSError:
+        return "killed"                     # no lock file: the writer never got that far
 
 
 class TrialWriter:
-    """/time, /reference and /iterations/{u,u_fb,y,e,x}, one chunk per iteration.
+    """/time, /reference and /iterations/{u,u_fb,y,e,x}, one chunk per iteration."""
 
-    gzip (level 1, with byte shuffling) because every HDF5 tool reads it; higher levels
-    measured no smaller on these trajectories, only slower."""
-
-    FIELDS = ("u", "u_fb", "y", "e", "x")
+    FIELDS = TRAJECTORIES
+    AXES = ("iteration", "sample", "channel")
 
     def __init__(self, path: Path, time: np.ndarray, reference: np.ndarray, dims: dict,
-                 attrs: dict):
+                 attrs: dict, units: dict | None = None):
         import h5py
 
+        units = units or {}
+        names = {"u": attrs["input_channels"], "u_fb": attrs["input_channels"],
+                 "y": attrs["output_channels"], "e": attrs["output_channels"],
+                 "x": attrs["state_channels"]}
         self.file = h5py.File(path, "w", libver="latest")
         n = len(time)
-        self.file.create_dataset("time", data=time)
-        self.file.create_dataset("reference", data=reference)
+        ds = self.file.create_dataset("time", data=time)
+        ds.attrs["units"] = "s"
+        ds = self.file.create_dataset("reference", data=reference)
+        ds.attrs.update(axes=["sample", "channel"], channels=names["y"],
+                        units=[units.get(c, "") for c in names["y"]])
         grp = self.file.create_group("iterations")
         self.ds = {}
         for name in self.FIELDS:
@@ -147,6 +331,8 @@ class TrialWriter:
             self.ds[name] = grp.create_dataset(
                 name, shape=(0, n, width), maxshape=(None, n, width), dtype="f8",
                 chunks=(1, n, width), compression="gzip", compression_opts=1, shuffle=True)
+            self.ds[name].attrs.update(axes=list(self.AXES), channels=names[name],
+                                       units=[units.get(c, "") for c in names[name]])
         for key, value in attrs.items():
             self.file.attrs[key] = value
         self.file.attrs["schema_version"] = SCHEMA_VERSION
@@ -167,14 +353,24 @@ class TrialWriter:
             self.file = None
 
 
-def read_trials(path: Path) -> dict:
-    """Everything in a trials.h5 as numpy arrays (for plots and reports)."""
+def read_trials(path: Path) -> Trials:
+    """Everything in a trials.h5 as a :class:`~ilcbench.results.Trials`."""
     import h5py
 
-    with h5py.File(path, "r", libver="latest", swmr=True) as f:
-        out = {"time": f["time"][()], "reference": f["reference"][()],
-               "attrs": {k: (v.decode() if isinstance(v, bytes) else v)
-                         for k, v in f.attrs.items()}}
-        for name in f["iterations"]:
-            out[name] = f["iterations"][name][()]
-    return out
+    try:
+        f = h5py.File(path, "r")
+    except OSError:
+        try:
+            f = h5py.File(path, "r", libver="latest", swmr=True)
+        except OSError as exc:
+            raise EnvironmentFailure(f"{path}: cannot be read ({exc})") from None
+    with f:
+        attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
+        data = {name: f["iterations"][name][()] for name in f["iterations"]
+                if name in TRAJECTORIES}
+        count = min((v.shape[0] for v in data.values()), default=0)
+        info = {k: [str(c) for c in attrs.get(k, [])] for k in
+                ("output_channels", "input_channels", "state_channels", "tracked_channels")}
+        info["units"] = json.loads(attrs.get("units", "{}") or "{}")
+        return Trials(f["time"][()], f["reference"][()], list(range(count)),
+                      {k: v[:count] for k, v in data.items()}, info | {"attrs": attrs})

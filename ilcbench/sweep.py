@@ -1,19 +1,35 @@
 """Gain grids: many runs of one spec, in parallel processes, and one table of them.
 
-A sweep directory holds ``sweep.yaml`` (the base spec, the grid and how it was combined),
+A sweep directory holds ``sweep.yaml`` (the grid, the fixed overrides, how they combine),
+``base.yaml`` (a copy of the base spec, so that ``--resume DIR`` needs nothing else),
 ``runs/NNN-key=value.../`` (one complete run directory per combination) and ``results.csv``
-(one row per combination). Each combination's seed derives from the base seed and the
+(one row per combination, written as combinations complete).
+
+Planning validates and builds every combination before anything runs, so a bad value is an
+exit-2 error listing every problem, ``--dry-run`` included. Each worker gets its
+combination's *resolved spec as data* (no path relative to the driver's directory). Its seed
+is the swept ``seed`` if the grid has one, else it derives from the base seed and the
 combination's own values (``SeedSequence``), so results depend neither on the number of
-workers, nor on their order, nor on the other combinations of the grid.
+workers, nor on their order, nor on the other combinations. A run is written into a
+temporary directory and renamed into place: it appears whole, and only once.
+
+Ctrl-C (or SIGTERM) stops the sweep within about two seconds: workers ignore SIGINT, the
+driver terminates them (their runs end as ``terminated``), ``results.csv`` holds every
+completed combination and the resume command is printed. Workers exit by themselves when
+the driver is killed (they watch their parent process).
 """
 
 from __future__ import annotations
 
 import json
+import math
+import os
 import re
 import shutil
+import threading
+import time
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import yaml
@@ -21,13 +37,25 @@ import yaml
 from .errors import SpecError, UsageError
 
 FUNCTION = re.compile(r"^\s*(linspace|logspace|range)\s*\((.*)\)\s*$")
-RESULT_COLUMNS = ("e0", "e_final", "e_peak", "peak_ratio", "monotone", "first_nonmonotone",
-                  "cycling", "iterations", "iterations_to_tolerance", "status", "condition")
+RESULT_COLUMNS = ("seed", "e0", "e_final", "e_peak", "peak_ratio", "monotone",
+                  "first_nonmonotone", "cycling", "trials", "iterations",
+                  "iterations_to_tolerance", "status", "condition", "condition_verdict")
+MAX_VALUES = 100_000        # values of one key
+MAX_COMBINATIONS = 100_000  # runs of one sweep
+
+
+def _count(kind: str, args: list[float]) -> float:
+    if kind in ("linspace", "logspace"):
+        return args[2]
+    start, stop, *rest = args
+    step = rest[0] if rest else 1.0
+    return max(0.0, math.ceil((stop - start) / step))
 
 
 def parse_values(text) -> list:
     """``a,b,c`` (each parsed as YAML), ``linspace(a,b,n)``, ``logspace(a,b,n)`` (10^a..10^b),
-    ``range(a,b,step)`` (b excluded), or a YAML list."""
+    ``range(a,b,step)`` (b excluded), or a YAML list. At most ``MAX_VALUES`` values, counted
+    before any is made."""
     import numpy as np
 
     if isinstance(text, list):
@@ -38,18 +66,31 @@ def parse_values(text) -> list:
         kind, args_text = match.groups()
         try:
             args = [float(yaml.safe_load(a)) for a in args_text.split(",")]
-        except (TypeError, ValueError, yaml.YAMLError):
+        except (TypeError, ValueError, OverflowError, yaml.YAMLError):
             raise UsageError(f"'{text}': the arguments of {kind}() must be numbers") from None
+        if not all(math.isfinite(a) for a in args):
+            raise UsageError(f"'{text}': the arguments of {kind}() must be finite")
         if kind in ("linspace", "logspace"):
             if len(args) != 3 or args[2] < 1 or args[2] != int(args[2]):
                 raise UsageError(f"'{text}': {kind}(a, b, n) needs a whole n >= 1")
-            values = getattr(np, kind)(args[0], args[1], int(args[2]))
+        elif len(args) not in (2, 3) or (len(args) == 3 and args[2] == 0):
+            raise UsageError(f"'{text}': range(a, b, step) needs a non-zero step")
+        count = _count(kind, args)
+        if count > MAX_VALUES:
+            raise UsageError(f"'{text}': {count:.4g} values; a key may have at most "
+                             f"{MAX_VALUES}")
+        if kind in ("linspace", "logspace"):
+            with np.errstate(all="ignore"):
+                values = getattr(np, kind)(args[0], args[1], int(args[2]))
         else:
-            if len(args) not in (2, 3) or (len(args) == 3 and args[2] == 0):
-                raise UsageError(f"'{text}': range(a, b, step) needs a non-zero step")
             values = np.arange(*args)
+        if not np.all(np.isfinite(values)):
+            raise UsageError(f"'{text}': some values are not finite numbers")
         integral = kind == "range" and all(a == int(a) for a in args)
-        return [int(v) if integral else float(v) for v in values]
+        out = [int(v) if integral else float(v) for v in values]
+        if not out:
+            raise UsageError(f"'{text}': no values")
+        return out
     items, depth, start = [], 0, 0
     for i, ch in enumerate(text):          # split on top-level commas only ([1, 2] stays one)
         depth += ch in "[{("
@@ -58,10 +99,14 @@ def parse_values(text) -> list:
             items.append(text[start:i])
             start = i + 1
     items.append(text[start:])
+    if len(items) > MAX_VALUES:
+        raise UsageError(f"{len(items)} values; a key may have at most {MAX_VALUES}")
+    from .spec import parse_yaml
+
     try:
-        return [yaml.safe_load(item) for item in items]
-    except yaml.YAMLError as exc:
-        raise UsageError(f"'{text}': not a list of YAML values: {exc}") from None
+        return [parse_yaml(item, f"value '{item[:40]}'", document=False)[0] for item in items]
+    except SpecError as exc:
+        raise UsageError(f"'{text[:80]}': not a list of YAML values: {exc}") from None
 
 
 def parse_assignments(assignments: list[str]) -> dict[str, list]:
@@ -89,6 +134,10 @@ def combinations(grid: dict[str, list], zipped: bool) -> list[dict]:
                              + ", ".join(f"{k}: {len(v)}" for k, v in grid.items()) + ")")
         rows = zip(*grid.values(), strict=True)
     else:
+        total = math.prod(len(v) for v in grid.values())
+        if total > MAX_COMBINATIONS:
+            raise UsageError(f"the grid has {total} combinations; a sweep may have at most "
+                             f"{MAX_COMBINATIONS}")
         rows = itertools.product(*grid.values())
     return [dict(zip(keys, row, strict=True)) for row in rows]
 
@@ -114,30 +163,45 @@ def run_name(index: int, combo: dict) -> str:
 
 @dataclass
 class Plan:
-    spec_path: Path
+    base_text: str                  # the base spec file's text (copied into the sweep)
+    base_name: str                  # where it came from (for people; never read again)
+    base_dir: Path                  # relative file references in it resolve here
     base_overrides: list[str]
     grid: dict[str, list]
     zipped: bool
     combos: list[dict]
-    seed: int
+    seeds: list[int]
+    specs: list[dict]               # each combination's resolved spec, as data
     name: str = "sweep"
+    warnings: list[str] = field(default_factory=list)
 
-    def overrides(self, combo: dict) -> list[str]:
-        extra = [f"{k}={json.dumps(v)}" for k, v in combo.items()]
-        return self.base_overrides + extra + [f"seed={combination_seed(self.seed, combo)}"]
+    def overrides(self, index: int) -> list[str]:
+        combo = self.combos[index]
+        extra = [f"{k}={json.dumps(v)}" for k, v in combo.items() if k != "seed"]
+        return self.base_overrides + extra + [f"seed={self.seeds[index]}"]
 
 
-def plan(spec_path, assignments: list[str], overrides: list[str], zipped: bool,
-         grid: dict[str, list] | None = None) -> Plan:
+def plan(spec_path=None, assignments: list[str] | None = None,
+         overrides: list[str] | None = None, zipped: bool = False,
+         grid: dict[str, list] | None = None, base_text: str | None = None,
+         base_dir: Path | None = None) -> Plan:
     """The combinations a sweep will run: ``grid``, else CLI assignments, else the spec's
-    ``sweep:`` section."""
-    from .spec import apply_overrides, load, read_spec_file
+    ``sweep:`` section. Every combination is validated and built (all problems at once)."""
+    from .experiment import build
+    from .spec import apply_overrides, parse_yaml, read_spec_file, validate
 
-    # The base spec may be valid only once a combination fills it in (e.g. grid.N swept with
-    # grid.h=null), so its sweep: section and seed are read before validation.
-    data, source = read_spec_file(spec_path)
+    overrides = list(overrides or [])
+    if base_text is None:
+        data, source = read_spec_file(spec_path)
+        base_text = Path(spec_path).read_text(encoding="utf-8")
+        base_dir = Path(spec_path).resolve().parent
+        base_name = str(spec_path)
+    else:
+        base_name = str(spec_path or "base.yaml")
+        data, source = parse_yaml(base_text, base_name)
+        source.base_dir = Path(base_dir or ".")
     data = apply_overrides(data, overrides, source)
-    grid = dict(grid) if grid else parse_assignments(assignments)
+    grid = dict(grid) if grid else parse_assignments(assignments or [])
     section = data.get("sweep") if isinstance(data.get("sweep"), dict) else None
     if not grid and section:
         grid = {k: parse_values(v) for k, v in (section.get("grid") or {}).items()}
@@ -146,111 +210,212 @@ def plan(spec_path, assignments: list[str], overrides: list[str], zipped: bool,
         raise UsageError("nothing to sweep: give KEY=VALUES (e.g. law.gains.lp=1,2,4,8) or a "
                          "sweep: section in the spec")
     combos = combinations(grid, zipped)
-    # validate every combination before starting anything: all problems at once, each once
-    specs, problems = [], []
+    raw_seed = data.get("seed", 0)
+    base_seed = raw_seed if isinstance(raw_seed, int) and raw_seed >= 0 else 0
+    seeds, specs, problems, warnings = [], [], [], []
     for combo in combos:
+        seed = combo["seed"] if "seed" in combo else combination_seed(base_seed, combo)
+        seeds.append(seed)
+        texts = [f"{k}={json.dumps(v)}" for k, v in combo.items() if k != "seed"]
         try:
-            specs.append(load(spec_path, overrides + [f"{k}={json.dumps(v)}"
-                                                      for k, v in combo.items()])[0])
+            src = type(source)(source.name, dict(source.lines), dict(source.overrides),
+                               source.base_dir)
+            d = apply_overrides(data, texts + [f"seed={json.dumps(seed)}"], src)
+            exp = build(validate(d, src), src)
+            specs.append(exp.spec.to_dict())
+            warnings += [w for w in exp.warnings if w not in warnings]
         except SpecError as exc:
             problems += [m for m in exc.problems if m not in problems]
     if problems:
         raise SpecError(problems)
-    seeds = {s.seed for s in specs}
-    seed = seeds.pop() if len(seeds) == 1 else int(data.get("seed", 0) or 0)
-    return Plan(Path(spec_path), list(overrides), grid, zipped, combos, seed, specs[0].name)
+    return Plan(base_text, base_name, Path(source.base_dir).resolve(), overrides, grid, zipped,
+                combos, seeds, specs, specs[0]["name"], warnings)
 
 
 def _run_one(args) -> dict:
-    """Worker: one combination into its run directory; never raises."""
-    spec_path, overrides, out, plots = args
+    """Worker: one combination into its run directory (written beside it, then renamed into
+    place: it appears whole, once); never raises for a failing run."""
+    spec_data, final, plots = args
     from . import api
+    from .signals import Terminated
 
+    final = Path(final)
+    tmp = final.with_name(f".tmp-{final.name}-{os.getpid()}")
+    if tmp.exists():
+        shutil.rmtree(tmp)
     try:
-        result = api.run(spec_path, overrides, out=out, plots=plots, argv=["ilcbench sweep"])
+        result = api.run(spec_data, [], out=tmp, plots=plots, argv=["ilcbench sweep"])
         summary = dict(result.summary)
         summary["error"] = result.message if result.status == "failed" else ""
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, Terminated):
         raise
     except Exception as exc:  # a combination that raises is a result, not a sweep failure
         summary = {"status": "failed", "error": f"{type(exc).__name__}: {exc}"}
+    if summary.get("status") in ("interrupted", "terminated"):
+        return summary                     # left as .tmp-*: resume runs it again
+    try:
+        os.rename(tmp, final)              # atomic; fails if a duplicate got there first
+    except OSError:
+        shutil.rmtree(tmp, ignore_errors=True)
     return summary
+
+
+def _worker_init(parent: int) -> None:
+    """A worker ignores Ctrl-C (the driver stops it), ends its run as ``terminated`` on
+    SIGTERM, and exits by itself when the driver is gone."""
+    import signal
+
+    from . import signals
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signals.install()
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(0.25)
+        os.kill(os.getpid(), signal.SIGTERM)   # the run in progress ends as terminated
+        time.sleep(3.0)
+        os._exit(143)
+
+    threading.Thread(target=watch, daemon=True, name="ilcbench-parent-watch").start()
 
 
 def is_complete(run_dir: Path) -> bool:
     try:
         meta = json.loads((run_dir / "meta.json").read_text())
-        return meta.get("status") in ("completed", "diverged") and \
+        return meta.get("status") in ("completed", "diverged", "failed") and \
             (run_dir / "summary.json").exists()
     except (OSError, ValueError):
         return False
 
 
+def write_sweep_files(out: Path, p: Plan) -> None:
+    from . import storage
+
+    storage.write_atomic(out / "base.yaml", p.base_text)
+    storage.write_atomic(out / "sweep.yaml", yaml.safe_dump({
+        "spec": p.base_name, "base_dir": str(p.base_dir), "overrides": p.base_overrides,
+        "grid": p.grid, "zip": p.zipped, "combinations": len(p.combos)}, sort_keys=False))
+
+
+def plan_resume(out: Path) -> Plan:
+    """The plan of the sweep in ``out``, from its own files only."""
+    out = Path(out)
+    if not (out / "sweep.yaml").exists() or not (out / "base.yaml").exists():
+        raise UsageError(f"--resume {out}: not a sweep directory (no sweep.yaml and "
+                         f"base.yaml there)")
+    from .storage import EnvironmentFailure
+
+    try:
+        info = yaml.safe_load((out / "sweep.yaml").read_text())
+        base = (out / "base.yaml").read_text()
+    except (OSError, yaml.YAMLError) as exc:
+        raise EnvironmentFailure(f"{out}/sweep.yaml: damaged ({exc})") from None
+    return plan(info.get("spec"), [], info.get("overrides") or [], bool(info.get("zip")),
+                grid=info["grid"], base_text=base, base_dir=Path(info.get("base_dir", out)))
+
+
+class SweepInterrupted(Exception):
+    def __init__(self, status: str, result: dict):
+        self.status, self.result = status, result
+
+
 def run_sweep(p: Plan, out: Path, workers: int | None = None, resume: bool = False,
               progress=None, plots: bool = False) -> dict:
-    """Run (or finish) a sweep; return {'results': rows, 'failed': n, 'path': out}."""
-    import os
+    """Run (or finish) a sweep; return {'results': rows, 'failed': n, 'path': out,
+    'status': 'completed' | 'interrupted' | 'terminated'}."""
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from multiprocessing import get_context
 
-    from . import storage
+    from .signals import Terminated
 
     out = Path(out)
     runs = out / "runs"
-    if resume:
-        if not (out / "sweep.yaml").exists():
-            raise UsageError(f"--resume {out}: no sweep.yaml there (not a sweep directory)")
-    else:
-        if out.exists() and any(out.iterdir()):
-            raise UsageError(f"--out {out}: directory exists and is not empty; use --resume "
-                             f"{out} to finish an interrupted sweep")
-        out.mkdir(parents=True, exist_ok=True)
-        storage.write_atomic(out / "sweep.yaml", yaml.safe_dump({
-            "spec": str(p.spec_path), "overrides": p.base_overrides, "grid": p.grid,
-            "zip": p.zipped, "seed": p.seed, "combinations": len(p.combos)}, sort_keys=False))
+    if not resume:
+        write_sweep_files(out, p)
     runs.mkdir(exist_ok=True)
     jobs, rows = [], {}
     for index, combo in enumerate(p.combos):
         run_dir = runs / run_name(index, combo)
         if resume and is_complete(run_dir):
-            rows[index] = _row(index, combo, json.loads((run_dir / "summary.json").read_text()),
-                               run_dir)
+            rows[index] = _row(index, combo, p.seeds[index],
+                               json.loads((run_dir / "summary.json").read_text()), run_dir)
             continue
         if run_dir.exists():
-            shutil.rmtree(run_dir)   # an incomplete run of an interrupted sweep: run it again
-        jobs.append((index, combo, (str(p.spec_path), p.overrides(combo), str(run_dir), plots)))
+            shutil.rmtree(run_dir)
+        jobs.append((index, combo, (p.specs[index], str(run_dir), plots)))
+    for stale in runs.glob(".tmp-*"):           # runs cut short by an interrupt or a kill
+        shutil.rmtree(stale, ignore_errors=True)
     workers = max(1, min(workers or os.cpu_count() or 1, max(1, len(jobs))))
-    done = len(rows)
+    state = {"done": len(rows), "written": time.perf_counter()}
+
+    def completed(index, combo, summary, run_dir):
+        rows[index] = _row(index, combo, p.seeds[index], summary, run_dir)
+        state["done"] += 1
+        if progress:
+            progress(state["done"], len(p.combos))
+        if time.perf_counter() - state["written"] > 1.0:
+            write_results(out, [rows[i] for i in sorted(rows)])
+            state["written"] = time.perf_counter()
+
     if progress:
-        progress(done, len(p.combos))
-    if jobs and workers == 1:
-        for index, combo, args in jobs:
-            rows[index] = _row(index, combo, _run_one(args), Path(args[2]))
-            done += 1
-            if progress:
-                progress(done, len(p.combos))
-    elif jobs:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-            futures = {pool.submit(_run_one, args): (index, combo, Path(args[2]))
-                       for index, combo, args in jobs}
-            for future in as_completed(futures):
-                index, combo, run_dir = futures[future]
-                rows[index] = _row(index, combo, future.result(), run_dir)
-                done += 1
-                if progress:
-                    progress(done, len(p.combos))
+        progress(state["done"], len(p.combos))
+    status = "completed"
+    try:
+        if jobs and workers == 1:
+            for index, combo, args in jobs:
+                completed(index, combo, _run_one(args), Path(args[1]))
+        elif jobs:
+            pool = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
+                                       initializer=_worker_init, initargs=(os.getpid(),))
+            try:
+                futures = {pool.submit(_run_one, args): (index, combo, Path(args[1]))
+                           for index, combo, args in jobs}
+                for future in as_completed(futures):
+                    index, combo, run_dir = futures[future]
+                    completed(index, combo, future.result(), run_dir)
+            except BaseException:
+                _stop_pool(pool)
+                raise
+            pool.shutdown()
+    except KeyboardInterrupt:
+        status = "interrupted"
+    except Terminated:
+        status = "terminated"
     ordered = [rows[i] for i in sorted(rows)]
-    write_results(out, ordered, p)
-    return {"results": ordered, "failed": sum(r["status"] == "failed" for r in ordered),
-            "path": out}
+    write_results(out, ordered)
+    result = {"results": ordered, "failed": sum(r["status"] == "failed" for r in ordered),
+              "path": out, "status": status}
+    if status != "completed":
+        raise SweepInterrupted(status, result)
+    return result
 
 
-def _row(index, combo, summary, run_dir) -> dict:
-    row = {"index": index, **{k: _cell(v) for k, v in combo.items()}}
+def _stop_pool(pool) -> None:
+    """Cancel what has not started; SIGTERM the workers (their runs end as terminated)."""
+    import signal
+
+    pool.shutdown(wait=False, cancel_futures=True)
+    procs = list(getattr(pool, "_processes", {}).values())
+    for proc in procs:
+        try:
+            os.kill(proc.pid, signal.SIGTERM)
+        except (OSError, AttributeError):
+            pass
+    deadline = time.monotonic() + 2.0
+    for proc in procs:
+        proc.join(max(0.0, deadline - time.monotonic()))
+        if proc.is_alive():
+            proc.kill()
+
+
+def _row(index, combo, seed, summary, run_dir) -> dict:
+    row = {"index": index, **{k: _cell(v) for k, v in combo.items() if k != "seed"}}
     for col in RESULT_COLUMNS:
         row[col] = summary.get(col)
+    row["seed"] = seed
     row["error"] = summary.get("error", "")
-    row["run"] = f"runs/{run_dir.name}"
+    row["run"] = f"runs/{Path(run_dir).name}"
     return row
 
 
@@ -259,17 +424,25 @@ def _cell(value):
         json.dumps(value)
 
 
-def write_results(out: Path, rows: list[dict], p: Plan) -> None:
-    import pandas as pd
+def write_results(out: Path, rows: list[dict]) -> None:
+    """results.csv: integers stay integers, None is an empty cell, floats read back exactly."""
+    import csv
+    import io
 
     from . import storage
 
-    frame = pd.DataFrame(rows)
-    storage.write_atomic(out / "results.csv", frame.to_csv(index=False))
+    columns = list(dict.fromkeys(k for r in rows for k in r)) or ["index"]
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(columns)
+    for r in rows:
+        writer.writerow(["" if r.get(c) is None else repr(r[c]) if isinstance(r[c], float)
+                         else r[c] for c in columns])
+    storage.write_atomic(out / "results.csv", buffer.getvalue())
 
 
 def dry_run_lines(p: Plan) -> list[str]:
-    return [f"{run_name(i, c)}: " + " ".join(p.overrides(c)) for i, c in enumerate(p.combos)]
+    return [f"{run_name(i, c)}: " + " ".join(p.overrides(i)) for i, c in enumerate(p.combos)]
 
 
-__all__ = ["parse_values", "combinations", "plan", "run_sweep"]
+__all__ = ["parse_values", "combinations", "plan", "plan_resume", "run_sweep"]

@@ -1,31 +1,40 @@
-"""What every learning law shares: gains as arrays, saturation, the measured signals.
+"""What every learning law shares: the update contract, gains as arrays, saturation.
 
-A law maps the stored trial i to the feed-forward of trial i+1. Public ``update`` checks and
-saturates; subclasses compute in ``_update_impl`` (SciPy's ``step`` / ``_step_impl``).
+A law maps the measured trial i to the *drive* of trial i+1: the feed-forward samples
+(N+1, nu), or more columns for a law with an on-line part, which its ``input_stage`` kernel
+turns into the applied input during the trial (Delchev's A^(q(t)) w(t)). Public ``update``
+checks what ``_update_impl`` returns and saturates it (SciPy's ``step`` / ``_step_impl``);
+``condition`` evaluates the law's convergence condition (the law owns its theory).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import ClassVar
 
 import numpy as np
 
-from ..spec import LawSpec
+from ..errors import Invalid
+from ..jit import inlined
+from ..registry import Registry
+from ..schema import LawSpec
+
+LAWS: Registry = Registry("learning law")
 
 
-@dataclass
-class Measured:
-    """Trial i as the learning law sees it, on the N+1 samples."""
+@inlined
+def feedforward(xt, drive, k, frac, pm, inertia, uf):
+    """The applied feed-forward between samples k and k+1: the drive samples interpolated
+    (``frac`` = 0 holds sample k, Wang 2000 (41))."""
+    for j in range(uf.shape[0]):
+        uf[j] = drive[k, j] + frac * (drive[k + 1, j] - drive[k, j])
 
-    t: np.ndarray          # (N+1,)
-    h: float               # sample interval
-    e: np.ndarray          # (N+1, ny)   y_d - y (measured, with output noise)
-    edot: np.ndarray       # (N+1, ny)   y_d' - y'  (measured rate, see Law.derivative)
-    x: np.ndarray          # (N+1, nx)   state (for laws evaluating a model on the trial)
-    ep: np.ndarray | None = None     # (N+1, npos) position-signal error and its derivatives
-    ep_dot: np.ndarray | None = None
-    ep_ddot: np.ndarray | None = None
+
+class LawContractError(Exception):
+    """A law's ``_update_impl`` returned something that is not a drive for the next trial."""
+
+
+class NonFiniteUpdate(Exception):
+    """The update overflowed: the learning diverged."""
 
 
 class Law:
@@ -36,7 +45,8 @@ class Law:
     default_interpolation: ClassVar[str] = "linear"
     needs_mechanical: ClassVar[bool] = False
     uses_rate: ClassVar[bool] = False      # needs measured output rates (D-type terms)
-    online: bool = False                   # part of the update is applied during the trial
+    lifted: ClassVar[bool] = False         # the update is linear in the error samples
+    input_stage = staticmethod(feedforward)
 
     def __init__(self, spec: LawSpec, plant, grid):
         self.spec = spec
@@ -48,16 +58,55 @@ class Law:
         self.u0 = np.broadcast_to(_per_input(spec.u0, plant.nu, 0.0, "u0"),
                                   (self.N + 1, plant.nu)).copy()
 
-    def initial_input(self) -> np.ndarray:
-        return np.clip(self.u0, -self.saturation, self.saturation)
+    @property
+    def drive_width(self) -> int:
+        """Columns of the drive: the inputs, plus any on-line part."""
+        return self.plant.nu
 
-    def update(self, u: np.ndarray, m: Measured) -> tuple[np.ndarray, np.ndarray | None]:
-        """(u_{i+1} samples, on-line term w or None). Saturation sat() of Wang (10)/(42)."""
-        v, w = self._update_impl(u, m)
-        return np.clip(v, -self.saturation, self.saturation), w
+    @property
+    def derivative(self) -> str:
+        """How the law measures rates: ``exact`` or by ``difference``."""
+        return getattr(self.spec, "derivative", "exact")
 
-    def _update_impl(self, u, m):
+    def resolved_spec(self):
+        """The law section as it really ran (the interpolation actually used)."""
+        return self.spec.model_copy(update={"interpolation": self.interpolation})
+
+    def initial_drive(self) -> np.ndarray:
+        drive = np.zeros((self.N + 1, self.drive_width))
+        drive[:, :self.plant.nu] = np.clip(self.u0, -self.saturation, self.saturation)
+        return drive
+
+    def update(self, u: np.ndarray, m) -> np.ndarray:
+        """The drive of the next trial from the applied input u and the measured trial m.
+        Saturation sat() of Wang (10)/(42) clips the input columns."""
+        v = self._update_impl(u, m)
+        want = (self.N + 1, self.drive_width)
+        if not isinstance(v, np.ndarray) or v.shape != want or v.dtype.kind != "f":
+            got = (f"{type(v).__name__} of shape {getattr(v, 'shape', '?')} and dtype "
+                   f"{getattr(v, 'dtype', '?')}")
+            raise LawContractError(
+                f"learning law '{self.kind}' ({type(self).__module__}.{type(self).__qualname__})"
+                f" broke the contract: _update_impl returned {got}; expected a float array of "
+                f"shape {want} (samples, drive columns)")
+        if not np.all(np.isfinite(v)):
+            raise NonFiniteUpdate(f"the learning law '{self.kind}' produced a non-finite input "
+                                  f"(overflow)")
+        nu = self.plant.nu
+        if np.any(np.isfinite(self.saturation)):
+            v = v.copy()
+            v[:, :nu] = np.clip(v[:, :nu], -self.saturation, self.saturation)
+        return v
+
+    def _update_impl(self, u, m) -> np.ndarray:
         raise NotImplementedError
+
+    def condition(self, exp, **options):
+        """This law's convergence condition on exp's plant (default: none known)."""
+        from ..analysis import Condition
+
+        return Condition.not_applicable(f"no convergence condition is known to ilcbench for "
+                                        f"'{self.kind}' on '{exp.plant.kind}'")
 
 
 def _per_input(value, nu: int, default: float, name: str) -> np.ndarray:
@@ -67,8 +116,8 @@ def _per_input(value, nu: int, default: float, name: str) -> np.ndarray:
     if arr.ndim == 0:
         return np.full(nu, float(arr))
     if arr.shape != (nu,):
-        raise ValueError(f"{name}: expected a scalar or {nu} values (one per input), "
-                         f"got {arr.size}")
+        raise Invalid.at(name, f"expected a scalar or {nu} values (one per input), "
+                               f"got {arr.size}")
     return arr
 
 
@@ -78,38 +127,45 @@ def as_gain(value, nu: int, ny: int, n_samples: int, name: str) -> np.ndarray:
     * scalar s: s I when nu == ny; s on every channel when nu == 1 (Wang's l1 = l2 = 2);
     * vector: one row (nu == 1), or the diagonal (nu == ny);
     * matrix (nu, ny); time-varying (N+1, nu, ny) or (N, nu, ny) (last sample repeated).
+
+    Problems are :class:`Invalid` at ``("gains", name)``.
     """
-    arr = np.asarray(value, dtype=float)
+    def bad(msg):
+        return Invalid.at(("gains", name), msg)
+
+    try:
+        arr = np.asarray(value, dtype=float)
+    except ValueError:
+        raise bad("a gain is a number or a (nested) list of numbers of equal lengths") from None
     if arr.ndim == 0:
         if nu == ny:
             g = float(arr) * np.eye(nu)
         elif nu == 1:
             g = np.full((1, ny), float(arr))
         else:
-            raise ValueError(f"{name}: a scalar gain needs as many inputs as channels "
-                             f"({nu} inputs, {ny} channels); give a {nu}x{ny} matrix")
+            raise bad(f"a scalar gain needs as many inputs as channels ({nu} inputs, {ny} "
+                      f"channels); give a {nu}x{ny} matrix")
     elif arr.ndim == 1:
         if nu == 1 and arr.size == ny:
             g = arr.reshape(1, ny)
         elif nu == ny and arr.size == nu:
             g = np.diag(arr)
         else:
-            raise ValueError(f"{name}: a gain vector needs {ny} values "
-                             f"(got {arr.size}); or give a {nu}x{ny} matrix")
+            raise bad(f"a gain vector needs {ny} values (got {arr.size}); or give a {nu}x{ny} "
+                      f"matrix")
     elif arr.ndim == 2:
         if arr.shape != (nu, ny):
-            raise ValueError(f"{name}: gain matrix must be {nu}x{ny} (inputs x channels), "
-                             f"got {arr.shape[0]}x{arr.shape[1]}")
+            raise bad(f"gain matrix must be {nu}x{ny} (inputs x channels), got "
+                      f"{arr.shape[0]}x{arr.shape[1]}")
         g = arr
     elif arr.ndim == 3:
         if arr.shape[1:] != (nu, ny) or arr.shape[0] not in (n_samples, n_samples - 1):
-            raise ValueError(f"{name}: a time-varying gain must be ({n_samples}, {nu}, {ny}), "
-                             f"got {arr.shape}")
+            raise bad(f"a time-varying gain must be ({n_samples}, {nu}, {ny}), got {arr.shape}")
         if arr.shape[0] == n_samples - 1:
             arr = np.concatenate([arr, arr[-1:]])
         return arr
     else:
-        raise ValueError(f"{name}: a gain has at most 3 dimensions")
+        raise bad("a gain has at most 3 dimensions")
     return np.broadcast_to(g, (n_samples, nu, ny))
 
 

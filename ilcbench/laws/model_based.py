@@ -11,8 +11,10 @@ Where A^ is evaluated is ambiguous in the text (``inertia_at``):
   The whole update is then computed off line between trials, as ILC usually is, and it is
   the reading that reproduces the shapes of Delchev's Figs. 5-7 (see the README).
 * ``current``: on the current trial's measured state, on line, A^(q_{l+1}(t)), as the text
-  after (2) says (L = L(q_{l+1}(t))). The kernel multiplies the stored error term w_l(t) by
-  A^(q(t)) during the trial; the feed-forward actually applied is what is stored as u_{l+1}.
+  after (2) says (L = L(q_{l+1}(t))). This reading is the law's on-line capability: its drive
+  carries the stored error term w_l next to u_l, and its ``input_stage`` kernel applies
+  u_l(t) + A^(q(t)) w_l(t) during the trial; the feed-forward actually applied is what is
+  stored as u_{l+1}. No other law, nor the loop or the engine, knows about it.
 
 e'' comes from the dynamics (the state derivative the trial recorded) with ``derivative:
 exact`` (default), or from central differences of the measured positions.
@@ -25,10 +27,10 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
-from ..jit import specialise
-from ..spec import LawSpec, StrictModel
-from . import LAWS
-from .base import Law
+from ..errors import Invalid
+from ..jit import inlined, specialise
+from ..schema import LawSpec, StrictModel
+from .base import LAWS, Law, feedforward
 
 
 def _per_joint(value, n, name):
@@ -36,7 +38,7 @@ def _per_joint(value, n, name):
     if arr.ndim == 0:
         return np.full(n, float(arr))
     if arr.shape != (n,):
-        raise ValueError(f"{name}: expected a scalar or {n} values (one per joint)")
+        raise Invalid.at(("gains", name), f"expected a scalar or {n} values (one per joint)")
     return arr
 
 
@@ -54,6 +56,20 @@ def inertia_times(x, p, w, out):
             for j in range(n):
                 s += A[i * n + j] * w[k, j]
             out[k, i] = s
+
+
+@inlined
+def feedforward_online(xt, drive, k, frac, pm, inertia, uf):
+    """u_ff(t) = u_l(t) + A^(q(t)) w_l(t): drive = [u_l | w_l], both interpolated."""
+    nu = uf.shape[0]
+    feedforward(xt, drive, k, frac, pm, inertia, uf)
+    Ah = inertia(xt, pm)
+    for i in range(nu):
+        acc = 0.0
+        for j in range(nu):
+            acc += Ah[i * nu + j] * (drive[k, nu + j]
+                                     + frac * (drive[k + 1, nu + j] - drive[k, nu + j]))
+        uf[i] += acc
 
 
 class PDPGains(StrictModel):
@@ -83,16 +99,27 @@ class ModelBasedPDP(Law):
         n = plant.npos
         self.Lp, self.Lv = (_per_joint(getattr(spec.gains, k), n, k) for k in ("lp", "lv"))
         self.online = spec.inertia_at == "current"
+        if self.online:
+            self.input_stage = feedforward_online
         self.gear = plant.gear(plant.p_model)
-        self._inertia_times = specialise(inertia_times, cache=":" not in plant.kind,
-                                         inertia=plant.inertia)
+
+    @property
+    def drive_width(self) -> int:
+        return 2 * self.plant.nu if self.online else self.plant.nu
 
     def _update_impl(self, u, m):
         # position-signal errors -> joint space (p = q / gear)
         w = self.gear * (m.ep_ddot + self.Lv * m.ep_dot + self.Lp * m.ep)
         if self.online:
-            return u, w
+            return np.concatenate([u, w], axis=1)
         out = np.empty_like(w)
-        self._inertia_times(np.ascontiguousarray(m.x), self.plant.p_model,
-                            np.ascontiguousarray(w), out)
-        return u + out, None
+        times = specialise(inertia_times, cache=":" not in self.plant.kind,
+                           inertia=self.plant.inertia)
+        times(np.ascontiguousarray(m.x), self.plant.p_model, np.ascontiguousarray(w), out)
+        return u + out
+
+    def condition(self, exp, **options):
+        """Delchev (5)/(11): ||I - A^(q) A(q)^-1|| < 1, over the plant's configurations."""
+        from ..analysis import inertia_condition
+
+        return inertia_condition(exp)

@@ -16,15 +16,21 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
-from ..spec import LawSpec, Matrix, StrictModel
-from . import LAWS
-from .base import Law, apply_gain, as_gain
+from ..errors import Invalid
+from ..schema import LawSpec, Matrix, StrictModel
+from .base import LAWS, Law, apply_gain, as_gain
 
 
 class ShiftedLaw(Law):
-    """Subclasses list ``terms``: (gain field, signal, shift in samples)."""
+    """Subclasses list ``terms``: (gain field, signal, shift in samples), and say how their
+    condition reads: ``condition_form`` (see :func:`ilcbench.analysis.shift_condition`), the
+    gain it concerns, its name and equation. ``None``: no condition of the papers applies."""
 
     forgetting = 0.0
+    condition_form: str | None = None
+    condition_gain = "L"
+    condition_name = ""
+    condition_equation = ""
 
     def __init__(self, spec, plant, grid):
         super().__init__(spec, plant, grid)
@@ -38,16 +44,43 @@ class ShiftedLaw(Law):
         if delta is None:
             return 1
         steps = delta / self.h
+        if not steps < 10 * self.N + 10:
+            raise Invalid.at("delta", f"delta = {delta} s is longer than the trial "
+                                      f"T = {self.N * self.h:g} s")
         if abs(steps - round(steps)) > 1e-6 * max(1.0, steps) or round(steps) < 1:
-            raise ValueError(f"delta: delta = {delta} s must be a whole number (>= 1) of grid "
-                             f"steps h = {self.h:.6g} s (delta/h = {steps:.6g})")
+            raise Invalid.at("delta", f"delta = {delta} s must be a whole number (>= 1) of "
+                                      f"grid steps h = {self.h:.6g} s (delta/h = {steps:.6g})")
         if round(steps) > self.N:
-            raise ValueError(f"delta: delta = {delta} s is longer than the trial "
-                             f"T = {self.N * self.h:g} s")
+            raise Invalid.at("delta", f"delta = {delta} s is longer than the trial "
+                                      f"T = {self.N * self.h:g} s")
         return int(round(steps))
 
     def _terms(self):
         raise NotImplementedError
+
+    @property
+    def lifted(self) -> bool:     # linear in the error samples: no rate terms
+        return not self.uses_rate
+
+    def condition(self, exp, box_position: float = 0.2, box_rate: float = 0.5,
+                  samples: int = 200):
+        """The paper's condition for this law: rho = max ||I - G M|| (see ``condition_form``).
+        On a plant that is itself an Euler discretisation, the shift of one sample is the
+        Euler step (Wang 1998 (4))."""
+        from ..analysis import Condition, shift_condition
+
+        if self.condition_form is None:
+            return Condition.not_applicable(
+                "no sufficient condition of the papers applies to this law on a nonlinear "
+                "plant (Wang 2000 section 2.2 for P-type)")
+        form = self.condition_form
+        if form == "integral" and getattr(exp.plant, "fixed_integrator", None):
+            form = "euler"
+        G = as_gain(getattr(self.spec.gains, self.condition_gain), self.plant.nu,
+                    self.plant.ny, self.N + 1, self.condition_gain)
+        steps = getattr(self, "delta_steps", 1) if form != "rate" else 0
+        return shift_condition(exp, G, form, max(1, steps), self.condition_name,
+                               self.condition_equation, box_position, box_rate, samples)
 
     def signal(self, m, name):
         if name == "e":
@@ -67,7 +100,7 @@ class ShiftedLaw(Law):
         for G, name, shift in self.terms:
             idx = np.minimum(idx0 + shift, self.N)
             v = v + apply_gain(G, self.signal(m, name)[idx])
-        return v, None
+        return v
 
 
 class _Derivative(LawSpec):
@@ -124,6 +157,9 @@ class DType(ShiftedLaw):
     title = "D-type, Wang 2000 (5)"
     equation = "u+ = u + L e'(t)"
     uses_rate = True
+    condition_form = "rate"
+    condition_name = "||I - L g_x B||"
+    condition_equation = "Arimoto / Heinzinger et al. 1992 (D-type)"
 
     def _terms(self):
         return [("L", "edot", 0)]
@@ -147,6 +183,9 @@ class NumericalD(ShiftedLaw):
     Spec = NumericalDSpec
     title = "numerical D-type, Wang 2000 (35)"
     equation = "u+ = u + L (e(t+Delta) - e(t)) / h"
+    condition_form = "difference"
+    condition_name = "||I - (L/h) int_t^{t+Delta} g_x B||"
+    condition_equation = "Wang 2000 (35) via (13)"
 
     def _terms(self):
         return [("L", "ediff", 0)]
@@ -169,6 +208,10 @@ class PDType(ShiftedLaw):
     title = "PD-type (Heinzinger et al. 1992)"
     equation = "u+ = u + lp e(t) + ld e'(t)"
     uses_rate = True
+    condition_form = "rate"
+    condition_gain = "ld"
+    condition_name = "||I - L g_x B||"
+    condition_equation = "Arimoto / Heinzinger et al. 1992 (D-type)"
 
     def _terms(self):
         return [("lp", "e", 0), ("ld", "edot", 0)]
@@ -193,6 +236,9 @@ class Anticipatory(ShiftedLaw):
     Spec = AnticipatorySpec
     title = "anticipatory, Wang 2000 (10) + (34)"
     equation = "u+ = sat(u + L e(t + Delta))"
+    condition_form = "integral"
+    condition_name = "||I - L int_t^{t+Delta} g_x B||"
+    condition_equation = "Wang 2000 (13)"
 
     def _terms(self):
         return [("L", "e", self.delta_steps)]
@@ -219,6 +265,9 @@ class SampledData(ShiftedLaw):
     title = "sampled-data anticipatory, Wang 2000 (41)-(42)"
     equation = "u+(k) = sat(u(k) + L e(k+1)), held over [k, k+1)"
     default_interpolation = "hold"
+    condition_form = "integral"
+    condition_name = "||I - L int_{kD}^{(k+1)D} g_x B||"
+    condition_equation = "Wang 2000 (43)"
 
     def _terms(self):
         return [("L", "e", 1)]
@@ -243,6 +292,9 @@ class OneStep(ShiftedLaw):
     title = "one-step-ahead (discrete), Wang 1998 (3)"
     equation = "u+(k) = u(k) + L(k) e(k+1)"
     default_interpolation = "hold"
+    condition_form = "euler"
+    condition_name = "||I - L(k) A(k+1) B(x,k)||"
+    condition_equation = "Wang 1998 (4)"
 
     def _terms(self):
         return [("L", "e", 1)]

@@ -1,10 +1,6 @@
 """Plants: one module per family. Importing this package registers them all."""
 
-from ..registry import Registry
+from . import linear, scara, single_link  # noqa: F401  (registration side effects)
+from .base import PLANTS, Plant
 
-PLANTS: Registry = Registry("plant")
-
-from . import linear, scara, single_link  # noqa: E402,F401  (registration side effects)
-from .base import Plant, PlantProblems  # noqa: E402
-
-__all__ = ["PLANTS", "Plant", "PlantProblems"]
+__all__ = ["PLANTS", "Plant"]

@@ -28,9 +28,12 @@ from typing import ClassVar
 
 import numpy as np
 
-from ..jit import inlined, kernel
-from ..registry import suggest
-from ..spec import PlantSpec
+from ..errors import Invalid
+from ..jit import inlined, kernel, specialise
+from ..registry import Registry, suggest
+from ..schema import PlantSpec
+
+PLANTS: Registry = Registry("plant")
 
 
 @kernel
@@ -126,8 +129,23 @@ def no_bias(x, p):
     return (np.nan,)
 
 
+inertia = None   # bound per plant by ilcbench.jit.specialise (see inertia_rows)
+
+
+def inertia_rows(X, p, out):
+    """out[k] = A(X[k]; p) row by row, for every state X[k]: the analysis's batch of A(q)."""
+    for k in range(X.shape[0]):
+        a = inertia(X[k], p)
+        for j in range(out.shape[1]):
+            out[k, j] = a[j]
+
+
 class Plant:
-    """Base class. Subclasses set the class attributes and the kernel functions."""
+    """Base class. Subclasses set the class attributes and the kernel functions.
+
+    A plant reports problems with its spec section by raising :class:`~ilcbench.errors.Invalid`
+    with locations relative to the section (``("overrides", "actual", "alpa")``).
+    """
 
     kind: ClassVar[str]
     Spec: ClassVar[type[PlantSpec]] = PlantSpec
@@ -153,7 +171,7 @@ class Plant:
         self.spec = spec
         if self.rhs is None and self.mechanical:
             self.rhs = mechanical_rhs_for(len(self.position_names))
-        problems = []
+        problems: list[tuple] = []
         true_set = self._set(spec.actual, "actual", problems)
         model_name = spec.model or self.DEFAULT_MODEL_SET or spec.actual
         if model_name not in self.PARAMETER_SETS and spec.model is None:
@@ -163,13 +181,13 @@ class Plant:
             target = true_set if which == "actual" else model_set
             for name, value in values.items():
                 if name not in self.PARAMETERS:
-                    problems.append((("plant", "overrides", which, name),
+                    problems.append((("overrides", which, name),
                                      f"unknown parameter '{name}'{suggest(name, self.PARAMETERS)}"
                                      f"; {self.kind} has: {', '.join(self.PARAMETERS)}"))
                 else:
                     target[name] = float(value)
         if problems:
-            raise PlantProblems(problems)
+            raise Invalid(*problems)
         self.model_set_name = model_name
         self.true_values = true_set
         self.model_values = model_set
@@ -177,18 +195,22 @@ class Plant:
         self.p_model = self.pack(model_set)
         self._validate_values(problems)
         if problems:
-            raise PlantProblems(problems)
+            raise Invalid(*problems)
 
     def _set(self, name, which, problems) -> dict[str, float]:
         if name not in self.PARAMETER_SETS:
-            problems.append((("plant", which), f"unknown parameter set '{name}'"
+            problems.append(((which,), f"unknown parameter set '{name}'"
                              f"{suggest(name, self.PARAMETER_SETS)}; {self.kind} has: "
                              f"{', '.join(self.PARAMETER_SETS)}"))
             return {}
         return dict(self.PARAMETER_SETS[name])
 
     def _validate_values(self, problems):
-        """Subclasses add physical checks (positive inertia, ...)."""
+        """Subclasses add physical checks (positive inertia, ...) as (loc, message)."""
+
+    def resolved_spec(self):
+        """The plant section as it really ran: the model set actually used."""
+        return self.spec.model_copy(update={"model": self.model_set_name})
 
     def pack(self, values: dict[str, float]) -> np.ndarray:
         return np.array([values.get(k, np.nan) for k in self.PARAMETERS], dtype=np.float64)
@@ -246,17 +268,20 @@ class Plant:
         g = self.gear(p)
         return np.concatenate([pd0 * g, vd0 * g])
 
-    # --- analysis helpers ---------------------------------------------------------------------
-    def input_gain(self, x, p) -> np.ndarray:
-        """B(x): dx/dt = f(x) + B(x) u (all plants here are affine in u)."""
-        n = self.npos
-        A = np.array(self.inertia(np.ascontiguousarray(x, dtype=float), p)).reshape(n, n)
-        B = np.zeros((self.nx, self.nu))
-        B[n:, :] = np.linalg.inv(A)
-        return B
+    # --- analysis (vectorised over states) -------------------------------------------------
+    def condition(self, exp, **options):
+        """A condition this plant knows better than the law's (None: ask the law)."""
+        return None
 
-    def output_jacobian(self, x, p) -> np.ndarray:
-        """g_x: d y / d x."""
+    def inertia_batch(self, X: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """A(q) row by row for every state X[k]: (len(X), npos * npos)."""
+        rows = specialise(inertia_rows, cache=":" not in self.kind, inertia=self.inertia)
+        out = np.empty((len(X), self.npos * self.npos))
+        rows(np.ascontiguousarray(X, dtype=np.float64), p, out)
+        return out
+
+    def output_jacobian(self, p) -> np.ndarray:
+        """g_x = dy/dx (ny, nx) of a mechanical plant: outputs are q/gear and qd/gear."""
         n = self.npos
         g = self.gear(p)
         G = np.zeros((self.ny, self.nx))
@@ -264,13 +289,18 @@ class Plant:
             G[row, i + n * order] = 1.0 / g[i]
         return G
 
+    def gxb_batch(self, X: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """g_x B(x) (len(X), ny, nu) with dx/dt = f(x) + B(x) u, B = [0; A(q)^-1]."""
+        n = self.npos
+        Ainv = np.linalg.inv(self.inertia_batch(X, p).reshape(-1, n, n))
+        return self.output_jacobian(p)[None, :, n:] @ Ainv
 
-class PlantProblems(Exception):
-    """Semantic problems found while building a plant: list of (loc, message)."""
+    def inertia_configurations(self, exp):
+        """States covering where A(q) varies, for Delchev's (11): (axis or None, states).
+        By default the reference trajectory."""
+        from ..analysis import reference_states
 
-    def __init__(self, problems):
-        self.problems = problems
-        super().__init__("; ".join(m for _, m in problems))
+        return None, reference_states(exp)
 
 
-__all__ = ["Plant", "PlantProblems", "mechanical_rhs_for", "solve_small"]
+__all__ = ["PLANTS", "Plant", "mechanical_rhs_for", "solve_small"]

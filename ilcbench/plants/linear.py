@@ -19,10 +19,10 @@ from typing import Literal
 import numpy as np
 from pydantic import Field, model_validator
 
+from ..errors import Invalid
 from ..jit import inlined
-from ..spec import PlantSpec
-from . import PLANTS
-from .base import Plant
+from ..schema import PlantSpec
+from .base import PLANTS, Plant
 
 
 @inlined
@@ -114,9 +114,8 @@ class Linear(Plant):
         self.p_true = np.concatenate([A.ravel(), B.ravel()])
         self.p_model = np.concatenate([self.Am.ravel(), self.Bm.ravel()])
         if spec.actual != "standard":
-            from .base import PlantProblems
-            raise PlantProblems([(("plant", "actual"), "a linear plant has one parameter set, "
-                                  "'standard' (its A, B, C, D); use model_A/model_B for a model")])
+            raise Invalid.at("actual", "a linear plant has one parameter set, 'standard' (its "
+                             "A, B, C, D); use model_A/model_B for a model")
 
     def positions(self, x, xdot, u, p):
         pos = x @ self.C.T + u @ self.D.T
@@ -126,11 +125,19 @@ class Linear(Plant):
     def desired_state(self, pd0, vd0, p):
         return np.zeros(self.nx)
 
-    def input_gain(self, x, p):
-        return self.B if p is self.p_true else self.Bm
+    def resolved_spec(self):
+        return self.spec
 
-    def output_jacobian(self, x, p):
-        return self.C
+    def gxb_batch(self, X, p):
+        """C B for every state (a linear plant's input-output gain is constant)."""
+        B = self.B if p is self.p_true else self.Bm
+        return np.broadcast_to(self.C @ B, (len(X),) + (self.ny, self.nu))
+
+    def condition(self, exp, **options):
+        """The exact lifted error map (for laws linear in the error samples)."""
+        from ..analysis import lifted_condition
+
+        return lifted_condition(exp)
 
     def lifted(self, N: int, h: float, which: str = "true", substeps: int = 1,
                method: str = "zoh") -> np.ndarray:

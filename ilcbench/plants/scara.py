@@ -32,9 +32,8 @@ import numpy as np
 from pydantic import Field
 
 from ..jit import kernel
-from ..spec import PlantSpec
-from . import PLANTS
-from .base import Plant
+from ..schema import PlantSpec
+from .base import PLANTS, Plant
 
 PARAMS = {
     "alpha": "kg m^2: I1 + m1 s1^2 + I2 + m2 (l1^2 + s2^2)",
@@ -121,11 +120,18 @@ class Scara(Plant):
             # A(q) is positive definite for every q iff chi > 0 and alpha - chi > 2 |beta|...
             # (det = chi (alpha - chi) - beta^2 cos^2 q2 > 0 for all q2).
             if not (v["chi"] > 0 and v["chi"] * (v["alpha"] - v["chi"]) > v["beta"] ** 2):
-                problems.append((("plant", which), "inertia matrix A(q) is not positive "
+                problems.append(((which,), "inertia matrix A(q) is not positive "
                                  "definite for every q2 (need chi > 0 and "
                                  "chi (alpha - chi) > beta^2)"))
             if v["n1"] <= 0 or v["n2"] <= 0 or v["epsilon"] <= 0:
-                problems.append((("plant", which), "n1, n2 and epsilon must be > 0"))
+                problems.append(((which,), "n1, n2 and epsilon must be > 0"))
 
     def gear(self, p):
         return np.array([p[N1], p[N2]])
+
+    def inertia_configurations(self, exp, points: int = 401):
+        """A(q) depends on q2 only, through z = cos q2: Delchev's Fig. 4 axis, [-1, 1]."""
+        z = np.linspace(-1.0, 1.0, points)
+        X = np.zeros((points, self.nx))
+        X[:, 1] = np.arccos(z)
+        return ("z = cos q2", z), X

@@ -47,9 +47,8 @@ import math
 import numpy as np
 
 from ..jit import kernel
-from ..spec import PlantSpec
-from . import PLANTS
-from .base import Plant
+from ..schema import PlantSpec
+from .base import PLANTS, Plant
 
 PARAMS = {
     "Jm": "kg m^2: motor inertia",
@@ -101,9 +100,9 @@ class SingleLink(Plant):
         for which, values in (("actual", self.true_values), ("model", self.model_values)):
             for name in ("Jm", "Jl", "n"):
                 if not values.get(name, 1.0) > 0:
-                    problems.append((("plant", which), f"parameter {name} must be > 0"))
+                    problems.append(((which,), f"parameter {name} must be > 0"))
             if values.get("Jm", 1) + values.get("Jl", 1) <= 0:
-                problems.append((("plant", which), "total inertia must be > 0"))
+                problems.append(((which,), "total inertia must be > 0"))
 
     def gear(self, p):
         return np.array([p[GEAR]])

@@ -1,0 +1,82 @@
+"""The measurement model: what the learning law sees of a trial.
+
+From the recorded state, a trial's outputs are measured with output noise (Wang 2000 (37)),
+their rates exactly or by differences, and, for mechanical plants, the errors of the position
+signals and their two derivatives (Delchev's e, e', e''). Where the plant outputs a position
+(or its rate) as a channel, the noisy channel is used, so the law sees one consistent
+measurement; other derivatives are exact (from the state and the dynamics) plus noise of the
+nearest channel's bound.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class Measured:
+    """Trial i as the learning law sees it, on the N+1 samples."""
+
+    t: np.ndarray          # (N+1,)
+    h: float               # sample interval
+    e: np.ndarray          # (N+1, ny)   y_d - y (measured, with output noise)
+    edot: np.ndarray       # (N+1, ny)   y_d' - y'  (measured rate)
+    x: np.ndarray          # (N+1, nx)   state (for laws evaluating a model on the trial)
+    ep: np.ndarray | None = None     # (N+1, npos) position-signal error and its derivatives
+    ep_dot: np.ndarray | None = None
+    ep_ddot: np.ndarray | None = None
+
+
+class MeasurementModel:
+    """Measures trials of one experiment; everything that does not change per trial is
+    derived once here."""
+
+    STREAMS = ("position", "position_rate", "position_acc")
+
+    def __init__(self, plant, noise, t, h, yd, yd_dot, pd, difference: bool):
+        self.plant, self.noise, self.t, self.h = plant, noise, t, h
+        self.yd, self.yd_dot, self.pd = yd, yd_dot, pd
+        self.difference = difference     # rates by differences of the measured outputs
+        bound = np.broadcast_to(np.asarray(noise.spec.output.bound, float), (plant.ny,))
+        col = {(idx, order): c for c, (_, idx, order) in enumerate(plant.layout)}
+        # per derivative order: (position index, output column) pairs the plant measures
+        # directly, and the noise bound of each position's nearest output channel
+        self.channel_map = []
+        for order in range(3):
+            near = [col.get((idx, min(order, 1)), col[(idx, 0)]) for idx in range(plant.npos)]
+            self.channel_map.append(([(idx, col[(idx, order)]) for idx in range(plant.npos)
+                                      if (idx, order) in col], bound[near]))
+
+    def __call__(self, i: int, data) -> tuple[Measured, np.ndarray]:
+        """(what the law sees, the measured outputs y) of trial i."""
+        plant, n1, noise = self.plant, len(self.t), self.noise
+        u_total = data.u + data.u_fb
+        signals = plant.positions(data.x, data.xdot, u_total, plant.p_true)
+        y, ydot = plant.outputs(signals)
+        y = y + noise.draw("output", "output", i, (n1, plant.ny))
+        if ydot is None or self.difference:
+            ydot = np.gradient(y, self.h, axis=0)
+        else:
+            ydot = ydot + noise.draw("output", "rate", i, (n1, plant.ny))
+        m = Measured(t=self.t, h=self.h, e=self.yd - y, edot=self.yd_dot - ydot, x=data.x)
+        if plant.mechanical:
+            m.ep, m.ep_dot, m.ep_ddot = self._position_errors(i, signals, y)
+        return m, y
+
+    def _position_errors(self, i, signals, y):
+        plant, n1 = self.plant, len(self.t)
+        signals = list(signals)
+        for order in range(3):
+            columns, bounds = self.channel_map[order]
+            draw = self.noise.draw("output", self.STREAMS[order], i, (n1, plant.npos), bounds)
+            measured = signals[order] + draw          # a new array: positions() stays
+            for idx, col in columns:
+                measured[:, idx] = y[:, col]
+            signals[order] = measured
+        if self.difference:
+            signals[1] = np.gradient(signals[0], self.h, axis=0)
+            signals[2] = np.gradient(signals[1], self.h, axis=0)
+        pd, vd, ad = self.pd
+        return pd - signals[0], vd - signals[1], ad - signals[2]

@@ -1,0 +1,191 @@
+"""The spec's pydantic models: every section of an experiment, without the loading machinery.
+
+Component modules (plants, laws, references, feedback) subclass the base section models
+here; :mod:`ilcbench.spec` loads YAML into them. This module imports no registry, so there is
+no import cycle between the spec and the components.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+import yaml
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
+
+Positive = Annotated[float, Field(gt=0)]
+# Per trial, memory is about 10 arrays of samples x channels and the reference table of
+# steps x 3 x (3 positions) doubles:
+MAX_SAMPLES = 10_000_000   # samples per trial
+MAX_STEPS = 10_000_000     # integration steps per trial (samples x substeps)
+# one path component: letters, digits, _ . -, not '.' or '..', short enough for a file name
+SAFE_NAME = r"^[A-Za-z0-9_.\-]{1,100}$"
+
+
+def safe_name(value: str) -> str:
+    """A name that is one safe path component (run and sweep directories are named by it)."""
+    import re
+
+    if not re.match(SAFE_NAME, value) or value in (".", ".."):
+        raise ValueError(f"{value[:40]!r} is not a safe name: use 1 to 100 letters, digits, "
+                         f"'_', '.' or '-', and not '.' or '..'")
+    return value
+Matrix = float | list[float] | list[list[float]] | list[list[list[float]]]
+
+
+class StrictModel(BaseModel):
+    """Unknown keys are errors; NaN and infinity are not numbers a spec may contain."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=False)
+
+
+class KindedSpec(StrictModel):
+    kind: str
+
+
+# --------------------------------------------------------------------------------------------
+# Sections shared by every experiment
+# --------------------------------------------------------------------------------------------
+
+
+class PlantSpec(KindedSpec):
+    """Which plant, which parameter set is the real robot and which the controller believes."""
+
+    actual: str = Field("standard", description="parameter set simulated as the real plant")
+    model: str | None = Field(None, description="parameter set the controller and model-based "
+                              "laws believe (default: the plant's estimated set, if it has one)")
+    overrides: dict[Literal["actual", "model"], dict[str, float]] = Field(
+        default_factory=dict, description="per-parameter changes to either set")
+    x0: list[float] | None = Field(None, description="initial state (default: desired state)")
+
+
+class ReferenceSpec(KindedSpec):
+    pass
+
+
+class FeedbackSpec(KindedSpec):
+    pass
+
+
+class LawSpec(KindedSpec):
+    saturation: Positive | list[Positive] | None = Field(
+        None, description="sigma: the learned input is clipped to [-sigma, sigma]")
+    interpolation: Literal["hold", "linear"] | None = Field(
+        None, description="how the feed-forward is applied between grid samples")
+    u0: float | list[float] = Field(0.0, description="initial feed-forward input u_0")
+
+
+class Grid(StrictModel):
+    """The trial grid: horizon T and either the sample interval h or the number of intervals N.
+
+    A given h is rounded so that N = T/h is a whole number (the actual h is T/N).
+    """
+
+    T: float = Field(gt=0, description="trial length [s]")
+    h: float | None = Field(None, gt=0, description="sample interval [s]")
+    N: int | None = Field(None, gt=0, description="number of sample intervals")
+
+    @model_validator(mode="after")
+    def _one_of(self):
+        if (self.h is None) == (self.N is None):
+            raise ValueError("give exactly one of 'h' (sample interval) or 'N' (intervals)")
+        if self.h is not None and self.h > self.T:
+            raise ValueError(f"h = {self.h} is longer than the trial T = {self.T}")
+        samples = self.N if self.N is not None else self.T / self.h   # may be inf: 1e308/1e-9
+        if not samples <= MAX_SAMPLES:
+            raise ValueError(f"{samples:.4g} samples per trial; the limits are {MAX_SAMPLES} "
+                             f"samples and {MAX_STEPS} integration steps")
+        if not self.T / self.n > 0:   # a step that underflows to zero
+            raise ValueError(f"the sample interval T/N = {self.T}/{self.n} is not a number > 0")
+        return self
+
+    @property
+    def n(self) -> int:
+        return self.N if self.N is not None else max(1, round(self.T / self.h))
+
+    @property
+    def dt(self) -> float:
+        return self.T / self.n
+
+
+class Integrator(StrictModel):
+    method: Literal["rk4", "euler"] = "rk4"
+    substeps: int = Field(1, ge=1, le=10_000, description="integration steps per sample")
+
+
+class NoiseSource(StrictModel):
+    bound: float | list[float] = Field(0.0, description="bound b (scalar or per component)")
+    distribution: Literal["uniform", "normal"] = Field(
+        "uniform", description="uniform on [-b, b], or normal with std b/3 clipped to [-b, b]")
+    mode: Literal["fresh", "fixed"] = Field(
+        "fresh", description="a new draw every trial, or the same draw in every trial")
+
+    @model_validator(mode="after")
+    def _non_negative(self):
+        b = self.bound if isinstance(self.bound, list) else [self.bound]
+        if any(v < 0 for v in b):
+            raise ValueError("noise bounds must be >= 0")
+        return self
+
+    @property
+    def active(self) -> bool:
+        b = self.bound if isinstance(self.bound, list) else [self.bound]
+        return any(v > 0 for v in b)
+
+
+class Noise(StrictModel):
+    """Wang 2000 eqs. (36)-(37) and Assumption 4': disturbance eta, noise xi, reset error."""
+
+    disturbance: NoiseSource = Field(default_factory=NoiseSource,
+                                     description="state disturbance eta, held over each sample")
+    output: NoiseSource = Field(default_factory=NoiseSource,
+                                description="output measurement noise xi at each sample")
+    reset: NoiseSource = Field(default_factory=NoiseSource,
+                               description="initial-state reset error x_i(0) - x_d(0)")
+
+
+class Stop(StrictModel):
+    tolerance: float | None = Field(None, ge=0, description="stop once max_error <= tolerance")
+    divergence: float | None = Field(1e3, gt=0, description="max_error above this means "
+                                     "diverged; null: no bound (follow a transient out)")
+
+
+class Metrics(StrictModel):
+    channels: list[str] | None = Field(None, description="tracked output channels "
+                                       "(default: the plant's position channels)")
+    monotone_tolerance: float = Field(
+        1e-6, ge=0, description="a rise of e_l^max smaller than this times e_0^max does not "
+        "count against monotone convergence (round-off at the floor of the integrator)")
+
+
+class SweepSection(StrictModel):
+    """A gain grid stored with the spec; ``ilcbench sweep SPEC`` uses it (``run`` ignores it)."""
+
+    grid: dict[str, list | str] = Field(
+        default_factory=dict, description="dotted key -> values: a list, 'a,b,c', "
+        "'linspace(a,b,n)', 'logspace(a,b,n)' or 'range(a,b,step)'")
+    zip: bool = Field(False, description="pair the keys' values instead of a full grid")
+
+
+class Spec(StrictModel):
+    name: Annotated[str, AfterValidator(safe_name)] = Field(
+        description="letters, digits, _ . - (at most 100; names the results directory)")
+    description: str = ""
+    plant: PlantSpec
+    reference: ReferenceSpec
+    grid: Grid
+    integrator: Integrator = Field(default_factory=Integrator)
+    law: LawSpec
+    feedback: FeedbackSpec = Field(default_factory=lambda: FeedbackSpec(kind="none"))
+    noise: Noise = Field(default_factory=Noise)
+    seed: int = Field(0, ge=0)
+    iterations: int = Field(ge=0, le=100_000, description="learning updates; trials 0..iterations")
+    stop: Stop = Field(default_factory=Stop)
+    metrics: Metrics = Field(default_factory=Metrics)
+    sweep: SweepSection | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """The fully resolved spec as plain data (what ``spec.yaml`` of a run holds)."""
+        return self.model_dump(mode="json", serialize_as_any=True)
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=None)

@@ -1,0 +1,65 @@
+"""Signals as exceptions: Ctrl-C (SIGINT) is KeyboardInterrupt, SIGTERM is :class:`Terminated`.
+
+A batch scheduler's SIGTERM ends a run like Ctrl-C does: the loop stops, every completed
+iteration is kept and the files say ``terminated`` (exit 143). Inside
+:func:`deferred_signals` both signals wait until the block is done, so an iteration is
+stored whole or not at all and the final files are always written; a second signal during
+that time is not another error.
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+from contextlib import contextmanager
+
+EXIT_CODES = {"interrupted": 130, "terminated": 143}
+
+
+class Terminated(BaseException):
+    """SIGTERM arrived (a BaseException, like KeyboardInterrupt: no ``except Exception``
+    swallows it)."""
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated()
+
+
+def install() -> None:
+    """SIGTERM raises :class:`Terminated` in the main thread (SIGINT already raises
+    KeyboardInterrupt). Called by the command line and by sweep workers."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _raise_terminated)
+
+
+_depth = 0
+_pending: list[int] = []
+
+
+@contextmanager
+def deferred_signals(reraise: bool = True):
+    """SIGINT and SIGTERM wait until the block is done; then the first one is raised (or,
+    with ``reraise=False``, dropped: the work it would have stopped is finished anyway)."""
+    global _depth
+    if threading.current_thread() is not threading.main_thread() or _depth:
+        _depth += bool(_depth)
+        try:
+            yield
+        finally:
+            _depth -= bool(_depth)
+        return
+    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    for s in previous:
+        signal.signal(s, lambda signum, frame: _pending.append(signum))
+    _depth = 1
+    try:
+        yield
+    finally:
+        _depth = 0
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        pending, _pending[:] = list(_pending), []
+        if pending and reraise:
+            if pending[0] == signal.SIGINT:
+                raise KeyboardInterrupt
+            raise Terminated()
