@@ -3,7 +3,6 @@ redrawn without simulating again. Made for reading: units on axes, log scales fo
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 STYLE = {"figure.dpi": 110, "savefig.dpi": 150, "axes.grid": True, "grid.alpha": 0.3,

@@ -214,8 +214,9 @@ class Csv(Reference):
         except Exception as exc:
             raise Invalid.at("file", f"cannot read reference file '{path}': {exc}") from None
         if spec.time_column not in frame.columns or frame.shape[1] < 2:
-            raise Invalid.at("file", f"'{path}' needs a '{spec.time_column}' column and at least one "
-                             f"signal column (has: {', '.join(map(str, frame.columns))})")
+            raise Invalid.at("file", f"'{path}' needs a '{spec.time_column}' column and at "
+                                     f"least one signal column (has: "
+                                     f"{', '.join(map(str, frame.columns))})")
         t = frame[spec.time_column].to_numpy(float)
         values = frame.drop(columns=[spec.time_column]).to_numpy(float)
         if not (np.all(np.isfinite(t)) and np.all(np.isfinite(values))):

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import base64
 import html
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -39,7 +38,12 @@ def build(dirs: list[Path], out: Path) -> tuple[Path, Path]:
             raise UsageError(f"{d}: no such directory")
     kinds = [kind_of(d) for d in dirs]
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        from .storage import _os_failure
+
+        raise _os_failure(out, exc) from None
     sections: list[Section] = []
     if len(dirs) > 1:
         sections.append(_comparison(dirs, kinds, out))
@@ -53,11 +57,6 @@ def build(dirs: list[Path], out: Path) -> tuple[Path, Path]:
     write_atomic(html_path, _html(title, sections))
     write_atomic(md_path, _markdown(title, sections, out))
     return html_path, md_path
-
-
-def _spec(run_dir: Path) -> dict:
-    text = (run_dir / "spec.yaml").read_text()
-    return yaml.safe_load(text)
 
 
 def _brief(spec: dict) -> list[list]:
@@ -87,60 +86,94 @@ def _fmt(v) -> str:
     return "-" if v is None else str(v)
 
 
+def _verdict(summary: dict) -> str:
+    """The stored verdict of the run's condition, as the run recorded it (never re-derived
+    from the value: an 'asymptotic only' lifted check is not 'violated')."""
+    verdict = summary.get("condition_verdict")
+    value = summary.get("condition")
+    if verdict is None:
+        return "no convergence condition was evaluated"
+    eq = summary.get("condition_equation") or ""
+    shown = f" value {value:.4g}" if isinstance(value, int | float) else ""
+    return f"convergence condition{f' {eq}' if eq else ''}:{shown} {verdict}"
+
+
 def _run_section(run_dir: Path, fig_dir: Path) -> Section:
-    import pandas as pd
-
     from .plots import draw_run_plots
+    from .results import Result
 
-    spec = _spec(run_dir)
-    summary = json.loads((run_dir / "summary.json").read_text())
-    meta = json.loads((run_dir / "meta.json").read_text())
-    sec = Section(f"Run {spec['name']} ({run_dir.name})")
+    res = Result.from_dir(run_dir)
+    spec, summary = res.spec, res.summary
+    sec = Section(f"Run {spec.get('name')} ({run_dir.name})")
     if spec.get("description"):
-        sec.paragraphs.append(spec["description"])
-    cond = summary.get("condition")
-    verdict = ("no sufficient condition of the papers applies" if cond is None else
-               f"convergence condition value {cond:.4g}: "
-               + ("satisfied (< 1)" if cond < 1 else "violated (>= 1)"))
+        sec.paragraphs.append(str(spec["description"]))
     trend = "monotone" if summary.get("monotone") else \
         f"not monotone (first rise at iteration {summary.get('first_nonmonotone')})"
     sec.paragraphs.append(
-        f"Status <b>{html.escape(str(summary['status']))}</b> after {summary['iterations']} "
-        f"iterations: e0 = {_fmt(summary['e0'])}, final = {_fmt(summary['e_final'])}, peak/e0 = "
-        f"{_fmt(summary['peak_ratio'])}, {trend}"
+        f"Status **{res.status}** after {summary.get('trials')} trials "
+        f"({summary.get('iterations')} learning updates): e0 = {_fmt(summary.get('e0'))}, "
+        f"final = {_fmt(summary.get('e_final'))}, peak/e0 = {_fmt(summary.get('peak_ratio'))}, "
+        f"{trend} (a rise below {summary.get('monotone_tolerance', 1e-6):g} e0 does not count)"
         + ("; the error alternates (2-cycle)" if summary.get("cycling") else "")
-        + f". {verdict}.")
+        + f". {_verdict(summary)}.")
     sec.tables.append(("spec", ["", ""], _brief(spec)))
-    m = pd.read_csv(run_dir / "metrics.csv")
-    shown = m if len(m) <= 16 else pd.concat([m.head(8), m.tail(8)])
+    m = res.metrics
+    shown = m if len(m) <= 16 else pd_concat(m.head(8), m.tail(8))
     sec.tables.append(("metrics per iteration" + (" (first and last 8)" if len(m) > 16 else ""),
                        list(m.columns), [[_fmt(v) if not isinstance(v, int | bool) else v
                                           for v in row] for row in shown.itertuples(index=False)]))
-    figs = draw_run_plots(run_dir, fig_dir, error_over_time=True)
+    figs = draw_run_plots(res, fig_dir, error_over_time=True)
     captions = ["max and RMS tracking error per iteration", "reference and outputs",
                 "learned feed-forward (and feedback)", "tracking error over the trial"]
-    sec.figures += list(zip(captions, figs, strict=True))
+    sec.figures += list(zip(captions, figs, strict=False))
+    meta = _meta(run_dir)
     sec.paragraphs.append(f"ilcbench {meta.get('ilcbench_version')}, git "
                           f"{(meta.get('git') or {}).get('commit') or '-'}; started "
                           f"{meta.get('start')}.")
     return sec
 
 
-def _sweep_section(sweep_dir: Path, fig_dir: Path) -> Section:
+def pd_concat(*frames):
     import pandas as pd
 
+    return pd.concat(frames)
+
+
+def _meta(run_dir: Path) -> dict:
+    from .storage import read_json
+
+    return read_json(run_dir / "meta.json")
+
+
+def _read_results(sweep_dir: Path):
+    import pandas as pd
+
+    from .errors import EnvironmentFailure
+
+    try:
+        return pd.read_csv(sweep_dir / "results.csv")
+    except (OSError, ValueError) as exc:
+        raise EnvironmentFailure(f"{sweep_dir}/results.csv: damaged ({exc})") from None
+
+
+def _sweep_section(sweep_dir: Path, fig_dir: Path) -> Section:
+    from .errors import EnvironmentFailure
     from .plots import sweep_plots
 
-    info = yaml.safe_load((sweep_dir / "sweep.yaml").read_text())
-    results = pd.read_csv(sweep_dir / "results.csv")
-    keys = list(info["grid"])
+    try:
+        info = yaml.safe_load((sweep_dir / "sweep.yaml").read_text())
+        keys = [k for k in info["grid"] if k != "seed"]
+    except (OSError, yaml.YAMLError, KeyError, TypeError) as exc:
+        raise EnvironmentFailure(f"{sweep_dir}/sweep.yaml: damaged ({exc})") from None
+    results = _read_results(sweep_dir)
     sec = Section(f"Sweep {sweep_dir.name}: " + ", ".join(keys))
     sec.paragraphs.append(
-        f"{len(results)} combinations of {html.escape(str(info['spec']))} "
+        f"{len(results)} combinations of {info.get('spec')} "
         f"({'zipped' if info.get('zip') else 'full grid'}); fixed overrides: "
         f"{' '.join(info.get('overrides') or []) or 'none'}.")
-    cols = ["index", *keys, "status", "e0", "e_final", "peak_ratio", "monotone",
-            "first_nonmonotone"]
+    cols = [c for c in ["index", *keys, "status", "e0", "e_final", "peak_ratio", "monotone",
+                        "first_nonmonotone", "cycling", "condition_verdict"]
+            if c in results.columns]
     sec.tables.append(("results", cols, [[_fmt(r[c]) for c in cols]
                                          for _, r in results.iterrows()]))
     good = results[(results["monotone"].astype(str) == "True") &
@@ -161,21 +194,23 @@ def _sweep_section(sweep_dir: Path, fig_dir: Path) -> Section:
 
 def _comparison(dirs, kinds, out: Path) -> Section:
     from .plots import overlay
+    from .results import Result
 
     sec = Section("Comparison")
     rows, runs = [], []
     for d, k in zip(dirs, kinds, strict=True):
         if k != "run":
             continue
-        s = json.loads((d / "summary.json").read_text())
-        spec = _spec(d)
-        label = f"{spec['name']} ({spec['law']['kind']})"
+        res = Result.from_dir(d)
+        s = res.summary
+        label = f"{res.spec.get('name')} ({res.spec.get('law', {}).get('kind')})"
         runs.append((label, d))
-        rows.append([label, s["status"], _fmt(s["e0"]), _fmt(s["e_final"]),
-                     _fmt(s["peak_ratio"]), s["monotone"], _fmt(s.get("condition"))])
+        rows.append([label, res.status, _fmt(s.get("e0")), _fmt(s.get("e_final")),
+                     _fmt(s.get("peak_ratio")), s.get("monotone"), _fmt(s.get("condition")),
+                     _fmt(s.get("condition_verdict"))])
     if rows:
         sec.tables.append(("side by side", ["run", "status", "e0", "e_final", "peak/e0",
-                                            "monotone", "condition"], rows))
+                                            "monotone", "condition", "verdict"], rows))
         sec.figures.append(("convergence of the runs", overlay(runs, out / "overlay.png")))
     return sec
 
@@ -198,7 +233,8 @@ def _html(title: str, sections: list[Section]) -> str:
              f"<h1>{html.escape(title)}</h1>"]
     for sec in sections:
         parts.append(f"<h2>{html.escape(sec.title)}</h2>")
-        parts += [f"<p>{p}</p>" for p in sec.paragraphs]
+        # every string from a spec or a command line is escaped; **bold** is ours
+        parts += [f"<p>{_bold(html.escape(p))}</p>" for p in sec.paragraphs]
         for caption, header, rows in sec.tables:
             parts.append(f"<table><caption>{html.escape(caption)}</caption><tr>"
                          + "".join(f"<th>{html.escape(str(h))}</th>" for h in header) + "</tr>")
@@ -214,13 +250,17 @@ def _html(title: str, sections: list[Section]) -> str:
     return "\n".join(parts)
 
 
-def _markdown(title: str, sections: list[Section], out: Path) -> str:
+def _bold(text: str) -> str:
     import re
 
+    return re.sub(r"\*\*(.+?)\*\*", r"<b>\1</b>", text)
+
+
+def _markdown(title: str, sections: list[Section], out: Path) -> str:
     lines = [f"# {title}", ""]
     for sec in sections:
         lines += [f"## {sec.title}", ""]
-        lines += [re.sub(r"</?b>", "**", p) + "\n" for p in sec.paragraphs]
+        lines += [p + "\n" for p in sec.paragraphs]
         for caption, header, rows in sec.tables:
             lines += [f"**{caption}**", "", "| " + " | ".join(map(str, header)) + " |",
                       "|" + "---|" * len(header)]

@@ -13,7 +13,6 @@ back. Plots are drawn from a Result, wherever it came from.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 

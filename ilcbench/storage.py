@@ -138,10 +138,13 @@ def spec_hash(spec_yaml: str) -> str:
 # --- directories ----------------------------------------------------------------------------
 
 
-def _os_failure(where, exc: OSError) -> EnvironmentFailure:
-    reason = "no space left on device" if exc.errno == errno.ENOSPC else \
-        (exc.strerror or str(exc))
-    return EnvironmentFailure(f"cannot write results to '{where}': {reason}")
+def _os_failure(where, exc: OSError):
+    """A full disk is the machine's failure (exit 1); a path that cannot hold results (a
+    file, a read-only filesystem, no permission) is the user's (exit 2)."""
+    if exc.errno == errno.ENOSPC:
+        return EnvironmentFailure(f"cannot write results to '{where}': no space left on "
+                                  f"device")
+    return UsageError(f"cannot write results to '{where}': {exc.strerror or exc}")
 
 
 def new_directory(base: Path, name: str) -> Path:

@@ -332,6 +332,7 @@ def run_sweep(p: Plan, out: Path, workers: int | None = None, resume: bool = Fal
     out = Path(out)
     runs = out / "runs"
     if not resume:
+        out.mkdir(parents=True, exist_ok=True)
         write_sweep_files(out, p)
     runs.mkdir(exist_ok=True)
     jobs, rows = [], {}

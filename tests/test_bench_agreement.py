@@ -20,7 +20,7 @@ N, T = 1000, 1.0     # the experiment's 1 ms step, on a shorter trial
 def test_baseline_floor_and_engine_agree(tmp_path):
     r = api.run(config("delchev_pdp"), ["grid.h=null", f"grid.N={N}", f"grid.T={T}",
                                         "iterations=2"], out=tmp_path / "r", plots=False)
-    ilc = [m["max_error"] for m in r.metrics]
+    ilc = list(r.max_errors)
     floor, _ = floor_numba.run(iterations=2, N=N, T=T)
     base, _ = baseline_scipy.run(iterations=2, N=N, T=T)
     assert floor == pytest.approx(ilc, rel=1e-10)      # the same RK4, to round-off

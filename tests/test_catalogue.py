@@ -31,7 +31,7 @@ def test_every_config_runs_and_writes_a_run_directory(run, name):
 def test_linear_plant_matches_lifted_closed_form(run, law, gains):
     """e_{i+1} = (I - P Q) e_i to round-off for a linear discrete plant and linear law."""
     r = run("linear_discrete", f"law.kind={law}", gains, "iterations=6")
-    spec, _, exp = api.prepare(r.path / "spec.yaml")
+    exp = api.prepare(r.path / "spec.yaml")
     from ilcbench.analysis import lifted_law
 
     N, h = exp.engine.N, exp.engine.h
@@ -48,7 +48,7 @@ def test_continuous_linear_sampled_data_matches_zoh_lifted_form(run, tmp_path):
     r = run("linear_discrete", "plant.time=continuous", "plant.A=[[-2, 1], [-1, -2]]",
             "plant.B=[[0], [4]]", "law.kind=sampled_data", "law.gains.L=10",
             "integrator.substeps=20", "iterations=4")
-    _, _, exp = api.prepare(r.path / "spec.yaml")
+    exp = api.prepare(r.path / "spec.yaml")
     from ilcbench.analysis import lifted_law
 
     N, h = exp.engine.N, exp.engine.h
@@ -60,33 +60,33 @@ def test_continuous_linear_sampled_data_matches_zoh_lifted_form(run, tmp_path):
 
 def test_lifted_check_verdicts():
     ok = api.check(config("linear_discrete"))
-    assert ok["verdict"] == "monotonic" and ok["norm"] == pytest.approx(0.650045, abs=1e-5)
-    assert ok["spectral_radius"] == pytest.approx(0.4)
+    assert ok.verdict == "satisfied" and ok.details["norm"] == pytest.approx(0.650045, abs=1e-5)
+    assert ok.details["spectral_radius"] == pytest.approx(0.4)
     growth = api.check(config("linear_discrete"), ["plant.A=[[0.9,0.2],[-0.2,0.9]]",
                                                    "plant.B=[[0.01],[0.1]]", "law.gains.L=60"])
-    assert growth["verdict"] == "asymptotic" and growth["norm"] > 30
+    assert growth.verdict == "asymptotic only" and growth.details["norm"] > 30
     none = api.check(config("linear_discrete"), ["law.gains.L=12"])
-    assert none["verdict"] == "none"
+    assert none.verdict == "violated"
 
 
 def test_delchev_fig4_condition_curve(tmp_path):
     r = api.check(config("delchev_pdp"), plot_dir=tmp_path)
-    z, v = np.array(r["curve"]["z"]), np.array(r["curve"]["value"])
+    z, v = np.array(r.details["curve"]["z"]), np.array(r.details["curve"]["value"])
     assert z[0] == -1 and z[-1] == 1 and np.all(v < 1)           # (11) holds on all of [-1, 1]
-    assert r["value"] == pytest.approx(0.9332, abs=1e-4) and r["verdict"] == "satisfied"
+    assert r.value == pytest.approx(0.9332, abs=1e-4) and r.verdict == "satisfied"
     assert (tmp_path / "delchev_pdp_condition.png").stat().st_size > 10_000
 
 
 def test_delchev_literal_reading_initial_error(run):
     """Kp = 1, Kv = 8: the literal Table 1 gives e_0^max = 0.08617 rad (paper: 0.06028)."""
     r = run("delchev_pdp", "iterations=0")
-    assert r.metrics[0]["max_error"] == pytest.approx(0.08617, abs=5e-6)
+    assert r.max_errors[0] == pytest.approx(0.08617, abs=5e-6)
 
 
 def test_delchev_matched_reading_reproduces_fig7b(run):
     """No Coulomb mismatch: e_0^max ~ 11 % below the paper's, then fast monotone decrease."""
     r = run("delchev_pdp_matched", "iterations=12")
-    e = np.array([m["max_error"] for m in r.metrics])
+    e = r.max_errors
     assert e[0] == pytest.approx(0.05337, abs=5e-5)
     assert 0.85 < e[0] / 0.06028 < 0.92
     assert r.summary["monotone"] and e[10] < 1e-6
@@ -101,7 +101,7 @@ def test_delchev_fig7a_large_lp_exceeds_initial_error(run):
 
 def test_online_inertia_reading_runs_and_converges(run):
     r = run("delchev_pdp_matched", "law.inertia_at=current", "iterations=8")
-    e = [m["max_error"] for m in r.metrics]
+    e = list(r.max_errors)
     assert e[-1] < 1e-3 * e[0]
     u = read_trials(r.path / "trials.h5")["u"]
     assert not np.allclose(u[1], u[2])    # the stored u is what was applied on line
@@ -110,15 +110,15 @@ def test_online_inertia_reading_runs_and_converges(run):
 def test_hold_versus_linear_interpolation_option(run):
     a = run("delchev_pdp_matched", "law.interpolation=hold", "iterations=3")
     b = run("delchev_pdp_matched", "law.interpolation=linear", "iterations=3")
-    assert a.metrics[0]["max_error"] == b.metrics[0]["max_error"]   # u_0 = 0 either way
-    assert a.metrics[3]["max_error"] != b.metrics[3]["max_error"]
+    assert a.max_errors[0] == b.max_errors[0]   # u_0 = 0 either way
+    assert a.max_errors[3] != b.max_errors[3]
 
 
 def test_wang_scara_learns(run):
     r = run("wang_scara", "iterations=5")
-    e = [m["max_error"] for m in r.metrics]
+    e = list(r.max_errors)
     assert e[-1] < 0.2 * e[0]
-    assert [c for c in r.metrics[0] if c.startswith("max_")] == ["max_error", "max_q1", "max_q2"]
+    assert [c for c in r.columns if c.startswith("max_")] == ["max_error", "max_q1", "max_q2"]
 
 
 def test_wang_scara_reference_is_continuous_and_consistent():
@@ -179,22 +179,22 @@ def test_csv_reference_problems_name_the_file(tmp_path):
 def test_check_covers_every_law(law, extra):
     r = api.check(config("wang_anticipatory"), [f"law.kind={law}", *extra])
     if law == "p_type":
-        assert r["verdict"] == "unknown"
+        assert r.verdict == "not applicable" and "P-type" in r.reason
     else:
-        assert r["verdict"] in ("satisfied", "violated") and r["value"] >= 0
+        assert r.verdict in ("satisfied", "violated") and r.value >= 0
 
 
 def test_d_type_condition_by_hand():
     """||1 - l_omega g_x B|| with g_x B = 1/(n J) = 1/0.12 for the standard link."""
     r = api.check(config("wang_anticipatory"), ["law.kind=d_type", "law.gains.L=[[0.0, 0.1]]"])
-    assert r["value"] == pytest.approx(abs(1 - 0.1 / 0.12))
+    assert r.value == pytest.approx(abs(1 - 0.1 / 0.12))
 
 
 def test_plugin_plant_from_examples(tmp_path, monkeypatch):
     monkeypatch.syspath_prepend(str(ROOT / "examples"))
     r = api.run(ROOT / "examples" / "pendulum.yaml", ["iterations=5"], out=tmp_path / "p",
                 plots=False)
-    e = [m["max_error"] for m in r.metrics]
+    e = list(r.max_errors)
     assert r.status == "completed" and e[-1] < 0.3 * e[0] and r.summary["monotone"]
     sys.modules.pop("damped_pendulum", None)
 
@@ -222,7 +222,7 @@ def test_check_json_and_plot(tmp_path):
     proc = cli("check", config("delchev_pdp"), "--json", "--plot-dir", tmp_path)
     assert proc.returncode == 0, proc.stderr
     result = json.loads(proc.stdout)
-    assert result["verdict"] == "satisfied" and len(result["curve"]["z"]) == 401
+    assert result["verdict"] == "satisfied" and len(result["details"]["curve"]["z"]) == 401
     assert (tmp_path / "delchev_pdp_condition.png").exists()
     proc = cli("check", config("wang_scara"), "--box-position", "0", "--box-rate", "0")
     assert proc.returncode == 0 and "value:     0.987" in proc.stdout
@@ -233,7 +233,7 @@ def test_discrete_plant_reruns_from_its_resolved_spec(run):
     a = run("wang_discrete", "iterations=2")
     assert "method: euler" in (a.path / "spec.yaml").read_text()
     b = run(a.path / "spec.yaml")
-    assert [m["max_error"] for m in a.metrics] == [m["max_error"] for m in b.metrics]
+    assert list(a.max_errors) == list(b.max_errors)
 
 
 @pytest.mark.parametrize("N, stalls", [(6260, True), (6265, False)])

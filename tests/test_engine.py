@@ -8,9 +8,10 @@ from scipy.integrate import solve_ivp
 
 from ilcbench.engine import Engine
 from ilcbench.feedback import FEEDBACK
+from ilcbench.laws.base import feedforward
 from ilcbench.plants import PLANTS
 from ilcbench.references import REFERENCES
-from ilcbench.spec import Grid
+from ilcbench.schema import Grid
 
 
 def _engine(plant_kind, plant_opts, feedback_kind, fb_opts, ref_kind, T, h, substeps,
@@ -22,7 +23,8 @@ def _engine(plant_kind, plant_opts, feedback_kind, fb_opts, ref_kind, T, h, subs
     ref_cls = REFERENCES.get(ref_kind)
     grid = Grid(T=T, h=h)
     ref = ref_cls(ref_cls.Spec(kind=ref_kind), None, grid.dt)
-    eng = Engine(plant, fb, ref, grid, "rk4", substeps, interpolation, np.full(plant.nu, np.inf))
+    eng = Engine(plant, fb, ref, grid, "rk4", substeps, interpolation, np.full(plant.nu, np.inf),
+                 feedforward)
     return plant, ref, eng, grid
 
 
@@ -103,7 +105,7 @@ def _integrator(interpolation):
     ref = REFERENCES.get("expression")(REFERENCES.get("expression").Spec(
         kind="expression", position=["0*t"]), None, 0.1)
     return Engine(plant, fb, ref, Grid(T=1.0, h=0.1), "rk4", 3, interpolation,
-                  np.full(1, np.inf))
+                  np.full(1, np.inf), feedforward)
 
 
 def test_zero_order_hold_is_held_to_the_sample():
@@ -145,7 +147,8 @@ def test_every_plant_runs_a_trial(kind):
     grid = Grid(T=1.0, h=0.01)
     ref = ref_cls(ref_cls.Spec(kind=ref_kind), None, grid.dt)
     method = "euler" if kind == "single_link_discrete" else "rk4"
-    eng = Engine(plant, fb, ref, grid, method, 1, "linear", np.full(plant.nu, np.inf))
+    eng = Engine(plant, fb, ref, grid, method, 1, "linear", np.full(plant.nu, np.inf),
+                 feedforward)
     data = eng.run(np.full((grid.n + 1, plant.nu), 0.01), np.zeros(plant.nx),
                    np.zeros((grid.n, plant.nx)))
     assert data.ok and np.all(np.isfinite(data.x))

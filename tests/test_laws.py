@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ilcbench.laws import LAWS, Measured
+from ilcbench.laws import LAWS
+from ilcbench.measurement import Measured
 from ilcbench.plants import PLANTS
-from ilcbench.spec import Grid
+from ilcbench.schema import Grid
 
 GRID = Grid(T=0.5, h=0.1)   # samples k = 0..5
 N = GRID.n
@@ -42,14 +43,13 @@ def test_sampled_data_law_42_by_hand_with_saturation():
     u = np.array([[0.1], [0.2], [0.3], [0.9], [-0.8], [0.0]])
     e = np.array([[0.0, 0.0], [0.1, 0.2], [0.0, -0.4], [0.05, 0.1], [0.3, 0.0], [-0.2, -1.0]])
     m = Measured(t=np.arange(6) * 0.1, h=0.1, e=e, edot=np.zeros_like(e), x=np.zeros((6, 2)))
-    u_next, w = law.update(u, m)
+    u_next = law.update(u, m)
     by_hand = [0.1 + 2 * 0.1 + 0.5 * 0.2,        # 0.4
                0.2 + 2 * 0.0 + 0.5 * -0.4,       # 0.0
                0.3 + 2 * 0.05 + 0.5 * 0.1,       # 0.45
                min(0.9 + 2 * 0.3 + 0.0, 1.0),    # 1.5 -> saturated at sigma = 1
                max(-0.8 + 2 * -0.2 + 0.5 * -1.0, -1.0),  # -1.7 -> -1
                0.0 + 2 * -0.2 + 0.5 * -1.0]      # last sample: end-of-trial value e(N)
-    assert w is None
     np.testing.assert_allclose(u_next[:, 0], np.clip(by_hand, -1, 1), atol=1e-15)
 
 
@@ -59,7 +59,7 @@ def test_anticipatory_end_of_trial_rule_34():
     e = np.zeros((6, 2))
     e[:, 0] = [0, 1, 2, 3, 4, 5]
     m = Measured(t=np.arange(6) * 0.1, h=0.1, e=e, edot=np.zeros_like(e), x=np.zeros((6, 2)))
-    u_next, _ = law.update(np.zeros((6, 1)), m)
+    u_next = law.update(np.zeros((6, 1)), m)
     np.testing.assert_array_equal(u_next[:, 0], [2, 3, 4, 5, 5, 5])
 
 
@@ -89,7 +89,7 @@ def test_error_shift_laws_by_hand(kind):
         "sampled_data": u[:, 0] + m.e[nxt] @ L[0],                                # (42)
         "one_step": u[:, 0] + m.e[nxt] @ L[0],                                    # W98 (3)
     }[kind]
-    u_next, _ = law.update(u, m)
+    u_next = law.update(u, m)
     np.testing.assert_allclose(u_next[:, 0], expect, atol=1e-13)
 
 
@@ -99,7 +99,7 @@ def test_time_varying_gain():
     law = make("one_step", plant, gains={"L": Lk})
     e = np.ones((N + 1, 2))
     m = Measured(t=np.arange(N + 1) * 0.1, h=0.1, e=e, edot=e, x=np.zeros((N + 1, 2)))
-    u_next, _ = law.update(np.zeros((N + 1, 1)), m)
+    u_next = law.update(np.zeros((N + 1, 1)), m)
     np.testing.assert_array_equal(u_next[:, 0], np.arange(N + 1) + 1.0)
 
 
@@ -113,11 +113,13 @@ def test_model_based_pdp_by_hand(inertia_at):
     law = make("model_based_pdp", plant, gains={"lp": 2.0, "lv": [8.0, 4.0]},
                inertia_at=inertia_at)
     w = m.ep_ddot + np.array([8.0, 4.0]) * m.ep_dot + 2.0 * m.ep
-    u_next, online = law.update(u, m)
-    if inertia_at == "current":
-        np.testing.assert_array_equal(u_next, u)
-        np.testing.assert_allclose(online, w)
+    drive = law.update(u, m)
+    if inertia_at == "current":         # the drive carries u and w; A^(q(t)) w is on line
+        assert drive.shape == (N + 1, 4)
+        np.testing.assert_array_equal(drive[:, :2], u)
+        np.testing.assert_allclose(drive[:, 2:], w)
         return
+    u_next = drive
     v = ModelA = plant.model_values
     expect = []
     for k in range(N + 1):
@@ -138,7 +140,9 @@ def test_gain_forms(value, shape):
 
 
 def test_gain_shape_mismatch_is_a_clear_error():
+    from ilcbench.errors import Invalid
     from ilcbench.laws.base import as_gain
 
-    with pytest.raises(ValueError, match="gain matrix must be 2x4"):
+    with pytest.raises(Invalid, match="gain matrix must be 2x4") as info:
         as_gain([[1, 2]], 2, 4, 3, "L")
+    assert info.value.problems[0].loc == ("gains", "L")     # located, not parsed back

@@ -112,7 +112,7 @@ def test_state_blow_up_in_the_kernel_is_divergence(run):
     with h5py.File(r.path / "trials.h5") as f:
         for name in f["iterations"]:
             assert np.all(np.isfinite(f["iterations"][name][()]))
-        assert f["iterations"]["x"].shape[0] == len(r.metrics) == \
+        assert f["iterations"]["x"].shape[0] == len(r.max_errors) == \
             read_json(r.path / "meta.json")["iterations_completed"]
 
 

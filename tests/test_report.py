@@ -53,7 +53,7 @@ def test_report_files(results, which):
     for png in pngs:
         assert str(png.relative_to(out)) in md
     if which == "run":
-        assert "convergence condition value 0.9332: satisfied" in html
+        assert "convergence condition Delchev 2012 (5)/(11): value 0.9332 satisfied" in html
         assert "metrics per iteration" in html and "tracking error over the trial" in html
     if which == "sweep":
         assert "best monotone combinations by final error" in html

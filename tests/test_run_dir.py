@@ -24,12 +24,18 @@ def test_complete_run_directory(run):
                 "status", "iterations_completed", "timings"):
         assert key in meta
     assert meta["status"] == "completed" and meta["iterations_completed"] == 6
-    assert set(meta["timings"]) == {"simulate_s", "update_s", "write_s", "plot_s"}
+    assert set(meta["timings"]) == {"simulate_s", "update_s", "write_s", "plot_s",
+                                    "condition_s"}
     assert {"numpy", "numba", "h5py"} <= set(meta["versions"])
     summary = read_json(p / "summary.json")
     for key in ("e0", "e_final", "e_peak", "peak_ratio", "monotone", "first_nonmonotone",
                 "iterations", "status", "condition"):
         assert key in summary
+    # defect 9: how many trials ran, beside the learning updates between them
+    assert summary["trials"] == 6 and summary["iterations"] == 5
+    assert summary["condition_verdict"] == "satisfied"
+    assert summary["condition_equation"] == "Wang 2000 (43)"
+    assert summary["monotone_tolerance"] == 1e-6
     m = pd.read_csv(p / "metrics.csv")
     assert list(m.columns) == ["iteration", "max_error", "rms_error", "max_theta_l",
                                "rms_theta_l"]
@@ -41,7 +47,13 @@ def test_complete_run_directory(run):
             ds = f["iterations"][name]
             assert ds.shape == (6, 61, width) and ds.chunks == (1, 61, width)
             assert ds.compression == "gzip"
-        assert f.attrs["schema_version"] == 1
+            # defect 9: every dataset names its axes, channels and units
+            assert list(ds.attrs["axes"]) == ["iteration", "sample", "channel"]
+            assert len(ds.attrs["channels"]) == len(ds.attrs["units"]) == width
+        assert list(f["iterations"]["y"].attrs["units"]) == ["rad", "rad/s"]
+        assert list(f["iterations"]["u"].attrs["channels"]) == ["u"]
+        assert f["time"].attrs["units"] == "s"
+        assert f.attrs["schema_version"] == 2
         assert "sampled_data" in f.attrs["spec"]
         assert list(f.attrs["output_channels"]) == ["theta_l", "omega_l"]
         e = f["iterations"]["e"][()]
@@ -112,8 +124,8 @@ def test_divergence_stops_keeps_completed_iterations_and_exits_1(tmp_path):
 
 def test_tolerance_stops_early(run):
     r = run("wang_discrete", "stop.tolerance=1e-6")
-    assert r.status == "completed" and r.metrics[-1]["max_error"] <= 1e-6
-    assert len(r.metrics) < 31
+    assert r.status == "completed" and r.max_errors[-1] <= 1e-6
+    assert len(r.max_errors) < 31
 
 
 def test_help_does_not_import_heavy_libraries():

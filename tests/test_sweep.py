@@ -71,14 +71,24 @@ def test_results_do_not_depend_on_the_number_of_workers(tmp_path):
     assert (tmp_path / "w1" / "plots" / "heatmap_e_final.png").exists()
 
 
-def test_a_failing_combination_is_a_row_and_exit_1(tmp_path):
+def test_an_invalid_combination_is_refused_before_anything_runs(tmp_path):
     proc = cli("sweep", config("wang_anticipatory"), "law.gains.L=[[2,2]],[[2,2,2]]",
                "--set", "iterations=2", "--workers", "1", "--out", tmp_path / "f")
-    assert proc.returncode == 1
-    rows = pd.read_csv(tmp_path / "f" / "results.csv")
-    assert list(rows["status"]) == ["completed", "failed"]
-    assert "gain matrix must be 1x2" in rows["error"][1]
-    assert "1 failed" in proc.stdout
+    assert proc.returncode == 2 and "gain matrix must be 1x2" in proc.stderr
+    assert "override 'law.gains.L=[[2, 2, 2]]'" in proc.stderr
+    assert not (tmp_path / "f").exists()
+    dry = cli("sweep", config("wang_anticipatory"), "law.gains.L=[[2,2]],[[2,2,2]]", "--dry-run")
+    assert dry.returncode == 2 and "gain matrix must be 1x2" in dry.stderr
+
+
+def test_a_combination_failing_at_run_time_is_a_row_and_exit_1(tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(ROOT / "tests"))
+    p = sw.plan(config("linear_discrete"), ["law.gains.L=1,-1"],
+                ["law.kind=_plugins:FailsWhenNegative", "iterations=2"], False)
+    result = sw.run_sweep(p, tmp_path / "f", workers=1)
+    assert [r["status"] for r in result["results"]] == ["completed", "failed"]
+    assert "cannot learn with a negative gain" in result["results"][1]["error"]
+    assert result["failed"] == 1
 
 
 def test_diverged_combination_is_a_result_not_a_failure(tmp_path):

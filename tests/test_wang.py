@@ -17,7 +17,7 @@ def test_sampled_data_anticipatory_converges(run):
     """Wang 2000 Theorem 3 at the sampling instants: the input reaches a fixed point of (42)
     and the position error falls by orders of magnitude within a few trials."""
     r = run("wang_anticipatory")
-    e = np.array([m["max_error"] for m in r.metrics])
+    e = r.max_errors
     assert r.status == "completed" and r.summary["condition"] == pytest.approx(1 / 6)
     assert e[0] == pytest.approx(np.pi / 2)            # u0 = 0: the link never moves
     assert e[5] < 1e-2 * e[0]                           # "converges nicely ... a few times"
@@ -36,7 +36,7 @@ def test_sampled_data_anticipatory_converges(run):
 def test_one_step_discrete_converges_to_zero(run):
     """Wang 1998 Theorem, no noise: e -> 0 (to round-off) on the Euler-discretised link."""
     r = run("wang_discrete")
-    e = np.array([m["max_error"] for m in r.metrics])
+    e = r.max_errors
     assert r.status == "completed" and r.summary["monotone"]
     assert e[10] < 1e-5 * e[0]
     assert e[-1] < 1e-13
@@ -68,7 +68,7 @@ def test_theorem_4_error_bound_grows_with_the_noise(run):
         r = run("wang_anticipatory_noisy", f"noise.disturbance.bound=[0,{10 * s}]",
                 f"noise.output.bound=[{1e-3 * s},{1e-2 * s}]",
                 f"noise.reset.bound=[{1e-2 * s},0]", "iterations=40")
-        e = np.array([m["max_error"] for m in r.metrics])
+        e = r.max_errors
         assert e[-20:].max() < 0.2 * e[0]          # it still learns
         floors.append(e[-20:].mean())
     floors = np.array(floors)
