@@ -265,9 +265,10 @@ def sweep(spec: Annotated[Path | None, typer.Argument(
                                   progress=progress.set if progress.bar else None,
                                   plots=run_plots)
         from .plots import sweep_plots
+        from .results import load_sweep
 
         try:
-            sweep_plots(out)
+            sweep_plots(load_sweep(out), out / "plots")
         except Exception as exc:  # noqa: BLE001 - a figure never costs the sweep
             _warn([f"the sweep figures failed: {type(exc).__name__}: {exc}"])
     except sw.SweepInterrupted as stop:

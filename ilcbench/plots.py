@@ -90,15 +90,12 @@ def error_figure(result):
     return fig
 
 
-def overlay(runs: list[tuple[str, Path]], path: Path) -> Path:
-    """Convergence curves of several runs on one axis (consistent colours by position)."""
-    from .storage import read_metrics
-
+def overlay(runs: list[tuple[str, dict]], path: Path) -> Path:
+    """Convergence curves of several runs (label, metrics columns) on one axis."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 3.8))
     cmap = plt.get_cmap("tab10")
-    for i, (label, run_dir) in enumerate(runs):
-        m = read_metrics(Path(run_dir) / "metrics.csv")
+    for i, (label, m) in enumerate(runs):
         ax.semilogy(m["iteration"], m["max_error"], "o-", ms=2.5, lw=1.2, color=cmap(i % 10),
                     label=label)
     ax.set_xlabel("iteration $l$")
@@ -234,20 +231,16 @@ def condition_curve(condition, out_dir: Path, name: str) -> Path:
     return _save(fig, path)
 
 
-def sweep_plots(sweep_dir: Path, plot_dir: Path | None = None) -> list[Path]:
-    """Curve families (Delchev Figs. 6-7) and, for two swept keys, heat maps."""
-    import pandas as pd
-    import yaml
-
-    sweep_dir = Path(sweep_dir)
-    plot_dir = Path(plot_dir) if plot_dir else sweep_dir / "plots"
-    info = yaml.safe_load((sweep_dir / "sweep.yaml").read_text())
-    results = pd.read_csv(sweep_dir / "results.csv")
-    keys = list(info["grid"])
+def sweep_plots(sweep, plot_dir: Path) -> list[Path]:
+    """Curve families (Delchev Figs. 6-7) and, for two swept keys, heat maps, from a
+    :class:`~ilcbench.results.SweepData`."""
+    plot_dir = Path(plot_dir)
+    info, results = sweep.info, sweep.results
+    keys = [k for k in info["grid"] if k != "seed"]
     plot_dir.mkdir(parents=True, exist_ok=True)
     fixed = " ".join(o for o in info.get("overrides") or [] if not o.startswith("iterations"))
-    title = f"{Path(info['spec']).stem}" + (f": {fixed}" if fixed else "")
-    out = [sweep_curves(sweep_dir, results, keys, plot_dir / "curves.png", title)]
+    title = f"{Path(str(info.get('spec'))).stem}" + (f": {fixed}" if fixed else "")
+    out = [sweep_curves(sweep, keys, plot_dir / "curves.png", title)]
     if len(keys) == 2 and not info.get("zip"):
         for metric in ("e_final", "peak_ratio"):
             out.append(sweep_heatmap(results, keys, metric, plot_dir / f"heatmap_{metric}.png"))
@@ -258,18 +251,16 @@ def _label(row, keys) -> str:
     return ", ".join(f"{k.split('.')[-1]}={row[k]}" for k in keys)
 
 
-def sweep_curves(sweep_dir, results, keys, path: Path, title: str = "") -> Path:
-    from .storage import read_metrics
-
+def sweep_curves(sweep, keys, path: Path, title: str = "") -> Path:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 3.8))
     cmap = plt.get_cmap("viridis")
+    results = sweep.results
     n = max(1, len(results) - 1)
     for i, row in results.iterrows():
-        metrics_path = sweep_dir / row["run"] / "metrics.csv"
-        if not metrics_path.exists():
+        m = sweep.metrics.get(row["run"])
+        if m is None:
             continue
-        m = read_metrics(metrics_path)
         style = "-" if row.get("monotone") in (True, "True") else "--"
         ax.semilogy(m["iteration"], m["max_error"], style, marker="o", ms=2.5, lw=1.2,
                     color=cmap(i / n), label=_label(row, keys))

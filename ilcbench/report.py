@@ -9,7 +9,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from .errors import UsageError
 
@@ -140,32 +139,18 @@ def pd_concat(*frames):
 
 
 def _meta(run_dir: Path) -> dict:
-    from .storage import read_json
+    from .results import read_json
 
     return read_json(run_dir / "meta.json")
 
 
-def _read_results(sweep_dir: Path):
-    import pandas as pd
-
-    from .errors import EnvironmentFailure
-
-    try:
-        return pd.read_csv(sweep_dir / "results.csv")
-    except (OSError, ValueError) as exc:
-        raise EnvironmentFailure(f"{sweep_dir}/results.csv: damaged ({exc})") from None
-
-
 def _sweep_section(sweep_dir: Path, fig_dir: Path) -> Section:
-    from .errors import EnvironmentFailure
     from .plots import sweep_plots
+    from .results import load_sweep
 
-    try:
-        info = yaml.safe_load((sweep_dir / "sweep.yaml").read_text())
-        keys = [k for k in info["grid"] if k != "seed"]
-    except (OSError, yaml.YAMLError, KeyError, TypeError) as exc:
-        raise EnvironmentFailure(f"{sweep_dir}/sweep.yaml: damaged ({exc})") from None
-    results = _read_results(sweep_dir)
+    sweep = load_sweep(sweep_dir)
+    info, results = sweep.info, sweep.results
+    keys = [k for k in info["grid"] if k != "seed"]
     sec = Section(f"Sweep {sweep_dir.name}: " + ", ".join(keys))
     sec.paragraphs.append(
         f"{len(results)} combinations of {info.get('spec')} "
@@ -187,7 +172,7 @@ def _sweep_section(sweep_dir: Path, fig_dir: Path) -> Section:
                            "monotone)",
              "heatmap_e_final.png": "final max error (hatched: not monotone)",
              "heatmap_peak_ratio.png": "peak / initial error (hatched: not monotone)"}
-    for path in sweep_plots(sweep_dir, fig_dir):
+    for path in sweep_plots(sweep, fig_dir):
         sec.figures.append((names.get(path.name, path.stem), path))
     return sec
 
@@ -204,7 +189,7 @@ def _comparison(dirs, kinds, out: Path) -> Section:
         res = Result.from_dir(d)
         s = res.summary
         label = f"{res.spec.get('name')} ({res.spec.get('law', {}).get('kind')})"
-        runs.append((label, d))
+        runs.append((label, res.columns))
         rows.append([label, res.status, _fmt(s.get("e0")), _fmt(s.get("e_final")),
                      _fmt(s.get("peak_ratio")), s.get("monotone"), _fmt(s.get("condition")),
                      _fmt(s.get("condition_verdict"))])

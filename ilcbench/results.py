@@ -13,15 +13,19 @@ back. Plots are drawn from a Result, wherever it came from.
 
 from __future__ import annotations
 
+import fcntl
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from .errors import EnvironmentFailure
 from .signals import EXIT_CODES
 
 STATUS_EXIT = {"completed": 0, "diverged": 1, "failed": 1, "killed": 1} | EXIT_CODES
 TRAJECTORIES = ("u", "u_fb", "y", "e", "x")
+LOCK = ".lock"      # held by the process writing a run directory (see ilcbench.storage)
 
 
 @dataclass
@@ -92,8 +96,6 @@ class Result:
         """The kept trajectories (read from ``trials.h5`` on first use for a run on disk)."""
         if self._trials is None and self.path is not None and \
                 (Path(self.path) / "trials.h5").exists():
-            from .storage import read_trials
-
             self._trials = read_trials(Path(self.path) / "trials.h5")
         return self._trials
 
@@ -123,8 +125,6 @@ class Result:
     def from_dir(cls, path: str | Path) -> Result:
         """A run directory read back (metrics, summary, meta; trajectories on first use).
         A damaged file is an :class:`~ilcbench.errors.EnvironmentFailure` naming it."""
-        from .storage import read_json, read_metrics, read_spec_yaml, run_status
-
         path = Path(path)
         summary = read_json(path / "summary.json")
         meta = read_json(path / "meta.json")
@@ -136,3 +136,132 @@ class Result:
                   condition=meta.get("condition"))
         res.info = meta.get("channels") or {}
         return res
+
+
+# --- reading a run directory ----------------------------------------------------------
+
+
+def read_json(path: Path) -> dict:
+    """A JSON file of a run or sweep; a missing or damaged one is a clear error."""
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise EnvironmentFailure(f"{path}: missing") from None
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise EnvironmentFailure(f"{path}: damaged ({type(exc).__name__}: {exc})") from None
+    if not isinstance(data, dict):
+        raise EnvironmentFailure(f"{path}: damaged (not a JSON object)")
+    return data
+
+
+def read_spec_yaml(path: Path) -> dict:
+    import yaml
+
+    try:
+        data = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise EnvironmentFailure(f"{path}: missing") from None
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
+        raise EnvironmentFailure(f"{path}: damaged ({type(exc).__name__})") from None
+    if not isinstance(data, dict):
+        raise EnvironmentFailure(f"{path}: damaged (not a spec)")
+    return data
+
+
+def read_metrics(path: Path) -> dict[str, np.ndarray]:
+    """metrics.csv as columns of floats (``iteration`` as integers). A torn last line (a
+    process killed while appending it) is dropped; anything else damaged is an error."""
+    try:
+        lines = Path(path).read_text(encoding="utf-8").splitlines()
+    except FileNotFoundError:
+        raise EnvironmentFailure(f"{path}: missing") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise EnvironmentFailure(f"{path}: damaged ({exc})") from None
+    if not lines:
+        raise EnvironmentFailure(f"{path}: empty (no header)")
+    header = lines[0].split(",")
+    if header[:2] != ["iteration", "max_error"]:
+        raise EnvironmentFailure(f"{path}: damaged (unexpected header)")
+    rows = [line.split(",") for line in lines[1:]]
+    if rows and len(rows[-1]) != len(header):
+        rows.pop()                              # torn by a kill while appending
+    try:
+        columns = {name: np.array([float(r[j]) for r in rows]) for j, name in enumerate(header)}
+    except (ValueError, IndexError):
+        raise EnvironmentFailure(f"{path}: damaged (a row is not numbers)") from None
+    columns["iteration"] = columns["iteration"].astype(int)
+    return columns
+
+
+def run_status(run_dir: Path, meta: dict) -> str:
+    """The status of a run directory: ``killed`` when meta.json says running but no process
+    holds its lock any more."""
+    status = meta.get("status", "unknown")
+    if status != "running":
+        return status
+    lock = Path(run_dir) / LOCK
+    try:
+        with open(lock) as fh:
+            try:
+                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                return "running"            # its writer holds the lock: alive
+            return "killed"
+    except OSError:
+        return "killed"                     # no lock file: the writer never got that far
+
+
+def read_trials(path: Path) -> Trials:
+    """Everything in a trials.h5 as a :class:`~ilcbench.results.Trials`."""
+    import h5py
+
+    try:
+        f = h5py.File(path, "r")
+    except OSError:
+        try:
+            f = h5py.File(path, "r", libver="latest", swmr=True)
+        except OSError as exc:
+            raise EnvironmentFailure(f"{path}: cannot be read ({exc})") from None
+    with f:
+        attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
+        data = {name: f["iterations"][name][()] for name in f["iterations"]
+                if name in TRAJECTORIES}
+        count = min((v.shape[0] for v in data.values()), default=0)
+        info = {k: [str(c) for c in attrs.get(k, [])] for k in
+                ("output_channels", "input_channels", "state_channels", "tracked_channels")}
+        info["units"] = json.loads(attrs.get("units", "{}") or "{}")
+        return Trials(f["time"][()], f["reference"][()], list(range(count)),
+                      {k: v[:count] for k, v in data.items()}, info | {"attrs": attrs})
+
+
+@dataclass
+class SweepData:
+    """A sweep directory read back: its plan, results table and each run's metrics."""
+
+    path: Path
+    info: dict
+    results: object                 # pandas DataFrame of results.csv
+    metrics: dict                   # "runs/NNN-..." -> metrics columns
+
+
+def load_sweep(sweep_dir: str | Path) -> SweepData:
+    import pandas as pd
+    import yaml
+
+    sweep_dir = Path(sweep_dir)
+    try:
+        info = yaml.safe_load((sweep_dir / "sweep.yaml").read_text(encoding="utf-8"))
+        if not isinstance(info, dict) or not isinstance(info.get("grid"), dict):
+            raise ValueError("no grid")
+    except (OSError, UnicodeDecodeError, yaml.YAMLError, ValueError) as exc:
+        raise EnvironmentFailure(f"{sweep_dir}/sweep.yaml: damaged ({exc})") from None
+    try:
+        results = pd.read_csv(sweep_dir / "results.csv")
+    except (OSError, ValueError) as exc:
+        raise EnvironmentFailure(f"{sweep_dir}/results.csv: damaged ({exc})") from None
+    metrics = {}
+    for run in results.get("run", []):
+        path = sweep_dir / str(run) / "metrics.csv"
+        if path.exists():
+            metrics[run] = read_metrics(path)
+    return SweepData(sweep_dir, info, results, metrics)

@@ -28,10 +28,9 @@ import numpy as np
 
 from .errors import EnvironmentFailure, UsageError
 from .loop import Observer
-from .results import TRAJECTORIES, Trials
+from .results import LOCK, TRAJECTORIES
 
 SCHEMA_VERSION = 2
-LOCK = ".lock"
 
 
 # --- small files ----------------------------------------------------------------------------
@@ -73,62 +72,10 @@ def _jsonable(obj):
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
 
 
-def read_json(path: Path) -> dict:
-    """A JSON file of a run or sweep; a missing or damaged one is a clear error."""
-    try:
-        data = json.loads(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise EnvironmentFailure(f"{path}: missing") from None
-    except (OSError, UnicodeDecodeError, ValueError) as exc:
-        raise EnvironmentFailure(f"{path}: damaged ({type(exc).__name__}: {exc})") from None
-    if not isinstance(data, dict):
-        raise EnvironmentFailure(f"{path}: damaged (not a JSON object)")
-    return data
-
-
-def read_spec_yaml(path: Path) -> dict:
-    import yaml
-
-    try:
-        data = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise EnvironmentFailure(f"{path}: missing") from None
-    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
-        raise EnvironmentFailure(f"{path}: damaged ({type(exc).__name__})") from None
-    if not isinstance(data, dict):
-        raise EnvironmentFailure(f"{path}: damaged (not a spec)")
-    return data
-
-
 def csv_line(values) -> str:
     """One CSV line; floats as repr (they read back exactly)."""
     return ",".join("" if v is None else repr(v) if isinstance(v, float) else str(v)
                     for v in values) + "\n"
-
-
-def read_metrics(path: Path) -> dict[str, np.ndarray]:
-    """metrics.csv as columns of floats (``iteration`` as integers). A torn last line (a
-    process killed while appending it) is dropped; anything else damaged is an error."""
-    try:
-        lines = Path(path).read_text(encoding="utf-8").splitlines()
-    except FileNotFoundError:
-        raise EnvironmentFailure(f"{path}: missing") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise EnvironmentFailure(f"{path}: damaged ({exc})") from None
-    if not lines:
-        raise EnvironmentFailure(f"{path}: empty (no header)")
-    header = lines[0].split(",")
-    if header[:2] != ["iteration", "max_error"]:
-        raise EnvironmentFailure(f"{path}: damaged (unexpected header)")
-    rows = [line.split(",") for line in lines[1:]]
-    if rows and len(rows[-1]) != len(header):
-        rows.pop()                              # torn by a kill while appending
-    try:
-        columns = {name: np.array([float(r[j]) for r in rows]) for j, name in enumerate(header)}
-    except (ValueError, IndexError):
-        raise EnvironmentFailure(f"{path}: damaged (a row is not numbers)") from None
-    columns["iteration"] = columns["iteration"].astype(int)
-    return columns
 
 
 def spec_hash(spec_yaml: str) -> str:
@@ -288,24 +235,6 @@ def _now() -> str:
     return dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
 
 
-def run_status(run_dir: Path, meta: dict) -> str:
-    """The status of a run directory: ``killed`` when meta.json says running but no process
-    holds its lock any more."""
-    status = meta.get("status", "unknown")
-    if status != "running":
-        return status
-    lock = Path(run_dir) / LOCK
-    try:
-        with open(lock) as fh:
-            try:
-                fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError:
-                return "running"            # its writer holds the lock: alive
-            return "killed"
-    except OSError:
-        return "killed"                     # no lock file: the writer never got that far
-
-
 class TrialWriter:
     """/time, /reference and /iterations/{u,u_fb,y,e,x}, one chunk per iteration."""
 
@@ -354,26 +283,3 @@ class TrialWriter:
         if self.file:
             self.file.close()
             self.file = None
-
-
-def read_trials(path: Path) -> Trials:
-    """Everything in a trials.h5 as a :class:`~ilcbench.results.Trials`."""
-    import h5py
-
-    try:
-        f = h5py.File(path, "r")
-    except OSError:
-        try:
-            f = h5py.File(path, "r", libver="latest", swmr=True)
-        except OSError as exc:
-            raise EnvironmentFailure(f"{path}: cannot be read ({exc})") from None
-    with f:
-        attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
-        data = {name: f["iterations"][name][()] for name in f["iterations"]
-                if name in TRAJECTORIES}
-        count = min((v.shape[0] for v in data.values()), default=0)
-        info = {k: [str(c) for c in attrs.get(k, [])] for k in
-                ("output_channels", "input_channels", "state_channels", "tracked_channels")}
-        info["units"] = json.loads(attrs.get("units", "{}") or "{}")
-        return Trials(f["time"][()], f["reference"][()], list(range(count)),
-                      {k: v[:count] for k, v in data.items()}, info | {"attrs": attrs})

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ilcbench.storage import read_trials
+from ilcbench.results import read_trials
 
 
 def _u_change(path):
