@@ -128,19 +128,6 @@ def test_tolerance_stops_early(run):
     assert len(r.max_errors) < 31
 
 
-def test_help_does_not_import_heavy_libraries():
-    import subprocess
-    import sys
-
-    code = ("import sys\nfrom ilcbench import cli\nsys.argv=['ilcbench','--help']\n"
-            "try:\n    cli.main()\nexcept SystemExit:\n    pass\n"
-            "print('HEAVY', [m for m in ('numba','scipy','h5py','matplotlib','numpy','pandas')"
-            " if m in sys.modules])")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert "HEAVY []" in out.stdout, out.stdout + out.stderr
-    assert "ilcbench run configs/wang_anticipatory.yaml" in out.stdout
-
-
 def test_version_and_list():
     proc = cli("--version")
     assert proc.returncode == 0 and proc.stdout.startswith("ilcbench ")

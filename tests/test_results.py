@@ -1,0 +1,110 @@
+"""Results as objects (issue 9 part 1): simulate in memory, the same object from disk,
+figures from either."""
+
+from __future__ import annotations
+
+import os
+import stat
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from conftest import ROOT, config
+
+import ilcbench
+from ilcbench import api
+
+
+def test_simulate_returns_a_result_in_memory():
+    res = ilcbench.simulate(config("wang_discrete"), overrides=["iterations=5"])
+    assert res.path is None and res.status == "completed"
+    m = res.metrics
+    assert list(m.columns) == ["iteration", "max_error", "rms_error", "max_theta_l",
+                               "rms_theta_l"]
+    assert list(m["iteration"]) == list(range(6)) and m["iteration"].dtype.kind == "i"
+    assert res.summary["e0"] == m["max_error"][0] and res.summary["trials"] == 6
+    assert res.condition.verdict == "satisfied" and res.summary["condition_verdict"] == \
+        "satisfied"
+    assert res.trials["e"].shape == (6, 61, 2) and res.trials.iterations == list(range(6))
+    np.testing.assert_array_equal(res.trials["e"], res.trials.reference[None] - res.trials["y"])
+    fig = res.plot()
+    assert fig.axes[0].get_xlabel() == "iteration $l$"
+    for kind in ("tracking", "input", "error"):
+        assert res.plot(kind).axes
+
+
+def test_simulate_writes_nothing_in_a_read_only_directory(tmp_path):
+    """Run from a read-only working directory: simulate must not try to write there."""
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    os.chmod(ro, stat.S_IRUSR | stat.S_IXUSR)
+    code = ("import ilcbench, os; r = ilcbench.simulate(%r, ['iterations=2']); "
+            "print(r.status, len(r.max_errors), os.listdir('.'))" % str(config("wang_discrete")))
+    try:
+        env = dict(os.environ, PYTHONDONTWRITEBYTECODE="1")
+        out = subprocess.run([sys.executable, "-c", code], cwd=ro, capture_output=True,
+                             text=True, env=env, timeout=300)
+    finally:
+        os.chmod(ro, stat.S_IRWXU)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["completed", "3", "[]"]
+    assert list(ro.iterdir()) == []
+
+
+def test_run_returns_the_same_result_and_reads_it_back(run):
+    mem = ilcbench.simulate(config("wang_anticipatory_noisy"), ["iterations=3"])
+    disk = run("wang_anticipatory_noisy", "iterations=3")
+    back = api.load_result(disk.path)
+    for res in (disk, back):
+        np.testing.assert_array_equal(res.max_errors, mem.max_errors)
+        assert res.status == "completed"
+    assert back.summary == disk.summary
+    np.testing.assert_array_equal(back.trials["u"], mem.trials["u"])
+    assert back.trials.info["tracked_channels"] == ["theta_l"]
+    assert back.plot().axes[0].get_yscale() == "log"
+
+
+def test_every_completed_iteration_is_identical_in_memory_and_on_disk(run):
+    mem = ilcbench.simulate(config("delchev_pdp_matched"), ["iterations=2"])
+    disk = run("delchev_pdp_matched", "iterations=2")
+    for name in ("u", "u_fb", "y", "e", "x"):
+        assert mem.trials[name].tobytes() == disk.trials[name].tobytes(), name
+
+
+def test_error_figure_floor_follows_the_data():
+    """Defect 2: the noise-free error is exactly 0 at t = 0; the axis must not span 1e-315."""
+    res = ilcbench.simulate(config("wang_discrete"), ["iterations=25"])
+    assert np.min(np.abs(res.trials["e"][:, 0])) == 0.0
+    ax = res.plot("error").axes[0]
+    low, high = ax.get_ylim()
+    assert high / low < 1e14, (low, high)
+    from ilcbench.plots import error_floor
+
+    assert error_floor([0.0, 1e-20, 1.0]) == pytest.approx(1e-12)
+    assert error_floor([0.0, 1e-3, 1.0]) == 1e-3
+
+
+def test_a_failing_figure_never_costs_the_run(run, monkeypatch):
+    from ilcbench import plots
+
+    def broken(result):
+        raise RuntimeError("no fonts")
+
+    monkeypatch.setattr(plots, "convergence_figure", broken)
+    r = run("wang_discrete", "iterations=2", plots=True)
+    meta = __import__("json").loads((r.path / "meta.json").read_text())
+    assert r.status == meta["status"] == "completed"
+    assert any("figures failed" in w for w in meta["warnings"])
+
+
+def test_shipped_readme_quickstart_in_python():
+    """The README's Python example runs as printed (from the repository root)."""
+    code = ("import ilcbench\nres = ilcbench.simulate('configs/delchev_pdp_matched.yaml', "
+            "overrides=['iterations=5'])\nprint(res.summary['status'], "
+            "res.metrics.shape, sorted(res.trials.data))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["completed", "(6,", "7)", "['e',", "'u',", "'u_fb',", "'x',",
+                                  "'y']"]

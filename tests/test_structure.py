@@ -1,0 +1,105 @@
+"""The shape of the code: no import cycles, the compile cache keyed by the kernel sources
+only, no global state changed on import, ``--help`` instant."""
+
+from __future__ import annotations
+
+import ast
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from conftest import ROOT
+
+PACKAGE = ROOT / "ilcbench"
+
+
+def _module_name(path: Path) -> str:
+    parts = path.relative_to(ROOT).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def import_graph() -> dict[str, set[str]]:
+    """Every import between ilcbench's modules, at module level or inside functions."""
+    modules = {_module_name(p): p for p in PACKAGE.rglob("*.py")
+               if "data" not in p.relative_to(PACKAGE).parts}
+    graph = {m: set() for m in modules}
+    for name, path in modules.items():
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        for node in ast.walk(ast.parse(path.read_text())):
+            targets = []
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    anchor = package.split(".")
+                    anchor = anchor[: len(anchor) - node.level + 1]
+                    base = ".".join(anchor + ([base] if base else []))
+                targets = [f"{base}.{a.name}" if f"{base}.{a.name}" in modules else base
+                           for a in node.names]
+            for target in targets:
+                while target and target not in modules:
+                    target = target.rpartition(".")[0]
+                if target and target != name:
+                    graph[name].add(target)
+    return graph
+
+
+def find_cycle(graph):
+    state, stack = {}, []
+
+    def visit(node):
+        state[node] = "open"
+        stack.append(node)
+        for nxt in sorted(graph[node]):
+            if state.get(nxt) == "open":
+                return stack[stack.index(nxt):] + [nxt]
+            if nxt not in state and (found := visit(nxt)):
+                return found
+        stack.pop()
+        state[node] = "done"
+        return None
+
+    for node in sorted(graph):
+        if node not in state and (found := visit(node)):
+            return found
+    return None
+
+
+def test_no_import_cycles():
+    graph = import_graph()
+    assert "ilcbench.spec" in graph and "ilcbench.plants.base" in graph["ilcbench.plants.scara"]
+    assert find_cycle(graph) is None, " -> ".join(find_cycle(graph))
+
+
+def test_the_cycle_finder_finds_cycles():
+    assert find_cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
+    assert find_cycle({"a": {"b"}, "b": set()}) is None
+
+
+def test_compile_cache_is_keyed_by_the_kernel_sources_only():
+    from ilcbench import jit
+
+    names = {p.relative_to(PACKAGE).as_posix() for p in jit.kernel_sources()}
+    assert {"engine.py", "jit.py", "feedback.py", "plants/scara.py", "plants/base.py",
+            "laws/model_based.py", "laws/base.py"} <= names
+    assert not names & {"cli.py", "api.py", "spec.py", "report.py", "sweep.py", "plots.py"}
+
+
+def test_importing_changes_no_environment_variable():
+    code = ("import os, json; before = dict(os.environ); import ilcbench.api, ilcbench.jit, "
+            "ilcbench.spec; print(json.dumps(dict(os.environ) == before))")
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert out.stdout.strip() == "true", out.stderr
+
+
+def test_help_does_not_import_heavy_libraries():
+    code = ("import sys\nfrom ilcbench import cli\nsys.argv=['ilcbench','--help']\n"
+            "try:\n    cli.main()\nexcept SystemExit:\n    pass\n"
+            "print('HEAVY', [m for m in ('numba','scipy','h5py','matplotlib','numpy','pandas')"
+            " if m in sys.modules])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert "HEAVY []" in out.stdout, out.stdout + out.stderr
+    assert "ilcbench run configs/wang_anticipatory.yaml" in out.stdout
