@@ -72,15 +72,17 @@ def test_delta_must_be_whole_grid_steps(tmp_path):
 
 @pytest.mark.parametrize("text", [
     "__import__('os').system('true')", "t.__class__", "open('x')", "[x for x in t]",
-    "(lambda: 1)()", "sin.__globals__", "t if t else t", "exp(10)**exp(10)", "'a'*3",
-    "getattr(t, 'shape')", "sin(t, out=t)", "9**9**9**9"])
+    "(lambda: 1)()", "sin.__globals__", "t if t else t", "'a'*3", "getattr(t, 'shape')",
+    "sin(t, out=t)", "exp(10)**exp(10)", "9**9**9**9", "t**2000"])
 def test_expressions_cannot_break_out(text):
-    try:
-        f = compile_expression(text)
-        value = f(np.linspace(0, 1, 5))
-    except ExpressionError:
-        return
-    assert np.asarray(value).dtype == float   # only harmless arithmetic gets through
+    with pytest.raises(ExpressionError):
+        compile_expression(text)(np.linspace(0, 1, 5))
+
+
+@pytest.mark.parametrize("text, value", [("2**3 + t", 8.5), ("max(t, 1)", 1.0),
+                                         ("where(t < 1, sin(pi*t), 0)", 1.0)])
+def test_expressions_evaluate_what_they_say(text, value):
+    assert compile_expression(text)(np.array([0.5]))[0] == pytest.approx(value)
 
 
 def test_expression_errors_in_specs(tmp_path):

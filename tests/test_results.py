@@ -39,8 +39,9 @@ def test_simulate_writes_nothing_in_a_read_only_directory(tmp_path):
     ro = tmp_path / "ro"
     ro.mkdir()
     os.chmod(ro, stat.S_IRUSR | stat.S_IXUSR)
-    code = ("import ilcbench, os; r = ilcbench.simulate(%r, ['iterations=2']); "
-            "print(r.status, len(r.max_errors), os.listdir('.'))" % str(config("wang_discrete")))
+    spec = str(config("wang_discrete"))
+    code = (f"import ilcbench, os; r = ilcbench.simulate({spec!r}, ['iterations=2']); "
+            "print(r.status, len(r.max_errors), os.listdir('.'))")
     try:
         env = dict(os.environ, PYTHONDONTWRITEBYTECODE="1")
         out = subprocess.run([sys.executable, "-c", code], cwd=ro, capture_output=True,

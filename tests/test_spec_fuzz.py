@@ -74,6 +74,9 @@ def mutated(draw):
     return name, data
 
 
+OUTCOMES = {"accepted": 0, "refused": 0}
+
+
 @settings(max_examples=2500, deadline=None, derandomize=True,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 @given(mutated())
@@ -83,25 +86,20 @@ def test_mutated_specs_are_accepted_or_spec_errors(case):
     try:
         spec = validate(data, source)
         build(spec, source)
+        OUTCOMES["accepted"] += 1
     except SpecError as exc:
+        OUTCOMES["refused"] += 1
         assert exc.problems and all(isinstance(m, str) and m for m in exc.problems)
         assert all(m.startswith(f"{name}.yaml:") or m.startswith("override") for m in
                    exc.problems), exc.problems
 
 
-def test_fuzzer_reaches_both_outcomes():
-    """The mutations are neither all harmless nor all fatal (the test can fail)."""
-    ok = bad = 0
-    for name, data in CONFIG_DATA.items():
-        for mutate in (lambda d: d.update(iterations=3), lambda d: d.update(iterations="x")):
-            d = copy.deepcopy(data)
-            mutate(d)
-            try:
-                build(validate(d, Source(name)), Source(name))
-                ok += 1
-            except SpecError:
-                bad += 1
-    assert ok == bad == len(CONFIG_DATA)
+def test_the_mutations_reach_both_outcomes():
+    """Runs after the property test (file order): had the mutations been all harmless or
+    all fatal, the property above would have tested one path only."""
+    if OUTCOMES["accepted"] + OUTCOMES["refused"] == 0:
+        pytest.skip("run together with the property test")
+    assert OUTCOMES["accepted"] > 100 and OUTCOMES["refused"] > 100, OUTCOMES
 
 
 if __name__ == "__main__":

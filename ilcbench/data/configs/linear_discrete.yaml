@@ -8,10 +8,12 @@
 # ||I - P Q|| = 0.65 < 1, so the error decreases monotonically.
 #
 # Transient growth, the classic trap: with poles 0.9 +- 0.2i the same condition holds
-# (spectral radius 0.4) but ||I - P Q|| = 37.6, and the error grows by 10^4 before it
-# could ever converge:
+# (spectral radius 0.4) but ||I - P Q|| = 37.6. The error first grows, to a peak of
+# 2.2e78 at iteration 76, and only then converges (below 1e-6 from iteration 771). The
+# default divergence bound (1e3) stops such a run at iteration 3; to follow the whole
+# transient, switch the bound off and run long enough (this takes about a second):
 #   ilcbench run configs/linear_discrete.yaml 'plant.A=[[0.9,0.2],[-0.2,0.9]]' \
-#       'plant.B=[[0.01],[0.1]]' law.gains.L=60
+#       'plant.B=[[0.01],[0.1]]' law.gains.L=60 stop.divergence=null iterations=1000
 name: linear_discrete
 description: one-step-ahead ILC on a linear discrete plant (exact lifted check)
 plant:
