@@ -144,3 +144,22 @@ def test_run_prints_table_and_directory(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "iteration     max error     RMS error" in proc.stdout
     assert f"run directory: {tmp_path / 'r'}" in proc.stdout
+
+
+def test_spec_yaml_is_the_resolved_spec_and_resolves_to_itself(run):
+    """build never edits the spec it is given; spec.yaml says what really ran."""
+    from ilcbench import api
+
+    r = run("wang_anticipatory", "iterations=1")
+    text = (r.path / "spec.yaml").read_text()
+    assert "interpolation: hold" in text and "model: estimated" in text
+    given = api.validate(config("wang_anticipatory"), ["iterations=1"])
+    assert given.spec.law.interpolation == "hold"
+    import yaml
+
+    assert yaml.safe_load(config("wang_anticipatory").read_text())["law"].get(
+        "interpolation") is None                       # the file itself leaves it open
+    again = api.prepare(r.path / "spec.yaml")
+    assert again.spec.to_yaml() == given.spec.to_yaml()
+    discrete = run("wang_discrete", "iterations=1")
+    assert "method: euler" in (discrete.path / "spec.yaml").read_text()
