@@ -54,10 +54,15 @@ def check(spec, overrides: list[str] | None = None, plot_dir: Path | None = None
     exp = prepare(spec, overrides)
     condition = exp.condition(**options)
     if plot_dir is not None and "curve" in condition.details:
+        from .errors import UsageError
         from .plots import condition_curve
 
-        condition.details["plot"] = str(condition_curve(condition, Path(plot_dir),
-                                                        exp.spec.name))
+        try:
+            condition.details["plot"] = str(condition_curve(condition, Path(plot_dir),
+                                                            exp.spec.name))
+        except OSError as exc:
+            raise UsageError(f"--plot-dir {plot_dir}: cannot write the figure there "
+                             f"({exc.strerror or exc})") from None
     return condition
 
 
@@ -100,6 +105,11 @@ def run(spec, overrides: list[str] | None = None, out: str | Path | None = None,
     exp = prepare(spec, overrides)
     spec_yaml = exp.spec.to_yaml()
     run_dir = storage.make_run_dir(out, exp.spec.name, spec_yaml, results_root)
+    try:
+        exp.warnings += storage.check_space(run_dir, exp)
+    except BaseException:
+        _remove_if_empty(run_dir)
+        raise
     condition, seconds = _timed_condition(exp)
     writer = storage.RunWriter(run_dir, run_metadata(argv, exp.spec, spec),
                                _spec_header(spec, overrides) + spec_yaml)
@@ -120,6 +130,15 @@ def run(spec, overrides: list[str] | None = None, out: str | Path | None = None,
         result.timings["plot_s"] = time.perf_counter() - t0
         _finalise_plots(writer, result)
     return result
+
+
+def _remove_if_empty(run_dir: Path) -> None:
+    """A run refused before it started leaves no directory behind."""
+    try:
+        (run_dir / "plots").rmdir()
+        run_dir.rmdir()
+    except OSError:
+        pass
 
 
 def _finalise_plots(writer, result) -> None:

@@ -23,6 +23,8 @@ BINARY = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul,
           ast.Div: operator.truediv, ast.Pow: operator.pow, ast.Mod: operator.mod}
 COMPARE = {ast.Lt: operator.lt, ast.LtE: operator.le, ast.Gt: operator.gt, ast.GtE: operator.ge}
 MAX_LENGTH = 2000
+MAX_DEPTH = 60                      # nesting of operators and calls
+ARITY = {"where": 3, "clip": 3}     # the others are numpy ufuncs: their .nin says
 
 
 class ExpressionError(ValueError):
@@ -38,7 +40,10 @@ def compile_expression(text: str):
     try:
         tree = ast.parse(text.strip(), mode="eval")
     except SyntaxError as exc:
-        raise ExpressionError(f"cannot parse expression {text!r}: {exc.msg}") from None
+        raise ExpressionError(f"cannot parse expression {text[:60]!r}: {exc.msg}") from None
+    except (ValueError, RecursionError, MemoryError) as exc:   # 5000-digit literals, nesting
+        raise ExpressionError(f"cannot parse expression {text[:60]!r}: "
+                              f"{type(exc).__name__}") from None
     _check(tree.body)
 
     def evaluate(t):
@@ -51,10 +56,15 @@ def compile_expression(text: str):
     return evaluate
 
 
-def _check(node) -> None:
+def _check(node, depth: int = 0) -> None:
+    if depth > MAX_DEPTH:
+        raise ExpressionError(f"expression nested more than {MAX_DEPTH} levels deep")
     if isinstance(node, ast.Constant):
         if isinstance(node.value, bool) or not isinstance(node.value, int | float):
-            raise ExpressionError(f"only numbers are allowed as constants, not {node.value!r}")
+            raise ExpressionError(f"only numbers are allowed as constants, not "
+                                  f"{str(node.value)[:40]!r}")
+        if isinstance(node.value, int) and abs(node.value) > 10**300:
+            raise ExpressionError("an integer constant of more than 300 digits")
     elif isinstance(node, ast.Name):
         if node.id != "t" and node.id not in CONSTANTS:
             raise ExpressionError(f"unknown name '{node.id}': use t, pi, e or a function "
@@ -62,24 +72,28 @@ def _check(node) -> None:
     elif isinstance(node, ast.BinOp):
         if type(node.op) not in BINARY:
             raise ExpressionError(f"operator {type(node.op).__name__} is not allowed")
-        _check(node.left)
-        _check(node.right)
+        _check(node.left, depth + 1)
+        _check(node.right, depth + 1)
     elif isinstance(node, ast.UnaryOp):
         if not isinstance(node.op, ast.USub | ast.UAdd):
             raise ExpressionError(f"operator {type(node.op).__name__} is not allowed")
-        _check(node.operand)
+        _check(node.operand, depth + 1)
     elif isinstance(node, ast.Compare):
         if len(node.ops) != 1 or type(node.ops[0]) not in COMPARE:
             raise ExpressionError("only single comparisons <, <=, >, >= are allowed")
-        _check(node.left)
-        _check(node.comparators[0])
+        _check(node.left, depth + 1)
+        _check(node.comparators[0], depth + 1)
     elif isinstance(node, ast.Call):
         if not isinstance(node.func, ast.Name) or node.func.id not in FUNCTIONS:
             raise ExpressionError("only calls to " + ", ".join(sorted(FUNCTIONS)) + " are allowed")
-        if node.keywords:
-            raise ExpressionError("keyword arguments are not allowed")
+        if node.keywords or any(isinstance(a, ast.Starred) for a in node.args):
+            raise ExpressionError("keyword and starred arguments are not allowed")
+        name = node.func.id
+        wanted = ARITY.get(name, getattr(FUNCTIONS[name], "nin", None))
+        if wanted is not None and len(node.args) != wanted:
+            raise ExpressionError(f"{name}() takes {wanted} argument(s), got {len(node.args)}")
         for arg in node.args:
-            _check(arg)
+            _check(arg, depth + 1)
     else:
         raise ExpressionError(f"{type(node).__name__} is not allowed in an expression")
 

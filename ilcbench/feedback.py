@@ -67,6 +67,9 @@ class Feedback:
         return np.zeros(0)
 
 
+FEEDBACK.base = Feedback
+
+
 class GainsSpec(FeedbackSpec):
     kp: float | list[float] = Field(0.0, description="position gain Kp (scalar or per joint)")
     kv: float | list[float] = Field(0.0, description="velocity gain Kv (scalar or per joint)")

@@ -151,5 +151,7 @@ def _describe(exc: BaseException) -> str:
     import errno
 
     if isinstance(exc, OSError) and exc.errno == errno.ENOSPC:
+        if str(exc.strerror).startswith("no space left"):      # storage.DiskFull says more
+            return exc.strerror
         return f"no space left on device while writing {exc.filename or 'the results'}"
     return f"{type(exc).__name__}: {exc}"

@@ -44,6 +44,9 @@ class Reference:
         raise NotImplementedError
 
 
+REFERENCES.base = Reference
+
+
 class WangSingleLinkSpec(ReferenceSpec):
     rate: Literal["analytic", "euler"] = Field(
         "analytic", description="desired link rate: d/dt of (55), or the forward difference "

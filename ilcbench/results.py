@@ -197,41 +197,87 @@ def run_status(run_dir: Path, meta: dict) -> str:
     """The status of a run directory: ``killed`` when meta.json says running but no process
     holds its lock any more."""
     status = meta.get("status", "unknown")
-    if status != "running":
-        return status
-    lock = Path(run_dir) / LOCK
+    if status == "running" and not writer_alive(run_dir):
+        return "killed"
+    return status
+
+
+def writer_alive(run_dir: Path) -> bool:
+    """True while a process holds the run directory's lock (it is writing the run)."""
     try:
-        with open(lock) as fh:
+        with open(Path(run_dir) / LOCK) as fh:
             try:
                 fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError:
-                return "running"            # its writer holds the lock: alive
-            return "killed"
+                return True
     except OSError:
-        return "killed"                     # no lock file: the writer never got that far
+        pass
+    return False
+
+
+REPAIRS: list[str] = []    # what read_trials repaired in this process (the CLI says so)
 
 
 def read_trials(path: Path) -> Trials:
-    """Everything in a trials.h5 as a :class:`~ilcbench.results.Trials`."""
+    """Everything in a trials.h5 as a :class:`~ilcbench.results.Trials`; never hangs.
+
+    A file left "open for writing" by a killed run is repaired first (its flags cleared, its
+    datasets trimmed to the iterations written whole), and the repair is recorded in
+    ``REPAIRS``. A damaged file is an :class:`~ilcbench.errors.EnvironmentFailure`."""
+    import h5py
+
+    from .h5repair import clear_write_flags, write_flags
+
+    path = Path(path)
+    swmr = False
+    try:
+        flags = write_flags(path)
+    except OSError as exc:
+        raise EnvironmentFailure(f"{path}: cannot be read ({exc.strerror or exc})") from None
+    if flags is None:
+        raise EnvironmentFailure(f"{path}: damaged (not an HDF5 file ilcbench wrote)")
+    if flags:
+        if writer_alive(path.parent):
+            swmr = True                     # a running run: read what it has flushed
+        elif clear_write_flags(path):
+            _trim(path)
+            REPAIRS.append(f"{path}: left open for writing by a process that is gone; "
+                           f"repaired (its write flags cleared)")
+    try:
+        f = h5py.File(path, "r", libver="latest", swmr=True) if swmr else \
+            h5py.File(path, "r", locking=False)
+    except OSError as exc:
+        raise EnvironmentFailure(f"{path}: damaged ({exc})") from None
+    try:
+        with f:
+            attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
+            data = {name: f["iterations"][name][()] for name in f["iterations"]
+                    if name in TRAJECTORIES}
+            time, reference = f["time"][()], f["reference"][()]
+    except (OSError, KeyError, ValueError) as exc:
+        raise EnvironmentFailure(f"{path}: damaged ({exc})") from None
+    count = min([v.shape[0] for v in data.values()]
+                + [int(attrs.get("iterations_completed", 10**12))])
+    info = {k: [str(c) for c in attrs.get(k, [])] for k in
+            ("output_channels", "input_channels", "state_channels", "tracked_channels")}
+    info["units"] = json.loads(attrs.get("units", "{}") or "{}")
+    return Trials(time, reference, list(range(count)), {k: v[:count] for k, v in data.items()},
+                  info | {"attrs": attrs})
+
+
+def _trim(path: Path) -> None:
+    """Datasets extended for an iteration that was not written whole go back to the count
+    of whole ones, so that any reader sees exactly the completed iterations."""
     import h5py
 
     try:
-        f = h5py.File(path, "r")
+        with h5py.File(path, "a", libver="latest", locking=False) as f:
+            done = int(f.attrs.get("iterations_completed", 0))
+            for ds in f["iterations"].values():
+                if ds.shape[0] > done:
+                    ds.resize(done, axis=0)
     except OSError:
-        try:
-            f = h5py.File(path, "r", libver="latest", swmr=True)
-        except OSError as exc:
-            raise EnvironmentFailure(f"{path}: cannot be read ({exc})") from None
-    with f:
-        attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
-        data = {name: f["iterations"][name][()] for name in f["iterations"]
-                if name in TRAJECTORIES}
-        count = min((v.shape[0] for v in data.values()), default=0)
-        info = {k: [str(c) for c in attrs.get(k, [])] for k in
-                ("output_channels", "input_channels", "state_channels", "tracked_channels")}
-        info["units"] = json.loads(attrs.get("units", "{}") or "{}")
-        return Trials(f["time"][()], f["reference"][()], list(range(count)),
-                      {k: v[:count] for k, v in data.items()}, info | {"attrs": attrs})
+        pass        # the plain reader below says what is wrong
 
 
 @dataclass

@@ -22,6 +22,7 @@ import hashlib
 import json
 import os
 import time
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -176,7 +177,7 @@ class RunWriter(Observer):
         self.metrics.flush()
 
     def iteration(self, record):
-        self.trials.append(record.arrays)
+        self.trials.append(record.arrays, f"iteration {record.i}")
         self.metrics.write(csv_line(record.row.values()))
         self.metrics.flush()
         self.count += 1
@@ -235,8 +236,66 @@ def _now() -> str:
     return dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
 
 
+MARGIN = 64 * 1024     # kept free for the final small files (meta.json, summary.json)
+CHUNK_OVERHEAD = 16 * 1024   # HDF5's index and attribute updates of one iteration, at most
+
+
+class DiskFull(OSError):
+    """Not enough free space for the next iteration: raised before writing it, so that
+    every completed iteration stays intact (HDF5 must never meet ENOSPC mid-write)."""
+
+    def __init__(self, path: Path, need: int, free: int, what: str):
+        super().__init__(errno.ENOSPC, f"no space left on device while writing {path} "
+                         f"({what} needs about {_size(need)}, {_size(free)} free)", str(path))
+
+
+def _size(n: float) -> str:
+    for unit in ("B", "kB", "MB", "GB"):
+        if n < 1000 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000
+
+
+def free_bytes(path: Path) -> int:
+    st = os.statvfs(path)
+    return st.f_bavail * st.f_frsize
+
+
+def bytes_per_iteration(exp) -> int:
+    """An upper bound on what one iteration adds on disk (uncompressed trajectories)."""
+    plant = exp.plant
+    return (exp.engine.N + 1) * (2 * plant.nu + 2 * plant.ny + plant.nx) * 8 + 4096
+
+
+def check_space(run_dir: Path, exp) -> list[str]:
+    """Before a run starts: refuse it if not even its small files fit; warn if the whole run
+    may not (each iteration is checked again, exactly, before it is written)."""
+    free = free_bytes(run_dir)
+    if free < 2 * MARGIN:
+        raise EnvironmentFailure(f"no space left on device at {run_dir}: {_size(free)} free, "
+                                 f"a run needs at least {_size(2 * MARGIN)} besides its data")
+    total = 2 * MARGIN + bytes_per_iteration(exp) * (exp.spec.iterations + 1)
+    if free < total:
+        return [f"{run_dir}: the run may need up to {_size(total)} (before compression), "
+                f"{_size(free)} free; if the disk fills, it stops with status 'failed' and "
+                f"keeps every completed iteration"]
+    return []
+
+
 class TrialWriter:
-    """/time, /reference and /iterations/{u,u_fb,y,e,x}, one chunk per iteration."""
+    """/time, /reference and /iterations/{u,u_fb,y,e,x}, one chunk per iteration.
+
+    The file is created whole under a temporary name and renamed into place, so it is never
+    seen half made. Each iteration's chunks are compressed here (byte shuffle + zlib, exactly
+    the dataset's own ``shuffle`` + ``gzip`` filters, so every reader decodes them) and
+    written as they are (``write_direct_chunk``): their size is known *before* the write,
+    and an iteration that does not fit is refused with :class:`DiskFull` instead of HDF5
+    meeting a full disk mid-write (which crashes the process). Each iteration opens the
+    file, appends in SWMR mode and closes it again: between
+    iterations the file is closed and clean (any reader opens it, even after ``kill -9``), and
+    a kill inside the short write leaves a file that :func:`ilcbench.h5repair.clear_write_flags`
+    restores. The root attribute ``iterations_completed`` counts the iterations written whole.
+    """
 
     FIELDS = TRAJECTORIES
     AXES = ("iteration", "sample", "channel")
@@ -246,40 +305,59 @@ class TrialWriter:
         import h5py
 
         units = units or {}
+        self.path = Path(path)
         names = {"u": attrs["input_channels"], "u_fb": attrs["input_channels"],
                  "y": attrs["output_channels"], "e": attrs["output_channels"],
                  "x": attrs["state_channels"]}
-        self.file = h5py.File(path, "w", libver="latest")
+        tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
         n = len(time)
-        ds = self.file.create_dataset("time", data=time)
-        ds.attrs["units"] = "s"
-        ds = self.file.create_dataset("reference", data=reference)
-        ds.attrs.update(axes=["sample", "channel"], channels=names["y"],
-                        units=[units.get(c, "") for c in names["y"]])
-        grp = self.file.create_group("iterations")
-        self.ds = {}
-        for name in self.FIELDS:
-            width = dims[name]
-            self.ds[name] = grp.create_dataset(
-                name, shape=(0, n, width), maxshape=(None, n, width), dtype="f8",
-                chunks=(1, n, width), compression="gzip", compression_opts=1, shuffle=True)
-            self.ds[name].attrs.update(axes=list(self.AXES), channels=names[name],
-                                       units=[units.get(c, "") for c in names[name]])
-        for key, value in attrs.items():
-            self.file.attrs[key] = value
-        self.file.attrs["schema_version"] = SCHEMA_VERSION
-        self.file.swmr_mode = True
+        with h5py.File(tmp, "w", libver="latest") as f:
+            ds = f.create_dataset("time", data=time)
+            ds.attrs["units"] = "s"
+            ds = f.create_dataset("reference", data=reference)
+            ds.attrs.update(axes=["sample", "channel"], channels=names["y"],
+                            units=[units.get(c, "") for c in names["y"]])
+            grp = f.create_group("iterations")
+            for name in self.FIELDS:
+                width = dims[name]
+                ds = grp.create_dataset(
+                    name, shape=(0, n, width), maxshape=(None, n, width), dtype="f8",
+                    chunks=(1, n, width), compression="gzip", compression_opts=1,
+                    shuffle=True)
+                ds.attrs.update(axes=list(self.AXES), channels=names[name],
+                                units=[units.get(c, "") for c in names[name]])
+            for key, value in attrs.items():
+                f.attrs[key] = value
+            f.attrs["schema_version"] = SCHEMA_VERSION
+            f.attrs["iterations_completed"] = 0
+        os.replace(tmp, self.path)
         self.count = 0
 
-    def append(self, arrays: dict) -> None:
-        for name in self.FIELDS:
-            ds = self.ds[name]
-            ds.resize(self.count + 1, axis=0)
-            ds[self.count] = arrays[name]
+    LEVEL = 1        # gzip level: higher levels measured no smaller here, only slower
+
+    @classmethod
+    def encode(cls, array: np.ndarray) -> bytes:
+        """One chunk as HDF5's shuffle + deflate filters store it."""
+        raw = np.ascontiguousarray(array, dtype="<f8").view(np.uint8).reshape(-1, 8)
+        return zlib.compress(raw.T.tobytes(), cls.LEVEL)
+
+    def append(self, arrays: dict, what: str = "an iteration") -> None:
+        import h5py
+
+        chunks = {name: self.encode(arrays[name]) for name in self.FIELDS}
+        need = sum(len(c) for c in chunks.values()) + CHUNK_OVERHEAD + MARGIN
+        free = free_bytes(self.path.parent)
+        if free < need:
+            raise DiskFull(self.path, need, free, what)
+        with h5py.File(self.path, "a", libver="latest", locking=False) as f:
+            f.swmr_mode = True
+            for name in self.FIELDS:
+                ds = f["iterations"][name]
+                ds.resize(self.count + 1, axis=0)
+                ds.id.write_direct_chunk((self.count, 0, 0), chunks[name])
+            f.flush()
+            f.attrs["iterations_completed"] = self.count + 1
         self.count += 1
-        self.file.flush()
 
     def close(self) -> None:
-        if self.file:
-            self.file.close()
-            self.file = None
+        """Nothing stays open between iterations."""

@@ -251,8 +251,10 @@ def _run_one(args) -> dict:
         raise
     except Exception as exc:  # a combination that raises is a result, not a sweep failure
         summary = {"status": "failed", "error": f"{type(exc).__name__}: {exc}"}
-    if summary.get("status") in ("interrupted", "terminated"):
-        return summary                     # left as .tmp-*: resume runs it again
+    if summary.get("status") == "interrupted":    # left as .tmp-*: resume runs it again
+        raise KeyboardInterrupt
+    if summary.get("status") == "terminated":
+        raise Terminated()
     try:
         os.rename(tmp, final)              # atomic; fails if a duplicate got there first
     except OSError:

@@ -109,6 +109,9 @@ class Law:
                                         f"'{self.kind}' on '{exp.plant.kind}'")
 
 
+LAWS.base = Law
+
+
 def _per_input(value, nu: int, default: float, name: str) -> np.ndarray:
     if value is None:
         return np.full(nu, default)

@@ -303,4 +303,6 @@ class Plant:
         return None, reference_states(exp)
 
 
+PLANTS.base = Plant
+
 __all__ = ["PLANTS", "Plant", "mechanical_rhs_for", "solve_small"]
