@@ -112,7 +112,7 @@ def run(spec, overrides: list[str] | None = None, out: str | Path | None = None,
         raise
     condition, seconds = _timed_condition(exp)
     writer = storage.RunWriter(run_dir, run_metadata(argv, exp.spec, spec),
-                               _spec_header(spec, overrides) + spec_yaml)
+                               _spec_header(spec, overrides) + spec_yaml, condition)
     result = run_loop(exp, [writer], progress=progress, condition=condition,
                       timings={"condition_s": seconds})
     result.info = channel_info(exp)

@@ -54,8 +54,9 @@ def main_options(
 
 def _fail(exc: BaseException) -> None:
     from .errors import IlcbenchError, SpecError
-    from .signals import Terminated
+    from .signals import Terminated, ignore
 
+    ignore()                 # reporting this must not be cut short by another signal
     if isinstance(exc, typer.Exit | SystemExit):
         raise exc
     if _state["debug"]:   # the traceback first; the exit code stays the contract's
@@ -152,7 +153,7 @@ def run(spec: SpecArg, overrides: OverridesArg = None,
 
     Example: ilcbench run configs/delchev_pdp.yaml law.gains.lv=4 iterations=20
     """
-    from . import api
+    from . import api, signals
 
     try:
         exp = api.prepare(spec, overrides or [])      # validated once here, warnings shown
@@ -160,6 +161,7 @@ def run(spec: SpecArg, overrides: OverridesArg = None,
         with _Progress(exp.spec.iterations + 1, not quiet) as progress:
             result = api.run(spec, overrides or [], out=out, progress=progress,
                              argv=sys.argv, plots=not no_plots)
+        signals.ignore()              # the files are final: only the report is left
     except BaseException as exc:  # noqa: BLE001 - every error leaves through _fail
         _fail(exc)
     if not quiet:
@@ -272,6 +274,9 @@ def sweep(spec: Annotated[Path | None, typer.Argument(
         except Exception as exc:  # noqa: BLE001 - a figure never costs the sweep
             _warn([f"the sweep figures failed: {type(exc).__name__}: {exc}"])
     except sw.SweepInterrupted as stop:
+        from .signals import ignore
+
+        ignore()
         done = stop.result["results"]
         typer.echo(f"{stop.status}: {len(done)} of {len(plan.combos)} combination(s) completed "
                    f"and in {out}/results.csv", err=True)
@@ -424,11 +429,15 @@ def main() -> None:
     try:
         app()
     except KeyboardInterrupt:
+        signals.ignore()
         sys.stderr.write("interrupted\n")
         sys.exit(130)
     except signals.Terminated:
+        signals.ignore()
         sys.stderr.write("terminated\n")
         sys.exit(143)
+    finally:
+        signals.ignore()     # the interpreter's shutdown must not die of a late signal
 
 
 if __name__ == "__main__":

@@ -129,8 +129,17 @@ class Result:
         summary = read_json(path / "summary.json")
         meta = read_json(path / "meta.json")
         status = run_status(path, meta)
-        res = cls(spec=read_spec_yaml(path / "spec.yaml"), status=status,
-                  message=meta.get("message", ""), columns=read_metrics(path / "metrics.csv"),
+        spec = read_spec_yaml(path / "spec.yaml")
+        columns = read_metrics(path / "metrics.csv")
+        if status in ("killed", "running"):     # metrics.csv is ahead of the last summary
+            from .metrics import summarize
+
+            fresh = summarize(columns["max_error"], status,
+                              tolerance=summary.get("monotone_tolerance", 1e-6),
+                              stop_tolerance=(spec.get("stop") or {}).get("tolerance"))
+            summary = summary | {k: v for k, v in fresh.items() if not k.startswith("cond")}
+        res = cls(spec=spec, status=status,
+                  message=meta.get("message", ""), columns=columns,
                   summary=summary | {"status": status}, timings=meta.get("timings", {}),
                   warnings=meta.get("warnings", []), path=path,
                   condition=meta.get("condition"))

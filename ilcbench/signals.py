@@ -32,6 +32,15 @@ def install() -> None:
         signal.signal(signal.SIGTERM, _raise_terminated)
 
 
+def ignore() -> None:
+    """From now on SIGINT and SIGTERM do nothing: the work is done and its files are final;
+    only the exit code is left to report (a late Ctrl-C must not kill the process with a
+    different one, or print a traceback)."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
 _depth = 0
 _pending: list[int] = []
 

@@ -140,8 +140,9 @@ def make_run_dir(out: str | Path | None, spec_name: str, spec_yaml: str,
 class RunWriter(Observer):
     """Streams a run into its directory; ``finish`` always writes the final files."""
 
-    def __init__(self, run_dir: Path, meta: dict, spec_text: str):
+    def __init__(self, run_dir: Path, meta: dict, spec_text: str, condition=None):
         self.dir = Path(run_dir)
+        self.condition = condition
         self.meta = meta
         self.spec_text = spec_text
         self.trials = None
@@ -151,6 +152,7 @@ class RunWriter(Observer):
         self.count = 0
 
     def start(self, exp):
+        from .metrics import summarize
         from .results import channel_info
 
         self.lock = open(self.dir / LOCK, "w")
@@ -159,6 +161,11 @@ class RunWriter(Observer):
         self.meta.update(status="running", start=_now(), pid=os.getpid(),
                          host=os.uname().nodename, iterations_completed=0,
                          channels=channel_info(exp), warnings=exp.warnings)
+        self.summarize = lambda errors: summarize(
+            errors, "running", self.condition, exp.spec.metrics.monotone_tolerance,
+            exp.spec.stop.tolerance)
+        self.errors = []
+        write_json(self.dir / "summary.json", self.summarize(self.errors))
         write_json(self.dir / "meta.json", self.meta)
         plant = exp.plant
         self.trials = TrialWriter(
@@ -181,9 +188,11 @@ class RunWriter(Observer):
         self.metrics.write(csv_line(record.row.values()))
         self.metrics.flush()
         self.count += 1
+        self.errors.append(record.row["max_error"])
         self.meta["iterations_completed"] = self.count
         now = time.perf_counter()
         if now - self.last_progress > 0.5:     # progress on disk at most twice a second
+            write_json(self.dir / "summary.json", self.summarize(self.errors))
             write_json(self.dir / "meta.json", self.meta)
             self.last_progress = now
 

@@ -398,8 +398,8 @@ def _stop_pool(pool) -> None:
     """Cancel what has not started; SIGTERM the workers (their runs end as terminated)."""
     import signal
 
+    procs = list((getattr(pool, "_processes", None) or {}).values())
     pool.shutdown(wait=False, cancel_futures=True)
-    procs = list(getattr(pool, "_processes", {}).values())
     for proc in procs:
         try:
             os.kill(proc.pid, signal.SIGTERM)

@@ -36,7 +36,7 @@ def run(tmp_path):
 def cli(*args, cwd=None, timeout=300) -> subprocess.CompletedProcess:
     """The real command in a subprocess (exit codes, stderr, no traceback)."""
     env = dict(os.environ)
-    return subprocess.run([sys.executable, "-m", "ilcbench.cli", *map(str, args)],
+    return subprocess.run([sys.executable, "-m", "ilcbench", *map(str, args)],
                           capture_output=True, text=True, cwd=cwd or ROOT, env=env,
                           timeout=timeout)
 

@@ -1,0 +1,5 @@
+"""``python -m ilcbench``: the same as the ``ilcbench`` command."""
+
+from .entry import main
+
+main()
