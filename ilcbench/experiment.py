@@ -190,8 +190,12 @@ def build(spec: Spec, source: Source) -> Experiment:
 
     N, h = grid.n, grid.dt
     t = np.arange(N + 1) * h
-    with np.errstate(all="ignore"):
-        pd, vd, ad = reference.evaluate(t)
+    try:
+        with np.errstate(all="ignore"):
+            pd, vd, ad = reference.evaluate(t)
+    except ValueError as exc:              # an expression that cannot be evaluated
+        problems.add(("reference",), str(exc))
+        problems.raise_if_any()
     for name, values in (("position", pd), ("rate", vd), ("acceleration", ad)):
         bad = ~np.all(np.isfinite(values), axis=1)
         if bad.any():

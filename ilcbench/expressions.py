@@ -18,7 +18,7 @@ FUNCTIONS = {
                  "exp", "log", "log10", "sqrt", "abs", "sign", "minimum", "maximum", "heaviside")
 } | {"asin": np.arcsin, "acos": np.arccos, "atan": np.arctan, "min": np.minimum,
      "max": np.maximum, "where": np.where, "clip": np.clip}
-CONSTANTS = {"pi": np.pi, "e": np.e}
+CONSTANTS = {"pi": np.float64(np.pi), "e": np.float64(np.e)}
 BINARY = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul,
           ast.Div: operator.truediv, ast.Pow: operator.pow, ast.Mod: operator.mod}
 COMPARE = {ast.Lt: operator.lt, ast.LtE: operator.le, ast.Gt: operator.gt, ast.GtE: operator.ge}
@@ -48,9 +48,12 @@ def compile_expression(text: str):
 
     def evaluate(t):
         t = np.asarray(t, dtype=float)
-        with np.errstate(all="ignore"):
-            value = _eval(tree.body, t)
-        return np.broadcast_to(np.asarray(value, dtype=float), t.shape).copy()
+        try:
+            with np.errstate(all="ignore"):
+                value = _eval(tree.body, t)
+            return np.broadcast_to(np.asarray(value, dtype=float), t.shape).copy()
+        except (ArithmeticError, ValueError, TypeError) as exc:
+            raise ExpressionError(f"cannot evaluate {text[:60]!r}: {exc}") from None
 
     evaluate.text = text
     return evaluate
@@ -100,7 +103,7 @@ def _check(node, depth: int = 0) -> None:
 
 def _eval(node, t):
     if isinstance(node, ast.Constant):
-        return float(node.value)
+        return np.float64(node.value)       # numpy arithmetic: 1/0 is inf, not an exception
     if isinstance(node, ast.Name):
         return t if node.id == "t" else CONSTANTS[node.id]
     if isinstance(node, ast.BinOp):
@@ -112,8 +115,8 @@ def _eval(node, t):
         value = _eval(node.operand, t)
         return -value if isinstance(node.op, ast.USub) else value
     if isinstance(node, ast.Compare):
-        return COMPARE[type(node.ops[0])](_eval(node.left, t),
-                                         _eval(node.comparators[0], t)).astype(float)
+        return np.asarray(COMPARE[type(node.ops[0])](_eval(node.left, t),
+                                                     _eval(node.comparators[0], t)), float)
     if isinstance(node, ast.Call):
         return FUNCTIONS[node.func.id](*[_eval(a, t) for a in node.args])
     raise ExpressionError(f"{type(node).__name__} is not allowed")  # unreachable after _check

@@ -29,6 +29,7 @@ import shutil
 import threading
 import time
 import zlib
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -40,8 +41,9 @@ FUNCTION = re.compile(r"^\s*(linspace|logspace|range)\s*\((.*)\)\s*$")
 RESULT_COLUMNS = ("seed", "e0", "e_final", "e_peak", "peak_ratio", "monotone",
                   "first_nonmonotone", "cycling", "trials", "iterations",
                   "iterations_to_tolerance", "status", "condition", "condition_verdict")
-MAX_VALUES = 100_000        # values of one key
-MAX_COMBINATIONS = 100_000  # runs of one sweep
+MAX_VALUES = 10_000         # values of one key
+MAX_COMBINATIONS = 10_000   # runs of one sweep (each is validated before any runs: ~1 ms each)
+MAX_FAILING = 20            # invalid combinations reported before planning gives up
 
 
 def _count(kind: str, args: list[float]) -> float:
@@ -49,7 +51,8 @@ def _count(kind: str, args: list[float]) -> float:
         return args[2]
     start, stop, *rest = args
     step = rest[0] if rest else 1.0
-    return max(0.0, math.ceil((stop - start) / step))
+    span = (stop - start) / step
+    return span if not math.isfinite(span) else max(0.0, math.ceil(span))
 
 
 def parse_values(text) -> list:
@@ -76,9 +79,11 @@ def parse_values(text) -> list:
         elif len(args) not in (2, 3) or (len(args) == 3 and args[2] == 0):
             raise UsageError(f"'{text}': range(a, b, step) needs a non-zero step")
         count = _count(kind, args)
-        if count > MAX_VALUES:
+        if not count <= MAX_VALUES:
             raise UsageError(f"'{text}': {count:.4g} values; a key may have at most "
                              f"{MAX_VALUES}")
+        if count < 1:
+            raise UsageError(f"'{text}': no values")
         if kind in ("linspace", "logspace"):
             with np.errstate(all="ignore"):
                 values = getattr(np, kind)(args[0], args[1], int(args[2]))
@@ -213,7 +218,12 @@ def plan(spec_path=None, assignments: list[str] | None = None,
     raw_seed = data.get("seed", 0)
     base_seed = raw_seed if isinstance(raw_seed, int) and raw_seed >= 0 else 0
     seeds, specs, problems, warnings = [], [], [], []
-    for combo in combos:
+    failing = 0
+    for n, combo in enumerate(combos):
+        if failing >= MAX_FAILING:
+            problems.append(f"(and the other {len(combos) - n} combination(s) were not checked: "
+                            f"{failing} had failed already)")
+            break
         seed = combo["seed"] if "seed" in combo else combination_seed(base_seed, combo)
         seeds.append(seed)
         texts = [f"{k}={json.dumps(v)}" for k, v in combo.items() if k != "seed"]
@@ -225,6 +235,7 @@ def plan(spec_path=None, assignments: list[str] | None = None,
             specs.append(exp.spec.to_dict())
             warnings += [w for w in exp.warnings if w not in warnings]
         except SpecError as exc:
+            failing += 1
             problems += [m for m in exc.problems if m not in problems]
     if problems:
         raise SpecError(problems)
@@ -326,7 +337,8 @@ def run_sweep(p: Plan, out: Path, workers: int | None = None, resume: bool = Fal
               progress=None, plots: bool = False) -> dict:
     """Run (or finish) a sweep; return {'results': rows, 'failed': n, 'path': out,
     'status': 'completed' | 'interrupted' | 'terminated'}."""
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    import signal
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     from multiprocessing import get_context
 
     from .signals import Terminated
@@ -371,15 +383,22 @@ def run_sweep(p: Plan, out: Path, workers: int | None = None, resume: bool = Fal
         elif jobs:
             pool = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
                                        initializer=_worker_init, initargs=(os.getpid(),))
-            try:
-                futures = {pool.submit(_run_one, args): (index, combo, Path(args[1]))
-                           for index, combo, args in jobs}
-                for future in as_completed(futures):
-                    index, combo, run_dir = futures[future]
-                    completed(index, combo, future.result(), run_dir)
-            except BaseException:
-                _stop_pool(pool)
-                raise
+            with _signals_as_flag() as stop:
+                try:
+                    futures = {pool.submit(_run_one, args): (index, combo, Path(args[1]))
+                               for index, combo, args in jobs}
+                    pending = set(futures)
+                    while pending and not stop:
+                        done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+                        for future in done:
+                            index, combo, run_dir = futures[future]
+                            completed(index, combo, future.result(), run_dir)
+                except BaseException:
+                    _stop_pool(pool)
+                    raise
+                if stop:
+                    _stop_pool(pool)
+                    raise KeyboardInterrupt if stop[0] == signal.SIGINT else Terminated()
             pool.shutdown()
     except KeyboardInterrupt:
         status = "interrupted"
@@ -392,6 +411,27 @@ def run_sweep(p: Plan, out: Path, workers: int | None = None, resume: bool = Fal
     if status != "completed":
         raise SweepInterrupted(status, result)
     return result
+
+
+@contextmanager
+def _signals_as_flag():
+    """While the driver waits for its workers, SIGINT and SIGTERM only raise a flag (a list
+    holding the signal): raised asynchronously, they could land inside a finaliser of the
+    pool and be swallowed there."""
+    import signal
+
+    stop: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    for s in previous:
+        signal.signal(s, lambda signum, frame: stop.append(signum))
+    try:
+        yield stop
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
 
 
 def _stop_pool(pool) -> None:

@@ -435,9 +435,9 @@ def test_report_escapes_every_user_string(tmp_path):
     (["run", "WANG", "iterations=0", "--out", "/dev/null/r"], "cannot write results"),
     (["run", "WANG", "iterations=0", "--out", "FILE"], "exists and is not a directory"),
     (["check", "DELCHEV", "--plot-dir", "FILE/sub"], "--plot-dir"),
-    (["sweep", "WANG", "iterations=range(0,1e9,1)", "--dry-run"], "at most 100000"),
-    (["sweep", "WANG", "iterations=0,1", "law.gains.L=linspace(0,1,100000)", "--dry-run"],
-     "at most 100000"),
+    (["sweep", "WANG", "iterations=range(0,1e9,1)", "--dry-run"], "at most 10000"),
+    (["sweep", "WANG", "iterations=0,1", "law.gains.L=linspace(0,1,10001)", "--dry-run"],
+     "at most 10000"),
 ])
 def test_paths_and_grids_a_user_can_type_are_exit_2(tmp_path, args, words):
     (tmp_path / "file").write_text("x")
