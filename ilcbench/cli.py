@@ -375,6 +375,9 @@ def report(dirs: Annotated[list[Path], typer.Argument(help="run or sweep directo
         html_path, md_path = build(dirs, out)
     except BaseException as exc:  # noqa: BLE001
         _fail(exc)
+    from .results import REPAIRS
+
+    _warn(REPAIRS)
     typer.echo(f"report: {html_path}\nmarkdown: {md_path}")
 
 

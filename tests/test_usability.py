@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import re
 import shlex
-import subprocess
 
 import numpy as np
 import pytest
@@ -159,40 +158,56 @@ README = (ROOT / "README.md").read_text()
 
 
 def readme_commands() -> list[str]:
-    """Every `$ ilcbench ...` line of the README's console blocks, and the lines of its sh
-    blocks, that run in seconds (no long sweeps)."""
-    out = []
+    """Every command line of the README's console and sh blocks (``$ `` stripped, ``$C``
+    expanded), in order."""
+    out, variables = [], {}
     for block in re.findall(r"```(?:console|sh)\n(.*?)```", README, re.S):
         for line in block.splitlines():
-            line = line.strip()
-            if line.startswith("$ "):
-                line = line[2:]
-            if line.startswith(("ilcbench ", "C=")) or line.startswith("make "):
-                out.append(line)
+            line = line.strip().removeprefix("$ ")
+            if "=" in line.split(" ")[0] and not line.startswith("ilcbench"):
+                name, _, value = line.partition("=")
+                variables[name] = value
+                continue
+            for name, value in variables.items():
+                line = line.replace(f"${name}", value)
+            if line.startswith("ilcbench "):
+                out.append(line.split("  #")[0].strip())
     return out
 
 
+EXPECTED = {"law.gains.L=abc": 2, "lawx.gains=4": 2, "stop.divergence=10": 1}
+
+
 def test_readme_commands_run_as_printed(tmp_path):
-    """The short commands of the README, from a copy of the repository's configs, with the
-    README's own exit codes: 0, or what the surrounding text says."""
+    """Every ilcbench command the README prints, from the repository root: runs into a
+    temporary --out, long studies shortened, sweeps as --dry-run (every combination is
+    validated exactly as the real sweep would), with the exit codes the README shows."""
     commands = readme_commands()
     assert any(c.startswith("ilcbench run configs/wang_anticipatory.yaml") for c in commands)
     ran = 0
-    for command in commands:
-        words = shlex.split(command.split("#")[0])
-        if not words or words[0] != "ilcbench" or words[1] in ("sweep", "report") or \
-                "iterations=100000" in command or "C=" in command or "$C" in command:
-            continue
-        words = [w.replace("bad.yaml", str(config("wang_anticipatory"))) for w in words]
-        proc = cli(*words[1:], cwd=tmp_path, timeout=300) if "configs/" not in command else \
-            subprocess.run(["bash", "-c", f"cd {ROOT} && {ROOT}/.venv/bin/{command}"
-                            f" --out {tmp_path}/{ran}" if words[1] == "run" and "--out" not in
-                            command else f"cd {ROOT} && {ROOT}/.venv/bin/{command}"],
-                           capture_output=True, text=True, timeout=300)
-        assert proc.returncode in (0, 1, 2), (command, proc.stderr)
+    for n, command in enumerate(commands):
+        words = shlex.split(command)
+        if "bad.yaml" in command or words[1] in ("report",) or "--resume" in command:
+            continue                                  # need files the README only imagines
+        words = [w.replace("iterations=100000", "iterations=3") for w in words]
+        if words[1] == "run" and "--out" not in words:
+            words += ["--out", str(tmp_path / f"run{n}")]
+        if words[1] == "run" and "--out" in words:
+            k = words.index("--out")
+            words[k + 1] = str(tmp_path / f"out{n}")
+        if words[1] == "sweep":
+            words.append("--dry-run")
+        if words[1] == "check":
+            words += ["--plot-dir", str(tmp_path)]
+        proc = cli(*words[1:], timeout=300)
+        want = next((code for key, code in EXPECTED.items() if key in command), None)
+        if words[1] == "check":
+            assert proc.returncode in (0, 1), (command, proc.stderr)
+        else:
+            assert proc.returncode == (want or 0), (command, proc.stdout, proc.stderr)
         assert "internal error" not in proc.stderr and "Traceback" not in proc.stderr, command
         ran += 1
-    assert ran >= 5
+    assert ran >= 12, ran
 
 
 def test_list_json_names_every_section():
