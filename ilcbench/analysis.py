@@ -51,6 +51,11 @@ class Condition:
     def to_dict(self) -> dict:
         return asdict(self)
 
+    def brief(self) -> dict:
+        """Without the curve (what meta.json keeps; ``check --json`` gives it all)."""
+        return self.to_dict() | {"details": {k: v for k, v in self.details.items()
+                                             if k != "curve"}}
+
 
 def below_one(value: float) -> str:
     return "satisfied" if value < 1 else "violated"

@@ -111,8 +111,8 @@ def run(spec, overrides: list[str] | None = None, out: str | Path | None = None,
         _remove_if_empty(run_dir)
         raise
     condition, seconds = _timed_condition(exp)
-    writer = storage.RunWriter(run_dir, run_metadata(argv, exp.spec, spec),
-                               _spec_header(spec, overrides) + spec_yaml, condition)
+    writer = storage.RunWriter(run_dir, run_metadata(argv, exp.spec, spec), spec_yaml,
+                               condition, header=_spec_header(spec, overrides))
     result = run_loop(exp, [writer], progress=progress, condition=condition,
                       timings={"condition_s": seconds})
     result.info = channel_info(exp)

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import json
 import sys
+import threading
+import time
 from pathlib import Path
 from typing import Annotated
 
@@ -97,6 +99,7 @@ class _Progress:
 
     def __init__(self, total: int, enabled: bool, what: str = "iterations"):
         self.bar = None
+        self.total, self.shown = total, 0.0
         if enabled and sys.stderr.isatty():
             from rich.progress import (
                 BarColumn,
@@ -117,7 +120,9 @@ class _Progress:
         return self
 
     def __call__(self, i, row):
-        if self.bar:
+        # at most 20 updates a second: a long study runs thousands of iterations a second
+        if self.bar and (time.monotonic() - self.shown > 0.05 or i + 1 == self.total):
+            self.shown = time.monotonic()
             self.bar.update(self.task, completed=i + 1, err=f"max error {row['max_error']:.3e}")
 
     def set(self, done, total):
@@ -218,7 +223,13 @@ def sweep(spec: Annotated[Path | None, typer.Argument(
           override: Annotated[list[str] | None, typer.Option(
               "--set", help="a fixed KEY=VALUE override for every combination")] = None,
           run_plots: Annotated[bool, typer.Option(
-              "--run-plots", help="also draw each run's figures")] = False):
+              "--run-plots", help="also draw each run's figures")] = False,
+          executor_kind: Annotated[str, typer.Option(
+              "--executor", help="local (worker processes on this machine) or dask")]
+          = "local",
+          scheduler: Annotated[str | None, typer.Option(
+              "--scheduler", help="a Dask scheduler's address (default: "
+                                  "$DASK_SCHEDULER_ADDRESS, else a LocalCluster)")] = None):
     """Run a grid of experiments in parallel and tabulate them in results.csv.
 
     Example: ilcbench sweep configs/delchev_pdp_matched.yaml law.gains.lp=1,2,4,8 law.gains.lv=0
@@ -227,10 +238,17 @@ def sweep(spec: Annotated[Path | None, typer.Argument(
     """
     import datetime as dt
 
+    from . import executors
     from . import sweep as sw
     from .errors import UsageError
 
+    executor = None
     try:
+        if executor_kind not in ("local", "dask"):
+            raise UsageError(f"--executor {executor_kind}: choose local or dask")
+        if not dry_run:      # workers start (and warm up) while the driver plans
+            executor = executors.make(executor_kind, workers, scheduler)
+            threading.Thread(target=_import_plotting, daemon=True).start()
         if resume is not None:
             if spec is not None and "=" in str(spec):   # SPEC is optional with --resume
                 assignments = [str(spec), *(assignments or [])]
@@ -265,7 +283,9 @@ def sweep(spec: Annotated[Path | None, typer.Argument(
         with _Progress(len(plan.combos), True, "runs") as progress:
             result = sw.run_sweep(plan, out, workers=workers, resume=resume is not None,
                                   progress=progress.set if progress.bar else None,
-                                  plots=run_plots)
+                                  plots=run_plots, executor=executor)
+        executor.close()
+        executor = None
         from .plots import sweep_plots
         from .results import load_sweep
 
@@ -277,17 +297,31 @@ def sweep(spec: Annotated[Path | None, typer.Argument(
         from .signals import ignore
 
         ignore()
+        executor = None
         done = stop.result["results"]
         typer.echo(f"{stop.status}: {len(done)} of {len(plan.combos)} combination(s) completed "
                    f"and in {out}/results.csv", err=True)
         typer.echo(f"resume with: ilcbench sweep --resume {out}", err=True)
         raise typer.Exit(130 if stop.status == "interrupted" else 143) from None
     except BaseException as exc:  # noqa: BLE001
+        if executor is not None:
+            executor.stop()
         _fail(exc)
     rows = result["results"]
     typer.echo(_sweep_table(rows, [k for k in plan.grid if k != "seed"]))
     typer.echo(f"sweep directory: {out} ({len(rows)} runs, {result['failed']} failed)")
     raise typer.Exit(1 if result["failed"] else 0)
+
+
+def _import_plotting() -> None:
+    """Load matplotlib and pandas while the workers run (the driver only waits)."""
+    try:
+        from . import plots
+
+        plots._plt()
+        import pandas  # noqa: F401
+    except Exception:  # noqa: BLE001 - the figures will say so later
+        pass
 
 
 @app.command()

@@ -41,19 +41,32 @@ class Observer:
 
 
 class TrialsKeeper(Observer):
-    """Keeps the trajectories of every iteration in memory (``ilcbench.simulate``)."""
+    """Keeps trajectories in memory (``ilcbench.simulate``), as the spec's ``storage`` says:
+    every iteration, every K-th and the last, the first and the last, or none."""
 
     def __init__(self):
-        self.iterations, self.arrays = [], {}
+        self.iterations, self.arrays, self.pending = [], {}, None
+
+    def start(self, exp):
+        self.storage = exp.spec.storage
+
+    def _keep(self, i, arrays):
+        self.iterations.append(i)
+        for name, value in arrays.items():
+            self.arrays.setdefault(name, []).append(value)
 
     def iteration(self, record):
-        self.iterations.append(record.i)
-        for name, value in record.arrays.items():
-            self.arrays.setdefault(name, []).append(value)
+        if self.storage.keeps(record.i):
+            self._keep(record.i, record.arrays)
+            self.pending = None
+        elif self.storage.keeps_last:
+            self.pending = (record.i, record.arrays)
 
     def finish(self, result):
         from .results import Trials
 
+        if self.pending is not None:
+            self._keep(*self.pending)
         exp = result.experiment
         result.trials = Trials.from_experiment(
             exp, self.iterations, {k: np.stack(v) for k, v in self.arrays.items()})

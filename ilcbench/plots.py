@@ -247,6 +247,9 @@ def sweep_plots(sweep, plot_dir: Path) -> list[Path]:
     return out
 
 
+LEGEND_LIMIT = 12      # curves with a legend; more get a colour bar of their index
+
+
 def _label(row, keys) -> str:
     return ", ".join(f"{k.split('.')[-1]}={row[k]}" for k in keys)
 
@@ -267,8 +270,16 @@ def sweep_curves(sweep, keys, path: Path, title: str = "") -> Path:
     ax.set_xlabel("iteration $l$")
     ax.set_ylabel(r"max tracking error $e_l^{\max}$")
     ax.set_title(f"{title} (dashed: not monotone)", fontsize=8)
-    ax.legend(fontsize=7, ncol=2 if len(results) > 6 else 1)
-    return _save(fig, path)
+    if len(results) <= LEGEND_LIMIT:
+        ax.legend(fontsize=7, ncol=2 if len(results) > 6 else 1)
+        return _save(fig, path)
+    # many curves: a legend would cover the axes (and take most of the drawing time)
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
+
+    bar = fig.colorbar(ScalarMappable(Normalize(0, n), cmap), ax=ax)
+    bar.set_label("combination (index in results.csv)")
+    return _save(fig, path, {"left": 0.12, "right": 0.98, "bottom": 0.13, "top": 0.91})
 
 
 def _tick(value) -> str:

@@ -262,6 +262,7 @@ def read_trials(path: Path) -> Trials:
             attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
             data = {name: f["iterations"][name][()] for name in f["iterations"]
                     if name in TRAJECTORIES}
+            index = f["stored_iterations"][()] if "stored_iterations" in f else None
             time, reference = f["time"][()], f["reference"][()]
     except (OSError, KeyError, ValueError) as exc:
         raise EnvironmentFailure(f"{path}: damaged ({exc})") from None
@@ -270,7 +271,8 @@ def read_trials(path: Path) -> Trials:
     info = {k: [str(c) for c in attrs.get(k, [])] for k in
             ("output_channels", "input_channels", "state_channels", "tracked_channels")}
     info["units"] = json.loads(attrs.get("units", "{}") or "{}")
-    return Trials(time, reference, list(range(count)), {k: v[:count] for k, v in data.items()},
+    iterations = list(range(count)) if index is None else [int(i) for i in index[:count]]
+    return Trials(time, reference, iterations, {k: v[:count] for k, v in data.items()},
                   info | {"attrs": attrs})
 
 
@@ -282,8 +284,8 @@ def _trim(path: Path) -> None:
     try:
         with h5py.File(path, "a", libver="latest", locking=False) as f:
             done = int(f.attrs.get("iterations_completed", 0))
-            for ds in f["iterations"].values():
-                if ds.shape[0] > done:
+            for ds in [*f["iterations"].values(), f.get("stored_iterations")]:
+                if ds is not None and ds.shape[0] > done:
                     ds.resize(done, axis=0)
     except OSError:
         pass        # the plain reader below says what is wrong

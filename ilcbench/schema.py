@@ -157,6 +157,33 @@ class Metrics(StrictModel):
         "count against monotone convergence (round-off at the floor of the integrator)")
 
 
+class Storage(StrictModel):
+    """Which iterations' trajectories are kept (metrics, summary and meta always are).
+
+    Bytes per kept iteration are (N+1) x (2 nu + 2 ny + nx) x 8 uncompressed: 603 kB for
+    Delchev's arm at 1 ms. ``gzip`` (byte shuffle + deflate level 1) saves about 22 % of that
+    and costs about 9 ms per iteration, four times a trial's simulation; ``none`` writes it in
+    about 1 ms, hence the default.
+    """
+
+    trajectories: Literal["all", "every", "first_last", "none"] = Field(
+        "all", description="all iterations, every K-th (and the last), the first and the "
+        "last, or none")
+    every: int = Field(10, ge=1, description="K for trajectories: every")
+    compression: Literal["none", "gzip"] = Field(
+        "none", description="chunk compression of trials.h5 (gzip: shuffle + deflate 1)")
+
+    def keeps(self, i: int) -> bool:
+        """Is iteration i stored as soon as it completes? (The last one is stored at the end
+        by ``every`` and ``first_last`` too.)"""
+        return {"all": True, "every": i % self.every == 0, "first_last": i == 0,
+                "none": False}[self.trajectories]
+
+    @property
+    def keeps_last(self) -> bool:
+        return self.trajectories in ("every", "first_last")
+
+
 class SweepSection(StrictModel):
     """A gain grid stored with the spec; ``ilcbench sweep SPEC`` uses it (``run`` ignores it)."""
 
@@ -178,9 +205,11 @@ class Spec(StrictModel):
     feedback: FeedbackSpec = Field(default_factory=lambda: FeedbackSpec(kind="none"))
     noise: Noise = Field(default_factory=Noise)
     seed: int = Field(0, ge=0)
-    iterations: int = Field(ge=0, le=100_000, description="learning updates; trials 0..iterations")
+    iterations: int = Field(ge=0, le=1_000_000,
+                            description="learning updates; trials 0..iterations")
     stop: Stop = Field(default_factory=Stop)
     metrics: Metrics = Field(default_factory=Metrics)
+    storage: Storage = Field(default_factory=Storage)
     sweep: SweepSection | None = None
 
     def to_dict(self) -> dict[str, Any]:
@@ -188,4 +217,7 @@ class Spec(StrictModel):
         return self.model_dump(mode="json", serialize_as_any=True)
 
     def to_yaml(self) -> str:
-        return yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=None)
+        # libyaml's emitter when present: the same text, four times faster
+        dumper = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
+        return yaml.dump(self.to_dict(), Dumper=dumper, sort_keys=False,
+                         default_flow_style=None)

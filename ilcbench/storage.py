@@ -37,8 +37,10 @@ SCHEMA_VERSION = 2
 # --- small files ----------------------------------------------------------------------------
 
 
-def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to a temporary file beside ``path``, fsync, rename over ``path``."""
+def write_atomic(path: Path, text: str, durable: bool = True) -> None:
+    """Write ``text`` to a temporary file beside ``path`` and rename it over ``path``: the
+    file is the old or the new version, never half. ``durable`` also fsyncs it first (so it
+    survives a power cut too); progress updates, replaced within a second, skip that."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.{time.monotonic_ns()}.tmp")
     try:
@@ -46,8 +48,9 @@ def write_atomic(path: Path, text: str) -> None:
         fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
+            if durable:
+                fh.flush()
+                os.fsync(fh.fileno())
         os.replace(tmp, path)
     except BaseException:
         try:
@@ -57,8 +60,8 @@ def write_atomic(path: Path, text: str) -> None:
         raise
 
 
-def write_json(path: Path, data: dict) -> None:
-    write_atomic(path, json.dumps(data, indent=2, default=_jsonable) + "\n")
+def write_json(path: Path, data: dict, durable: bool = True) -> None:
+    write_atomic(path, json.dumps(data, indent=2, default=_jsonable) + "\n", durable)
 
 
 def _jsonable(obj):
@@ -140,9 +143,11 @@ def make_run_dir(out: str | Path | None, spec_name: str, spec_yaml: str,
 class RunWriter(Observer):
     """Streams a run into its directory; ``finish`` always writes the final files."""
 
-    def __init__(self, run_dir: Path, meta: dict, spec_text: str, condition=None):
+    def __init__(self, run_dir: Path, meta: dict, spec_text: str, condition=None,
+                 header: str = ""):
         self.dir = Path(run_dir)
         self.condition = condition
+        self.header = header          # comment lines above the resolved spec in spec.yaml
         self.meta = meta
         self.spec_text = spec_text
         self.trials = None
@@ -157,7 +162,7 @@ class RunWriter(Observer):
 
         self.lock = open(self.dir / LOCK, "w")
         fcntl.flock(self.lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        write_atomic(self.dir / "spec.yaml", self.spec_text)
+        write_atomic(self.dir / "spec.yaml", self.header + self.spec_text)
         self.meta.update(status="running", start=_now(), pid=os.getpid(),
                          host=os.uname().nodename, iterations_completed=0,
                          channels=channel_info(exp), warnings=exp.warnings)
@@ -165,18 +170,18 @@ class RunWriter(Observer):
             errors, "running", self.condition, exp.spec.metrics.monotone_tolerance,
             exp.spec.stop.tolerance)
         self.errors = []
-        write_json(self.dir / "summary.json", self.summarize(self.errors))
-        write_json(self.dir / "meta.json", self.meta)
+        write_json(self.dir / "summary.json", self.summarize(self.errors), durable=False)
+        write_json(self.dir / "meta.json", self.meta, durable=False)
         plant = exp.plant
         self.trials = TrialWriter(
             self.dir / "trials.h5", exp.t, exp.yd,
             {"u": plant.nu, "u_fb": plant.nu, "y": plant.ny, "e": plant.ny, "x": plant.nx},
-            {"spec": exp.spec.to_yaml(), "output_channels": list(plant.output_names),
+            {"spec": self.spec_text, "output_channels": list(plant.output_names),
              "input_channels": list(plant.input_names),
              "state_channels": list(plant.state_names),
              "tracked_channels": [plant.output_names[j] for j in exp.tracked],
              "units": json.dumps(getattr(plant, "units", {})), "h": exp.engine.h},
-            units=getattr(plant, "units", {}))
+            units=getattr(plant, "units", {}), storage=exp.spec.storage)
         from .metrics import metric_names
 
         self.metrics = open(self.dir / "metrics.csv", "w", encoding="utf-8")
@@ -184,7 +189,7 @@ class RunWriter(Observer):
         self.metrics.flush()
 
     def iteration(self, record):
-        self.trials.append(record.arrays, f"iteration {record.i}")
+        self.trials.offer(record.i, record.arrays, f"iteration {record.i}")
         self.metrics.write(csv_line(record.row.values()))
         self.metrics.flush()
         self.count += 1
@@ -192,8 +197,8 @@ class RunWriter(Observer):
         self.meta["iterations_completed"] = self.count
         now = time.perf_counter()
         if now - self.last_progress > 0.5:     # progress on disk at most twice a second
-            write_json(self.dir / "summary.json", self.summarize(self.errors))
-            write_json(self.dir / "meta.json", self.meta)
+            write_json(self.dir / "summary.json", self.summarize(self.errors), durable=False)
+            write_json(self.dir / "meta.json", self.meta, durable=False)
             self.last_progress = now
 
     def finish(self, result):
@@ -208,7 +213,8 @@ class RunWriter(Observer):
         result.path = self.dir
         self.meta.update(status=result.status, end=_now(), message=result.message,
                          iterations_completed=self.count, timings=result.timings,
-                         condition=result.condition)
+                         condition=None if result.condition is None else
+                         result.condition.brief())
         for name, data in (("summary.json", result.summary), ("meta.json", self.meta)):
             try:
                 write_json(self.dir / name, data)
@@ -310,11 +316,16 @@ class TrialWriter:
     AXES = ("iteration", "sample", "channel")
 
     def __init__(self, path: Path, time: np.ndarray, reference: np.ndarray, dims: dict,
-                 attrs: dict, units: dict | None = None):
+                 attrs: dict, units: dict | None = None, storage=None):
         import h5py
+
+        from .schema import Storage
 
         units = units or {}
         self.path = Path(path)
+        self.storage = storage or Storage()
+        self.gzip = self.storage.compression == "gzip"
+        self.pending = None             # the latest iteration, kept for "the last one"
         names = {"u": attrs["input_channels"], "u_fb": attrs["input_channels"],
                  "y": attrs["output_channels"], "e": attrs["output_channels"],
                  "x": attrs["state_channels"]}
@@ -329,28 +340,43 @@ class TrialWriter:
             grp = f.create_group("iterations")
             for name in self.FIELDS:
                 width = dims[name]
+                filters = {"compression": "gzip", "compression_opts": self.LEVEL,
+                           "shuffle": True} if self.gzip else {}
                 ds = grp.create_dataset(
                     name, shape=(0, n, width), maxshape=(None, n, width), dtype="f8",
-                    chunks=(1, n, width), compression="gzip", compression_opts=1,
-                    shuffle=True)
+                    chunks=(1, n, width), **filters)
                 ds.attrs.update(axes=list(self.AXES), channels=names[name],
                                 units=[units.get(c, "") for c in names[name]])
+            ds = f.create_dataset("stored_iterations", shape=(0,), maxshape=(None,),
+                                  dtype="i8", chunks=(1024,))
+            ds.attrs["meaning"] = "the iteration number of each stored trajectory"
             for key, value in attrs.items():
                 f.attrs[key] = value
             f.attrs["schema_version"] = SCHEMA_VERSION
             f.attrs["iterations_completed"] = 0
+            f.attrs["storage"] = self.storage.trajectories
         os.replace(tmp, self.path)
         self.count = 0
 
     LEVEL = 1        # gzip level: higher levels measured no smaller here, only slower
 
-    @classmethod
-    def encode(cls, array: np.ndarray) -> bytes:
-        """One chunk as HDF5's shuffle + deflate filters store it."""
-        raw = np.ascontiguousarray(array, dtype="<f8").view(np.uint8).reshape(-1, 8)
-        return zlib.compress(raw.T.tobytes(), cls.LEVEL)
+    def encode(self, array: np.ndarray) -> bytes:
+        """One chunk as the dataset stores it (raw, or HDF5's shuffle + deflate filters)."""
+        raw = np.ascontiguousarray(array, dtype="<f8")
+        if not self.gzip:
+            return raw.tobytes()
+        return zlib.compress(raw.view(np.uint8).reshape(-1, 8).T.tobytes(), self.LEVEL)
 
-    def append(self, arrays: dict, what: str = "an iteration") -> None:
+    def offer(self, i: int, arrays: dict, what: str = "an iteration") -> None:
+        """Iteration i completed: store it now if the storage choice keeps it, else hold it
+        in case it turns out to be the last (``every``, ``first_last``)."""
+        if self.storage.keeps(i):
+            self.append(i, arrays, what)
+            self.pending = None
+        elif self.storage.keeps_last:
+            self.pending = (i, {k: np.array(v) for k, v in arrays.items()}, what)
+
+    def append(self, i: int, arrays: dict, what: str = "an iteration") -> None:
         import h5py
 
         chunks = {name: self.encode(arrays[name]) for name in self.FIELDS}
@@ -364,9 +390,16 @@ class TrialWriter:
                 ds = f["iterations"][name]
                 ds.resize(self.count + 1, axis=0)
                 ds.id.write_direct_chunk((self.count, 0, 0), chunks[name])
+            index = f["stored_iterations"]
+            index.resize(self.count + 1, axis=0)
+            index[self.count] = i
             f.flush()
             f.attrs["iterations_completed"] = self.count + 1
         self.count += 1
 
     def close(self) -> None:
-        """Nothing stays open between iterations."""
+        """Store the last iteration if the storage choice keeps it and it is not stored yet
+        (nothing else stays open between iterations)."""
+        if self.pending is not None:
+            self.append(*self.pending)
+            self.pending = None

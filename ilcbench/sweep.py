@@ -207,6 +207,10 @@ def plan(spec_path=None, assignments: list[str] | None = None,
         source.base_dir = Path(base_dir or ".")
     data = apply_overrides(data, overrides, source)
     grid = dict(grid) if grid else parse_assignments(assignments or [])
+    if "storage" not in data and not any(k.startswith("storage") for k in grid):
+        # a sweep keeps the first and last trajectories of each run unless told otherwise:
+        # its curves and heat maps need the metrics only
+        data["storage"] = {"trajectories": "first_last"}
     section = data.get("sweep") if isinstance(data.get("sweep"), dict) else None
     if not grid and section:
         grid = {k: parse_values(v) for k, v in (section.get("grid") or {}).items()}
@@ -273,26 +277,6 @@ def _run_one(args) -> dict:
     return summary
 
 
-def _worker_init(parent: int) -> None:
-    """A worker ignores Ctrl-C (the driver stops it), ends its run as ``terminated`` on
-    SIGTERM, and exits by itself when the driver is gone."""
-    import signal
-
-    from . import signals
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signals.install()
-
-    def watch():
-        while os.getppid() == parent:
-            time.sleep(0.25)
-        os.kill(os.getpid(), signal.SIGTERM)   # the run in progress ends as terminated
-        time.sleep(3.0)
-        os._exit(143)
-
-    threading.Thread(target=watch, daemon=True, name="ilcbench-parent-watch").start()
-
-
 def is_complete(run_dir: Path) -> bool:
     try:
         meta = json.loads((run_dir / "meta.json").read_text())
@@ -334,13 +318,13 @@ class SweepInterrupted(Exception):
 
 
 def run_sweep(p: Plan, out: Path, workers: int | None = None, resume: bool = False,
-              progress=None, plots: bool = False) -> dict:
-    """Run (or finish) a sweep; return {'results': rows, 'failed': n, 'path': out,
-    'status': 'completed' | 'interrupted' | 'terminated'}."""
+              progress=None, plots: bool = False, executor=None) -> dict:
+    """Run (or finish) a sweep on ``executor`` (default: local worker processes); return
+    {'results': rows, 'failed': n, 'path': out, 'status': 'completed'}. Ctrl-C or SIGTERM
+    raise :class:`SweepInterrupted` once the completed rows are written."""
     import signal
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-    from multiprocessing import get_context
 
+    from . import executors
     from .signals import Terminated
 
     out = Path(out)
@@ -361,7 +345,7 @@ def run_sweep(p: Plan, out: Path, workers: int | None = None, resume: bool = Fal
         jobs.append((index, combo, (p.specs[index], str(run_dir), plots)))
     for stale in runs.glob(".tmp-*"):           # runs cut short by an interrupt or a kill
         shutil.rmtree(stale, ignore_errors=True)
-    workers = max(1, min(workers or os.cpu_count() or 1, max(1, len(jobs))))
+    own = executor is None
     state = {"done": len(rows), "written": time.perf_counter()}
 
     def completed(index, combo, summary, run_dir):
@@ -377,29 +361,34 @@ def run_sweep(p: Plan, out: Path, workers: int | None = None, resume: bool = Fal
         progress(state["done"], len(p.combos))
     status = "completed"
     try:
-        if jobs and workers == 1:
-            for index, combo, args in jobs:
-                completed(index, combo, _run_one(args), Path(args[1]))
-        elif jobs:
-            pool = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
-                                       initializer=_worker_init, initargs=(os.getpid(),))
-            with _signals_as_flag() as stop:
+        if jobs:
+            executor = executor or executors.make("local", workers, jobs=len(jobs))
+            inline = isinstance(executor, executors.Inline)
+            with _signals_as_flag(active=not inline) as stop:
                 try:
-                    futures = {pool.submit(_run_one, args): (index, combo, Path(args[1]))
+                    futures = {executor.submit(_run_one, args): (index, combo, Path(args[1]))
                                for index, combo, args in jobs}
                     pending = set(futures)
                     while pending and not stop:
-                        done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
+                        done, pending = executor.wait(pending, timeout=0.2)
                         for future in done:
                             index, combo, run_dir = futures[future]
-                            completed(index, combo, future.result(), run_dir)
+                            try:
+                                summary = executor.result(future)
+                            except (KeyboardInterrupt, Terminated):
+                                raise
+                            except Exception as exc:   # the backend gave up on it
+                                summary = {"status": "failed",
+                                           "error": f"{type(exc).__name__}: {exc}"}
+                            completed(index, combo, summary, run_dir)
                 except BaseException:
-                    _stop_pool(pool)
+                    executor.stop()
                     raise
                 if stop:
-                    _stop_pool(pool)
+                    executor.stop()
                     raise KeyboardInterrupt if stop[0] == signal.SIGINT else Terminated()
-            pool.shutdown()
+            if own:
+                executor.close()
     except KeyboardInterrupt:
         status = "interrupted"
     except Terminated:
@@ -414,14 +403,14 @@ def run_sweep(p: Plan, out: Path, workers: int | None = None, resume: bool = Fal
 
 
 @contextmanager
-def _signals_as_flag():
+def _signals_as_flag(active: bool = True):
     """While the driver waits for its workers, SIGINT and SIGTERM only raise a flag (a list
     holding the signal): raised asynchronously, they could land inside a finaliser of the
     pool and be swallowed there."""
     import signal
 
     stop: list[int] = []
-    if threading.current_thread() is not threading.main_thread():
+    if not active or threading.current_thread() is not threading.main_thread():
         yield stop
         return
     previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
@@ -432,24 +421,6 @@ def _signals_as_flag():
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
-
-
-def _stop_pool(pool) -> None:
-    """Cancel what has not started; SIGTERM the workers (their runs end as terminated)."""
-    import signal
-
-    procs = list((getattr(pool, "_processes", None) or {}).values())
-    pool.shutdown(wait=False, cancel_futures=True)
-    for proc in procs:
-        try:
-            os.kill(proc.pid, signal.SIGTERM)
-        except (OSError, AttributeError):
-            pass
-    deadline = time.monotonic() + 2.0
-    for proc in procs:
-        proc.join(max(0.0, deadline - time.monotonic()))
-        if proc.is_alive():
-            proc.kill()
 
 
 def _row(index, combo, seed, summary, run_dir) -> dict:

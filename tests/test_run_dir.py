@@ -46,7 +46,7 @@ def test_complete_run_directory(run):
         for name, width in (("u", 1), ("y", 2), ("e", 2), ("x", 2), ("u_fb", 1)):
             ds = f["iterations"][name]
             assert ds.shape == (6, 61, width) and ds.chunks == (1, 61, width)
-            assert ds.compression == "gzip"
+            assert ds.compression is None          # storage.compression: none (measured)
             # defect 9: every dataset names its axes, channels and units
             assert list(ds.attrs["axes"]) == ["iteration", "sample", "channel"]
             assert len(ds.attrs["channels"]) == len(ds.attrs["units"]) == width

@@ -163,3 +163,60 @@ def test_iterations_to_tolerance_comes_from_each_run_summary(tmp_path):
         metrics = pd.read_csv(tmp_path / "t" / row["run"] / "metrics.csv")
         assert metrics["max_error"].iloc[-1] <= 1e-6
         assert row["iterations_to_tolerance"] == metrics["iteration"].iloc[-1]
+
+
+SMALL = (["noise.output.bound=[1e-3,1e-2],[2e-3,2e-2]", "law.gains.L=[[2,2]],[[1,1]]"],
+         ["iterations=3"])
+
+
+def _table(path):
+    return (path / "results.csv").read_text()
+
+
+def test_the_results_table_is_the_same_for_every_backend(tmp_path):
+    """Local pool with 1 and 2 workers, and a 2-worker Dask LocalCluster: identical
+    results.csv (seeds depend only on the combination's values)."""
+    pytest.importorskip("distributed")
+    from ilcbench import executors
+
+    p = sw.plan(config("wang_anticipatory_noisy"), *SMALL, False)
+    sw.run_sweep(p, tmp_path / "w1", workers=1)
+    sw.run_sweep(p, tmp_path / "w2", workers=2)
+    dask = executors.make("dask", 2)
+    try:
+        assert isinstance(dask, executors.DaskExecutor) and dask.workers == 2
+        sw.run_sweep(p, tmp_path / "dask", executor=dask)
+    finally:
+        dask.close()
+    assert _table(tmp_path / "w1") == _table(tmp_path / "w2") == _table(tmp_path / "dask")
+    for run in pd.read_csv(tmp_path / "w1" / "results.csv")["run"]:
+        assert _arrays(tmp_path / "w1" / run) == _arrays(tmp_path / "dask" / run)
+
+
+def test_a_dask_worker_killed_mid_sweep_is_retried(tmp_path):
+    pytest.importorskip("distributed")
+    import os
+    import threading
+
+    from ilcbench import executors
+
+    p = sw.plan(config("delchev_pdp_matched"), ["law.gains.lv=1,2,3,4,5,6,7,8"],
+                ["iterations=12"], False)
+    sw.run_sweep(p, tmp_path / "calm", workers=2)
+    dask = executors.make("dask", 2)
+    try:
+        pids = list(dask.client.run(os.getpid).values())
+
+        def kill_one():
+            while not list((tmp_path / "storm" / "runs").glob("0*")):
+                time.sleep(0.05)
+            os.kill(pids[0], signal.SIGKILL)
+
+        killer = threading.Thread(target=kill_one, daemon=True)
+        killer.start()
+        result = sw.run_sweep(p, tmp_path / "storm", executor=dask)
+        killer.join(timeout=5)
+    finally:
+        dask.close()
+    assert result["failed"] == 0 and len(result["results"]) == 8
+    assert _table(tmp_path / "storm") == _table(tmp_path / "calm")

@@ -1,0 +1,188 @@
+"""Where a sweep's combinations run: anything that can submit a function and say which
+futures are done. The sweep logic does not know which backend it has.
+
+* :class:`Inline`: in this process, one after another (``--workers 1``);
+* :class:`LocalPool`: worker processes on this machine (the default), started at once and
+  warmed up (ilcbench imported, the compiled kernel loaded) while the driver plans; workers
+  ignore Ctrl-C (the driver stops them) and exit when the driver is gone;
+* :class:`DaskExecutor`: a Dask distributed cluster (``--executor dask``): the scheduler at
+  ``--scheduler ADDRESS`` or ``$DASK_SCHEDULER_ADDRESS``, else a ``LocalCluster``. A worker
+  that dies mid-combination is retried by Dask; workers write into the shared results
+  directory.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+
+
+class Executor:
+    workers: int = 1
+
+    def submit(self, fn, arg):
+        raise NotImplementedError
+
+    def wait(self, futures, timeout: float):
+        """(done, pending) after at most ``timeout`` seconds."""
+        raise NotImplementedError
+
+    def result(self, future):
+        return future.result()
+
+    def stop(self) -> None:
+        """Cancel what has not started and end the workers (their runs say terminated)."""
+
+    def close(self) -> None:
+        """Release the workers after a finished sweep."""
+
+
+class _Call:
+    """A deferred call: Inline's future, run when its result is asked for."""
+
+    def __init__(self, fn, arg, order: int):
+        self.fn, self.arg, self.order = fn, arg, order
+
+
+class Inline(Executor):
+    """In the calling process, in order: Ctrl-C reaches the running combination's loop
+    directly."""
+
+    def __init__(self):
+        self.count = 0
+
+    def submit(self, fn, arg):
+        self.count += 1
+        return _Call(fn, arg, self.count)
+
+    def wait(self, futures, timeout):
+        first = min(futures, key=lambda f: f.order)
+        return {first}, set(futures) - {first}
+
+    def result(self, future):
+        return future.fn(future.arg)
+
+
+def _warm() -> int:
+    """A worker's first task: import what a run needs (the kernel loads on its first trial)."""
+    from . import api, storage  # noqa: F401
+
+    return os.getpid()
+
+
+def _worker_init(parent: int) -> None:
+    """A local worker ignores Ctrl-C (the driver stops it), ends its run as ``terminated``
+    on SIGTERM, and exits by itself when the driver is gone."""
+    from . import signals
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signals.install()
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(0.25)
+        os.kill(os.getpid(), signal.SIGTERM)   # the run in progress ends as terminated
+        time.sleep(3.0)
+        os._exit(143)
+
+    threading.Thread(target=watch, daemon=True, name="ilcbench-parent-watch").start()
+
+
+class LocalPool(Executor):
+    def __init__(self, workers: int | None = None):
+        from concurrent.futures import ProcessPoolExecutor
+        from multiprocessing import get_context
+
+        self.workers = max(1, workers or os.cpu_count() or 1)
+        self.pool = ProcessPoolExecutor(max_workers=self.workers,
+                                        mp_context=get_context("spawn"),
+                                        initializer=_worker_init, initargs=(os.getpid(),))
+        self.warming = [self.pool.submit(_warm) for _ in range(self.workers)]
+
+    def submit(self, fn, arg):
+        return self.pool.submit(fn, arg)
+
+    def wait(self, futures, timeout):
+        from concurrent.futures import FIRST_COMPLETED, wait
+
+        done, pending = wait(futures, timeout=timeout, return_when=FIRST_COMPLETED)
+        return done, pending
+
+    def stop(self):
+        procs = list((getattr(self.pool, "_processes", None) or {}).values())
+        self.pool.shutdown(wait=False, cancel_futures=True)
+        for proc in procs:
+            try:
+                os.kill(proc.pid, signal.SIGTERM)
+            except (OSError, AttributeError):
+                pass
+        deadline = time.monotonic() + 2.0
+        for proc in procs:
+            proc.join(max(0.0, deadline - time.monotonic()))
+            if proc.is_alive():
+                proc.kill()
+
+    def close(self):
+        self.pool.shutdown()
+
+
+class DaskExecutor(Executor):
+    """Dask distributed: an existing scheduler, or a LocalCluster of ``workers`` processes
+    (one thread each: the kernel holds the GIL)."""
+
+    def __init__(self, workers: int | None = None, scheduler: str | None = None,
+                 retries: int = 3):
+        try:
+            from distributed import Client, LocalCluster
+        except ImportError:
+            from .errors import UsageError
+
+            raise UsageError("--executor dask needs Dask: pip install 'ilcbench[dask]'") \
+                from None
+        self.retries = retries
+        address = scheduler or os.environ.get("DASK_SCHEDULER_ADDRESS")
+        self.cluster = None
+        if address:
+            self.client = Client(address)
+        else:
+            self.cluster = LocalCluster(n_workers=max(1, workers or os.cpu_count() or 1),
+                                        threads_per_worker=1, processes=True,
+                                        dashboard_address=None, silence_logs=40)
+            self.client = Client(self.cluster)
+        self.workers = max(1, len(self.client.scheduler_info().get("workers", {})))
+
+    def submit(self, fn, arg):
+        return self.client.submit(fn, arg, pure=False, retries=self.retries)
+
+    def wait(self, futures, timeout):
+        from distributed import wait
+        from distributed.client import FIRST_COMPLETED
+
+        try:
+            done, pending = wait(list(futures), timeout=timeout, return_when=FIRST_COMPLETED)
+        except TimeoutError:
+            return set(), set(futures)
+        return set(done), set(pending)
+
+    def stop(self):
+        self.close()
+
+    def close(self):
+        try:
+            self.client.close()
+        finally:
+            if self.cluster is not None:
+                self.cluster.close()
+
+
+def make(kind: str = "local", workers: int | None = None, scheduler: str | None = None,
+         jobs: int | None = None) -> Executor:
+    """The executor a sweep asked for; ``jobs`` caps local workers at the work there is."""
+    if kind == "dask":
+        return DaskExecutor(workers, scheduler)
+    n = max(1, workers or os.cpu_count() or 1)
+    if jobs is not None:
+        n = max(1, min(n, jobs))
+    return Inline() if n == 1 else LocalPool(n)

@@ -1,0 +1,84 @@
+"""What is stored is a choice (issue 11 part 1): every iteration, every K-th, the first and
+last, or none; raw or gzip chunks. Metrics, summary and meta are always complete."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+from conftest import config
+
+import ilcbench
+from ilcbench import api
+
+
+@pytest.mark.parametrize("choice, extra, stored", [
+    ("all", [], list(range(8))),
+    ("every", ["storage.every=3"], [0, 3, 6, 7]),
+    ("first_last", [], [0, 7]),
+    ("none", [], []),
+])
+def test_storage_choices_keep_the_iterations_they_say(tmp_path, choice, extra, stored):
+    overrides = ["iterations=7", f"storage.trajectories={choice}", *extra]
+    mem = ilcbench.simulate(config("wang_anticipatory_noisy"), overrides)
+    disk = api.run(config("wang_anticipatory_noisy"), overrides, out=tmp_path / "r",
+                   plots=True)
+    full = ilcbench.simulate(config("wang_anticipatory_noisy"), ["iterations=7"])
+    assert len(disk.max_errors) == len(mem.max_errors) == 8          # metrics: always all
+    for res in (mem, api.load_result(disk.path)):
+        assert res.trials.iterations == stored
+        if stored:
+            np.testing.assert_array_equal(res.trials["x"], full.trials["x"][stored])
+    with h5py.File(disk.path / "trials.h5", "r") as f:
+        assert list(f["stored_iterations"][()]) == stored
+        assert f["iterations"]["e"].shape[0] == len(stored)
+    assert (disk.path / "plots" / "convergence.png").exists()
+    assert (disk.path / "plots" / "tracking.png").exists() == bool(stored)
+
+
+def test_the_last_iteration_is_kept_when_a_run_stops_early(tmp_path):
+    r = api.run(config("wang_discrete"), ["storage.trajectories=first_last",
+                                         "stop.tolerance=1e-6"], out=tmp_path / "r",
+                plots=False)
+    last = len(r.max_errors) - 1
+    assert 0 < last < 30 and api.load_result(r.path).trials.iterations == [0, last]
+
+
+def test_gzip_chunks_are_the_datasets_own_filters(tmp_path):
+    raw = api.run(config("delchev_pdp_matched"), ["iterations=2"], out=tmp_path / "raw",
+                  plots=False)
+    gz = api.run(config("delchev_pdp_matched"), ["iterations=2", "storage.compression=gzip"],
+                 out=tmp_path / "gz", plots=False)
+    with h5py.File(raw.path / "trials.h5") as a, h5py.File(gz.path / "trials.h5") as b:
+        for name in ("u", "u_fb", "y", "e", "x"):
+            assert b["iterations"][name].compression == "gzip"
+            assert b["iterations"][name].shuffle
+            assert a["iterations"][name][()].tobytes() == b["iterations"][name][()].tobytes()
+    assert (gz.path / "trials.h5").stat().st_size < 0.85 * (raw.path / "trials.h5").stat().st_size
+
+
+def test_a_long_study_streams_in_flat_memory(tmp_path):
+    """10^5 iterations of a 100-sample linear plant, no trajectories stored: peak memory
+    within 50 MB of a 10^3-iteration run, metrics.csv complete (issue 11 part 3)."""
+    import subprocess
+    import sys
+
+    code = ("import resource, sys\nfrom ilcbench import api\n"
+            "r = api.run(sys.argv[1], ['grid.h=null', 'grid.N=100', 'grid.T=1', "
+            "f'iterations={sys.argv[2]}', 'stop.divergence=null', "
+            "'storage.trajectories=none'], out=sys.argv[3], plots=False)\n"
+            "print(r.status, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+    procs = {n: subprocess.Popen([sys.executable, "-c", code, str(config("linear_discrete")),
+                                  str(n), str(tmp_path / f"r{n}")], stdout=subprocess.PIPE,
+                                 stderr=subprocess.PIPE, text=True)
+             for n in (1000, 100_000)}
+    peaks = {}
+    for n, proc in procs.items():
+        out, err = proc.communicate(timeout=300)
+        assert proc.returncode == 0, err
+        status, rss = out.split()
+        assert status == "completed"
+        peaks[n] = int(rss) / 1024
+        lines = (tmp_path / f"r{n}" / "metrics.csv").read_text().splitlines()
+        assert len(lines) == n + 2
+    assert peaks[100_000] - peaks[1000] < 50, peaks
