@@ -33,7 +33,7 @@ def median_of(fn, repeats):
 
 def cli_wall(args, env=None) -> float:
     t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "ilcbench.cli", *map(str, args)],
+    proc = subprocess.run([sys.executable, "-m", "ilcbench", *map(str, args)],
                           capture_output=True, text=True, cwd=ROOT, env=env)
     wall = time.perf_counter() - t0
     if proc.returncode not in (0,):
@@ -41,13 +41,45 @@ def cli_wall(args, env=None) -> float:
     return wall
 
 
-def ilcbench_delchev(iterations=40):
+def ilcbench_delchev(iterations=40, extra=()):
     from ilcbench import api
 
     with tempfile.TemporaryDirectory() as tmp:
-        r = api.run(DELCHEV, [f"iterations={iterations}"], out=Path(tmp) / "r", plots=False)
+        r = api.run(DELCHEV, [f"iterations={iterations}", *extra], out=Path(tmp) / "r",
+                    plots=False)
         size = (Path(tmp) / "r" / "trials.h5").stat().st_size
-        return r.timings, [m["max_error"] for m in r.metrics], size
+        return r.timings, list(r.max_errors), size
+
+
+def floor_two_cores(iterations: int, repeats: int) -> float:
+    """Trials per second of the hand-written floor in two processes at once."""
+    code = (f"import sys; sys.path.insert(0, {str(HERE)!r}); import floor_numba, time; "
+            f"floor_numba.run(1); t = time.perf_counter(); "
+            f"[floor_numba.run({iterations}) for _ in range({repeats})]; "
+            f"print(time.perf_counter() - t)")
+    procs = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+             for _ in range(2)]
+    seconds = max(float(p.communicate()[0]) for p in procs)
+    return 2 * repeats * (iterations + 1) / seconds
+
+
+def long_study(iterations: int) -> tuple[float, float]:
+    code = f"""
+import resource, sys, tempfile, time
+from ilcbench import api
+with tempfile.TemporaryDirectory() as tmp:
+    api.run({str(ROOT / 'configs' / 'linear_discrete.yaml')!r}, ["iterations=0"],
+            out=tmp + "/w", plots=False)
+    t = time.perf_counter()
+    api.run({str(ROOT / 'configs' / 'linear_discrete.yaml')!r}, ["grid.h=null", "grid.N=100",
+            "grid.T=1", "iterations={iterations}", "stop.divergence=null",
+            "storage.trajectories=none"], out=tmp + "/r", plots=False)
+    print(({iterations} + 1) / (time.perf_counter() - t),
+          resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=ROOT, check=True).stdout.split()
+    return float(out[0]), int(out[1]) / 1024
 
 
 def peak_memory(samples: int, iterations: int) -> tuple[float, float]:
@@ -114,8 +146,8 @@ def main(quick: bool = False):
         f"ilcbench validate {validate_s:.2f} s")
     per_it = h5_bytes / (its + 1)
     share = timings["write_s"] / sum(timings.values())
-    row("5. storage: trials.h5 bytes per iteration", int(per_it), "compressed, 1 chunk/it",
-        True, f"write time {timings['write_s']:.2f} s = {share:.0%} of the run (no plots); "
+    row("5. storage: trials.h5 bytes per iteration (default: raw chunks)", int(per_it),
+        "1 chunk/it", True, f"write time {timings['write_s']:.2f} s = {share:.0%} of the run (no plots); "
               f"raw doubles {(6284 * 12 * 8)} B per iteration")
     horizons = [10**3, 10**4, 10**5] + ([] if quick else [10**6])
     scale = {n: peak_memory(n, 1) for n in horizons}
@@ -129,6 +161,40 @@ def main(quick: bool = False):
         linear_ok, "peak RSS MiB by N: " + ", ".join(f"{n:g}: {scale[n][1]:.0f}"
                                                       for n in horizons)
         + "; by iterations: " + ", ".join(f"{k}: {iters[k][1]:.0f}" for k in iters))
+    # 7. a 64-combination sweep of the Delchev design, trajectories not stored, end to end
+    grid = (["law.gains.lp=linspace(0.5,4,8)", "law.gains.lv=linspace(1,8,8)"] if not quick
+            else ["law.gains.lp=1,2", "law.gains.lv=4,8"])
+    combos = 64 if not quick else 4
+    with tempfile.TemporaryDirectory() as tmp:
+        sweep_s = cli_wall(["sweep", ROOT / "configs" / "delchev_pdp_matched.yaml", *grid,
+                            "--set", "iterations=40", "--set", "storage.trajectories=none",
+                            "--workers", "2", "--out", Path(tmp) / "s"])
+    sweep_rate = combos * 41 / sweep_s
+    floor_rate = floor_two_cores(40, 4 if not quick else 1)
+    row("7. sweep: 64 Delchev combinations x 41 trials, 2 workers, end to end (trials/s)",
+        round(sweep_rate), ">= 500", sweep_rate >= 500,
+        f"{sweep_s:.2f} s wall; the numba floor on two cores: {floor_rate:.0f} trials/s, "
+        f"ratio {floor_rate / sweep_rate:.1f}x")
+    # 8. a long study: 10^5 iterations of a 100-sample linear plant, nothing stored
+    n_long = 100_000 if not quick else 10_000
+    long_rate, long_rss = long_study(n_long)
+    row("8. long study: 100-sample linear plant, trajectories not stored (iterations/s)",
+        round(long_rate), ">= 5000", long_rate >= 5000,
+        f"{n_long} iterations; peak RSS {long_rss:.0f} MiB")
+    # 9. what each storage choice costs, Delchev, 41 iterations
+    costs = {}
+    for label, extra in (("all, raw", []), ("all, gzip", ["storage.compression=gzip"]),
+                         ("every 10", ["storage.trajectories=every"]),
+                         ("first and last", ["storage.trajectories=first_last"]),
+                         ("none", ["storage.trajectories=none"])):
+        timings, _, size = ilcbench_delchev(its, extra)
+        costs[label] = (size / (its + 1), timings["write_s"] / (its + 1),
+                        timings["simulate_s"] / (its + 1))
+    raw = costs["all, raw"]
+    row("9. storage: bytes and write time per iteration (all, raw) vs simulation",
+        f"{raw[0] / 1e3:.0f} kB, {raw[1] * 1e3:.2f} ms", "write <= simulate", raw[1] <= raw[2],
+        "; ".join(f"{k}: {b / 1e3:.0f} kB/it, write {w * 1e3:.2f} ms/it" for k, (b, w, _)
+                  in costs.items()) + f"; simulate {raw[2] * 1e3:.2f} ms/it")
     width = max(len(r[0]) for r in rows)
     print(f"{'figure':<{width}}  {'value':>14}  {'target':>22}  result")
     for name, value, target, ok, note in rows:
