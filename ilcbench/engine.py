@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .jit import kernel, specialise
+from .jit import call, kernel, specialise
 
 METHODS = {"rk4": 0, "euler": 1, "map": 2}
 BLOWUP = 1e100  # a state this large means the trial has diverged (keeps inf/nan out of files)
@@ -197,11 +197,11 @@ class Engine:
         n1, nx, nu = self.N + 1, self.plant.nx, self.plant.nu
         xs, xdots = np.full((n1, nx), np.nan), np.full((n1, nx), np.nan)
         ufs, ufbs = np.full((n1, nu), np.nan), np.full((n1, nu), np.nan)
-        done = self.kernel(self.method, self.interpolation == "linear",
-                           np.ascontiguousarray(x0, dtype=np.float64), self.h,
-                           self.substeps, np.ascontiguousarray(drive, dtype=np.float64),
-                           self.sat, self.ref, np.ascontiguousarray(dist), self.plant.p_true,
-                           self.plant.p_model, self.gains, self.gear, xs, xdots, ufs, ufbs)
+        done = call(self.kernel, self.method, self.interpolation == "linear",
+                    np.ascontiguousarray(x0, dtype=np.float64), self.h,
+                    self.substeps, np.ascontiguousarray(drive, dtype=np.float64),
+                    self.sat, self.ref, np.ascontiguousarray(dist), self.plant.p_true,
+                    self.plant.p_model, self.gains, self.gear, xs, xdots, ufs, ufbs)
         return TrialData(xs, xdots, ufs, ufbs, int(done))
 
 

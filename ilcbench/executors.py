@@ -72,13 +72,32 @@ def _warm() -> int:
     return os.getpid()
 
 
+_busy = threading.Event()     # set while a local worker runs a combination
+
+
+def _on_sigterm(signum, frame):
+    """In a run: end it as ``terminated`` (its files final). Otherwise (importing, idle):
+    leave at once and quietly."""
+    if _busy.is_set():
+        from .signals import Terminated
+
+        raise Terminated()
+    os._exit(143)
+
+
+def _in_worker(fn, arg):
+    _busy.set()
+    try:
+        return fn(arg)
+    finally:
+        _busy.clear()
+
+
 def _worker_init(parent: int) -> None:
     """A local worker ignores Ctrl-C (the driver stops it), ends its run as ``terminated``
     on SIGTERM, and exits by itself when the driver is gone."""
-    from . import signals
-
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signals.install()
+    signal.signal(signal.SIGTERM, _on_sigterm)
 
     def watch():
         while os.getppid() == parent:
@@ -102,7 +121,7 @@ class LocalPool(Executor):
         self.warming = [self.pool.submit(_warm) for _ in range(self.workers)]
 
     def submit(self, fn, arg):
-        return self.pool.submit(fn, arg)
+        return self.pool.submit(_in_worker, fn, arg)
 
     def wait(self, futures, timeout):
         from concurrent.futures import FIRST_COMPLETED, wait

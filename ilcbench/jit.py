@@ -92,3 +92,16 @@ def specialise(template, cache: bool = True, **functions):
         fn.__doc__ = template.__doc__
         _SPECIALISED[key] = njit(cache=cache, error_model="numpy")(fn)
     return _SPECIALISED[key]
+
+
+def call(dispatcher, *args):
+    """Call a compiled function; its first call (numba compiles it, or loads it from the
+    cache) waits for Ctrl-C and SIGTERM: llvmlite runs ctypes callbacks then, and a
+    KeyboardInterrupt raised inside one is swallowed ("Exception ignored"), so the interrupt
+    would be lost."""
+    if dispatcher.signatures:
+        return dispatcher(*args)
+    from .signals import deferred_signals
+
+    with deferred_signals():
+        return dispatcher(*args)

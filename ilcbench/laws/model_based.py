@@ -28,7 +28,7 @@ import numpy as np
 from pydantic import Field
 
 from ..errors import Invalid
-from ..jit import inlined, specialise
+from ..jit import call, inlined, specialise
 from ..schema import LawSpec, StrictModel
 from .base import LAWS, Law, feedforward
 
@@ -115,7 +115,7 @@ class ModelBasedPDP(Law):
         out = np.empty_like(w)
         times = specialise(inertia_times, cache=":" not in self.plant.kind,
                            inertia=self.plant.inertia)
-        times(np.ascontiguousarray(m.x), self.plant.p_model, np.ascontiguousarray(w), out)
+        call(times, np.ascontiguousarray(m.x), self.plant.p_model, np.ascontiguousarray(w), out)
         return u + out
 
     def condition(self, exp, **options):

@@ -29,7 +29,7 @@ from typing import ClassVar
 import numpy as np
 
 from ..errors import Invalid
-from ..jit import inlined, kernel, specialise
+from ..jit import call, inlined, kernel, specialise
 from ..registry import Registry, suggest
 from ..schema import PlantSpec
 
@@ -277,7 +277,7 @@ class Plant:
         """A(q) row by row for every state X[k]: (len(X), npos * npos)."""
         rows = specialise(inertia_rows, cache=":" not in self.kind, inertia=self.inertia)
         out = np.empty((len(X), self.npos * self.npos))
-        rows(np.ascontiguousarray(X, dtype=np.float64), p, out)
+        call(rows, np.ascontiguousarray(X, dtype=np.float64), p, out)
         return out
 
     def output_jacobian(self, p) -> np.ndarray:
