@@ -224,6 +224,9 @@ def sweep(spec: Annotated[Path | None, typer.Argument(
               "--set", help="a fixed KEY=VALUE override for every combination")] = None,
           run_plots: Annotated[bool, typer.Option(
               "--run-plots", help="also draw each run's figures")] = False,
+          replicates: Annotated[int, typer.Option(
+              "--replicates", min=1, help="runs of each combination with independent noise "
+                                          "seeds; aggregated in replicates.csv")] = 1,
           executor_kind: Annotated[str, typer.Option(
               "--executor", help="local (worker processes on this machine) or dask")]
           = "local",
@@ -260,7 +263,8 @@ def sweep(spec: Annotated[Path | None, typer.Argument(
         else:
             if spec is None:
                 raise UsageError("give a SPEC (or --resume DIR)")
-            plan = sw.plan(spec, assignments or [], override or [], zipped)
+            plan = sw.plan(spec, assignments or [], override or [], zipped,
+                           replicates=replicates)
         _warn(plan.warnings)
         if dry_run:
             for line in sw.dry_run_lines(plan):

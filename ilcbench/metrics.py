@@ -72,3 +72,15 @@ def is_cycling(e: np.ndarray, window: int = 8) -> bool:
     # a converging oscillation shrinks; a cycle keeps its amplitude within 10 %
     amp = np.abs(d)
     return bool(alternating and amp[-1] > 0.5 * amp[0] and np.min(tail) > 0)
+
+
+def bands(curves, quantiles=(0.05, 0.5, 0.95)) -> dict:
+    """Per iteration, the mean and quantiles of several runs' e_l^max (replicates with
+    independent noise); a run that stopped early counts up to where it stopped."""
+    n = max(len(c) for c in curves)
+    stack = np.full((len(curves), n), np.nan)
+    for i, c in enumerate(curves):
+        stack[i, :len(c)] = c
+    q = np.nanquantile(stack, quantiles, axis=0)
+    return {"iteration": np.arange(n), "mean": np.nanmean(stack, axis=0),
+            **{f"q{round(100 * p):02d}": q[j] for j, p in enumerate(quantiles)}}

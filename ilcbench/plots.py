@@ -240,6 +240,10 @@ def sweep_plots(sweep, plot_dir: Path) -> list[Path]:
     plot_dir.mkdir(parents=True, exist_ok=True)
     fixed = " ".join(o for o in info.get("overrides") or [] if not o.startswith("iterations"))
     title = f"{Path(str(info.get('spec'))).stem}" + (f": {fixed}" if fixed else "")
+    axis = "replicate" if int(info.get("replicates") or 1) > 1 else \
+        ("seed" if "seed" in info["grid"] else None)
+    if axis:
+        return [replicate_curves(sweep, keys, plot_dir / "curves.png", title, axis)]
     out = [sweep_curves(sweep, keys, plot_dir / "curves.png", title)]
     if len(keys) == 2 and not info.get("zip"):
         for metric in ("e_final", "peak_ratio"):
@@ -248,6 +252,35 @@ def sweep_plots(sweep, plot_dir: Path) -> list[Path]:
 
 
 LEGEND_LIMIT = 12      # curves with a legend; more get a colour bar of their index
+
+
+def replicate_curves(sweep, keys, path: Path, title: str, axis: str) -> Path:
+    """Per combination, the median of e_l^max over its replicates and the 5-95 % band."""
+    from .metrics import bands
+
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 3.8))
+    cmap = plt.get_cmap("viridis")
+    results = sweep.results
+    groups = results.groupby(keys, sort=False) if keys else [((), results)]
+    groups = list(groups)
+    for i, (value, rows) in enumerate(groups):
+        curves = [sweep.metrics[r]["max_error"] for r in rows["run"] if r in sweep.metrics]
+        if not curves:
+            continue
+        b = bands(curves)
+        color = cmap(i / max(1, len(groups) - 1))
+        label = ", ".join(f"{k.split('.')[-1]}={v}" for k, v in zip(
+            keys, value if isinstance(value, tuple) else (value,), strict=False)) or "all"
+        ax.fill_between(b["iteration"], b["q05"], b["q95"], color=color, alpha=0.25, lw=0)
+        ax.semilogy(b["iteration"], b["q50"], color=color, lw=1.4,
+                    label=f"{label} ({len(curves)} runs)")
+    ax.set_xlabel("iteration $l$")
+    ax.set_ylabel(r"max tracking error $e_l^{\max}$")
+    ax.set_title(f"{title}: median and 5-95 % band over {axis}s", fontsize=8)
+    if len(groups) <= LEGEND_LIMIT:
+        ax.legend(fontsize=7)
+    return _save(fig, path)
 
 
 def _label(row, keys) -> str:

@@ -44,6 +44,7 @@ RESULT_COLUMNS = ("seed", "e0", "e_final", "e_peak", "peak_ratio", "monotone",
 MAX_VALUES = 10_000         # values of one key
 MAX_COMBINATIONS = 10_000   # runs of one sweep (each is validated before any runs: ~1 ms each)
 MAX_FAILING = 20            # invalid combinations reported before planning gives up
+NOT_SPEC = ("seed", "replicate")   # combination keys that are not spec paths
 
 
 def _count(kind: str, args: list[float]) -> float:
@@ -179,17 +180,24 @@ class Plan:
     specs: list[dict]               # each combination's resolved spec, as data
     name: str = "sweep"
     warnings: list[str] = field(default_factory=list)
+    replicates: int = 1
 
     def overrides(self, index: int) -> list[str]:
         combo = self.combos[index]
-        extra = [f"{k}={json.dumps(v)}" for k, v in combo.items() if k != "seed"]
+        extra = [f"{k}={json.dumps(v)}" for k, v in combo.items() if k not in NOT_SPEC]
         return self.base_overrides + extra + [f"seed={self.seeds[index]}"]
+
+    @property
+    def replicate_axis(self) -> str | None:
+        """The key runs of one combination differ in only by noise: ``replicate``
+        (``--replicates R``) or a swept ``seed``."""
+        return "replicate" if self.replicates > 1 else ("seed" if "seed" in self.grid else None)
 
 
 def plan(spec_path=None, assignments: list[str] | None = None,
          overrides: list[str] | None = None, zipped: bool = False,
          grid: dict[str, list] | None = None, base_text: str | None = None,
-         base_dir: Path | None = None) -> Plan:
+         base_dir: Path | None = None, replicates: int = 1) -> Plan:
     """The combinations a sweep will run: ``grid``, else CLI assignments, else the spec's
     ``sweep:`` section. Every combination is validated and built (all problems at once)."""
     from .experiment import build
@@ -219,6 +227,13 @@ def plan(spec_path=None, assignments: list[str] | None = None,
         raise UsageError("nothing to sweep: give KEY=VALUES (e.g. law.gains.lp=1,2,4,8) or a "
                          "sweep: section in the spec")
     combos = combinations(grid, zipped)
+    if replicates > 1:
+        if "seed" in grid:
+            raise UsageError("give --replicates or sweep the seed, not both")
+        if len(combos) * replicates > MAX_COMBINATIONS:
+            raise UsageError(f"{len(combos)} combinations x {replicates} replicates; a sweep "
+                             f"may have at most {MAX_COMBINATIONS} runs")
+        combos = [c | {"replicate": r} for c in combos for r in range(replicates)]
     raw_seed = data.get("seed", 0)
     base_seed = raw_seed if isinstance(raw_seed, int) and raw_seed >= 0 else 0
     seeds, specs, problems, warnings = [], [], [], []
@@ -230,7 +245,7 @@ def plan(spec_path=None, assignments: list[str] | None = None,
             break
         seed = combo["seed"] if "seed" in combo else combination_seed(base_seed, combo)
         seeds.append(seed)
-        texts = [f"{k}={json.dumps(v)}" for k, v in combo.items() if k != "seed"]
+        texts = [f"{k}={json.dumps(v)}" for k, v in combo.items() if k not in NOT_SPEC]
         try:
             src = type(source)(source.name, dict(source.lines), dict(source.overrides),
                                source.base_dir)
@@ -244,7 +259,7 @@ def plan(spec_path=None, assignments: list[str] | None = None,
     if problems:
         raise SpecError(problems)
     return Plan(base_text, base_name, Path(source.base_dir).resolve(), overrides, grid, zipped,
-                combos, seeds, specs, specs[0]["name"], warnings)
+                combos, seeds, specs, specs[0]["name"], warnings, replicates)
 
 
 def _run_one(args) -> dict:
@@ -292,7 +307,8 @@ def write_sweep_files(out: Path, p: Plan) -> None:
     storage.write_atomic(out / "base.yaml", p.base_text)
     storage.write_atomic(out / "sweep.yaml", yaml.safe_dump({
         "spec": p.base_name, "base_dir": str(p.base_dir), "overrides": p.base_overrides,
-        "grid": p.grid, "zip": p.zipped, "combinations": len(p.combos)}, sort_keys=False))
+        "grid": p.grid, "zip": p.zipped, "replicates": p.replicates,
+        "combinations": len(p.combos)}, sort_keys=False))
 
 
 def plan_resume(out: Path) -> Plan:
@@ -309,7 +325,8 @@ def plan_resume(out: Path) -> Plan:
     except (OSError, yaml.YAMLError) as exc:
         raise EnvironmentFailure(f"{out}/sweep.yaml: damaged ({exc})") from None
     return plan(info.get("spec"), [], info.get("overrides") or [], bool(info.get("zip")),
-                grid=info["grid"], base_text=base, base_dir=Path(info.get("base_dir", out)))
+                grid=info["grid"], base_text=base, base_dir=Path(info.get("base_dir", out)),
+                replicates=int(info.get("replicates") or 1))
 
 
 class SweepInterrupted(Exception):
@@ -395,6 +412,9 @@ def run_sweep(p: Plan, out: Path, workers: int | None = None, resume: bool = Fal
         status = "terminated"
     ordered = [rows[i] for i in sorted(rows)]
     write_results(out, ordered)
+    if p.replicate_axis:
+        write_replicates(out, ordered, [k for k in p.grid if k not in NOT_SPEC],
+                         p.replicate_axis)
     result = {"results": ordered, "failed": sum(r["status"] == "failed" for r in ordered),
               "path": out, "status": status}
     if status != "completed":
@@ -438,7 +458,7 @@ def _cell(value):
         json.dumps(value)
 
 
-def write_results(out: Path, rows: list[dict]) -> None:
+def write_results(out: Path, rows: list[dict], name: str = "results.csv") -> None:
     """results.csv: integers stay integers, None is an empty cell, floats read back exactly."""
     import csv
     import io
@@ -452,7 +472,40 @@ def write_results(out: Path, rows: list[dict]) -> None:
     for r in rows:
         writer.writerow(["" if r.get(c) is None else repr(r[c]) if isinstance(r[c], float)
                          else r[c] for c in columns])
-    storage.write_atomic(out / "results.csv", buffer.getvalue())
+    storage.write_atomic(out / name, buffer.getvalue())
+
+
+def spread(values) -> dict:
+    """Mean, standard deviation and quantiles (5 %, 50 %, 95 %) of the finite values."""
+    import numpy as np
+
+    v = np.asarray([x for x in values if x is not None], float)
+    v = v[np.isfinite(v)]
+    if not len(v):
+        return {"mean": None, "std": None, "q05": None, "median": None, "q95": None}
+    q05, q50, q95 = np.quantile(v, [0.05, 0.5, 0.95])
+    return {"mean": float(v.mean()), "std": float(v.std(ddof=1)) if len(v) > 1 else 0.0,
+            "q05": float(q05), "median": float(q50), "q95": float(q95)}
+
+
+def write_replicates(out: Path, rows: list[dict], keys: list[str], axis: str) -> None:
+    """replicates.csv: one row per combination, aggregated over its replicates (Wang 2000
+    Theorem 4's bounds hold for every noise realisation: their spread is what to look at)."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        groups.setdefault(tuple(json.dumps(r.get(k)) for k in keys), []).append(r)
+    table = []
+    for members in groups.values():
+        line = {k: members[0].get(k) for k in keys}
+        line |= {"runs": len(members), "axis": axis,
+                 "completed": sum(m["status"] == "completed" for m in members),
+                 "monotone_fraction": sum(m.get("monotone") is True for m in members)
+                 / len(members)}
+        for metric in ("e_final", "e0"):
+            line |= {f"{metric}_{k}": v for k, v in
+                     spread(m.get(metric) for m in members).items()}
+        table.append(line)
+    write_results(out, table, "replicates.csv")
 
 
 def dry_run_lines(p: Plan) -> list[str]:

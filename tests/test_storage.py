@@ -82,3 +82,51 @@ def test_a_long_study_streams_in_flat_memory(tmp_path):
         lines = (tmp_path / f"r{n}" / "metrics.csv").read_text().splitlines()
         assert len(lines) == n + 2
     assert peaks[100_000] - peaks[1000] < 50, peaks
+
+
+def test_replicates_aggregate_independent_noise_seeds(tmp_path):
+    """--replicates R: each combination R times with its own seeds; replicates.csv holds the
+    spread of e_final, and the curve bands are the quantiles of the per-seed runs."""
+    import csv
+
+    from ilcbench import sweep as sw
+    from ilcbench.metrics import bands
+    from ilcbench.plots import sweep_plots
+    from ilcbench.results import load_sweep
+
+    p = sw.plan(config("wang_anticipatory_noisy"), ["law.gains.L=[[2,2]],[[1,1]]"],
+                ["iterations=4"], False, replicates=5)
+    assert len(p.combos) == 10 and len(set(p.seeds)) == 10
+    result = sw.run_sweep(p, tmp_path / "s", workers=1)
+    rows = result["results"]
+    assert [r["replicate"] for r in rows] == [0, 1, 2, 3, 4] * 2
+    with open(tmp_path / "s" / "replicates.csv") as fh:
+        table = list(csv.DictReader(fh))
+    assert len(table) == 2 and {t["runs"] for t in table} == {"5"}
+    for t, group in zip(table, (rows[:5], rows[5:]), strict=True):
+        finals = np.array([r["e_final"] for r in group])
+        assert float(t["e_final_mean"]) == pytest.approx(finals.mean(), rel=1e-12)
+        assert float(t["e_final_std"]) == pytest.approx(finals.std(ddof=1), rel=1e-12)
+        assert float(t["e_final_q95"]) == pytest.approx(np.quantile(finals, 0.95), rel=1e-12)
+        # each replicate is the run `ilcbench run` gives with its seed
+        alone = ilcbench.simulate(config("wang_anticipatory_noisy"),
+                                  ["iterations=4", f"law.gains.L={group[2]['law.gains.L']}",
+                                   f"seed={group[2]['seed']}"], keep=False)
+        assert alone.summary["e_final"] == group[2]["e_final"]
+    sweep = load_sweep(tmp_path / "s")
+    curves = [sweep.metrics[r["run"]]["max_error"] for r in rows[:5]]
+    b = bands(curves)
+    np.testing.assert_allclose(b["q05"], np.quantile(np.stack(curves), 0.05, axis=0))
+    np.testing.assert_allclose(b["q50"], np.median(np.stack(curves), axis=0))
+    assert sweep_plots(sweep, tmp_path / "plots")[0].stat().st_size > 10_000
+
+
+def test_sweeping_the_seed_is_a_replicate_axis_too(tmp_path):
+    from ilcbench import sweep as sw
+
+    p = sw.plan(config("wang_anticipatory_noisy"), ["seed=range(0,3)"], ["iterations=2"],
+                False)
+    assert p.replicate_axis == "seed" and p.seeds == [0, 1, 2]
+    sw.run_sweep(p, tmp_path / "s", workers=1)
+    text = (tmp_path / "s" / "replicates.csv").read_text()
+    assert text.splitlines()[1].startswith("3,seed,3,")
