@@ -150,31 +150,27 @@ class Result:
 # --- reading a run directory ----------------------------------------------------------
 
 
-def read_json(path: Path) -> dict:
-    """A JSON file of a run or sweep; a missing or damaged one is a clear error."""
+def _read_mapping(path: Path, parse, errors: tuple, what: str) -> dict:
+    """A small file of a run or sweep; a missing or damaged one is a clear error."""
     try:
-        data = json.loads(Path(path).read_text(encoding="utf-8"))
+        data = parse(Path(path).read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise EnvironmentFailure(f"{path}: missing") from None
-    except (OSError, UnicodeDecodeError, ValueError) as exc:
+    except (OSError, UnicodeDecodeError, *errors) as exc:
         raise EnvironmentFailure(f"{path}: damaged ({type(exc).__name__}: {exc})") from None
     if not isinstance(data, dict):
-        raise EnvironmentFailure(f"{path}: damaged (not a JSON object)")
+        raise EnvironmentFailure(f"{path}: damaged (not {what})")
     return data
+
+
+def read_json(path: Path) -> dict:
+    return _read_mapping(path, json.loads, (ValueError,), "a JSON object")
 
 
 def read_spec_yaml(path: Path) -> dict:
     import yaml
 
-    try:
-        data = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise EnvironmentFailure(f"{path}: missing") from None
-    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
-        raise EnvironmentFailure(f"{path}: damaged ({type(exc).__name__})") from None
-    if not isinstance(data, dict):
-        raise EnvironmentFailure(f"{path}: damaged (not a spec)")
-    return data
+    return _read_mapping(path, yaml.safe_load, (yaml.YAMLError,), "a spec")
 
 
 def read_metrics(path: Path) -> dict[str, np.ndarray]:
