@@ -53,8 +53,9 @@ class Condition:
 
     def brief(self) -> dict:
         """Without the curve (what meta.json keeps; ``check --json`` gives it all)."""
-        return self.to_dict() | {"details": {k: v for k, v in self.details.items()
-                                             if k != "curve"}}
+        return {"name": self.name, "equation": self.equation, "verdict": self.verdict,
+                "value": self.value, "reason": self.reason, "worst": self.worst,
+                "details": {k: v for k, v in self.details.items() if k != "curve"}}
 
 
 def below_one(value: float) -> str:
