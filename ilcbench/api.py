@@ -95,14 +95,16 @@ def simulate(spec, overrides: list[str] | None = None, progress=None, keep: bool
 
 def run(spec, overrides: list[str] | None = None, out: str | Path | None = None,
         argv: list[str] | None = None, progress=None, results_root: str | Path = "results",
-        plots: bool = True):
+        plots: bool = True, experiment=None):
     """Run one experiment, streaming it into a run directory (``out``, or a new one under
-    ``results_root``); return its :class:`~ilcbench.results.Result` (``result.path``)."""
+    ``results_root``); return its :class:`~ilcbench.results.Result` (``result.path``).
+    ``experiment``: the already built spec + overrides (the CLI builds it once, to show its
+    warnings first)."""
     from . import storage
     from .loop import run_loop
     from .results import channel_info
 
-    exp = prepare(spec, overrides)
+    exp = experiment if experiment is not None else prepare(spec, overrides)
     spec_yaml = exp.spec.to_yaml()
     run_dir = storage.make_run_dir(out, exp.spec.name, spec_yaml, results_root)
     try:

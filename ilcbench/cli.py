@@ -163,9 +163,10 @@ def run(spec: SpecArg, overrides: OverridesArg = None,
     try:
         exp = api.prepare(spec, overrides or [])      # validated once here, warnings shown
         _warn(exp.warnings)
+        shown = list(exp.warnings)        # api.run may add some (the disk may fill)
         with _Progress(exp.spec.iterations + 1, not quiet) as progress:
             result = api.run(spec, overrides or [], out=out, progress=progress,
-                             argv=sys.argv, plots=not no_plots)
+                             argv=sys.argv, plots=not no_plots, experiment=exp)
         signals.ignore()              # the files are final: only the report is left
     except BaseException as exc:  # noqa: BLE001 - every error leaves through _fail
         _fail(exc)
@@ -184,7 +185,7 @@ def run(spec: SpecArg, overrides: OverridesArg = None,
             typer.echo(result.message)
     else:
         typer.echo(f"{result.status}: {result.message}", err=True)
-    _warn(w for w in result.warnings if w not in exp.warnings)
+    _warn(w for w in result.warnings if w not in shown)
     typer.echo(f"run directory: {result.path}")
     raise typer.Exit(result.exit_code)
 
