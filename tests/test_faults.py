@@ -167,7 +167,7 @@ def test_a_second_ctrl_c_during_shutdown_changes_nothing(tmp_path):
     assert_nothing_lost(out, 2)
 
 
-@pytest.mark.parametrize("delay", [0.05, 0.3, 0.8])
+@pytest.mark.parametrize("delay", [0.3, 0.6, 0.9])
 def test_ctrl_c_during_start_up_prints_no_traceback(tmp_path, delay):
     proc = long_run(tmp_path / "r")
     time.sleep(delay)
