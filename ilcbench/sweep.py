@@ -1,4 +1,5 @@
-"""Gain grids: many runs of one spec, in parallel processes, and one table of them.
+"""Gain grids: many runs of one spec, on an executor (:mod:`ilcbench.executors`: this
+process, local worker processes, or a Dask cluster), and one table of them.
 
 A sweep directory holds ``sweep.yaml`` (the grid, the fixed overrides, how they combine),
 ``base.yaml`` (a copy of the base spec, so that ``--resume DIR`` needs nothing else),
@@ -15,8 +16,9 @@ temporary directory and renamed into place: it appears whole, and only once.
 
 Ctrl-C (or SIGTERM) stops the sweep within about two seconds: workers ignore SIGINT, the
 driver terminates them (their runs end as ``terminated``), ``results.csv`` holds every
-completed combination and the resume command is printed. Workers exit by themselves when
-the driver is killed (they watch their parent process).
+completed combination and the resume command is printed. Local workers exit by themselves
+when the driver is killed (they watch their parent process). ``--replicates R`` (or a swept
+``seed``) adds ``replicates.csv``: the spread of each combination's runs.
 """
 
 from __future__ import annotations
