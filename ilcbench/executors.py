@@ -164,7 +164,13 @@ class DaskExecutor(Executor):
         address = scheduler or os.environ.get("DASK_SCHEDULER_ADDRESS")
         self.cluster = None
         if address:
-            self.client = Client(address)
+            try:
+                self.client = Client(address, timeout=10)
+            except (OSError, TimeoutError, ValueError) as exc:
+                from .errors import EnvironmentFailure
+
+                raise EnvironmentFailure(f"cannot reach the Dask scheduler at {address}: "
+                                         f"{exc}") from None
         else:
             self.cluster = LocalCluster(n_workers=max(1, workers or os.cpu_count() or 1),
                                         threads_per_worker=1, processes=True,
