@@ -45,28 +45,24 @@ class TrialsKeeper(Observer):
     every iteration, every K-th and the last, the first and the last, or none."""
 
     def __init__(self):
-        self.iterations, self.arrays, self.pending = [], {}, None
+        self.iterations, self.arrays = [], {}
 
     def start(self, exp):
-        self.storage = exp.spec.storage
+        self.select = exp.spec.storage.selector()
 
-    def _keep(self, i, arrays):
-        self.iterations.append(i)
-        for name, value in arrays.items():
-            self.arrays.setdefault(name, []).append(value)
+    def _keep(self, kept):
+        for i, arrays in kept:
+            self.iterations.append(i)
+            for name, value in arrays.items():
+                self.arrays.setdefault(name, []).append(value)
 
     def iteration(self, record):
-        if self.storage.keeps(record.i):
-            self._keep(record.i, record.arrays)
-            self.pending = None
-        elif self.storage.keeps_last:
-            self.pending = (record.i, record.arrays)
+        self._keep(self.select.offer(record.i, record.arrays))
 
     def finish(self, result):
         from .results import Trials
 
-        if self.pending is not None:
-            self._keep(*self.pending)
+        self._keep(self.select.last())
         exp = result.experiment
         result.trials = Trials.from_experiment(
             exp, self.iterations, {k: np.stack(v) for k, v in self.arrays.items()})

@@ -117,7 +117,7 @@ def _run_section(run_dir: Path, fig_dir: Path) -> Section:
         + f". {_verdict(summary)}.")
     sec.tables.append(("spec", ["", ""], _brief(spec)))
     m = res.metrics
-    shown = m if len(m) <= 16 else pd_concat(m.head(8), m.tail(8))
+    shown = m if len(m) <= 16 else m.iloc[list(range(8)) + list(range(len(m) - 8, len(m)))]
     sec.tables.append(("metrics per iteration" + (" (first and last 8)" if len(m) > 16 else ""),
                        list(m.columns), [[_fmt(v) if not isinstance(v, int | bool) else v
                                           for v in row] for row in shown.itertuples(index=False)]))
@@ -130,12 +130,6 @@ def _run_section(run_dir: Path, fig_dir: Path) -> Section:
                           f"{(meta.get('git') or {}).get('commit') or '-'}; started "
                           f"{meta.get('start')}.")
     return sec
-
-
-def pd_concat(*frames):
-    import pandas as pd
-
-    return pd.concat(frames)
 
 
 def _meta(run_dir: Path) -> dict:

@@ -173,15 +173,33 @@ class Storage(StrictModel):
     compression: Literal["none", "gzip"] = Field(
         "none", description="chunk compression of trials.h5 (gzip: shuffle + deflate 1)")
 
-    def keeps(self, i: int) -> bool:
-        """Is iteration i stored as soon as it completes? (The last one is stored at the end
-        by ``every`` and ``first_last`` too.)"""
-        return {"all": True, "every": i % self.every == 0, "first_last": i == 0,
-                "none": False}[self.trajectories]
+    def selector(self) -> Selector:
+        """A fresh tracker of which completed iterations to keep (one per run)."""
+        return Selector(self)
 
-    @property
-    def keeps_last(self) -> bool:
-        return self.trajectories in ("every", "first_last")
+
+class Selector:
+    """Decides, iteration by iteration, what a storage choice keeps: ``offer`` returns the
+    iterations to store now; ``last`` the held-back final one (``every``, ``first_last``).
+    The memory keeper and the HDF5 writer both use it."""
+
+    def __init__(self, storage: Storage):
+        self.storage, self.pending = storage, None
+
+    def offer(self, i: int, item) -> list:
+        s = self.storage
+        now = {"all": True, "every": i % s.every == 0, "first_last": i == 0,
+               "none": False}[s.trajectories]
+        if now:
+            self.pending = None
+            return [(i, item)]
+        if s.trajectories in ("every", "first_last"):
+            self.pending = (i, item)
+        return []
+
+    def last(self) -> list:
+        pending, self.pending = self.pending, None
+        return [pending] if pending is not None else []
 
 
 class SweepSection(StrictModel):

@@ -72,3 +72,22 @@ def deferred_signals(reraise: bool = True):
             if pending[0] == signal.SIGINT:
                 raise KeyboardInterrupt
             raise Terminated()
+
+
+@contextmanager
+def signals_as_flag(active: bool = True):
+    """SIGINT and SIGTERM only raise a flag (the list holds the signal) for the caller to
+    poll, as a sweep driver does while it waits for its workers: raised asynchronously, they
+    could land inside a finaliser of the pool and be swallowed there."""
+    stop: list[int] = []
+    if not active or threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    for s in previous:
+        signal.signal(s, lambda signum, frame: stop.append(signum))
+    try:
+        yield stop
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)

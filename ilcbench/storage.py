@@ -325,7 +325,7 @@ class TrialWriter:
         self.path = Path(path)
         self.storage = storage or Storage()
         self.gzip = self.storage.compression == "gzip"
-        self.pending = None             # the latest iteration, kept for "the last one"
+        self.select = self.storage.selector()
         names = {"u": attrs["input_channels"], "u_fb": attrs["input_channels"],
                  "y": attrs["output_channels"], "e": attrs["output_channels"],
                  "x": attrs["state_channels"]}
@@ -368,13 +368,10 @@ class TrialWriter:
         return zlib.compress(raw.view(np.uint8).reshape(-1, 8).T.tobytes(), self.LEVEL)
 
     def offer(self, i: int, arrays: dict, what: str = "an iteration") -> None:
-        """Iteration i completed: store it now if the storage choice keeps it, else hold it
-        in case it turns out to be the last (``every``, ``first_last``)."""
-        if self.storage.keeps(i):
-            self.append(i, arrays, what)
-            self.pending = None
-        elif self.storage.keeps_last:
-            self.pending = (i, {k: np.array(v) for k, v in arrays.items()}, what)
+        """Iteration i completed: store it now if the storage choice keeps it (else the
+        selector holds it, in case it turns out to be the last)."""
+        for j, held in self.select.offer(i, (arrays, what)):
+            self.append(j, *held)
 
     def append(self, i: int, arrays: dict, what: str = "an iteration") -> None:
         import h5py
@@ -400,6 +397,5 @@ class TrialWriter:
     def close(self) -> None:
         """Store the last iteration if the storage choice keeps it and it is not stored yet
         (nothing else stays open between iterations)."""
-        if self.pending is not None:
-            self.append(*self.pending)
-            self.pending = None
+        for j, held in self.select.last():
+            self.append(j, *held)

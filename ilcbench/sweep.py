@@ -28,10 +28,8 @@ import math
 import os
 import re
 import shutil
-import threading
 import time
 import zlib
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -344,7 +342,7 @@ def run_sweep(p: Plan, out: Path, workers: int | None = None, resume: bool = Fal
     import signal
 
     from . import executors
-    from .signals import Terminated
+    from .signals import Terminated, signals_as_flag
 
     out = Path(out)
     runs = out / "runs"
@@ -383,7 +381,7 @@ def run_sweep(p: Plan, out: Path, workers: int | None = None, resume: bool = Fal
         if jobs:
             executor = executor or executors.make("local", workers, jobs=len(jobs))
             inline = isinstance(executor, executors.Inline)
-            with _signals_as_flag(active=not inline) as stop:
+            with signals_as_flag(active=not inline) as stop:
                 try:
                     futures = {executor.submit(_run_one, args): (index, combo, Path(args[1]))
                                for index, combo, args in jobs}
@@ -422,27 +420,6 @@ def run_sweep(p: Plan, out: Path, workers: int | None = None, resume: bool = Fal
     if status != "completed":
         raise SweepInterrupted(status, result)
     return result
-
-
-@contextmanager
-def _signals_as_flag(active: bool = True):
-    """While the driver waits for its workers, SIGINT and SIGTERM only raise a flag (a list
-    holding the signal): raised asynchronously, they could land inside a finaliser of the
-    pool and be swallowed there."""
-    import signal
-
-    stop: list[int] = []
-    if not active or threading.current_thread() is not threading.main_thread():
-        yield stop
-        return
-    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    for s in previous:
-        signal.signal(s, lambda signum, frame: stop.append(signum))
-    try:
-        yield stop
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
 
 
 def _row(index, combo, seed, summary, run_dir) -> dict:
