@@ -70,9 +70,13 @@ CONDITION_SECTIONS = ("plant", "reference", "grid", "integrator", "law")
 
 def condition_of(exp, **options) -> Condition:
     """The experiment's condition: the plant's own if it has one, else the law's. Memoised
-    on the spec sections it depends on (not feedback, noise, seed or iterations)."""
+    on the spec sections it depends on (not feedback, noise, seed or iterations, and of the
+    law only its ``condition_inputs``)."""
     spec = exp.spec.to_dict()
-    key = json.dumps([{s: spec[s] for s in CONDITION_SECTIONS}, options], sort_keys=True)
+    inputs = {s: spec[s] for s in CONDITION_SECTIONS}
+    if exp.law.condition_inputs is not None:
+        inputs["law"] = {k: v for k, v in inputs["law"].items() if k in exp.law.condition_inputs}
+    key = json.dumps([inputs, options], sort_keys=True)
     if ":" in exp.plant.kind or ":" in exp.law.kind:
         key = None                      # a plugin's code may change between calls
     if key is not None and key in _MEMO:

@@ -21,9 +21,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import json
+
 import numpy as np
 
-from .jit import call, kernel, specialise
+from .jit import call, kernel, njit, specialise
 
 METHODS = {"rk4": 0, "euler": 1, "map": 2}
 BLOWUP = 1e100  # a state this large means the trial has diverged (keeps inf/nan out of files)
@@ -152,6 +154,33 @@ class TrialData:
         return self.completed == self.x.shape[0]
 
 
+@njit(cache=True, error_model="numpy")
+def error_stats(e, tracked, out):
+    """One pass over e for every metric of a trial (six numpy passes cost 8x more): out =
+    [max_t |e_T(t)|, rms_t |e_T(t)|, max_t |e_j(t)| for j in T, rms_t e_j for j in T]."""
+    nt = tracked.shape[0]
+    out[:] = 0.0
+    for k in range(e.shape[0]):
+        sq = 0.0
+        for n in range(nt):
+            v = e[k, tracked[n]]
+            sq += v * v
+            if abs(v) > out[2 + n] or v != v:
+                out[2 + n] = abs(v)
+            out[2 + nt + n] += v * v
+        if sq > out[0] or sq != sq:
+            out[0] = sq
+        out[1] += sq
+    rows = max(1, e.shape[0])
+    out[0] = np.sqrt(out[0])
+    out[1] = np.sqrt(out[1] / rows)
+    for n in range(nt):
+        out[2 + nt + n] = np.sqrt(out[2 + nt + n] / rows)
+
+
+_REF_TABLES: dict[str, np.ndarray] = {}   # reference tables by (reference, grid), see Engine.ref
+
+
 class Engine:
     """Binds a plant, a feedback controller and a law's input stage to the compiled kernel
     for one trial grid."""
@@ -183,12 +212,25 @@ class Engine:
 
     @property
     def ref(self) -> np.ndarray:
-        """(p_d, p_d', p_d'') at every stage time, (steps, 3, 3 npos); the same every trial."""
+        """(p_d, p_d', p_d'') at every stage time, (steps, 3, 3 npos); the same every trial,
+        and for every run of a sweep on the same reference and grid (memoised per process;
+        not for a plugin, whose code may change between calls, nor a file, which may be
+        rewritten)."""
         if self._ref is None:
-            ts = stage_times(self.N, self.h, self.substeps)
-            p, v, a = self.reference.evaluate(ts.ravel())
-            self._ref = np.ascontiguousarray(np.concatenate([p, v, a], axis=1)
-                                             .reshape(ts.shape[0], 3, -1))
+            kind = self.reference.kind
+            key = None if ":" in kind or kind == "csv" else json.dumps(
+                [kind, self.reference.spec.model_dump(mode="json"), self.N, self.h,
+                 self.substeps], sort_keys=True)
+            self._ref = _REF_TABLES.get(key) if key else None
+            if self._ref is None:
+                ts = stage_times(self.N, self.h, self.substeps)
+                p, v, a = self.reference.evaluate(ts.ravel())
+                self._ref = np.ascontiguousarray(np.concatenate([p, v, a], axis=1)
+                                                 .reshape(ts.shape[0], 3, -1))
+                if key:
+                    if len(_REF_TABLES) >= 8:
+                        _REF_TABLES.pop(next(iter(_REF_TABLES)))
+                    _REF_TABLES[key] = self._ref
         return self._ref
 
     def run(self, drive: np.ndarray, x0: np.ndarray, dist: np.ndarray) -> TrialData:

@@ -144,7 +144,8 @@ class LocalPool(Executor):
                 proc.kill()
 
     def close(self):
-        self.pool.shutdown()
+        # the idle workers exit while the driver draws the figures (joined at exit)
+        self.pool.shutdown(wait=False)
 
 
 class DaskExecutor(Executor):

@@ -71,6 +71,8 @@ class MeasurementModel:
         for order in range(3):
             columns, bounds = self.channel_map[order]
             draw = self.noise.draw("output", self.STREAMS[order], i, (n1, plant.npos), bounds)
+            if np.ndim(draw) == 0:     # no output noise: the measured channels are these
+                continue
             measured = signals[order] + draw          # a new array: positions() stays
             for idx, col in columns:
                 measured[:, idx] = y[:, col]

@@ -17,13 +17,17 @@ def iteration_metrics(e: np.ndarray, channels: list[str], tracked: list[int]) ->
     ``max_error`` is max over t of the Euclidean norm of the tracked error, Delchev's e_l^max;
     ``rms_error`` the root mean square over t of that norm.
     """
-    et = e[:, tracked]
-    norm = np.sqrt(np.sum(et**2, axis=1))
-    row = {"max_error": float(np.max(norm)), "rms_error": float(np.sqrt(np.mean(norm**2)))}
-    for j in tracked:
-        row[f"max_{channels[j]}"] = float(np.max(np.abs(e[:, j])))
-    for j in tracked:
-        row[f"rms_{channels[j]}"] = float(np.sqrt(np.mean(e[:, j] ** 2)))
+    from .engine import error_stats      # compiled: importing metrics stays numba-free
+    from .jit import call
+
+    stats = np.empty(2 + 2 * len(tracked))
+    call(error_stats, np.ascontiguousarray(e, dtype=np.float64),
+         np.asarray(tracked, dtype=np.int64), stats)
+    row = {"max_error": float(stats[0]), "rms_error": float(stats[1])}
+    for n, j in enumerate(tracked):
+        row[f"max_{channels[j]}"] = float(stats[2 + n])
+    for n, j in enumerate(tracked):
+        row[f"rms_{channels[j]}"] = float(stats[2 + len(tracked) + n])
     return row
 
 

@@ -344,8 +344,8 @@ def sweep_heatmap(results, keys, metric, path: Path) -> Path:
             if np.isfinite(grid[i, j]):
                 r, g, b, _ = image.cmap(image.norm(grid[i, j]))
                 ink = "black" if 0.3 * r + 0.6 * g + 0.1 * b > 0.5 else "white"
-                ax.text(j, i, f"{grid[i, j]:.2g}", ha="center", va="center", fontsize=6,
-                        color=ink, rotation=90 if len(xs) > 6 else 0)
+                ax.text(j, i, f"{grid[i, j]:.2g}", ha="center", va="center",
+                        fontsize=6 if len(xs) <= 6 else 4.5, color=ink)
             if not mono[i, j]:
                 ax.add_patch(plt.Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, hatch="//",
                                            edgecolor="red", lw=0))
@@ -356,4 +356,5 @@ def sweep_heatmap(results, keys, metric, path: Path) -> Path:
     label = {"e_final": "final max error $e^{\\max}$", "peak_ratio": "peak / initial error"}
     fig.colorbar(image, ax=ax, label=label.get(metric, metric))
     ax.set_title(f"{metric}; hatched red: not monotone", fontsize=8)
-    return _save(fig, path)
+    # fixed margins: tight_layout would draw the figure (every cell's text) twice
+    return _save(fig, path, {"left": 0.15, "right": 0.97, "bottom": 0.12, "top": 0.92})

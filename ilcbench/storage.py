@@ -301,15 +301,20 @@ class TrialWriter:
     """/time, /reference and /iterations/{u,u_fb,y,e,x}, one chunk per iteration.
 
     The file is created whole under a temporary name and renamed into place, so it is never
-    seen half made. Each iteration's chunks are compressed here (byte shuffle + zlib, exactly
-    the dataset's own ``shuffle`` + ``gzip`` filters, so every reader decodes them) and
-    written as they are (``write_direct_chunk``): their size is known *before* the write,
-    and an iteration that does not fit is refused with :class:`DiskFull` instead of HDF5
-    meeting a full disk mid-write (which crashes the process). Each iteration opens the
-    file, appends in SWMR mode and closes it again: between
-    iterations the file is closed and clean (any reader opens it, even after ``kill -9``), and
-    a kill inside the short write leaves a file that :func:`ilcbench.h5repair.clear_write_flags`
-    restores. The root attribute ``iterations_completed`` counts the iterations written whole.
+    seen half made. Each iteration's chunks are encoded here (raw doubles, or byte shuffle +
+    zlib, exactly the dataset's own ``shuffle`` + ``gzip`` filters, so every reader decodes
+    them) and written as they are (``write_direct_chunk``): their size is known *before* the
+    write, and an iteration that does not fit is refused with :class:`DiskFull` instead of
+    HDF5 meeting a full disk mid-write (which crashes the process).
+
+    The file stays open in SWMR mode for the whole run, flushed after every iteration (data
+    first, then the root attribute ``iterations_completed``, the count of iterations written
+    whole): SWMR orders HDF5's metadata writes so that the file on disk is consistent at any
+    moment, readers follow a running run with ``swmr=True``, and a file left open by
+    ``kill -9`` is restored by :func:`ilcbench.h5repair.clear_write_flags` and trimmed to
+    ``iterations_completed`` on ilcbench's first read. (Opening and closing the file per
+    iteration, which left it clean between iterations, measured 2.9 ms per Delchev iteration
+    against 1.0-1.5 ms kept open, more than simulating it.)
     """
 
     FIELDS = TRAJECTORIES
@@ -357,14 +362,16 @@ class TrialWriter:
             f.attrs["storage"] = self.storage.trajectories
         os.replace(tmp, self.path)
         self.count = 0
+        self.file = None           # (h5py.File, datasets, index), opened at the first append
 
     LEVEL = 1        # gzip level: higher levels measured no smaller here, only slower
 
-    def encode(self, array: np.ndarray) -> bytes:
-        """One chunk as the dataset stores it (raw, or HDF5's shuffle + deflate filters)."""
+    def encode(self, array: np.ndarray) -> bytes | memoryview:
+        """One chunk as the dataset stores it (raw, or HDF5's shuffle + deflate filters);
+        a raw chunk is the array's own memory, not a copy."""
         raw = np.ascontiguousarray(array, dtype="<f8")
         if not self.gzip:
-            return raw.tobytes()
+            return memoryview(raw).cast("B")
         return zlib.compress(raw.view(np.uint8).reshape(-1, 8).T.tobytes(), self.LEVEL)
 
     def offer(self, i: int, arrays: dict, what: str = "an iteration") -> None:
@@ -374,28 +381,41 @@ class TrialWriter:
             self.append(j, *held)
 
     def append(self, i: int, arrays: dict, what: str = "an iteration") -> None:
-        import h5py
-
         chunks = {name: self.encode(arrays[name]) for name in self.FIELDS}
         need = sum(len(c) for c in chunks.values()) + CHUNK_OVERHEAD + MARGIN
         free = free_bytes(self.path.parent)
         if free < need:
             raise DiskFull(self.path, need, free, what)
-        with h5py.File(self.path, "a", libver="latest", locking=False) as f:
+        f, datasets, index = self._open()
+        k = self.count
+        for name in self.FIELDS:
+            ds = datasets[name]
+            ds.id.set_extent((k + 1, *ds.shape[1:]))
+            ds.id.write_direct_chunk((k, 0, 0), chunks[name])
+        index.id.set_extent((k + 1,))
+        index[k] = i
+        f.flush()                      # the data whole on disk before it is counted
+        f.attrs["iterations_completed"] = k + 1
+        f.flush()
+        self.count = k + 1
+
+    def _open(self):
+        if self.file is None:
+            import h5py
+
+            f = h5py.File(self.path, "a", libver="latest", locking=False)
             f.swmr_mode = True
-            for name in self.FIELDS:
-                ds = f["iterations"][name]
-                ds.resize(self.count + 1, axis=0)
-                ds.id.write_direct_chunk((self.count, 0, 0), chunks[name])
-            index = f["stored_iterations"]
-            index.resize(self.count + 1, axis=0)
-            index[self.count] = i
-            f.flush()
-            f.attrs["iterations_completed"] = self.count + 1
-        self.count += 1
+            self.file = (f, {name: f["iterations"][name] for name in self.FIELDS},
+                         f["stored_iterations"])
+        return self.file
 
     def close(self) -> None:
-        """Store the last iteration if the storage choice keeps it and it is not stored yet
-        (nothing else stays open between iterations)."""
-        for j, held in self.select.last():
-            self.append(j, *held)
+        """Store the last iteration if the storage choice keeps it and it is not stored yet,
+        then close the file (even if that store failed)."""
+        try:
+            for j, held in self.select.last():
+                self.append(j, *held)
+        finally:
+            if self.file is not None:
+                f, self.file = self.file[0], None
+                f.close()

@@ -46,6 +46,9 @@ class Law:
     needs_mechanical: ClassVar[bool] = False
     uses_rate: ClassVar[bool] = False      # needs measured output rates (D-type terms)
     lifted: ClassVar[bool] = False         # the update is linear in the error samples
+    # the law-spec fields its convergence condition reads (None: all of them); a sweep over
+    # the others reuses the memoised condition
+    condition_inputs: ClassVar[tuple[str, ...] | None] = None
     input_stage = staticmethod(feedforward)
 
     def __init__(self, spec: LawSpec, plant, grid):

@@ -45,17 +45,21 @@ def _per_joint(value, n, name):
 inertia = None  # bound per plant by ilcbench.jit.specialise
 
 
-def inertia_times(x, p, w, out):
-    """out[k] = A(q[k]; p) w[k] for every sample k (x = (q, qd) rows); ``inertia`` is bound
-    as a global by :func:`ilcbench.jit.specialise`."""
-    n = w.shape[1]
+def pdp_step(x, p, u, ep, ep_dot, ep_ddot, Lp, Lv, gear, out):
+    """out[k] = u[k] + A(q[k]; p) w[k], w = gear (e'' + Lv e' + Lp e), for every sample k
+    in one pass (x = (q, qd) rows); ``inertia`` is bound as a global by
+    :func:`ilcbench.jit.specialise`."""
+    n = u.shape[1]
+    w = np.empty(n)
     for k in range(x.shape[0]):
+        for j in range(n):
+            w[j] = gear[j] * (ep_ddot[k, j] + Lv[j] * ep_dot[k, j] + Lp[j] * ep[k, j])
         A = inertia(x[k], p)
         for i in range(n):
             s = 0.0
             for j in range(n):
-                s += A[i * n + j] * w[k, j]
-            out[k, i] = s
+                s += A[i * n + j] * w[j]
+            out[k, i] = u[k, i] + s
 
 
 @inlined
@@ -93,6 +97,7 @@ class ModelBasedPDP(Law):
     title = "model-based PD-P, Delchev 2012 (2) with L = A^(q)"
     equation = "u+ = u + A^(q) (e'' + Lv e' + Lp e)"
     needs_mechanical = True
+    condition_inputs = ("kind",)       # (5)/(11) holds for all gains
 
     def __init__(self, spec: PDPSpec, plant, grid):
         super().__init__(spec, plant, grid)
@@ -109,14 +114,15 @@ class ModelBasedPDP(Law):
 
     def _update_impl(self, u, m):
         # position-signal errors -> joint space (p = q / gear)
-        w = self.gear * (m.ep_ddot + self.Lv * m.ep_dot + self.Lp * m.ep)
         if self.online:
+            w = self.gear * (m.ep_ddot + self.Lv * m.ep_dot + self.Lp * m.ep)
             return np.concatenate([u, w], axis=1)
-        out = np.empty_like(w)
-        times = specialise(inertia_times, cache=":" not in self.plant.kind,
-                           inertia=self.plant.inertia)
-        call(times, np.ascontiguousarray(m.x), self.plant.p_model, np.ascontiguousarray(w), out)
-        return u + out
+        out = np.empty_like(u, dtype=np.float64)
+        step = specialise(pdp_step, cache=":" not in self.plant.kind, inertia=self.plant.inertia)
+        c = np.ascontiguousarray
+        call(step, c(m.x), self.plant.p_model, c(u, dtype=np.float64), c(m.ep), c(m.ep_dot),
+             c(m.ep_ddot), self.Lp, self.Lv, c(self.gear, dtype=np.float64), out)
+        return out
 
     def condition(self, exp, **options):
         """Delchev (5)/(11): ||I - A^(q) A(q)^-1|| < 1, over the plant's configurations."""
