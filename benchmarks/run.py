@@ -147,8 +147,8 @@ def main(quick: bool = False):
     per_it = h5_bytes / (its + 1)
     share = timings["write_s"] / sum(timings.values())
     row("5. storage: trials.h5 bytes per iteration (default: raw chunks)", int(per_it),
-        "1 chunk/it", True, f"write time {timings['write_s']:.2f} s = {share:.0%} of the run (no plots); "
-              f"raw doubles {(6284 * 12 * 8)} B per iteration")
+        "1 chunk/it", True, f"write time {timings['write_s']:.2f} s = {share:.0%} of the run "
+        f"(no plots); raw doubles {(6284 * 12 * 8)} B per iteration")
     horizons = [10**3, 10**4, 10**5] + ([] if quick else [10**6])
     scale = {n: peak_memory(n, 1) for n in horizons}
     per_sample = [scale[n][0] / n * 1e9 for n in horizons]

@@ -19,9 +19,8 @@ Methods: 0 = classic RK4, 1 = forward Euler, 2 = discrete map (the plant's rhs r
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import json
+from dataclasses import dataclass
 
 import numpy as np
 

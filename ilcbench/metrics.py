@@ -17,7 +17,7 @@ def iteration_metrics(e: np.ndarray, channels: list[str], tracked: list[int]) ->
     ``max_error`` is max over t of the Euclidean norm of the tracked error, Delchev's e_l^max;
     ``rms_error`` the root mean square over t of that norm.
     """
-    from .engine import error_stats      # compiled: importing metrics stays numba-free
+    from .engine import error_stats  # compiled: importing metrics stays numba-free
     from .jit import call
 
     stats = np.empty(2 + 2 * len(tracked))
