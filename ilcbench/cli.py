@@ -330,6 +330,172 @@ def _import_plotting() -> None:
 
 
 @app.command()
+def tune(spec: Annotated[Path | None, typer.Argument(
+             help="spec file (YAML); not needed with --resume", show_default=False)] = None,
+         space: Annotated[list[str] | None, typer.Argument(
+             help="KEY=RANGE: a:b (uniform) | log(a,b) | a,b,c (the values, in order: the "
+                  "steps of --method stepwise)", show_default=False)] = None,
+         objective: Annotated[list[str] | None, typer.Option(
+             "--objective", help="a quantity to minimise: e0, e_final, e_peak, peak_ratio, "
+                                 "tail, monotone_violation, iterations_to(TOL); repeat for "
+                                 "several (NSGA-II)")] = None,
+         constraint: Annotated[list[str] | None, typer.Option(
+             "--constraint", help="'monotone' or QUANTITY<=VALUE (also <, >=, >)")] = None,
+         method: Annotated[str, typer.Option(
+             "--method", help="optuna (TPE / NSGA-II) or stepwise (Delchev's procedure)")]
+         = "optuna",
+         trials: Annotated[int, typer.Option("--trials", "-n", help="trials (optuna)")] = 100,
+         seed: Annotated[int, typer.Option("--seed", help="the sampler's seed")] = 0,
+         stage: Annotated[list[str] | None, typer.Option(
+             "--stage", help="stepwise: 'KEY,KEY: TEST, TEST', in order")] = None,
+         out: Annotated[Path | None, typer.Option(
+             "--out", "-o", help="tuning directory; default results/<name>/tune-<UTC time>")]
+         = None,
+         resume: Annotated[Path | None, typer.Option(
+             "--resume", help="continue the study in this directory (no SPEC needed)")] = None,
+         override: Annotated[list[str] | None, typer.Option(
+             "--set", help="a fixed KEY=VALUE override for every trial")] = None,
+         prune_above: Annotated[float | None, typer.Option(
+             "--prune-above", help="stop and prune a trial whose error exceeds this "
+                                   "(default: the spec's stop.divergence)")] = None,
+         map_keys: Annotated[str | None, typer.Option(
+             "--map", help="the two gains of the map figure, KEY,KEY")] = None,
+         workers: Annotated[int | None, typer.Option(
+             "--workers", "-j", min=1, help="worker processes (default: all cores)")] = None,
+         executor_kind: Annotated[str, typer.Option(
+             "--executor", help="local or dask")] = "local",
+         scheduler: Annotated[str | None, typer.Option(
+             "--scheduler", help="a Dask scheduler's address")] = None):
+    """Search gains by simulation: Optuna (default) or Delchev's stepwise procedure.
+
+    Example: ilcbench tune configs/delchev_pdp_matched.yaml feedback.kp=0:8 feedback.kv=0:8
+    law.gains.lp=0:8 law.gains.lv=0:8 --objective "iterations_to(1e-6)" --constraint monotone
+    --trials 200
+
+    Stepwise: ilcbench tune configs/delchev_pdp_matched.yaml feedback.kp=0,0.25,0.5,1,2,4,8
+    feedback.kv=0:8 law.gains.lp=0:8 law.gains.lv=0:8 --method stepwise
+    --stage "feedback.kp,feedback.kv: e0<=0.061" --stage "law.gains.lp,law.gains.lv: monotone"
+    --constraint "peak_ratio<=1"
+
+    Resume a killed study: ilcbench tune --resume results/NAME/tune-TIME
+    """
+    import datetime as dt
+
+    from . import executors
+    from . import tune as tn
+    from .errors import UsageError
+
+    executor = None
+    try:
+        if executor_kind not in ("local", "dask"):
+            raise UsageError(f"--executor {executor_kind}: choose local or dask")
+        if resume is not None:
+            if spec is not None and "=" in str(spec):
+                space = [str(spec), *(space or [])]
+            if space or override or objective or constraint or stage:
+                raise UsageError("--resume takes the study from the tuning directory; give "
+                                 "no KEY=RANGE, --objective, --constraint, --stage or --set")
+            setup = tn.Setup.load(resume)
+            out = resume
+        else:
+            if spec is None:
+                raise UsageError("give a SPEC (or --resume DIR)")
+            from .spec import read_spec_file
+
+            read_spec_file(spec)                     # a clear error for a bad file
+            setup = tn.Setup(
+                base_text=spec.read_text(encoding="utf-8"), base_name=str(spec),
+                base_dir=str(spec.resolve().parent), overrides=list(override or []),
+                space=list(space or []), objectives=list(objective or ["e_final"]),
+                constraints=list(constraint or []), method=method, trials=trials, seed=seed,
+                stages=list(stage or []), prune_above=prune_above,
+                map_keys=[k.strip() for k in (map_keys or "").split(",") if k.strip()])
+            design = tn.spec_design(setup)             # the base spec validates
+            name = Path(spec).stem
+            if out is None:
+                from .storage import new_directory
+
+                stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
+                out = new_directory(Path("results") / name, f"tune-{stamp}")
+            elif out.exists() and (not out.is_dir() or any(out.iterdir())):
+                raise UsageError(f"--out {out}: exists and is not an empty directory; use "
+                                 f"--resume {out} to continue a study")
+            out.mkdir(parents=True, exist_ok=True)
+            if design is not None and setup.method == "optuna":
+                typer.echo("the spec's own design is trial 0: " + ", ".join(
+                    f"{k}={v}" for k, v in design.items()), err=True)
+        executor = executors.make(executor_kind, workers, scheduler)
+        total = setup.trials if setup.method == "optuna" else None
+        with _Progress(total or 1, total is not None, "trials") as progress:
+            result = tn.tune(setup, out, executor, progress=progress.set if progress.bar
+                             else None, resume=resume is not None)
+        executor.close()
+        executor = None
+    except tn.TuneInterrupted as stop:
+        from .signals import ignore
+
+        ignore()
+        typer.echo(f"{stop.status}: {stop.done} trial(s) completed and in {stop.out}/trials.csv",
+                   err=True)
+        typer.echo(f"resume with: ilcbench tune --resume {stop.out}", err=True)
+        raise typer.Exit(130 if stop.status == "interrupted" else 143) from None
+    except BaseException as exc:  # noqa: BLE001
+        if executor is not None:
+            executor.stop()
+        _fail(exc)
+    typer.echo(_tune_summary(setup, result))
+    if result.get("plot_error"):
+        _warn([f"the tuning figures failed: {result['plot_error']}"])
+    raise typer.Exit(0 if result["best"] else 1)
+
+
+def _tune_summary(setup, result) -> str:
+    def design(ev):
+        return ", ".join(f"{k}={_short_value(v)}" for k, v in ev.params.items())
+
+    def scores(ev):
+        return ", ".join(f"{q.text} = {v:.4g}" for q, v in
+                         zip(setup.objective_list, ev.values, strict=True))
+
+    lines = []
+    evs = result["evaluations"]
+    if setup.method == "stepwise" and result["path"]:
+        lines.append("step  decision")
+        for n, st in enumerate(result["path"]):
+            s = st.ev.summary
+            lines.append(f"{n:>4}  {st.decision}  [e0 {_g(s.get('e0'))}, e_final "
+                         f"{_g(s.get('e_final'))}, peak_ratio {_g(s.get('peak_ratio'))}, "
+                         f"monotone {s.get('monotone')}]")
+    states = {}
+    for ev in evs:
+        key = ev.status if ev.status != "completed" else ("feasible" if ev.feasible
+                                                          else "infeasible")
+        states[key] = states.get(key, 0) + 1
+    lines.append(f"{len(evs)} trial(s): " + ", ".join(f"{v} {k}" for k, v in states.items()))
+    best, ref = result["best"], result["reference"]
+    if not best:
+        lines.append("no feasible design found")
+    for ev in best[:5]:
+        lines.append(f"best: trial {ev.number}: {design(ev)}: {scores(ev)}")
+    if ref is not None and best:
+        gain = ", ".join(f"{q.text} {r:.4g} -> {b:.4g}" for q, r, b in zip(
+            setup.objective_list, ref.values, best[0].values, strict=True))
+        lines.append(f"the spec's design (trial {ref.number}): {design(ref)}: {scores(ref)}"
+                     f"{'' if ref.feasible else ' (infeasible)'}; best vs it: {gain}")
+    lines.append(f"tuning directory: {result['out']} (best.yaml: ilcbench run "
+                 f"{result['out']}/best.yaml)")
+    return "\n".join(lines)
+
+
+def _g(v) -> str:
+    return "-" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
+def _short_value(v) -> str:
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
+@app.command()
 def validate(spec: SpecArg, overrides: OverridesArg = None):
     """Load and validate a spec (no simulation). Exit 0 if valid, 2 with every problem if not.
 

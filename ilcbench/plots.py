@@ -358,3 +358,157 @@ def sweep_heatmap(results, keys, metric, path: Path) -> Path:
     ax.set_title(f"{metric}; hatched red: not monotone", fontsize=8)
     # fixed margins: tight_layout would draw the figure (every cell's text) twice
     return _save(fig, path, {"left": 0.15, "right": 0.97, "bottom": 0.12, "top": 0.92})
+
+
+# --- tuning studies ------------------------------------------------------------------------
+
+
+def tune_plots(out: Path, setup, evaluations, best, reference, path=None) -> list[Path]:
+    """A tuning study's figures: Optuna's optimisation history and parameter importances
+    (method optuna), the path through the gains (stepwise), a map over two gains with the
+    infeasible trials marked, and the best design's iteration curve beside the spec's."""
+    plot_dir = Path(out) / "plots"
+    plot_dir.mkdir(parents=True, exist_ok=True)
+    made = []
+    if setup.method == "optuna":
+        made += _optuna_figures(out, setup, plot_dir)
+    else:
+        made.append(stepwise_path(setup, path, plot_dir / "path.png"))
+    if len(setup.params) >= 2:
+        made.append(tune_map(setup, evaluations, best, reference, plot_dir / "map.png"))
+    if best:
+        made.append(best_curve(setup, best[0], reference, plot_dir / "best.png"))
+    return made
+
+
+def _optuna_figures(out, setup, plot_dir) -> list[Path]:
+    import warnings
+
+    from optuna.visualization import matplotlib as ovm
+
+    from .tune import open_study
+
+    plt = _plt()
+    study = open_study(setup, Path(out))
+    made = []
+    # Optuna's figures set their own style globally: keep it inside this block
+    with warnings.catch_warnings(), plt.rc_context():
+        warnings.simplefilter("ignore")
+        if len(setup.objective_list) == 1:
+            ax = ovm.plot_optimization_history(study, target_name=setup.objectives[0])
+            ax.set_yscale("log" if _positive(study) else "linear")
+            ax.figure.set_size_inches(7.5, 4)
+            made.append(_save(ax.figure, plot_dir / "history.png"))
+        elif len(setup.objective_list) <= 3:
+            ax = ovm.plot_pareto_front(study, target_names=setup.objectives,
+                                       constraints_func=None)
+            made.append(_save(ax.figure, plot_dir / "pareto.png"))
+        complete = [t for t in study.get_trials(deepcopy=False) if t.state.name == "COMPLETE"]
+        if len(setup.params) >= 2 and len(complete) >= 4:
+            try:
+                ax = ovm.plot_param_importances(
+                    study, target=(lambda t: t.values[0]) if len(setup.objective_list) > 1
+                    else None, target_name=setup.objectives[0])
+                ax.figure.set_size_inches(6.5, 3.5)
+                made.append(_save(ax.figure, plot_dir / "importances.png"))
+            except (ValueError, RuntimeError):   # e.g. every trial scored the same
+                pass
+    plt.close("all")
+    return made
+
+
+def _positive(study) -> bool:
+    values = [t.value for t in study.get_trials(deepcopy=False)
+              if t.state.name == "COMPLETE" and t.value is not None]
+    return bool(values) and min(values) > 0
+
+
+def tune_map(setup, evaluations, best, reference, path: Path) -> Path:
+    """Every trial over two tuned gains, coloured by the first objective; infeasible trials
+    (a constraint violated) as red crosses, pruned or failed ones as grey triangles."""
+    import numpy as np
+    from matplotlib.colors import LogNorm
+
+    plt = _plt()
+    kx, ky = (setup.map_keys or list(setup.params))[:2]
+    fig, ax = plt.subplots(figsize=(5.8, 4.4))
+    name = setup.objective_list[0].text
+
+    def xy(group):
+        return [_num(e.params[kx]) for e in group], [_num(e.params[ky]) for e in group]
+
+    good = [e for e in evaluations if e.usable and e.feasible and np.isfinite(e.values[0])]
+    bad = [e for e in evaluations if e.usable and not e.feasible]
+    lost = [e for e in evaluations if not e.usable]
+    if good:
+        v = np.array([e.values[0] for e in good])
+        norm = LogNorm(v.min(), v.max()) if v.min() > 0 and v.max() > v.min() else None
+        sc = ax.scatter(*xy(good), c=v, cmap="viridis", norm=norm, s=28, edgecolors="none",
+                        label="feasible")
+        fig.colorbar(sc, ax=ax, label=name)
+    if bad:
+        ax.scatter(*xy(bad), marker="x", color="tab:red", s=24, lw=1.2,
+                   label="infeasible (" + ", ".join(c.text for c in setup.constraint_list) + ")")
+    if lost:
+        ax.scatter(*xy(lost), marker="v", color="0.55", s=22, label="pruned or failed")
+    if reference is not None:
+        ax.scatter(*xy([reference]), marker="D", facecolors="none", edgecolors="black", s=70,
+                   lw=1.3, label="spec's design")
+    if best:
+        ax.scatter(*xy(best[:1]), marker="*", color="tab:orange", edgecolors="black", s=180,
+                   lw=0.8, label="best")
+    for key, setter in ((kx, ax.set_xscale), (ky, ax.set_yscale)):
+        if setup.params[key].log:
+            setter("log")
+    ax.set_xlabel(kx)
+    ax.set_ylabel(ky)
+    ax.set_title(f"{len(evaluations)} trials ({setup.method})", fontsize=8)
+    ax.legend(fontsize=7, loc="best")
+    return _save(fig, path)
+
+
+def _num(v):
+    return float(v) if isinstance(v, int | float) else v
+
+
+def best_curve(setup, best, reference, path: Path) -> Path:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 3.8))
+    label = ", ".join(f"{k.split('.')[-1]}={_tick(v)}" for k, v in best.params.items())
+    ax.semilogy(range(len(best.errors)), best.errors, "-o", ms=2.5, lw=1.4,
+                label=f"best: {label}")
+    if reference is not None and reference is not best:
+        label = ", ".join(f"{k.split('.')[-1]}={_tick(v)}" for k, v in reference.params.items())
+        ax.semilogy(range(len(reference.errors)), reference.errors, "--s", ms=2.5, lw=1.2,
+                    color="0.3", label=f"spec's design: {label}")
+    ax.set_xlabel("iteration $l$")
+    ax.set_ylabel(r"max tracking error $e_l^{\max}$")
+    ax.set_title(" vs ".join(q.text for q in setup.objective_list[:1]) + " best design",
+                 fontsize=8)
+    ax.legend(fontsize=7)
+    return _save(fig, path)
+
+
+def stepwise_path(setup, path, out: Path) -> Path:
+    """Delchev's Figs. 5b-7b as the procedure went: one panel per gain it raised, the
+    e_l^max curve of every step, the one it kept drawn bold."""
+    plt = _plt()
+    raised = [st for st in path if st.key]
+    panels = max(1, len(raised))
+    cols = min(panels, 2)
+    rows = (panels + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 3.2 * rows), squeeze=False)
+    for ax, st in zip(axes.ravel(), raised, strict=False):
+        for ev in st.family:
+            v = ev.params[st.key]
+            kept = ev is st.ev
+            ax.semilogy(range(len(ev.errors)), ev.errors, "-" if kept else "--",
+                        lw=2.2 if kept else 1.0, label=f"{st.key.split('.')[-1]}={_tick(v)}"
+                        + (" (kept)" if kept else ""))
+        ax.set_title(f"stage {st.stage}: {st.decision}", fontsize=7, wrap=True)
+        ax.set_xlabel("iteration $l$")
+        ax.set_ylabel(r"$e_l^{\max}$")
+        ax.legend(fontsize=6)
+    for ax in axes.ravel()[len(raised):]:
+        ax.set_visible(False)
+    return _save(fig, out)

@@ -277,6 +277,7 @@ def _run_one(args) -> dict:
         result = api.run(spec_data, [], out=tmp, plots=plots, argv=["ilcbench sweep"])
         summary = dict(result.summary)
         summary["error"] = result.message if result.status == "failed" else ""
+        summary["max_errors"] = [float(v) for v in result.max_errors]   # for tune's objectives
     except (KeyboardInterrupt, Terminated):
         raise
     except Exception as exc:  # a combination that raises is a result, not a sweep failure
