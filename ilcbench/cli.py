@@ -560,7 +560,7 @@ def check(spec: SpecArg, overrides: OverridesArg = None,
 
 
 @app.command()
-def report(dirs: Annotated[list[Path], typer.Argument(help="run or sweep directories",
+def report(dirs: Annotated[list[Path], typer.Argument(help="run, sweep or tuning directories",
                                                       show_default=False)],
            out: Annotated[Path | None, typer.Option(
                "--out", "-o", help="report directory (default: results/report-<UTC time>)")]

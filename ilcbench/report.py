@@ -24,10 +24,13 @@ class Section:
 def kind_of(path: Path) -> str:
     if (path / "sweep.yaml").exists() and (path / "results.csv").exists():
         return "sweep"
+    if (path / "tune.yaml").exists() and (path / "trials.csv").exists():
+        return "tune"
     if (path / "summary.json").exists() and (path / "metrics.csv").exists():
         return "run"
-    raise UsageError(f"{path}: neither a run directory (summary.json, metrics.csv) nor a sweep "
-                     f"directory (sweep.yaml, results.csv)")
+    raise UsageError(f"{path}: not a run directory (summary.json, metrics.csv), a sweep "
+                     f"directory (sweep.yaml, results.csv) or a tuning directory (tune.yaml, "
+                     f"trials.csv)")
 
 
 def build(dirs: list[Path], out: Path) -> tuple[Path, Path]:
@@ -48,7 +51,8 @@ def build(dirs: list[Path], out: Path) -> tuple[Path, Path]:
         sections.append(_comparison(dirs, kinds, out))
     for i, (d, k) in enumerate(zip(dirs, kinds, strict=True)):
         fig_dir = out / f"{i:02d}-{d.name}"
-        sections.append(_run_section(d, fig_dir) if k == "run" else _sweep_section(d, fig_dir))
+        section = {"run": _run_section, "sweep": _sweep_section, "tune": _tune_section}[k]
+        sections.append(section(d, fig_dir))
     title = "ilcbench report: " + ", ".join(d.name for d in dirs)
     html_path, md_path = out / "report.html", out / "report.md"
     from .storage import write_atomic
@@ -168,6 +172,69 @@ def _sweep_section(sweep_dir: Path, fig_dir: Path) -> Section:
              "heatmap_peak_ratio.png": "peak / initial error (hatched: not monotone)"}
     for path in sweep_plots(sweep, fig_dir):
         sec.figures.append((names.get(path.name, path.stem), path))
+    return sec
+
+
+TUNE_FIGURES = {"history.png": "Optuna's optimisation history",
+                "pareto.png": "Optuna's Pareto front",
+                "importances.png": "Optuna's parameter importances",
+                "path.png": "the stepwise path: every step of each gain raised, the one kept "
+                            "bold (Delchev Figs. 6-7)",
+                "map.png": "every trial over two gains (crosses: infeasible)",
+                "best.png": "the best design's error per iteration beside the spec's design"}
+
+
+def _tune_section(tune_dir: Path, fig_dir: Path) -> Section:
+    """A tuning study from its files: the command, the best design against the spec's, the
+    stepwise path or the best trials, and the figures the study drew."""
+    import shutil
+
+    import pandas as pd
+    import yaml
+
+    from .results import read_json
+
+    info = yaml.safe_load((tune_dir / "tune.yaml").read_text())
+    trials = pd.read_csv(tune_dir / "trials.csv")
+    keys = [p.partition("=")[0] for p in info.get("space", [])]
+    sec = Section(f"Tuning study {tune_dir.name} ({info.get('method')}): " + ", ".join(keys))
+    sec.paragraphs.append(
+        f"{len(trials)} trials of {info.get('base_name')}; search space "
+        f"{' '.join(info.get('space', []))}; objective(s) {', '.join(info.get('objectives', []))}"
+        f"; constraints {', '.join(info.get('constraints') or []) or 'none'}"
+        + (f"; stages {' | '.join(info.get('stages'))}" if info.get("stages") else "") + ".")
+    objectives = [o for o in info.get("objectives", []) if o in trials.columns]
+    if (tune_dir / "best.json").exists():
+        best = read_json(tune_dir / "best.json")
+        rows = [[f"best (trial {best['trial']})", *[_fmt(best["params"].get(k)) for k in keys],
+                 *[_fmt(v) for v in best["objectives"].values()]]]
+        ref = best.get("spec_design")
+        if ref:
+            rows.append([f"the spec's design (trial {ref['trial']})",
+                         *[_fmt(ref["params"].get(k)) for k in keys],
+                         *[_fmt(v) for v in ref["objectives"].values()]])
+        sec.tables.append(("the design found (**best.yaml**: ilcbench run "
+                           f"{tune_dir}/best.yaml)", ["", *keys, *best["objectives"]], rows))
+    else:
+        sec.paragraphs.append("No feasible design was found.")
+    if (tune_dir / "path.csv").exists():
+        path = pd.read_csv(tune_dir / "path.csv")
+        cols = [c for c in ["step", "stage", *keys, "e0", "e_final", "peak_ratio", "monotone",
+                            "decision"] if c in path.columns]
+        sec.tables.append(("the stepwise path", cols,
+                           [[_fmt(r[c]) for c in cols] for _, r in path.iterrows()]))
+    elif objectives:
+        cols = [c for c in ["trial", *keys, *objectives, "feasible", "state", "e0",
+                            "e_final"] if c in trials.columns]
+        top = trials[trials["feasible"].astype(str) == "True"].sort_values(
+            [*objectives, "trial"]).head(10)
+        sec.tables.append(("the ten best feasible trials", cols,
+                           [[_fmt(r[c]) for c in cols] for _, r in top.iterrows()]))
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    for name, caption in TUNE_FIGURES.items():
+        src = tune_dir / "plots" / name
+        if src.exists():
+            sec.figures.append((caption, Path(shutil.copy2(src, fig_dir / name))))
     return sec
 
 

@@ -241,7 +241,7 @@ class Evaluation:
 
     @property
     def feasible(self) -> bool:
-        return self.status in ("completed", "diverged") and all(v <= 0 for v in self.violations)
+        return self.status == "completed" and all(v <= 0 for v in self.violations)
 
     @property
     def usable(self) -> bool:
@@ -268,6 +268,10 @@ class Trials:
     def __init__(self, setup: Setup, out: Path, executor):
         self.setup, self.out, self.executor = setup, Path(out), executor
         (self.out / "trials").mkdir(parents=True, exist_ok=True)
+        import shutil
+
+        for stale in (self.out / "trials").glob(".tmp-*"):  # runs cut short by a kill
+            shutil.rmtree(stale, ignore_errors=True)
         self.overrides = list(setup.overrides)
         if setup.prune_above is not None:
             self.overrides.append(f"stop.divergence={setup.prune_above!r}")
@@ -768,7 +772,7 @@ def tune(setup: Setup, out: Path, executor, progress=None, resume: bool = False)
     if best:
         write_best(out, setup, best[0], reference,
                    {"method": setup.method} | ({"pareto": [e.number for e in best]}
-                                               if len(best) > 1 else {}))
+                                               if len(setup.objective_list) > 1 else {}))
     try:
         from .plots import tune_plots
 
