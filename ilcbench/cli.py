@@ -37,6 +37,18 @@ SpecArg = Annotated[Path, typer.Argument(help="spec file (YAML), e.g. configs/de
 OverridesArg = Annotated[list[str] | None, typer.Argument(
     help="overrides KEY=VALUE with dotted keys and YAML values, e.g. law.gains.lp=4",
     show_default=False)]
+# the options sweep and tune share
+ResumableSpecArg = Annotated[Path | None, typer.Argument(
+    help="spec file (YAML); not needed with --resume", show_default=False)]
+FixedOpt = Annotated[list[str] | None, typer.Option(
+    "--set", help="a fixed KEY=VALUE override for every run")]
+WorkersOpt = Annotated[int | None, typer.Option(
+    "--workers", "-j", min=1, help="worker processes (default: all cores)")]
+ExecutorOpt = Annotated[str, typer.Option(
+    "--executor", help="local (worker processes on this machine) or dask")]
+SchedulerOpt = Annotated[str | None, typer.Option(
+    "--scheduler", help="a Dask scheduler's address (default: $DASK_SCHEDULER_ADDRESS, else a "
+                        "LocalCluster)")]
 
 
 def _version(value: bool):
@@ -204,16 +216,14 @@ def _sweep_table(rows: list[dict], keys: list[str]) -> str:
 
 
 @app.command()
-def sweep(spec: Annotated[Path | None, typer.Argument(
-              help="spec file (YAML); not needed with --resume", show_default=False)] = None,
+def sweep(spec: ResumableSpecArg = None,
           assignments: Annotated[list[str] | None, typer.Argument(
               help="KEY=VALUES: a,b,c | linspace(a,b,n) | logspace(a,b,n) | range(a,b,step); "
                    "several keys make a grid", show_default=False)] = None,
           out: Annotated[Path | None, typer.Option(
               "--out", "-o", help="sweep directory; default results/<name>/sweep-<UTC time>")]
           = None,
-          workers: Annotated[int | None, typer.Option(
-              "--workers", "-j", min=1, help="worker processes (default: all cores)")] = None,
+          workers: WorkersOpt = None,
           zipped: Annotated[bool, typer.Option(
               "--zip", help="pair the keys' values instead of a full grid")] = False,
           resume: Annotated[Path | None, typer.Option(
@@ -221,19 +231,14 @@ def sweep(spec: Annotated[Path | None, typer.Argument(
                                "needed)")] = None,
           dry_run: Annotated[bool, typer.Option(
               "--dry-run", help="validate every combination and list them")] = False,
-          override: Annotated[list[str] | None, typer.Option(
-              "--set", help="a fixed KEY=VALUE override for every combination")] = None,
+          override: FixedOpt = None,
           run_plots: Annotated[bool, typer.Option(
               "--run-plots", help="also draw each run's figures")] = False,
           replicates: Annotated[int, typer.Option(
               "--replicates", min=1, help="runs of each combination with independent noise "
                                           "seeds; aggregated in replicates.csv")] = 1,
-          executor_kind: Annotated[str, typer.Option(
-              "--executor", help="local (worker processes on this machine) or dask")]
-          = "local",
-          scheduler: Annotated[str | None, typer.Option(
-              "--scheduler", help="a Dask scheduler's address (default: "
-                                  "$DASK_SCHEDULER_ADDRESS, else a LocalCluster)")] = None):
+          executor_kind: ExecutorOpt = "local",
+          scheduler: SchedulerOpt = None):
     """Run a grid of experiments in parallel and tabulate them in results.csv.
 
     Example: ilcbench sweep configs/delchev_pdp_matched.yaml law.gains.lp=1,2,4,8 law.gains.lv=0
@@ -251,7 +256,7 @@ def sweep(spec: Annotated[Path | None, typer.Argument(
         if executor_kind not in ("local", "dask"):
             raise UsageError(f"--executor {executor_kind}: choose local or dask")
         if not dry_run:      # workers start (and warm up) while the driver plans
-            executor = executors.make(executor_kind, workers, scheduler)
+            executor = executors.start_local(executor_kind, workers, scheduler)
             threading.Thread(target=_import_plotting, daemon=True).start()
         if resume is not None:
             if spec is not None and "=" in str(spec):   # SPEC is optional with --resume
@@ -304,18 +309,27 @@ def sweep(spec: Annotated[Path | None, typer.Argument(
         ignore()
         executor = None
         done = stop.result["results"]
-        typer.echo(f"{stop.status}: {len(done)} of {len(plan.combos)} combination(s) completed "
-                   f"and in {out}/results.csv", err=True)
-        typer.echo(f"resume with: ilcbench sweep --resume {out}", err=True)
-        raise typer.Exit(130 if stop.status == "interrupted" else 143) from None
+        _stopped(stop.status, f"{len(done)} of {len(plan.combos)} combination(s) completed "
+                 f"and in {out}/results.csv", f"ilcbench sweep --resume {out}")
     except BaseException as exc:  # noqa: BLE001
-        if executor is not None:
-            executor.stop()
-        _fail(exc)
+        _give_up(executor, exc)
     rows = result["results"]
     typer.echo(_sweep_table(rows, [k for k in plan.grid if k != "seed"]))
     typer.echo(f"sweep directory: {out} ({len(rows)} runs, {result['failed']} failed)")
     raise typer.Exit(1 if result["failed"] else 0)
+
+
+def _stopped(status: str, what: str, resume: str):
+    """An interrupted sweep or study: what is kept, how to go on, exit 130 or 143."""
+    typer.echo(f"{status}: {what}", err=True)
+    typer.echo(f"resume with: {resume}", err=True)
+    raise typer.Exit(130 if status == "interrupted" else 143) from None
+
+
+def _give_up(executor, exc: BaseException):
+    if executor is not None:
+        executor.stop()
+    _fail(exc)
 
 
 def _import_plotting() -> None:
@@ -330,8 +344,7 @@ def _import_plotting() -> None:
 
 
 @app.command()
-def tune(spec: Annotated[Path | None, typer.Argument(
-             help="spec file (YAML); not needed with --resume", show_default=False)] = None,
+def tune(spec: ResumableSpecArg = None,
          space: Annotated[list[str] | None, typer.Argument(
              help="KEY=RANGE: a:b (uniform) | log(a,b) | a,b,c (the values, in order: the "
                   "steps of --method stepwise)", show_default=False)] = None,
@@ -353,19 +366,15 @@ def tune(spec: Annotated[Path | None, typer.Argument(
          = None,
          resume: Annotated[Path | None, typer.Option(
              "--resume", help="continue the study in this directory (no SPEC needed)")] = None,
-         override: Annotated[list[str] | None, typer.Option(
-             "--set", help="a fixed KEY=VALUE override for every trial")] = None,
+         override: FixedOpt = None,
          prune_above: Annotated[float | None, typer.Option(
              "--prune-above", help="stop and prune a trial whose error exceeds this "
                                    "(default: the spec's stop.divergence)")] = None,
          map_keys: Annotated[str | None, typer.Option(
              "--map", help="the two gains of the map figure, KEY,KEY")] = None,
-         workers: Annotated[int | None, typer.Option(
-             "--workers", "-j", min=1, help="worker processes (default: all cores)")] = None,
-         executor_kind: Annotated[str, typer.Option(
-             "--executor", help="local or dask")] = "local",
-         scheduler: Annotated[str | None, typer.Option(
-             "--scheduler", help="a Dask scheduler's address")] = None):
+         workers: WorkersOpt = None,
+         executor_kind: ExecutorOpt = "local",
+         scheduler: SchedulerOpt = None):
     """Search gains by simulation: Optuna (default) or Delchev's stepwise procedure.
 
     Example: ilcbench tune configs/delchev_pdp_matched.yaml feedback.kp=0:8 feedback.kv=0:8
@@ -424,7 +433,7 @@ def tune(spec: Annotated[Path | None, typer.Argument(
             if design is not None and setup.method == "optuna":
                 typer.echo("the spec's own design is trial 0: " + ", ".join(
                     f"{k}={v}" for k, v in design.items()), err=True)
-        executor = executors.make(executor_kind, workers, scheduler)
+        executor = executors.start_local(executor_kind, workers, scheduler)
         total = setup.trials if setup.method == "optuna" else None
         with _Progress(total or 1, total is not None, "trials") as progress:
             result = tn.tune(setup, out, executor, progress=progress.set if progress.bar
@@ -435,14 +444,10 @@ def tune(spec: Annotated[Path | None, typer.Argument(
         from .signals import ignore
 
         ignore()
-        typer.echo(f"{stop.status}: {stop.done} trial(s) completed and in {stop.out}/trials.csv",
-                   err=True)
-        typer.echo(f"resume with: ilcbench tune --resume {stop.out}", err=True)
-        raise typer.Exit(130 if stop.status == "interrupted" else 143) from None
+        _stopped(stop.status, f"{stop.done} trial(s) completed and in {stop.out}/trials.csv",
+                 f"ilcbench tune --resume {stop.out}")
     except BaseException as exc:  # noqa: BLE001
-        if executor is not None:
-            executor.stop()
-        _fail(exc)
+        _give_up(executor, exc)
     typer.echo(_tune_summary(setup, result))
     if result.get("plot_error"):
         _warn([f"the tuning figures failed: {result['plot_error']}"])

@@ -110,13 +110,21 @@ def _worker_init(parent: int) -> None:
 
 
 class LocalPool(Executor):
-    def __init__(self, workers: int | None = None):
+    """Worker processes on this machine, started once and warmed up.
+
+    ``start="spawn"`` (the default) is safe from any program, threads included. The command
+    line, which has no thread of its own yet when it starts the pool, asks for ``fork`` after
+    importing the run machinery (see :func:`start_local`): the workers then inherit numpy,
+    numba, h5py and ilcbench instead of importing them again (a second of CPU each, measured
+    0.9 s of wall time on the 64-combination sweep of ``make bench``)."""
+
+    def __init__(self, workers: int | None = None, start: str = "spawn"):
         from concurrent.futures import ProcessPoolExecutor
         from multiprocessing import get_context
 
         self.workers = max(1, workers or os.cpu_count() or 1)
         self.pool = ProcessPoolExecutor(max_workers=self.workers,
-                                        mp_context=get_context("spawn"),
+                                        mp_context=get_context(start),
                                         initializer=_worker_init, initargs=(os.getpid(),))
         self.warming = [self.pool.submit(_warm) for _ in range(self.workers)]
 
@@ -204,11 +212,23 @@ class DaskExecutor(Executor):
 
 
 def make(kind: str = "local", workers: int | None = None, scheduler: str | None = None,
-         jobs: int | None = None) -> Executor:
+         jobs: int | None = None, start: str = "spawn") -> Executor:
     """The executor a sweep asked for; ``jobs`` caps local workers at the work there is."""
     if kind == "dask":
         return DaskExecutor(workers, scheduler)
     n = max(1, workers or os.cpu_count() or 1)
     if jobs is not None:
         n = max(1, min(n, jobs))
-    return Inline() if n == 1 else LocalPool(n)
+    return Inline() if n == 1 else LocalPool(n, start)
+
+
+def start_local(kind: str, workers: int | None, scheduler: str | None) -> Executor:
+    """The command line's executor: local workers forked (where the platform can) from a
+    driver that has imported the run machinery and started no thread yet."""
+    import multiprocessing
+
+    if kind != "dask" and "fork" in multiprocessing.get_all_start_methods():
+        from . import api, experiment, loop, storage  # noqa: F401 - inherited by the workers
+
+        return make(kind, workers, scheduler, start="fork")
+    return make(kind, workers, scheduler)

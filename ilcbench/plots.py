@@ -298,8 +298,9 @@ def sweep_curves(sweep, keys, path: Path, title: str = "") -> Path:
         if m is None:
             continue
         style = "-" if row.get("monotone") in (True, "True") else "--"
-        ax.semilogy(m["iteration"], m["max_error"], style, marker="o", ms=2.5, lw=1.2,
-                    color=cmap(i / n), label=_label(row, keys))
+        ax.semilogy(m["iteration"], m["max_error"], style, lw=1.2, color=cmap(i / n),
+                    label=_label(row, keys),
+                    **({"marker": "o", "ms": 2.5} if len(results) <= LEGEND_LIMIT else {}))
     ax.set_xlabel("iteration $l$")
     ax.set_ylabel(r"max tracking error $e_l^{\max}$")
     ax.set_title(f"{title} (dashed: not monotone)", fontsize=8)
@@ -363,16 +364,17 @@ def sweep_heatmap(results, keys, metric, path: Path) -> Path:
 # --- tuning studies ------------------------------------------------------------------------
 
 
-def tune_plots(out: Path, setup, evaluations, best, reference, path=None) -> list[Path]:
+def tune_plots(out: Path, setup, evaluations, best, reference, path=None,
+               study=None) -> list[Path]:
     """A tuning study's figures: Optuna's optimisation history and parameter importances
     (method optuna), the path through the gains (stepwise), a map over two gains with the
     infeasible trials marked, and the best design's iteration curve beside the spec's."""
     plot_dir = Path(out) / "plots"
     plot_dir.mkdir(parents=True, exist_ok=True)
     made = []
-    if setup.method == "optuna":
-        made += _optuna_figures(out, setup, plot_dir)
-    else:
+    if study is not None:
+        made += _optuna_figures(study, setup, plot_dir)
+    if path:
         made.append(stepwise_path(setup, path, plot_dir / "path.png"))
     if len(setup.params) >= 2:
         made.append(tune_map(setup, evaluations, best, reference, plot_dir / "map.png"))
@@ -381,15 +383,12 @@ def tune_plots(out: Path, setup, evaluations, best, reference, path=None) -> lis
     return made
 
 
-def _optuna_figures(out, setup, plot_dir) -> list[Path]:
+def _optuna_figures(study, setup, plot_dir) -> list[Path]:
     import warnings
 
     from optuna.visualization import matplotlib as ovm
 
-    from .tune import open_study
-
     plt = _plt()
-    study = open_study(setup, Path(out))
     made = []
     # Optuna's figures set their own style globally: keep it inside this block
     with warnings.catch_warnings(), plt.rc_context():

@@ -776,7 +776,8 @@ def tune(setup: Setup, out: Path, executor, progress=None, resume: bool = False)
     try:
         from .plots import tune_plots
 
-        result["plots"] = tune_plots(out, setup, evaluations, best, reference, path)
+        study = open_study(setup, out) if setup.method == "optuna" else None
+        result["plots"] = tune_plots(out, setup, evaluations, best, reference, path, study)
     except Exception as exc:  # noqa: BLE001 - a figure never costs the study
         result["plot_error"] = f"{type(exc).__name__}: {exc}"
     return result

@@ -79,4 +79,4 @@ def test_report_opens_in_a_browser_with_every_image(results, which):
 
 def test_report_of_a_non_result_directory_exits_2(tmp_path):
     proc = cli("report", tmp_path)
-    assert proc.returncode == 2 and "neither a run directory" in proc.stderr
+    assert proc.returncode == 2 and "not a run directory" in proc.stderr

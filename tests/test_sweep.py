@@ -119,7 +119,7 @@ def test_bad_sweep_values_exit_2(tmp_path):
 
 def test_resume_after_a_kill_gives_the_uninterrupted_table(tmp_path):
     args = ["sweep", str(config("delchev_pdp_matched")), "law.gains.lv=0,1,2,4,8,16",
-            "--set", "iterations=6", "--workers", "1"]
+            "--set", "iterations=30", "--workers", "1"]
     full = cli(*args, "--out", tmp_path / "full")
     assert full.returncode == 0, full.stderr
     proc = subprocess.Popen([sys.executable, "-m", "ilcbench.cli", *args, "--out",
@@ -136,7 +136,9 @@ def test_resume_after_a_kill_gives_the_uninterrupted_table(tmp_path):
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
     proc.communicate()
-    assert not (tmp_path / "cut" / "results.csv").exists()
+    finished = [d for d in runs.glob("[0-9]*") if (d / "summary.json").exists()]
+    if proc.returncode != -signal.SIGKILL or len(finished) == 6:
+        pytest.skip("the sweep finished before it could be killed")
     resumed = cli("sweep", config("delchev_pdp_matched"), "--resume", tmp_path / "cut")
     assert resumed.returncode == 0, resumed.stderr
     a = pd.read_csv(tmp_path / "full" / "results.csv")

@@ -162,6 +162,7 @@ def readme_commands() -> list[str]:
     expanded), in order."""
     out, variables = [], {}
     for block in re.findall(r"```(?:console|sh)\n(.*?)```", README, re.S):
+        block = re.sub(r"\\\n\s*", " ", block)          # continuation lines
         for line in block.splitlines():
             line = line.strip().removeprefix("$ ")
             if "=" in line.split(" ")[0] and not line.startswith("ilcbench"):
@@ -197,6 +198,8 @@ def test_readme_commands_run_as_printed(tmp_path):
             words[k + 1] = str(tmp_path / f"out{n}")
         if words[1] == "sweep":
             words.append("--dry-run")
+        if words[1] == "tune":                        # a short study, into a temporary dir
+            words = [w if w != "200" else "3" for w in words] + ["--out", str(tmp_path / f"t{n}")]
         if words[1] == "check":
             words += ["--plot-dir", str(tmp_path)]
         proc = cli(*words[1:], timeout=300)
