@@ -114,9 +114,12 @@ def main(quick: bool = False):
     # warm everything: compile caches of ilcbench and of the floor
     ilcbench_delchev(1)
     floor_numba.run(1)
-    ilc_sim, ilc_runs = median_of(lambda: ilcbench_delchev(its)[0]["simulate_s"], 3)
+    # ilcbench and the floor alternate, so that both see the same machine
+    pairs = [(ilcbench_delchev(its)[0]["simulate_s"], floor_numba.run(its)[1])
+             for _ in range(5)]
+    ilc_sim = statistics.median(p[0] for p in pairs)
+    floor_sim = statistics.median(p[1] for p in pairs)
     timings, errors, h5_bytes = ilcbench_delchev(its)
-    floor_sim, _ = median_of(lambda: floor_numba.run(its)[1], 5)
     floor_e0 = floor_numba.run(0)[0][0]
     base_errors, base_sim = baseline_scipy.run(min(its, 40) if not quick else 1)
     base_per_trial = base_sim / len(base_errors)
@@ -165,15 +168,25 @@ def main(quick: bool = False):
     grid = (["law.gains.lp=linspace(0.5,4,8)", "law.gains.lv=linspace(1,8,8)"] if not quick
             else ["law.gains.lp=1,2", "law.gains.lv=4,8"])
     combos = 64 if not quick else 4
-    with tempfile.TemporaryDirectory() as tmp:
-        sweep_s = cli_wall(["sweep", ROOT / "configs" / "delchev_pdp_matched.yaml", *grid,
-                            "--set", "iterations=40", "--set", "storage.trajectories=none",
-                            "--workers", "2", "--out", Path(tmp) / "s"])
+    def one_sweep():
+        with tempfile.TemporaryDirectory() as tmp:
+            return cli_wall(["sweep", ROOT / "configs" / "delchev_pdp_matched.yaml", *grid,
+                             "--set", "iterations=40", "--set", "storage.trajectories=none",
+                             "--workers", "2", "--out", Path(tmp) / "s"])
+
+    # sweeps and the floor alternate, so that both see the same machine
+    sweeps, floors = [], []
+    for _ in range(1 if quick else 3):
+        sweeps.append(one_sweep())
+        floors.append(floor_two_cores(40, 4 if not quick else 1))
+    sweep_s = statistics.median(sweeps)
     sweep_rate = combos * 41 / sweep_s
-    floor_rate = floor_two_cores(40, 4 if not quick else 1)
+    floor_rate = statistics.median(floors)
     row("7. sweep: 64 Delchev combinations x 41 trials, 2 workers, end to end (trials/s)",
         round(sweep_rate), ">= 500", sweep_rate >= 500,
-        f"{sweep_s:.2f} s wall; the numba floor on two cores: {floor_rate:.0f} trials/s, "
+        f"{sweep_s:.2f} s wall (median of {len(sweeps)}: "
+        f"{', '.join(f'{v:.2f}' for v in sweeps)}); the numba floor on two cores: "
+        f"{floor_rate:.0f} trials/s, "
         f"ratio {floor_rate / sweep_rate:.1f}x")
     # 8. a long study: 10^5 iterations of a 100-sample linear plant, nothing stored
     n_long = 100_000 if not quick else 10_000

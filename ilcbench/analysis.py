@@ -8,7 +8,9 @@ first. Both return a :class:`Condition`. This module evaluates, vectorised over 
   law's input-output gain over one learning shift (:func:`shift_condition`), over the
   reference trajectory and a box of states around it;
 * Delchev 2012 (5)/(11): ||I - A^(q) A(q)^-1|| (:func:`inertia_condition`);
-* linear plants: the lifted error map e_{i+1} = (I - P Q) e_i (:func:`lifted_condition`).
+* linear plants: the lifted error map e_{i+1} = (I - P Q) e_i, or the input iteration
+  M - K P of a filtering law (:func:`lifted_condition`), and on SISO plants the
+  frequency-domain test sup |Q (1 - L G)| < 1 (:func:`frequency_test`).
 
 ``condition_of`` memoises per (plant, reference, grid, integrator, law): a sweep over
 feedback gains, noise or seeds evaluates it once.
@@ -55,7 +57,8 @@ class Condition:
         """Without the curve (what meta.json keeps; ``check --json`` gives it all)."""
         return {"name": self.name, "equation": self.equation, "verdict": self.verdict,
                 "value": self.value, "reason": self.reason, "worst": self.worst,
-                "details": {k: v for k, v in self.details.items() if k != "curve"}}
+                "details": {k: v for k, v in self.details.items()
+                            if not k.endswith("curve")}}
 
 
 def below_one(value: float) -> str:
@@ -189,52 +192,125 @@ def inertia_condition(exp, **_) -> Condition:
 
 
 def lifted_condition(exp, max_size: int = 3000) -> Condition:
-    """The lifted error map E = (1 - gamma) I - P Q of a linear plant and a law linear in the
-    error samples: largest singular value < 1, monotone convergence in the 2-norm; spectral
-    radius < 1, asymptotic convergence only."""
+    """The lifted iteration of a linear plant and a law linear in (u, e), evaluated exactly.
+
+    For a law u_{i+1} = (1 - gamma) u_i + Q e_i the error obeys e_{i+1} = E e_i with
+    E = (1 - gamma) I - P Q: largest singular value < 1 is monotone convergence of the error
+    in the 2-norm, spectral radius < 1 asymptotic convergence only. For a law that also
+    filters the input (u_{i+1} = M u_i + K e_i, M not a multiple of I: Q-filtered,
+    inverse-model) the iteration is on the input, T = M - K P, and its norm is monotone
+    convergence of the input to its limit. On a SISO plant the frequency-domain test
+    sup |Q (1 - L G)| < 1 is added (:func:`frequency_test`)."""
     plant, law = exp.plant, exp.law
     N, h = exp.engine.N, exp.engine.h
     name, equation = "lifted ||(1 - gamma) I - P Q||", "e_{i+1} = (I - PQ) e_i"
     if not getattr(law, "lifted", False):
         return Condition.not_applicable("the lifted check covers laws linear in the error "
                                         "samples (not rate-based laws)", name, equation)
-    if N * plant.ny > max_size:
+    if N * max(plant.ny, plant.nu) > max_size:
         return Condition.not_applicable(f"lifted system too large ({N * plant.ny} > "
                                         f"{max_size})", name, equation)
     P = plant.lifted(N, h)
-    Q = lifted_law(law, plant, N, h, exp.t)
+    M, K = lifted_iteration(law, plant, N, h, exp.t)
+    nu = plant.nu
     gamma = float(getattr(law.spec, "forgetting", 0.0) or 0.0)   # Wang (7)
-    E = (1.0 - gamma) * np.eye(N * plant.ny) - P @ Q
+    scalar = np.allclose(M[:N * nu, :N * nu], (1.0 - gamma) * np.eye(N * nu), rtol=0,
+                         atol=1e-12) and not np.any(M[:N * nu, N * nu:])
+    if scalar:
+        E = (1.0 - gamma) * np.eye(N * plant.ny) - P @ K[:N * nu]
+        space = "error"
+    else:
+        # the input the law reads at sample N is what was applied there: with a held input
+        # the left limit u_{N-1} (so the iteration is on u_0..u_{N-1}), else its own u_N
+        n = N * nu
+        if law.interpolation == "hold":
+            R = np.vstack([np.eye(n), np.eye(n)[-nu:]])        # u_N = u_{N-1}
+            E = (M @ R - K @ P)[:n]
+        else:
+            E = M - K @ np.hstack([P, np.zeros((P.shape[0], nu))])   # u_N reaches no output
+        name, equation = "lifted ||M - K P|| (input iteration)", "u_{i+1} = (M - K P) u_i + K y_d"
+        space = "input"
     rho = float(np.max(np.abs(np.linalg.eigvals(E))))
     norm = float(np.linalg.norm(E, 2))
     verdict = "satisfied" if norm < 1 else ("asymptotic only" if rho < 1 else "violated")
     exact = plant.time == "discrete" or law.interpolation == "hold"
-    reason = ("largest singular value < 1: monotone convergence in the 2-norm" if norm < 1
-              else "spectral radius < 1 but largest singular value >= 1: the error converges "
-                   "only asymptotically, with transient growth" if rho < 1
-              else "spectral radius >= 1: the error does not converge")
+    what = "the error" if space == "error" else "the input"
+    reason = (f"largest singular value < 1: {what} converges monotonically in the 2-norm"
+              if norm < 1 else "spectral radius < 1 but largest singular value >= 1: "
+              f"{what} converges only asymptotically, with transient growth" if rho < 1
+              else "spectral radius >= 1: the iteration does not converge")
     if not exact:
         reason += ("; P uses a zero-order hold, the law interpolates linearly, so this is an "
                    "approximation")
+    details = {"norm": norm, "spectral_radius": rho, "exact": exact, "space": space}
+    freq = frequency_test(exp)
+    if freq is not None:
+        details["frequency"] = {k: v for k, v in freq.items() if k != "curve"}
+        details["frequency_curve"] = freq["curve"]
+        reason += "; " + freq["summary"]
+    if hasattr(law, "lifted_note"):       # a law's own bound (the gradient law's beta)
+        extra, text = law.lifted_note()
+        details.update(extra)
+        reason += "; " + text
     return Condition(name=name, equation=equation, verdict=verdict, value=norm, reason=reason,
-                     details={"norm": norm, "spectral_radius": rho, "exact": exact})
+                     details=details)
 
 
-def lifted_law(law, plant, N: int, h: float, t) -> np.ndarray:
-    """Q with du(0..N-1) = Q e(1..N), probed from the law's own update (it is linear in e)."""
+def lifted_iteration(law, plant, N: int, h: float, t) -> tuple[np.ndarray, np.ndarray]:
+    """(M, K) with u_{i+1}(0..N) = M u_i(0..N) + K e_i(1..N) + c, probed from the law's own
+    update (it is linear in u and e)."""
     from .measurement import Measured
 
     ny, nu = plant.ny, plant.nu
-    Q = np.zeros((N * nu, N * ny))
-    zeros_u = np.zeros((N + 1, nu))
 
-    def response(e):
+    def response(u, e):
         m = Measured(t=t, h=h, e=e, edot=np.zeros_like(e), x=np.zeros((N + 1, plant.nx)))
-        return law._update_impl(zeros_u, m)[:N, :nu].ravel()
+        return law._update_impl(u, m)[:, :nu].ravel()
 
-    offset = response(np.zeros((N + 1, ny)))   # the gamma u_0 term of (7), if any
+    zu, ze = np.zeros((N + 1, nu)), np.zeros((N + 1, ny))
+    offset = response(zu, ze)
+    M = np.zeros(((N + 1) * nu, (N + 1) * nu))
+    for col in range(M.shape[1]):
+        u = zu.copy()
+        u[col // nu, col % nu] = 1.0
+        M[:, col] = response(u, ze) - offset
+    K = np.zeros(((N + 1) * nu, N * ny))
     for col in range(N * ny):
-        e = np.zeros((N + 1, ny))
+        e = ze.copy()
         e[1 + col // ny, col % ny] = 1.0
-        Q[:, col] = response(e) - offset
-    return Q
+        K[:, col] = response(zu, e) - offset
+    return M, K
+
+
+def frequency_test(exp, points: int = 1024) -> dict | None:
+    """sup_w |Q(e^{jwh}) (1 - L(e^{jwh}) G(e^{jwh}))| < 1 on a SISO linear plant, with the
+    band where it fails: the learning transient's cause (Bristow et al. 2006, sec. 3). L and Q
+    come from the law (``law.frequency`` evaluated on the model's response), G is the plant
+    simulated. None where it does not apply."""
+    plant, law = exp.plant, exp.law
+    if not hasattr(plant, "frequency_response") or plant.ny != 1 or plant.nu != 1 \
+            or not hasattr(law, "frequency"):
+        return None
+    h = exp.engine.h
+    w = np.linspace(0.0, np.pi / h, points + 1)[1:]
+    G = plant.frequency_response(w, h, "true")[:, 0, 0]
+    Gm = plant.frequency_response(w, h, "model")[:, 0, 0]
+    terms = law.frequency(Gm, w)
+    if terms is None:
+        return None
+    Q, L = terms
+    value = np.abs(Q * (1.0 - L * G))
+    f = w / (2 * np.pi)
+    sup, i = float(value.max()), int(value.argmax())
+    fails = value >= 1.0
+    band = [float(f[fails].min()), float(f[fails].max())] if fails.any() else None
+    summary = (f"frequency test sup|Q(1 - LG)| = {sup:.4g} at {f[i]:.4g} Hz: "
+               + (f"fails on {band[0]:.4g}..{band[1]:.4g} Hz" if band else "< 1 everywhere "
+                  "(monotone in the frequency domain)"))
+    return {"sup": sup, "at_hz": float(f[i]), "band_hz": band, "holds": band is None,
+            "summary": summary, "curve": {"hz": f.tolist(), "value": value.tolist()}}
+
+
+def lifted_law(law, plant, N: int, h: float, t) -> np.ndarray:
+    """Q with du(0..N-1) = Q e(1..N) (the K of :func:`lifted_iteration` on samples 0..N-1)."""
+    return lifted_iteration(law, plant, N, h, t)[1][:N * plant.nu]

@@ -53,16 +53,19 @@ def check(spec, overrides: list[str] | None = None, plot_dir: Path | None = None
     saved there and named in ``details['plot']``."""
     exp = prepare(spec, overrides)
     condition = exp.condition(**options)
-    if plot_dir is not None and "curve" in condition.details:
-        from .errors import UsageError
-        from .plots import condition_curve
+    if plot_dir is None:
+        return condition
+    from . import plots
+    from .errors import UsageError
 
-        try:
-            condition.details["plot"] = str(condition_curve(condition, Path(plot_dir),
-                                                            exp.spec.name))
-        except OSError as exc:
-            raise UsageError(f"--plot-dir {plot_dir}: cannot write the figure there "
-                             f"({exc.strerror or exc})") from None
+    for key, draw, label in (("curve", plots.condition_curve, "plot"),
+                             ("frequency_curve", plots.frequency_curve, "frequency_plot")):
+        if key in condition.details:
+            try:
+                condition.details[label] = str(draw(condition, Path(plot_dir), exp.spec.name))
+            except OSError as exc:
+                raise UsageError(f"--plot-dir {plot_dir}: cannot write the figure there "
+                                 f"({exc.strerror or exc})") from None
     return condition
 
 

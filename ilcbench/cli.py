@@ -559,8 +559,14 @@ def check(spec: SpecArg, overrides: OverridesArg = None,
     typer.echo(f"verdict:   {c.verdict}")
     if c.reason:
         typer.echo(f"reason:    {c.reason}")
-    if d.get("plot"):
-        typer.echo(f"plot:      {d['plot']}")
+    if "frequency" in d:
+        f = d["frequency"]
+        typer.echo(f"frequency: sup|Q(1 - LG)| = {f['sup']:.6g} at {f['at_hz']:.4g} Hz; "
+                   + (f"fails on {f['band_hz'][0]:.4g}..{f['band_hz'][1]:.4g} Hz"
+                      if f["band_hz"] else "< 1 at every frequency"))
+    for key in ("plot", "frequency_plot"):
+        if d.get(key):
+            typer.echo(f"{'plot:':<10} {d[key]}")
     raise typer.Exit(0 if c.holds else 1)
 
 

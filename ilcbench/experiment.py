@@ -41,6 +41,7 @@ class Experiment:
     x0: np.ndarray            # nominal initial state
     tracked: list[int]
     warnings: list[str] = field(default_factory=list)
+    exogenous: np.ndarray | None = None   # (N, nx) known input added every step
     _no_dist: np.ndarray | None = None
 
     @property
@@ -53,10 +54,13 @@ class Experiment:
         plant, N = self.plant, self.engine.N
         x0 = self.x0 + self.noise.draw("reset", "reset", i, (plant.nx,))
         dist = self.noise.draw("disturbance", "disturbance", i, (N, plant.nx))
-        if np.ndim(dist) == 0:            # no disturbance: one array of zeros for every trial
+        if np.ndim(dist) == 0:            # no disturbance: one array for every trial
             if self._no_dist is None:
-                self._no_dist = np.zeros((N, plant.nx))
+                self._no_dist = np.zeros((N, plant.nx)) if self.exogenous is None \
+                    else self.exogenous
             dist = self._no_dist
+        elif self.exogenous is not None:
+            dist = dist + self.exogenous
         data = self.engine.run(drive, x0, dist)
         if not data.ok:
             return data, None, None
@@ -150,6 +154,10 @@ def build(spec: Spec, source: Source) -> Experiment:
         method, substeps = fixed
     if plant.time == "discrete":
         substeps = 1
+    h_plant = getattr(plant.spec, "h", None)
+    if h_plant is not None and abs(h_plant - spec.grid.dt) > 1e-9 * h_plant:
+        problems.add(("plant", "h"), f"the plant is sampled at h = {h_plant:g} s but the "
+                     f"grid at {spec.grid.dt:.9g} s; make grid.h equal and T a multiple of it")
 
     tracked = []
     for i, name in enumerate(spec.metrics.channels or plant.tracked_default):
@@ -216,10 +224,11 @@ def build(spec: Spec, source: Source) -> Experiment:
                     law.saturation, law.input_stage)
     measure = MeasurementModel(plant, noise, t, h, yd, yd_dot, (pd, vd, ad),
                                difference=law.derivative == "difference")
+    exogenous = plant.exogenous(yd)       # e.g. the reference into a closed loop
     return Experiment(spec=resolved, plant=plant, reference=reference, feedback=feedback,
                       law=law, engine=engine, noise=noise, measure=measure, t=t, yd=yd,
                       yd_dot=yd_dot, pd=(pd, vd, ad), x0=x0, tracked=tracked,
-                      warnings=warnings)
+                      warnings=warnings, exogenous=exogenous)
 
 
 def _checked_feedback(feedback):

@@ -231,6 +231,28 @@ def condition_curve(condition, out_dir: Path, name: str) -> Path:
     return _save(fig, path)
 
 
+def frequency_curve(condition, out_dir: Path, name: str) -> Path:
+    """|Q(1 - L G)| over frequency up to Nyquist, the failing band shaded (the frequency
+    test of :func:`ilcbench.analysis.frequency_test`)."""
+    plt = _plt()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / f"{name}_frequency.png"
+    curve = condition.details["frequency_curve"]
+    info = condition.details["frequency"]
+    fig, ax = plt.subplots(figsize=(5.5, 3.4))
+    ax.semilogy(curve["hz"], curve["value"], color="#1f77b4",
+                label=r"$|Q(1 - L G)|$ at $e^{j\omega h}$")
+    ax.axhline(1.0, color="gray", ls="--", lw=0.8, label="bound 1")
+    if info["band_hz"]:
+        lo, hi = info["band_hz"]
+        ax.axvspan(lo, hi, color="tab:red", alpha=0.12, label=f"fails: {lo:.3g}-{hi:.3g} Hz")
+    ax.set_xlabel("frequency [Hz]")
+    ax.set_ylabel(r"$|Q(1 - L G)|$")
+    ax.set_title(f"frequency test: sup {info['sup']:.4g} at {info['at_hz']:.3g} Hz", fontsize=8)
+    ax.legend(fontsize=7)
+    return _save(fig, path)
+
+
 def sweep_plots(sweep, plot_dir: Path) -> list[Path]:
     """Curve families (Delchev Figs. 6-7) and, for two swept keys, heat maps, from a
     :class:`~ilcbench.results.SweepData`."""

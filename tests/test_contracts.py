@@ -25,12 +25,24 @@ PLANT_SPECS = {
                          "B": [[0.2], [0.1]], "C": [[1.0, 0.0]]},
                "reference": {"kind": "expression", "position": ["sin(pi*t)**2"]},
                "grid": {"T": 1.0, "h": 0.05}},
+    "transfer_function": {"plant": {"kind": "transfer_function", "num": [25.0],
+                                    "den": [1.0, 7.0, 25.0], "h": 0.05,
+                                    "controller": {"num": [2.0, 1.0], "den": [0.1, 1.0]}},
+                          "reference": {"kind": "expression", "position": ["sin(pi*t)**2"]},
+                          "grid": {"T": 1.0, "h": 0.05}},
+    "state_space": {"plant": {"kind": "state_space", "A": [[0.0, 1.0], [-4.0, -1.0]],
+                              "B": [[0.0], [1.0]], "C": [[1.0, 0.0]], "h": 0.05},
+                    "reference": {"kind": "expression", "position": ["sin(pi*t)**2"]},
+                    "grid": {"T": 1.0, "h": 0.05}},
 }
 LAW_FIELDS = {
     "p_type": {"gains": {"L": 0.1}}, "d_type": {"gains": {"L": 0.001}},
     "numerical_d": {"gains": {"L": 0.001}}, "pd_type": {"gains": {"lp": 0.1, "ld": 0.001}},
     "anticipatory": {"gains": {"L": 0.1}, "delta": 0.1}, "sampled_data": {"gains": {"L": 0.1}},
     "one_step": {"gains": {"L": 0.1}}, "model_based_pdp": {"gains": {"lp": 1.0, "lv": 1.0}},
+    "q_filtered": {"gains": {"L": 0.5}, "filter": {"cutoff": 3.0}},
+    "norm_optimal": {"weights": {"change": 0.1}}, "gradient": {"beta": 1.0},
+    "inverse_model": {"alpha": 0.5, "filter": {"cutoff": 3.0}},
 }
 
 

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from ilcbench.laws import LAWS
+from ilcbench.laws.shifted import ShiftedLaw
 from ilcbench.measurement import Measured
 from ilcbench.plants import PLANTS
 from ilcbench.schema import Grid
@@ -63,7 +64,7 @@ def test_anticipatory_end_of_trial_rule_34():
     np.testing.assert_array_equal(u_next[:, 0], [2, 3, 4, 5, 5, 5])
 
 
-@pytest.mark.parametrize("kind", [k for k in LAWS if k != "model_based_pdp"])
+@pytest.mark.parametrize("kind", [k for k in LAWS if issubclass(LAWS.get(k), ShiftedLaw)])
 def test_error_shift_laws_by_hand(kind):
     rng = np.random.default_rng(1)
     plant = link()

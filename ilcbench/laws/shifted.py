@@ -82,6 +82,17 @@ class ShiftedLaw(Law):
         return shift_condition(exp, G, form, max(1, steps), self.condition_name,
                                self.condition_equation, box_position, box_rate, samples)
 
+    def frequency(self, G, w):
+        """(Q, L) of the frequency test: Q = 1 - gamma, L(z) = sum of gain z^shift over the
+        error terms (SISO, gains constant in time); None for rate terms."""
+        if self.uses_rate or any(name != "e" for _, name, _ in self.terms) or \
+                any(np.ptp(g[:, 0, 0]) > 0 for g, _, _ in self.terms):
+            return None
+        z = np.exp(1j * w * self.h)
+        gamma = float(getattr(self.spec, "forgetting", 0.0) or 0.0)
+        L = sum(float(g[0, 0, 0]) * z ** shift for g, _, shift in self.terms)
+        return np.full_like(z, 1.0 - gamma), L
+
     def signal(self, m, name):
         if name == "e":
             return m.e

@@ -268,6 +268,11 @@ class Plant:
         g = self.gear(p)
         return np.concatenate([pd0 * g, vd0 * g])
 
+    def exogenous(self, yd: np.ndarray) -> np.ndarray | None:
+        """A known input the plant receives every step besides u, (N, nx), added to the
+        state's derivative (or map); None for none. A closed loop's reference enters here."""
+        return None
+
     # --- analysis (vectorised over states) -------------------------------------------------
     def condition(self, exp, **options):
         """A condition this plant knows better than the law's (None: ask the law)."""

@@ -90,16 +90,10 @@ class Linear(Plant):
     rhs = staticmethod(linear_rhs)
 
     def __init__(self, spec: LinearSpec):
-        A = np.atleast_2d(np.asarray(spec.A, float))
+        (A, B, C, D), (self.Am, self.Bm, self.Cm, self.Dm) = self.matrices(spec)
         nx = A.shape[0]
-        B = _as_matrix(spec.B, nx)
-        C = np.atleast_2d(np.asarray(spec.C, float))
-        D = np.asarray(spec.D, float)
-        D = np.zeros((C.shape[0], B.shape[1])) + (D if D.ndim == 0 else np.atleast_2d(D))
         self.A, self.B, self.C, self.D = A, B, C, D
-        self.Am = A if spec.model_A is None else _as_matrix(spec.model_A, nx)
-        self.Bm = B if spec.model_B is None else _as_matrix(spec.model_B, nx)
-        self.time = spec.time
+        self.time = self.time_domain(spec)
         self.state_names = tuple(f"x{i + 1}" for i in range(nx))
         self.input_names = tuple(f"u{i + 1}" for i in range(B.shape[1]))
         self.position_names = tuple(f"y{i + 1}" for i in range(C.shape[0]))
@@ -107,8 +101,7 @@ class Linear(Plant):
         self.units = {}
         self.PARAMETER_SETS = {"standard": {}}
         self.spec = spec
-        self.model_set_name = "model_A/model_B" if spec.model_A is not None or \
-            spec.model_B is not None else "standard"
+        self.model_set_name = self.model_name(spec)
         self.true_values = {}
         self.model_values = {}
         self.p_true = np.concatenate([A.ravel(), B.ravel()])
@@ -116,6 +109,26 @@ class Linear(Plant):
         if spec.actual != "standard":
             raise Invalid.at("actual", "a linear plant has one parameter set, 'standard' (its "
                              "A, B, C, D); use model_A/model_B for a model")
+
+    # --- what a subclass changes: where the matrices come from --------------------------------
+    def matrices(self, spec):
+        """((A, B, C, D) simulated, (A, B, C, D) the model-based laws believe)."""
+        A = np.atleast_2d(np.asarray(spec.A, float))
+        nx = A.shape[0]
+        B = _as_matrix(spec.B, nx)
+        C = np.atleast_2d(np.asarray(spec.C, float))
+        D = np.asarray(spec.D, float)
+        D = np.zeros((C.shape[0], B.shape[1])) + (D if D.ndim == 0 else np.atleast_2d(D))
+        Am = A if spec.model_A is None else _as_matrix(spec.model_A, nx)
+        Bm = B if spec.model_B is None else _as_matrix(spec.model_B, nx)
+        return (A, B, C, D), (Am, Bm, C, D)
+
+    def time_domain(self, spec) -> str:
+        return spec.time
+
+    def model_name(self, spec) -> str:
+        return "model_A/model_B" if spec.model_A is not None or spec.model_B is not None \
+            else "standard"
 
     def positions(self, x, xdot, u, p):
         pos = x @ self.C.T + u @ self.D.T
@@ -130,14 +143,35 @@ class Linear(Plant):
 
     def gxb_batch(self, X, p):
         """C B for every state (a linear plant's input-output gain is constant)."""
-        B = self.B if p is self.p_true else self.Bm
-        return np.broadcast_to(self.C @ B, (len(X),) + (self.ny, self.nu))
+        C, B = (self.C, self.B) if p is self.p_true else (self.Cm, self.Bm)
+        return np.broadcast_to(C @ B, (len(X),) + (self.ny, self.nu))
 
     def condition(self, exp, **options):
         """The exact lifted error map (for laws linear in the error samples)."""
         from ..analysis import lifted_condition
 
         return lifted_condition(exp)
+
+    def discrete(self, h: float, which: str = "true"):
+        """(A_d, B_d, C, D) sampled at h with a zero-order hold (as given if discrete)."""
+        from scipy.linalg import expm
+
+        A, B, C, D = (self.A, self.B, self.C, self.D) if which == "true" else \
+            (self.Am, self.Bm, self.Cm, self.Dm)
+        if self.time != "continuous":
+            return A, B, C, D
+        nx, nu = B.shape
+        M = np.zeros((nx + nu, nx + nu))
+        M[:nx, :nx], M[:nx, nx:] = A * h, B * h
+        E = expm(M)
+        return E[:nx, :nx], E[:nx, nx:], C, D
+
+    def frequency_response(self, w: np.ndarray, h: float, which: str = "model") -> np.ndarray:
+        """G(e^{j w h}) of the sampled plant, (len(w), ny, nu), at angular frequencies w."""
+        A, B, C, D = self.discrete(h, which)
+        z = np.exp(1j * np.asarray(w) * h)
+        eye = np.eye(A.shape[0])
+        return np.stack([C @ np.linalg.solve(zk * eye - A, B) + D for zk in z])
 
     def lifted(self, N: int, h: float, which: str = "true", substeps: int = 1,
                method: str = "zoh") -> np.ndarray:
@@ -146,25 +180,14 @@ class Linear(Plant):
         For a continuous plant the input is held over each sample (the exact zero-order-hold
         discretisation), which is what a sampled-data law with ``interpolation: hold`` sees.
         """
-        from scipy.linalg import expm
-
-        A, B = (self.A, self.B) if which == "true" else (self.Am, self.Bm)
-        if self.time == "continuous":
-            nx, nu = B.shape
-            M = np.zeros((nx + nu, nx + nu))
-            M[:nx, :nx], M[:nx, nx:] = A * h, B * h
-            E = expm(M)
-            Ad, Bd = E[:nx, :nx], E[:nx, nx:]
-        else:
-            Ad, Bd = A, B
-        ny, nu = self.C.shape[0], B.shape[1]
-        P = np.zeros((N * ny, N * nu))
-        blocks = []
-        Ak = np.eye(A.shape[0])
-        for _ in range(N):
-            blocks.append(self.C @ Ak @ Bd)
-            Ak = Ad @ Ak
-        for i in range(N):          # y_{i+1} depends on u_j, j <= i
-            for j in range(i + 1):
-                P[i * ny:(i + 1) * ny, j * nu:(j + 1) * nu] = blocks[i - j]
+        Ad, Bd, C, _ = self.discrete(h, which)
+        ny, nu = C.shape[0], Bd.shape[1]
+        markov = np.empty((N, ny, nu))          # C A^k B, k = 0..N-1
+        x = Bd
+        for k in range(N):
+            markov[k] = C @ x
+            x = Ad @ x
+        lag = np.subtract.outer(np.arange(N), np.arange(N))    # y_{i+1} depends on u_j, j <= i
+        blocks = np.where((lag >= 0)[:, :, None, None], markov[np.maximum(lag, 0)], 0.0)
+        P = blocks.transpose(0, 2, 1, 3).reshape(N * ny, N * nu)
         return P

@@ -1,0 +1,268 @@
+"""The standard modern ILC laws beyond the papers, for linear plants (and models).
+
+Signals are the trial's N+1 samples; the model's lifted map P (``plant.lifted``, from
+u_0..u_{N-1} to y_1..y_N, exact for a discrete plant) relates them, and e_k(1..N) is the
+error the next input answers. Each law is linear in (u, e), so ``ilcbench check`` evaluates
+its lifted iteration exactly and, on a SISO plant, its frequency-domain test
+sup_w |Q(e^{jwh}) (1 - L(e^{jwh}) G(e^{jwh}))| < 1 (see :mod:`ilcbench.analysis`).
+
+* ``q_filtered``   u_{k+1} = Q(u_k + L e_k(. + l))                Bristow et al. 2006, eq. (9)
+* ``norm_optimal`` u_{k+1} = argmin |e_{k+1}|_W^2 + |u_{k+1} - u_k|_R^2 + |u_{k+1}|_S^2
+                   = u_k + (P'WP + R + S)^{-1} (P'W e_k - S u_k)  Amann, Owens & Rogers 1996
+* ``gradient``     u_{k+1} = u_k + beta P' e_k, P'e by time reversal of the model
+                   (the adjoint);  monotone for 0 < beta < 2 / sigma_max(P)^2   Owens 2016
+* ``inverse_model`` u_{k+1} = Q(u_k + alpha P_d^{-1} e_k(. + d)), P_d the model's lifted map
+                   from u_0..u_{N-d} to y_d..y_N (d its relative degree)
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import Field
+
+from ..errors import Invalid
+from ..schema import LawSpec, Matrix, StrictModel
+from .base import LAWS, Law, apply_gain, as_gain
+from .filters import FilterSpec, LearningFilter
+
+
+class ModelLaw(Law):
+    """A law that uses the model of a linear plant (its lifted map, its sampled matrices)."""
+
+    lifted = True
+    needs_model = True
+    default_interpolation = "hold"
+
+    def __init__(self, spec, plant, grid):
+        super().__init__(spec, plant, grid)
+        if self.needs_model and not hasattr(plant, "lifted"):
+            raise Invalid.at("kind", f"'{self.kind}' needs a linear plant's model (kind "
+                             f"linear, transfer_function or state_space); '{plant.kind}' has "
+                             f"none")
+        self._P = None
+
+    @property
+    def P(self) -> np.ndarray:
+        """The model's lifted map, made on the first update (never while validating)."""
+        if self._P is None:
+            self._P = self.plant.lifted(self.N, self.h, which="model")
+        return self._P
+
+    def finish(self, u, du):
+        """u + du on samples 0..N-1; sample N, which reaches no measured output, repeats
+        sample N-1."""
+        out = np.empty_like(u, dtype=float)
+        out[:-1] = u[:-1] + du.reshape(self.N, -1)
+        out[-1] = out[-2]
+        return out
+
+    def frequency(self, G: np.ndarray, w: np.ndarray):
+        """(Q, L) at e^{jwh} for the frequency test, given the SISO model response G."""
+        return None
+
+
+# --- Q-filtered ------------------------------------------------------------------------------
+
+
+class QFilteredSpec(LawSpec):
+    gains: dict[str, float | list[float] | Matrix] = Field(
+        default_factory=lambda: {"L": 1.0}, description="L: the learning gain")
+    lookahead: int = Field(1, ge=0, description="l: samples of lookahead on the error")
+    filter: FilterSpec | None = Field(None, description="Q, a Butterworth low-pass")
+
+
+@LAWS.register("q_filtered")
+class QFiltered(ModelLaw):
+    """Q-filtered ILC (Bristow, Tharayil & Alleyne 2006, eq. (9); Longman 2000):
+
+        u_{k+1}(t) = Q[ u_k(t) + L e_k(t + l) ]
+
+    with a gain L, a lookahead of l samples (past the end the last sample is used) and Q a
+    Butterworth low-pass, zero-phase or causal (:mod:`ilcbench.laws.filters`). Without a
+    filter it is the P-type law with lookahead. Frequency test: sup |Q (1 - L z^l G)| < 1.
+    """
+
+    Spec = QFilteredSpec
+    title = "Q-filtered ILC with lookahead (Bristow et al. 2006 (9))"
+    equation = "u+ = Q(u + L e(t + l))"
+    needs_model = False
+
+    def __init__(self, spec, plant, grid):
+        super().__init__(spec, plant, grid)
+        extra = set(spec.gains) - {"L"}
+        if extra:
+            raise Invalid.at(("gains", sorted(extra)[0]), "q_filtered has one gain, L")
+        self.L = as_gain(spec.gains.get("L", 1.0), plant.nu, plant.ny, self.N + 1, "L")
+        self.Q = LearningFilter(spec.filter, self.h, self.N + 1)
+        self.l = spec.lookahead
+
+    def _update_impl(self, u, m):
+        idx = np.minimum(np.arange(self.N + 1) + self.l, self.N)
+        return np.ascontiguousarray(self.Q(u + apply_gain(self.L, m.e[idx])))
+
+    def frequency(self, G, w):
+        z = np.exp(1j * w * self.h)
+        return self.Q.response(w), float(self.L[0, 0, 0]) * z ** self.l
+
+
+# --- norm-optimal ------------------------------------------------------------------------------
+
+
+class Weights(StrictModel):
+    error: float = Field(1.0, gt=0, description="W = w I on the error")
+    change: float = Field(0.1, ge=0, description="R = r I on the change of the input")
+    input: float = Field(0.0, ge=0, description="S = s I on the input itself")
+
+
+class NormOptimalSpec(LawSpec):
+    weights: Weights = Field(default_factory=Weights)
+
+
+@LAWS.register("norm_optimal")
+class NormOptimal(ModelLaw):
+    """Norm-optimal ILC (Amann, Owens & Rogers 1996): u_{k+1} minimises
+
+        J = |e_{k+1}|_W^2 + |u_{k+1} - u_k|_R^2 + |u_{k+1}|_S^2,  e_{k+1} = e_k - P (u_{k+1} - u_k)
+
+    on the lifted model, so u_{k+1} = u_k + (P'WP + R + S)^{-1} (P'W e_k - S u_k), with
+    W = w I, R = r I, S = s I. The matrix is Cholesky-factorised once per experiment. With
+    s = 0 and r > 0 the error decreases monotonically on the model for any plant with P = P.
+    """
+
+    Spec = NormOptimalSpec
+    title = "norm-optimal ILC (Amann, Owens & Rogers 1996)"
+    equation = "u+ = u + (P'WP + R + S)^-1 (P'W e - S u)"
+
+    def __init__(self, spec, plant, grid):
+        super().__init__(spec, plant, grid)
+        w = spec.weights
+        if w.change == 0 and w.input == 0:
+            raise Invalid.at(("weights", "change"), "give change > 0 or input > 0: with both 0 "
+                             "the step is the model's inverse, P'P may be singular")
+        self._factor = None
+
+    def _update_impl(self, u, m):
+        from scipy.linalg import cho_factor, cho_solve
+
+        w = self.spec.weights
+        P = self.P
+        if self._factor is None:
+            n = P.shape[1]
+            self._factor = cho_factor(w.error * P.T @ P + (w.change + w.input) * np.eye(n))
+        rhs = w.error * P.T @ m.e[1:].ravel() - w.input * u[:-1].ravel()
+        return self.finish(u, cho_solve(self._factor, rhs))
+
+    def frequency(self, G, w):
+        W = self.spec.weights
+        g2 = np.abs(G) ** 2
+        denom = W.error * g2 + W.change + W.input
+        return (W.error * g2 + W.change) / denom, W.error * np.conj(G) / \
+            (W.error * g2 + W.change)
+
+
+# --- gradient ----------------------------------------------------------------------------------
+
+
+class GradientSpec(LawSpec):
+    beta: float = Field(gt=0, description="step size")
+
+
+@LAWS.register("gradient")
+class Gradient(ModelLaw):
+    """Gradient (adjoint) ILC: u_{k+1} = u_k + beta P' e_k (Owens 2016, ch. 7).
+
+    P' e is the model's adjoint run backwards in time: mu_N = 0, mu_j = C' e_{j+1} + A' mu_{j+1},
+    (P'e)_j = B' mu_j for j = N-1..0 (exactly the transpose of the lifted map, O(N)). The error
+    decreases monotonically in the 2-norm if 0 < beta < 2 / sigma_max(P)^2 (``check``).
+    """
+
+    Spec = GradientSpec
+    title = "gradient (adjoint) ILC"
+    equation = "u+ = u + beta P' e"
+
+    def adjoint(self, e: np.ndarray) -> np.ndarray:
+        """P' e for e(1..N) (N, ny), by time reversal of the sampled model."""
+        A, B, C, _ = self.plant.discrete(self.h, "model")
+        out = np.empty((self.N, B.shape[1]))
+        mu = np.zeros(A.shape[0])
+        for j in range(self.N - 1, -1, -1):
+            mu = C.T @ e[j] + A.T @ mu
+            out[j] = B.T @ mu
+        return out
+
+    def _update_impl(self, u, m):
+        return self.finish(u, self.spec.beta * self.adjoint(m.e[1:]))
+
+    def frequency(self, G, w):
+        return np.ones_like(G), self.spec.beta * np.conj(G)
+
+    def lifted_note(self) -> tuple[dict, str]:
+        """The monotone bound on beta, added to the lifted check's result."""
+        s = float(np.linalg.norm(self.P, 2))
+        bound = 2.0 / s**2
+        beta = self.spec.beta
+        return ({"bound": bound, "sigma": s, "beta_ok": beta < bound},
+                f"gradient step beta = {beta:g} {'<' if beta < bound else '>='} "
+                f"2/sigma_max(P)^2 = {bound:.6g} (sigma_max = {s:.6g})")
+
+
+# --- inverse model -----------------------------------------------------------------------------
+
+
+class InverseSpec(LawSpec):
+    alpha: float = Field(1.0, gt=0, le=2, description="the share of the model inverse applied")
+    filter: FilterSpec | None = Field(None, description="Q: stop learning where the model "
+                                                        "cannot be trusted")
+
+
+@LAWS.register("inverse_model")
+class InverseModel(ModelLaw):
+    """Inverse-model ILC with a Q-filter: u_{k+1} = Q(u_k + alpha P_d^{-1} e_k(. + d)).
+
+    P_d is the model's lifted map from u_0..u_{N-d} to y_d..y_N, d the relative degree (the
+    first non-zero Markov parameter C A^{d-1} B), square and lower triangular; inputs past
+    N-d repeat the last one. With a perfect model and alpha = 1 the error is gone after one
+    update (on y_d..y_N); Q keeps a wrong model from learning at frequencies it gets wrong.
+    """
+
+    Spec = InverseSpec
+    title = "inverse-model ILC with a Q-filter"
+    equation = "u+ = Q(u + alpha P^-1 e)"
+
+    def __init__(self, spec, plant, grid):
+        super().__init__(spec, plant, grid)
+        if plant.nu != plant.ny:
+            raise Invalid.at("kind", "inverse_model needs as many inputs as outputs")
+        self.Q = LearningFilter(spec.filter, self.h, self.N + 1)
+        self._d = None
+
+    @property
+    def d(self) -> int:
+        if self._d is None:
+            ny, nu = self.plant.ny, self.plant.nu
+            first = self.P[:, :nu]
+            scale = np.abs(self.P).max() or 1.0
+            for k in range(self.N):
+                if np.linalg.matrix_rank(first[k * ny:(k + 1) * ny], 1e-12 * scale) == nu:
+                    self._d = k + 1
+                    break
+            else:
+                raise Invalid.at("kind", "the model's Markov parameters are all singular")
+        return self._d
+
+    def _update_impl(self, u, m):
+        from scipy.linalg import solve_triangular
+
+        d, N, ny, nu = self.d, self.N, self.plant.ny, self.plant.nu
+        rows = self.P[(d - 1) * ny:, :(N - d + 1) * nu]          # y_d..y_N from u_0..u_{N-d}
+        du = solve_triangular(rows, m.e[d:].ravel(), lower=True).reshape(-1, nu)
+        step = np.zeros((N + 1, nu))
+        step[:N - d + 1] = self.spec.alpha * du
+        step[N - d + 1:] = step[N - d]
+        return np.ascontiguousarray(self.Q(u + step))
+
+    def frequency(self, G, w):
+        return self.Q.response(w), self.spec.alpha / G     # G^-1 with its d-step lookahead
+
+
+__all__ = ["Gradient", "InverseModel", "NormOptimal", "QFiltered"]

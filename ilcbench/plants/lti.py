@@ -1,0 +1,246 @@
+"""Linear plants as control engineers write them: transfer functions or continuous state
+space, with a sample interval, discretised by python-control.
+
+``transfer_function``: ``num`` and ``den`` in s, highest power first; a SISO plant as two lists,
+a MIMO one as an ny x nu matrix of lists (element (i, j) from input j to output i).
+``state_space``: continuous ``A, B, C, D``. Both are sampled at ``h`` with
+``control.sample_system`` (``discretisation: zoh``, the default: the input is held over each
+sample, as a DAC does; or ``tustin``/``foh``) and realised in state space; a MIMO transfer
+matrix is realised element by element and stacked (a non-minimal realisation: python-control
+makes a minimal one only with Slycot, which ilcbench does not need). The result is a discrete
+``linear`` plant, so the lifted check and the lifted prediction are exact.
+
+A closed loop: ``controller`` (``num``/``den`` in s, e.g. a PID with a derivative filter
+Kp + Ki/s + Kd s/(Tf s + 1), sampled the same way) closes the loop u_plant = C(r - y) + u_ilc
+with ``inject: input``, or u_plant = C(r + u_ilc - y) with ``inject: reference``; the
+reference r is the desired output y_d, fed to the loop through the plant's known
+``exogenous`` input, and the learning law sees the closed loop from u_ilc to y.
+
+``model_num``/``model_den`` (or ``model_A``... for ``state_space``) give the model the
+model-based laws believe (e.g. another load inertia); the simulated plant is ``num``/``den``.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from pydantic import Field, model_validator
+
+from ..errors import Invalid
+from ..schema import PlantSpec, Positive
+from .base import PLANTS
+from .linear import Linear
+
+Poly = list[float]
+
+
+class TransferSpec(PlantSpec):
+    num: Poly | list[list[Poly]] = Field(description="numerator(s) in s, highest power first")
+    den: Poly | list[list[Poly]] = Field(description="denominator(s) in s")
+    model_num: Poly | list[list[Poly]] | None = None
+    model_den: Poly | list[list[Poly]] | None = None
+    h: Positive = Field(description="sample interval [s] (must equal grid.h)")
+    discretisation: Literal["zoh", "tustin", "foh"] = "zoh"
+    controller: dict[Literal["num", "den"], Poly] | None = Field(
+        None, description="a continuous feedback controller C(s) closing the loop")
+    inject: Literal["input", "reference"] = Field(
+        "input", description="where the learning signal enters the closed loop")
+
+    @model_validator(mode="after")
+    def _proper(self):
+        for num, den, where in ((self.num, self.den, ""),
+                                (self.model_num, self.model_den, "model_")):
+            if (num is None) != (den is None):
+                raise ValueError(f"give both {where}num and {where}den")
+            if num is not None:
+                _elements(num, den)
+        if self.controller is not None and set(self.controller) != {"num", "den"}:
+            raise ValueError("controller needs num and den")
+        return self
+
+
+class StateSpaceSpec(PlantSpec):
+    A: list[list[float]]
+    B: list[list[float]]
+    C: list[list[float]]
+    D: list[list[float]] | float = 0.0
+    model_A: list[list[float]] | None = None
+    model_B: list[list[float]] | None = None
+    model_C: list[list[float]] | None = None
+    h: Positive = Field(description="sample interval [s] (must equal grid.h)")
+    discretisation: Literal["zoh", "tustin", "foh"] = "zoh"
+
+
+def _elements(num, den) -> list[list[tuple[Poly, Poly]]]:
+    """The (num, den) pairs as an ny x nu matrix; a SISO pair as 1 x 1."""
+    siso = all(isinstance(c, int | float) for c in num)
+    if siso:
+        if not all(isinstance(c, int | float) for c in den):
+            raise ValueError("num is SISO (a list of numbers) but den is not")
+        grid = [[(list(num), list(den))]]
+    else:
+        if len(num) != len(den) or any(len(a) != len(b) for a, b in zip(num, den, strict=False)):
+            raise ValueError("num and den must be matrices of the same shape")
+        grid = [[(list(n), list(d)) for n, d in zip(rn, rd, strict=True)]
+                for rn, rd in zip(num, den, strict=True)]
+    for row in grid:
+        for n, d in row:
+            if not d or d[0] == 0:
+                raise ValueError("a denominator's leading coefficient must be non-zero")
+            if len(np.trim_zeros(n, "f") or [0]) > len(d):
+                raise ValueError(f"{n}/{d} is not proper (numerator degree > denominator's)")
+    return grid
+
+
+def _sampled(system, h: float, method: str):
+    import control
+
+    return control.sample_system(system, h, method)
+
+
+def _guarded(where, build):
+    """A realisation python-control or scipy refuses is a located spec problem."""
+    import warnings
+
+    from scipy.signal import BadCoefficients
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", BadCoefficients)   # leading zeros of a numerator
+            return build()
+    except Invalid:
+        raise
+    except (ValueError, ArithmeticError, np.linalg.LinAlgError, TypeError) as exc:
+        raise Invalid.at(where, f"cannot be sampled and realised: {exc}") from None
+
+
+def realise(num, den, h: float, method: str) -> tuple[np.ndarray, ...]:
+    """Discrete (A, B, C, D) of a transfer matrix sampled at h."""
+    import control
+    from scipy.linalg import block_diag
+
+    grid = _elements(num, den)
+    ny, nu = len(grid), len(grid[0])
+    blocks = []
+    for i in range(ny):
+        for j in range(nu):
+            n, d = grid[i][j]
+            sys = control.ss(_sampled(control.tf(n, d), h, method))
+            blocks.append((i, j, sys.A, sys.B, sys.C, sys.D))
+    A = block_diag(*[b[2] for b in blocks]) if any(b[2].size for b in blocks) else \
+        np.zeros((0, 0))
+    nx = A.shape[0]
+    B, C, D = np.zeros((nx, nu)), np.zeros((ny, nx)), np.zeros((ny, nu))
+    at = 0
+    for i, j, a, b, c, dd in blocks:
+        k = a.shape[0]
+        B[at:at + k, j:j + 1] = b
+        C[i:i + 1, at:at + k] = c
+        D[i, j] += dd[0, 0]
+        at += k
+    return A, B, C, D
+
+
+def close_loop(A, B, C, D, controller, h, method, inject):
+    """The sampled loop from (u_ilc, r) to y: (A, B_u, C, D_u), B_r, D_r."""
+    import control
+
+    K = control.ss(_sampled(control.tf(controller["num"], controller["den"]), h, method))
+    if B.shape[1] != 1 or C.shape[0] != 1:
+        raise Invalid.at("controller", "a feedback controller closes SISO loops only")
+    if np.any(D != 0):
+        raise Invalid.at("controller", "a closed loop needs a strictly proper plant (no "
+                         "direct feedthrough from u to y)")
+    # inputs [u_ilc, r]: u_plant = K (r - y) + u_ilc   (input)  or  K (r + u_ilc - y)
+    Kx, Kb, Kc, Kd = K.A, K.B, K.C, K.D
+    n, m = A.shape[0], Kx.shape[0]
+    den = 1.0 + float(D[0, 0] * Kd[0, 0])
+    if den == 0:
+        raise Invalid.at("controller", "the loop has an algebraic loop without a solution "
+                         "(1 + D_plant D_controller = 0)")
+    # y = C x + D u_p ; u_p = Kc z + Kd (w - y) + v, with (w, v) = (r, u) or (r + u, 0)
+    # solve for u_p: u_p (1 + D Kd) = Kc z + Kd w - Kd C x + v
+    Acl = np.zeros((n + m, n + m))
+    up_x = -(Kd @ C) / den
+    up_z = Kc / den
+    Acl[:n, :n] = A + B @ up_x
+    Acl[:n, n:] = B @ up_z
+    y_x = C + D @ up_x
+    y_z = D @ up_z
+    Acl[n:, :n] = -Kb @ y_x
+    Acl[n:, n:] = Kx - Kb @ y_z
+    up_w, up_v = Kd / den, np.ones((1, 1)) / den
+    y_w, y_v = D @ up_w, D @ up_v
+    Bw = np.vstack([B @ up_w, Kb @ (np.eye(1) - y_w)])
+    Bv = np.vstack([B @ up_v, -Kb @ y_v])
+    Ccl = np.hstack([y_x, y_z])
+    if inject == "input":
+        return Acl, Bv, Ccl, y_v, Bw, y_w
+    return Acl, Bw, Ccl, y_w, Bw, y_w
+
+
+@PLANTS.register("transfer_function")
+class TransferFunction(Linear):
+    title = "transfer function(s) in s, sampled (python-control); optional feedback loop"
+    source = "classic ILC: plants as control engineers write them"
+    Spec = TransferSpec
+
+    def matrices(self, spec):
+        true = _guarded("num", lambda: realise(spec.num, spec.den, spec.h,
+                                               spec.discretisation))
+        model = true if spec.model_num is None else _guarded("model_num", lambda: realise(
+            spec.model_num, spec.model_den, spec.h, spec.discretisation))
+        self.Br = None
+        if spec.controller is not None:
+            *true, self.Br, _ = _guarded("controller", lambda: close_loop(
+                *true, spec.controller, spec.h, spec.discretisation, spec.inject))
+            *model, _, _ = _guarded("controller", lambda: close_loop(
+                *model, spec.controller, spec.h, spec.discretisation, spec.inject))
+        if not np.all(np.isfinite(true[0])) or not np.all(np.isfinite(model[0])):
+            raise Invalid.at("den", "the sampled plant is not finite")
+        return tuple(true), tuple(model)
+
+    def time_domain(self, spec) -> str:
+        return "discrete"
+
+    def model_name(self, spec) -> str:
+        return "model_num/model_den" if spec.model_num is not None else "standard"
+
+    def exogenous(self, yd: np.ndarray) -> np.ndarray | None:
+        """The reference's path into the closed loop, B_r r_k per step (r = y_d; with a
+        strictly proper plant it has no direct part in the output)."""
+        if self.Br is None:
+            return None
+        return np.ascontiguousarray(yd[:-1] @ self.Br.T)
+
+
+@PLANTS.register("state_space")
+class StateSpace(Linear):
+    title = "continuous state space (A, B, C, D), sampled (python-control)"
+    source = "classic ILC"
+    Spec = StateSpaceSpec
+
+    def matrices(self, spec):
+        import control
+
+        def sample(A, B, C, D):
+            D = np.zeros((np.shape(C)[0], np.shape(B)[1])) + np.asarray(D, float)
+            d = _sampled(control.ss(A, B, C, D), spec.h, spec.discretisation)
+            return d.A, d.B, d.C, d.D
+
+        true = _guarded("A", lambda: sample(spec.A, spec.B, spec.C, spec.D))
+        model = _guarded("model_A", lambda: sample(spec.model_A or spec.A, spec.model_B or
+                                                   spec.B, spec.model_C or spec.C, spec.D))
+        return true, model
+
+    def time_domain(self, spec) -> str:
+        return "discrete"
+
+    def model_name(self, spec) -> str:
+        return "model_A/model_B/model_C" if any(
+            getattr(spec, k) is not None for k in ("model_A", "model_B", "model_C")) \
+            else "standard"
+
+
+__all__ = ["StateSpace", "TransferFunction", "close_loop", "realise"]

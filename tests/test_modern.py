@@ -1,0 +1,235 @@
+"""Plants as control engineers write them and the modern laws: each against an independent
+computation (scipy's cont2discrete and freqz, numpy's lifted matrices, hand-written updates)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import config, write_spec
+from scipy import signal
+
+from ilcbench import api
+
+TF = """
+name: tf
+plant:
+  kind: transfer_function
+  num: [12047.2]
+  den: [1.0, 45.8, 1694.6, 12047.2]
+  h: 0.01
+reference: {kind: expression, position: ["sin(pi*t)**2"]}
+grid: {T: 0.5, h: 0.01}
+law: {kind: one_step, gains: {L: 1.0}}
+iterations: 4
+stop: {divergence: null}
+"""
+
+
+def _lifted_prediction(exp, iterations):
+    """e on samples 1..N from the lifted matrices, iterated: u_{k+1} = M u_k + K e_k with the
+    input the loop applies at sample N (held: u_{N-1})."""
+    from ilcbench.analysis import lifted_iteration
+
+    N, nu = exp.engine.N, exp.plant.nu
+    P = exp.plant.lifted(N, exp.engine.h)
+    M, K = lifted_iteration(exp.law, exp.plant, N, exp.engine.h, exp.t)
+    u = np.zeros((N + 1) * nu)
+    yd = exp.yd[1:].ravel()
+    out = []
+    for _ in range(iterations + 1):
+        e = yd - P @ u[:N * nu]
+        out.append(np.max(np.abs(e)))
+        u = M @ u + K @ e
+        u[N * nu:] = u[(N - 1) * nu:N * nu]          # the held input at t = T
+    return np.array(out)
+
+
+def test_transfer_function_is_sampled_like_scipy(tmp_path):
+    exp = api.validate(write_spec(tmp_path, TF))
+    num, den = [12047.2], [1.0, 45.8, 1694.6, 12047.2]
+    A, B, C, D, _ = signal.cont2discrete(signal.tf2ss(num, den), 0.01, method="zoh")
+    p = exp.plant
+    # realisations differ; the Markov parameters (the lifted map) do not
+    mk = [float((C @ np.linalg.matrix_power(A, k) @ B)[0, 0]) for k in range(20)]
+    ours = p.lifted(20, 0.01)[:, 0]
+    np.testing.assert_allclose(ours, mk, rtol=1e-9, atol=1e-14)
+    # frequency response against scipy.signal.freqz of the sampled transfer function
+    bd, ad = signal.ss2tf(A, B, C, D)
+    w = np.linspace(1, 300, 50)
+    _, H = signal.freqz(bd[0], ad, worN=w * 0.01)
+    np.testing.assert_allclose(p.frequency_response(w, 0.01)[:, 0, 0], H, rtol=1e-8)
+
+
+def test_a_mimo_transfer_matrix_and_state_space(tmp_path):
+    spec = write_spec(tmp_path, """
+name: mimo
+plant:
+  kind: transfer_function
+  num: [[[1.0], [0.5]], [[0.0], [2.0]]]
+  den: [[[1.0, 1.0], [1.0, 2.0]], [[1.0, 1.0], [1.0, 3.0]]]
+  h: 0.05
+reference: {kind: expression, position: ["t", "0.5*t"]}
+grid: {T: 1.0, h: 0.05}
+law: {kind: one_step, gains: {L: [[10.0, 0.0], [0.0, 10.0]]}}
+iterations: 2
+""")
+    p = api.validate(spec).plant
+    assert (p.ny, p.nu) == (2, 2)
+    first = p.lifted(1, 0.05)                    # C B: each element's first Markov parameter
+    for (i, j), (n, d) in {(0, 0): ([1.0], [1, 1]), (0, 1): ([0.5], [1, 2]),
+                           (1, 1): ([2.0], [1, 3])}.items():
+        a, b, c, _, _ = signal.cont2discrete(signal.tf2ss(n, d), 0.05)
+        assert first[i, j] == pytest.approx(float((c @ b)[0, 0]), rel=1e-9)
+    assert first[1, 0] == 0.0
+    ss = write_spec(tmp_path, """
+name: ss
+plant: {kind: state_space, A: [[0, 1], [-4, -1]], B: [[0], [1]], C: [[1, 0]], h: 0.01}
+reference: {kind: expression, position: ["sin(pi*t)**2"]}
+grid: {T: 1.0, h: 0.01}
+law: {kind: one_step, gains: {L: 50.0}}
+iterations: 2
+""", "ss.yaml")
+    q = api.validate(ss).plant
+    a, b, c, _, _ = signal.cont2discrete(tuple(np.array(m, float) for m in (
+        [[0, 1], [-4, -1]], [[0], [1]], [[1, 0]], [[0]])), 0.01)
+    np.testing.assert_allclose(q.A, a, rtol=1e-10)
+    np.testing.assert_allclose(q.B, b, rtol=1e-10, atol=1e-16)
+
+
+def test_the_plant_must_be_sampled_at_the_grid_step(tmp_path):
+    from ilcbench.errors import SpecError
+
+    with pytest.raises(SpecError, match="plant.h"):
+        api.validate(write_spec(tmp_path, TF.replace("grid: {T: 0.5, h: 0.01}",
+                                                     "grid: {T: 0.5, h: 0.02}")))
+
+
+def test_a_closed_loop_with_pid_matches_python_control(tmp_path):
+    import control
+
+    pid = {"num": [0.5, 20.0, 40.0], "den": [0.01, 1.0, 0.0]}     # kd s + kp + ki/s, filtered
+    for inject in ("input", "reference"):
+        text = TF
+        text = text.replace("  h: 0.01\n", f"  h: 0.01\n  controller: {{num: {pid['num']}, "
+                            f"den: {pid['den']}}}\n  inject: {inject}\n", 1)
+        exp = api.validate(write_spec(tmp_path, text, f"{inject}.yaml"))
+        G = control.sample_system(control.tf([12047.2], [1.0, 45.8, 1694.6, 12047.2]), 0.01)
+        K = control.sample_system(control.tf(pid["num"], pid["den"]), 0.01)
+        loop = control.feedback(G, K) if inject == "input" else control.feedback(G * K, 1)
+        r = api.simulate(exp.spec.to_dict(), ["iterations=0"])
+        y = r.trials["y"][0][:, 0]
+        t = exp.t
+        _, y_r = control.forced_response(control.feedback(G * K, 1), t, exp.yd[:, 0])
+        np.testing.assert_allclose(y, y_r, rtol=1e-7, atol=1e-10)   # u_ilc = 0: the loop
+        # the lifted map seen by the law is the loop from u_ilc: its Markov parameters
+        _, imp = control.impulse_response(loop, np.arange(6) * 0.01)
+        np.testing.assert_allclose(exp.plant.lifted(5, 0.01)[:, 0], 0.01 * imp[1:6], rtol=1e-7,
+                                   atol=1e-12)
+
+
+@pytest.mark.parametrize("law", [
+    "{kind: q_filtered, gains: {L: 0.8}, lookahead: 1}",
+    "{kind: q_filtered, gains: {L: 0.8}, lookahead: 2, filter: {cutoff: 8, order: 2}}",
+    "{kind: q_filtered, gains: {L: 0.8}, lookahead: 1, filter: {cutoff: 8, phase: causal}}",
+    "{kind: norm_optimal, weights: {error: 1.0, change: 0.01}}",
+    "{kind: norm_optimal, weights: {error: 1.0, change: 0.01, input: 0.001}}",
+    "{kind: gradient, beta: 0.5}",
+    "{kind: inverse_model, alpha: 0.5, filter: {cutoff: 10}}",
+])
+def test_simulated_errors_equal_the_lifted_prediction(tmp_path, law):
+    text = TF.replace("law: {kind: one_step, gains: {L: 1.0}}", f"law: {law}")
+    if "inverse" in law:        # a plant without sampling zeros: its inverse is stable
+        text = text.replace("[12047.2]", "[5.0]").replace("[1.0, 45.8, 1694.6, 12047.2]",
+                                                          "[1.0, 5.0]")
+    exp = api.validate(write_spec(tmp_path, text))
+    r = api.simulate(exp.spec.to_dict(), keep=False)
+    np.testing.assert_allclose(r.max_errors, _lifted_prediction(exp, 4), rtol=1e-9,
+                               atol=1e-12)
+
+
+def test_each_update_by_hand(tmp_path):
+    """One update of each law against a direct computation from its equation."""
+    from ilcbench.measurement import Measured
+
+    def law(text):
+        spec = TF.replace("law: {kind: one_step, gains: {L: 1.0}}", f"law: {text}")
+        return api.validate(write_spec(tmp_path, spec)).law
+
+    rng = np.random.default_rng(0)
+    base = law("{kind: gradient, beta: 0.3}")
+    N = base.N
+    u, e = rng.normal(size=(N + 1, 1)), rng.normal(size=(N + 1, 1))
+    m = Measured(t=np.arange(N + 1) * 0.01, h=0.01, e=e, edot=0 * e, x=np.zeros((N + 1, 3)))
+    P = base.P
+    # gradient: u + beta P' e(1..N), by time reversal == by the lifted transpose
+    np.testing.assert_allclose(base._update_impl(u, m)[:N, 0], u[:N, 0] + 0.3 * P.T @ e[1:, 0],
+                               rtol=1e-10)
+    # norm-optimal: the minimiser of J, by numpy's least squares on the stacked problem
+    no = law("{kind: norm_optimal, weights: {error: 2.0, change: 0.05, input: 0.01}}")
+    A = np.vstack([np.sqrt(2.0) * P, np.sqrt(0.05) * np.eye(N), np.sqrt(0.01) * np.eye(N)])
+    b = np.concatenate([np.sqrt(2.0) * (e[1:, 0] + P @ u[:N, 0]), np.sqrt(0.05) * u[:N, 0],
+                        np.zeros(N)])
+    want = np.linalg.lstsq(A, b, rcond=None)[0]
+    np.testing.assert_allclose(no._update_impl(u, m)[:N, 0], want, rtol=1e-8)
+    # q-filtered: filtfilt(u + L e(t + l)), even ends
+    qf = law("{kind: q_filtered, gains: {L: 0.7}, lookahead: 2, filter: {cutoff: 5, order: 3, "
+             "ends: even}}")
+    b_, a_ = signal.butter(3, 5, fs=100)
+    shifted = e[np.minimum(np.arange(N + 1) + 2, N)]
+    np.testing.assert_allclose(qf._update_impl(u, m), signal.filtfilt(
+        b_, a_, u + 0.7 * shifted, axis=0, padtype="even"), rtol=1e-12)
+    # inverse model, alpha = 1, no filter: the next input removes the error on y_d..y_N
+    # (a first-order plant: the sampled third-order one has a zero outside the unit circle,
+    # so its exact inverse is unstable)
+    spec = TF.replace("law: {kind: one_step, gains: {L: 1.0}}", "law: {kind: inverse_model}")
+    spec = spec.replace("[12047.2]", "[5.0]").replace("[1.0, 45.8, 1694.6, 12047.2]", "[1, 5]")
+    inv = api.validate(write_spec(tmp_path, spec)).law
+    m1 = Measured(t=m.t, h=0.01, e=e, edot=0 * e, x=np.zeros((N + 1, 1)))
+    du = inv._update_impl(np.zeros_like(u), m1)[:N, 0]
+    assert inv.d == 1
+    np.testing.assert_allclose(inv.P @ du, e[1:, 0], rtol=1e-9, atol=1e-12)
+
+
+def test_frequency_test_against_freqz_and_the_gradient_bound(tmp_path):
+    exp = api.validate(config("learning_transient"))
+    c = api.check(config("learning_transient"), plot_dir=tmp_path)
+    f = c.details["frequency"]
+    A, B, C, D = exp.plant.discrete(0.01)
+    bd, ad = signal.ss2tf(A, B, C, D)
+    w = np.linspace(0, np.pi / 0.01, 1025)[1:]
+    _, G = signal.freqz(bd[0], ad, worN=w * 0.01)
+    value = np.abs(1 - np.exp(1j * w * 0.01) * G)               # L(z) = z, Q = 1
+    assert f["sup"] == pytest.approx(value.max(), rel=1e-9)
+    fails = w[value >= 1] / (2 * np.pi)
+    assert f["band_hz"] == pytest.approx([fails.min(), fails.max()])
+    assert 1.9 < f["band_hz"][0] < 2.1 and f["band_hz"][1] == pytest.approx(50.0)
+    assert (tmp_path / "learning_transient_frequency.png").stat().st_size > 10_000
+    # the lifted numbers against numpy's SVD and eigenvalues of I - P Q
+    P = exp.plant.lifted(exp.engine.N, 0.01)
+    E = np.eye(exp.engine.N) - P @ np.diag(np.ones(exp.engine.N))
+    assert c.details["norm"] == pytest.approx(np.linalg.svd(E, compute_uv=False)[0], rel=1e-9)
+    assert c.details["spectral_radius"] == pytest.approx(np.abs(np.linalg.eigvals(E)).max())
+    g = api.check(write_spec(tmp_path, TF.replace("law: {kind: one_step, gains: {L: 1.0}}",
+                                                  "law: {kind: gradient, beta: 100.0}")))
+    bound = g.details["bound"]
+    sigma = np.linalg.svd(api.validate(write_spec(tmp_path, TF)).plant.lifted(50, 0.01),
+                          compute_uv=False)[0]
+    assert bound == pytest.approx(2 / sigma**2) and g.verdict == ("satisfied" if 100 < bound
+                                                                    else "violated")
+
+
+def test_the_learning_transient_and_its_cure():
+    """Shortened horizon: the unfiltered law's error falls, then grows by orders of magnitude;
+    the Q-filtered law settles at a floor and stays there."""
+    raw = api.simulate(config("learning_transient"), ["iterations=600",
+                                                       "storage.trajectories=none"], keep=False)
+    e = raw.max_errors
+    low = int(np.argmin(e))
+    assert low < 20 and e[low] < 0.1 * e[0]
+    assert e[-1] > 1e6 * e[low]                      # tens of orders by 3000 (README)
+    cure = api.simulate(config("learning_transient_q"), ["iterations=600",
+                                                          "storage.trajectories=none"],
+                        keep=False)
+    c = cure.max_errors
+    assert c.max() <= c[0] and c[-1] < 0.05 and abs(c[-1] - c[100]) < 1e-3 * c[0]
+    assert api.check(config("learning_transient_q")).details["frequency"]["holds"]
