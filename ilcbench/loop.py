@@ -21,6 +21,10 @@ from .results import Result
 from .signals import Terminated, deferred_signals
 
 
+class ProbeDiverged(Exception):
+    """A law's probe experiment blew up."""
+
+
 @dataclass
 class IterationRecord:
     """One completed iteration: its trajectories and its row of metrics."""
@@ -36,6 +40,10 @@ class Observer:
     def start(self, exp) -> None: ...
 
     def iteration(self, record: IterationRecord) -> None: ...
+
+    def probe(self, record: IterationRecord) -> None:
+        """A law's extra experiment on the plant after iteration ``record.i`` (model-free
+        gradient ILC); its row's ``probe`` numbers it within the iteration."""
 
     def finish(self, result: Result) -> None: ...
 
@@ -76,6 +84,7 @@ def run_loop(exp, observers=(), progress=None, condition=None, timings=None) -> 
                     warnings=list(exp.warnings))
     columns: dict[str, array] = {}
     status, message = "completed", ""
+    probes = 0
     try:
         for obs in observers:
             obs.start(exp)
@@ -117,6 +126,20 @@ def run_loop(exp, observers=(), progress=None, condition=None, timings=None) -> 
             if i == spec.iterations:
                 break
             t3 = time.perf_counter()
+            for p in range(1, exp.law.probes + 1):      # the law's extra experiments
+                pdata, pm, py = exp.trial((i, p), exp.law.probe_drive(data.u, m))
+                if pm is None:
+                    raise ProbeDiverged(f"iteration {i}: the law's probe experiment {p} "
+                                        f"diverged; iterations 0..{i} are kept")
+                exp.law.take_probe(pm)
+                prow = {"iteration": i, "probe": p,
+                        **iteration_metrics(pm.e, exp.channels, exp.tracked)}
+                precord = IterationRecord(i, {"u": pdata.u, "u_fb": pdata.u_fb, "y": py,
+                                              "e": pm.e, "x": pdata.x}, prow)
+                with deferred_signals():
+                    for obs in observers:
+                        obs.probe(precord)
+                probes += 1
             try:
                 drive = exp.law.update(data.u, m)
             except NonFiniteUpdate as exc:
@@ -131,6 +154,8 @@ def run_loop(exp, observers=(), progress=None, condition=None, timings=None) -> 
         message = f"terminated after {_count(columns)} completed iteration(s); all are kept"
     except LawContractError as exc:
         status, message = "failed", str(exc)
+    except ProbeDiverged as exc:
+        status, message = "diverged", str(exc)
     except Exception as exc:  # a bug, a plugin error or the disk: keep what we have, report
         status, message = "failed", _describe(exc)
     finally:
@@ -139,6 +164,9 @@ def run_loop(exp, observers=(), progress=None, condition=None, timings=None) -> 
         result.summary = summarize(np.asarray(columns.get("max_error", [])), status,
                                    condition, spec.metrics.monotone_tolerance,
                                    spec.stop.tolerance)
+        if probes:          # extra experiments are trials too
+            result.summary["probe_trials"] = probes
+            result.summary["trials"] += probes
         with deferred_signals(reraise=False):
             for obs in observers:
                 try:

@@ -18,17 +18,19 @@ class NoiseGenerator:
         self.spec = noise_spec
         self.seed = int(seed)
 
-    def draw(self, source: str, stream: str, trial: int, shape: tuple,
+    def draw(self, source: str, stream: str, trial: int | tuple, shape: tuple,
              bound: np.ndarray | None = None) -> np.ndarray:
         """A draw of ``source``'s noise (disturbance/output/reset) for ``trial``, bounded
         componentwise by the spec's bound (or ``bound``); 0.0 when the bound is 0 (adding it
-        costs nothing)."""
+        costs nothing). A probe experiment of a law (``trial = (i, p)``) has streams of its
+        own, independent of every learning trial's."""
         src = getattr(self.spec, source)
         if not src.active:
             return 0.0
         bound = np.broadcast_to(np.asarray(src.bound if bound is None else bound, float),
                                 shape[-1:])
-        key = (STREAMS[stream], trial if src.mode == "fresh" else 0)
+        index = tuple(trial) if isinstance(trial, tuple) else (trial,)
+        key = (STREAMS[stream], *(index if src.mode == "fresh" else (0,) * len(index)))
         rng = np.random.default_rng(np.random.SeedSequence(self.seed, spawn_key=key))
         if src.distribution == "uniform":
             unit = rng.uniform(-1.0, 1.0, size=shape)

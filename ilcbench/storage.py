@@ -152,6 +152,8 @@ class RunWriter(Observer):
         self.spec_text = spec_text
         self.trials = None
         self.metrics = None
+        self.probes = None          # probes.csv and probes.h5, opened at the first probe
+        self.probe_count = 0
         self.lock = None
         self.last_progress = 0.0
         self.count = 0
@@ -172,16 +174,8 @@ class RunWriter(Observer):
         self.errors = []
         write_json(self.dir / "summary.json", self.summarize(self.errors), durable=False)
         write_json(self.dir / "meta.json", self.meta, durable=False)
-        plant = exp.plant
-        self.trials = TrialWriter(
-            self.dir / "trials.h5", exp.t, exp.yd,
-            {"u": plant.nu, "u_fb": plant.nu, "y": plant.ny, "e": plant.ny, "x": plant.nx},
-            {"spec": self.spec_text, "output_channels": list(plant.output_names),
-             "input_channels": list(plant.input_names),
-             "state_channels": list(plant.state_names),
-             "tracked_channels": [plant.output_names[j] for j in exp.tracked],
-             "units": json.dumps(getattr(plant, "units", {})), "h": exp.engine.h},
-            units=getattr(plant, "units", {}), storage=exp.spec.storage)
+        self.exp = exp
+        self.trials = self._trial_writer(exp, self.dir / "trials.h5")
         from .metrics import metric_names
 
         self.metrics = open(self.dir / "metrics.csv", "w", encoding="utf-8")
@@ -201,11 +195,40 @@ class RunWriter(Observer):
             write_json(self.dir / "meta.json", self.meta, durable=False)
             self.last_progress = now
 
+    def _trial_writer(self, exp, path):
+        plant = exp.plant
+        return TrialWriter(
+            path, exp.t, exp.yd,
+            {"u": plant.nu, "u_fb": plant.nu, "y": plant.ny, "e": plant.ny, "x": plant.nx},
+            {"spec": self.spec_text, "output_channels": list(plant.output_names),
+             "input_channels": list(plant.input_names),
+             "state_channels": list(plant.state_names),
+             "tracked_channels": [plant.output_names[j] for j in exp.tracked],
+             "units": json.dumps(getattr(plant, "units", {})), "h": exp.engine.h},
+            units=getattr(plant, "units", {}), storage=exp.spec.storage)
+
+    def probe(self, record):
+        """A law's extra experiment: its metrics in probes.csv, its trajectories in
+        probes.h5 (the layout of trials.h5, the same storage choice)."""
+        if self.probes is None:
+            from .metrics import metric_names
+
+            exp = self.exp
+            self.probes = open(self.dir / "probes.csv", "w", encoding="utf-8")
+            names = metric_names(exp.channels, exp.tracked)
+            self.probes.write(",".join([names[0], "probe", *names[1:]]) + "\n")
+            self.probe_trials = self._trial_writer(exp, self.dir / "probes.h5")
+        self.probe_count += 1
+        self.probe_trials.offer(self.probe_count - 1, record.arrays,
+                                f"probe {record.row['probe']} of iteration {record.i}")
+        self.probes.write(csv_line(record.row.values()))
+        self.probes.flush()
+
     def finish(self, result):
         """Close the data files and write summary.json and meta.json, whatever happened;
         the first failure is re-raised after every file was tried."""
         errors = []
-        for close in (self._close_trials, self._close_metrics):
+        for close in (self._close_trials, self._close_metrics, self._close_probes):
             try:
                 close()
             except Exception as exc:
@@ -245,6 +268,12 @@ class RunWriter(Observer):
         if self.metrics is not None:
             self.metrics.close()
             self.metrics = None
+
+    def _close_probes(self):
+        if self.probes is not None:
+            self.probes.close()
+            self.probes = None
+            self.probe_trials.close()
 
 
 def _now() -> str:

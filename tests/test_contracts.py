@@ -42,6 +42,7 @@ LAW_FIELDS = {
     "one_step": {"gains": {"L": 0.1}}, "model_based_pdp": {"gains": {"lp": 1.0, "lv": 1.0}},
     "q_filtered": {"gains": {"L": 0.5}, "filter": {"cutoff": 3.0}},
     "norm_optimal": {"weights": {"change": 0.1}}, "gradient": {"beta": 1.0},
+    "model_free_gradient": {"beta": 1.0},
     "inverse_model": {"alpha": 0.5, "filter": {"cutoff": 3.0}},
 }
 

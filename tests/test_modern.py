@@ -233,3 +233,45 @@ def test_the_learning_transient_and_its_cure():
     c = cure.max_errors
     assert c.max() <= c[0] and c[-1] < 0.05 and abs(c[-1] - c[100]) < 1e-3 * c[0]
     assert api.check(config("learning_transient_q")).details["frequency"]["holds"]
+
+
+def test_model_free_gradient_measures_the_adjoint_step(tmp_path):
+    """Its probe experiments give exactly the model-based gradient step when the model is
+    the plant; the probes are trials: counted, and stored like any other."""
+    g = write_spec(tmp_path, TF.replace("law: {kind: one_step, gains: {L: 1.0}}",
+                                        "law: {kind: gradient, beta: 0.5}"), "g.yaml")
+    mf = write_spec(tmp_path, TF.replace("law: {kind: one_step, gains: {L: 1.0}}",
+                                         "law: {kind: model_free_gradient, beta: 0.5, "
+                                         "probe_scale: 0.1}"), "m.yaml")
+    a = api.simulate(g, keep=False)
+    b = api.run(mf, [], out=tmp_path / "run", plots=False)
+    np.testing.assert_allclose(b.max_errors, a.max_errors, rtol=1e-9)
+    assert b.summary["probe_trials"] == 4 and b.summary["trials"] == 5 + 4
+    import h5py
+    import pandas as pd
+
+    probes = pd.read_csv(tmp_path / "run" / "probes.csv")
+    assert list(probes["iteration"]) == [0, 1, 2, 3] and list(probes["probe"]) == [1] * 4
+    with h5py.File(tmp_path / "run" / "probes.h5") as f:
+        assert f["iterations/u"].shape[0] == 4
+        u0 = f["iterations/u"][0][:, 0]
+    with h5py.File(tmp_path / "run" / "trials.h5") as f:
+        e0 = f["iterations/e"][0][:, 0]
+    np.testing.assert_allclose(u0[:-1], 0.1 * e0[1:][::-1])      # u_0 + gamma J e_0
+
+
+def test_the_servo_comparison_table():
+    """The README's servo table: every law monotone under 30 % load-inertia mismatch, and
+    ordered after 10 iterations: norm-optimal < inverse-model < Q-filtered < P-type."""
+    import yaml
+
+    cfg = config("servo_two_mass")
+    laws = yaml.safe_load(cfg.read_text())["sweep"]["grid"]["law"]
+    e10 = {}
+    for law in laws:
+        r = api.simulate(cfg, [f"law={yaml.safe_dump(law, default_flow_style=True).strip()}"],
+                         keep=False)
+        assert r.status == "completed" and r.summary["monotone"], law["kind"]
+        e10[law["kind"]] = r.max_errors[10]
+    assert e10["norm_optimal"] < e10["inverse_model"] < e10["q_filtered"] < e10["one_step"]
+    assert e10["gradient"] == pytest.approx(e10["model_free_gradient"], rel=0.1)

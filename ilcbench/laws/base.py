@@ -49,6 +49,7 @@ class Law:
     # the law-spec fields its convergence condition reads (None: all of them); a sweep over
     # the others reuses the memoised condition
     condition_inputs: ClassVar[tuple[str, ...] | None] = None
+    probes: ClassVar[int] = 0              # extra experiments on the plant per iteration
     input_stage = staticmethod(feedforward)
 
     def __init__(self, spec: LawSpec, plant, grid):
@@ -102,6 +103,14 @@ class Law:
         return v
 
     def _update_impl(self, u, m) -> np.ndarray:
+        raise NotImplementedError
+
+    def probe_drive(self, u: np.ndarray, m) -> np.ndarray:
+        """The drive of an extra experiment after the trial (u, m), for laws with probes."""
+        raise NotImplementedError
+
+    def take_probe(self, m) -> None:
+        """What the extra experiment measured; the next ``update`` uses it."""
         raise NotImplementedError
 
     def condition(self, exp, **options):

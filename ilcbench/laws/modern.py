@@ -11,6 +11,8 @@ sup_w |Q(e^{jwh}) (1 - L(e^{jwh}) G(e^{jwh}))| < 1 (see :mod:`ilcbench.analysis`
                    = u_k + (P'WP + R + S)^{-1} (P'W e_k - S u_k)  Amann, Owens & Rogers 1996
 * ``gradient``     u_{k+1} = u_k + beta P' e_k, P'e by time reversal of the model
                    (the adjoint);  monotone for 0 < beta < 2 / sigma_max(P)^2   Owens 2016
+* ``model_free_gradient`` the same step measured by an extra experiment on the plant with
+                   the time-reversed error as input (Huo, Freeman & Liu)
 * ``inverse_model`` u_{k+1} = Q(u_k + alpha P_d^{-1} e_k(. + d)), P_d the model's lifted map
                    from u_0..u_{N-d} to y_d..y_N (d its relative degree)
 """
@@ -206,11 +208,83 @@ class Gradient(ModelLaw):
                 f"2/sigma_max(P)^2 = {bound:.6g} (sigma_max = {s:.6g})")
 
 
+# --- model-free gradient --------------------------------------------------------------------
+
+
+class ModelFreeSpec(LawSpec):
+    beta: float = Field(gt=0, description="step size")
+    probe_scale: float = Field(1.0, gt=0, description="gamma: the size of the probe input")
+
+
+@LAWS.register("model_free_gradient")
+class ModelFreeGradient(ModelLaw):
+    """Model-free gradient ILC (Huo, Freeman & Liu): the adjoint step P' e_k measured on the
+    plant itself, with one extra experiment per iteration.
+
+    For a causal LTI SISO plant the lifted map is lower-triangular Toeplitz, so P' = J P J
+    with J the time reversal. The probe experiment applies u_k + gamma J e_k; its measured
+    error e_p differs from e_k by gamma P J e_k, so
+
+        u_{k+1} = u_k + beta J (e_k - e_p) / gamma = u_k + beta P' e_k
+
+    (exact without noise; with noise the measured gradient carries it). The probes run
+    like any trial: their metrics in probes.csv, their trajectories in probes.h5, counted in
+    summary.json's ``trials`` and ``probe_trials``. Monotone for 0 < beta < 2/sigma_max(P)^2
+    of the real plant (``check``).
+    """
+
+    Spec = ModelFreeSpec
+    title = "model-free gradient ILC (Huo, Freeman & Liu)"
+    equation = "u+ = u + beta J (e - e_probe) / gamma"
+    probes = 1
+    lifted = False          # its step is measured, not computed: see condition()
+
+    def __init__(self, spec, plant, grid):
+        super().__init__(spec, plant, grid)
+        if plant.nu != 1 or plant.ny != 1:
+            raise Invalid.at("kind", "model_free_gradient needs a SISO plant (P' = J P J holds "
+                             "for SISO Toeplitz maps only)")
+        self._probe = None
+
+    def probe_drive(self, u, m):
+        drive = u.astype(float).copy()
+        drive[:-1] += self.spec.probe_scale * m.e[1:][::-1]        # u_j + gamma e(N - j)
+        return drive
+
+    def take_probe(self, m):
+        self._probe = m.e
+
+    def _update_impl(self, u, m):
+        if self._probe is None:
+            raise RuntimeError("model_free_gradient: update without its probe experiment")
+        grad = (m.e[1:] - self._probe[1:])[::-1] / self.spec.probe_scale
+        self._probe = None
+        return self.finish(u, self.spec.beta * grad)
+
+    def condition(self, exp, **options):
+        from ..analysis import Condition
+
+        P = exp.plant.lifted(self.N, self.h)           # the plant the probes measure
+        s = float(np.linalg.norm(P, 2))
+        bound = 2.0 / s**2
+        beta = self.spec.beta
+        E = np.eye(self.N) - beta * P @ P.T
+        norm = float(np.linalg.norm(E, 2))
+        return Condition(
+            name="||I - beta P P'||", equation="e_{k+1} = (I - beta P P') e_k",
+            verdict="satisfied" if norm < 1 else "violated", value=norm,
+            reason=f"monotone for 0 < beta < 2/sigma_max(P)^2 = {bound:.6g} (beta = {beta:g}, "
+                   f"sigma_max = {s:.6g})", details={"bound": bound, "sigma": s})
+
+
 # --- inverse model -----------------------------------------------------------------------------
 
 
 class InverseSpec(LawSpec):
     alpha: float = Field(1.0, gt=0, le=2, description="the share of the model inverse applied")
+    regularisation: float = Field(
+        0.0, ge=0, description="eps: a Tikhonov inverse (P'P + eps I)^-1 P' for models whose "
+                               "exact inverse is unstable (sampling zeros outside |z| = 1)")
     filter: FilterSpec | None = Field(None, description="Q: stop learning where the model "
                                                         "cannot be trusted")
 
@@ -223,6 +297,9 @@ class InverseModel(ModelLaw):
     first non-zero Markov parameter C A^{d-1} B), square and lower triangular; inputs past
     N-d repeat the last one. With a perfect model and alpha = 1 the error is gone after one
     update (on y_d..y_N); Q keeps a wrong model from learning at frequencies it gets wrong.
+    A sampled plant of relative degree >= 2 has sampling zeros outside the unit circle, and
+    its exact inverse grows without bound along the trial: ``regularisation: eps > 0`` uses
+    (P_d'P_d + eps I)^-1 P_d' instead (factorised once).
     """
 
     Spec = InverseSpec
@@ -235,6 +312,7 @@ class InverseModel(ModelLaw):
             raise Invalid.at("kind", "inverse_model needs as many inputs as outputs")
         self.Q = LearningFilter(spec.filter, self.h, self.N + 1)
         self._d = None
+        self._factor = None
 
     @property
     def d(self) -> int:
@@ -251,18 +329,26 @@ class InverseModel(ModelLaw):
         return self._d
 
     def _update_impl(self, u, m):
-        from scipy.linalg import solve_triangular
+        from scipy.linalg import cho_factor, cho_solve, solve_triangular
 
         d, N, ny, nu = self.d, self.N, self.plant.ny, self.plant.nu
         rows = self.P[(d - 1) * ny:, :(N - d + 1) * nu]          # y_d..y_N from u_0..u_{N-d}
-        du = solve_triangular(rows, m.e[d:].ravel(), lower=True).reshape(-1, nu)
+        eps = self.spec.regularisation
+        if eps > 0:
+            if self._factor is None:
+                self._factor = cho_factor(rows.T @ rows + eps * np.eye(rows.shape[1]))
+            du = cho_solve(self._factor, rows.T @ m.e[d:].ravel())
+        else:
+            du = solve_triangular(rows, m.e[d:].ravel(), lower=True)
+        du = du.reshape(-1, nu)
         step = np.zeros((N + 1, nu))
         step[:N - d + 1] = self.spec.alpha * du
         step[N - d + 1:] = step[N - d]
         return np.ascontiguousarray(self.Q(u + step))
 
     def frequency(self, G, w):
-        return self.Q.response(w), self.spec.alpha / G     # G^-1 with its d-step lookahead
+        eps = self.spec.regularisation          # G^-1 (with its lookahead), or Tikhonov's
+        return self.Q.response(w), self.spec.alpha * np.conj(G) / (np.abs(G) ** 2 + eps)
 
 
-__all__ = ["Gradient", "InverseModel", "NormOptimal", "QFiltered"]
+__all__ = ["Gradient", "InverseModel", "ModelFreeGradient", "NormOptimal", "QFiltered"]
