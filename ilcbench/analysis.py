@@ -89,6 +89,11 @@ def condition_of(exp, **options) -> Condition:
         law_result = exp.law.condition(exp, **options)
         if result is None or law_result.verdict != "not applicable":
             result = law_result
+    if not hasattr(exp.plant, "lifted") and exp.plant.mechanical \
+            and getattr(exp.law, "lifted", False):
+        linear = linearised_numbers(exp)     # the same numbers as a linear plant's, along
+        if linear is not None:               # the reference trajectory
+            result.details["linearised"] = linear
     if key is not None:
         if len(_MEMO) > 64:
             _MEMO.clear()
@@ -254,6 +259,59 @@ def lifted_condition(exp, max_size: int = 3000) -> Condition:
         reason += "; " + text
     return Condition(name=name, equation=equation, verdict=verdict, value=norm, reason=reason,
                      details=details)
+
+
+def linearised_lifted(exp, rel_step: float = 1e-6) -> np.ndarray:
+    """P = dy(1..N)/du(0..N-1) of the simulated (nonlinear) closed loop, linearised along the
+    reference trajectory: the trial kernel run noise-free from the desired state, around the
+    input that moves the plant along the reference (inverse dynamics, u* = A(q_d) q_d'' +
+    h(q_d, q_d')), by forward differences of each input sample (N nu + 1 trials)."""
+    plant, eng = exp.plant, exp.engine
+    N, nu = eng.N, plant.nu
+    g = plant.gear(plant.p_true)
+    u_star = plant.inverse_dynamics(reference_states(exp), exp.pd[2] * g, plant.p_true)
+    drive = np.zeros((N + 1, exp.law.drive_width))
+    drive[:, :nu] = u_star
+    dist = np.zeros((N, plant.nx))
+
+    def outputs(d):
+        data = eng.run(d, exp.x0, dist)
+        if not data.ok:
+            raise FloatingPointError("a linearisation trial diverged")
+        signals = plant.positions(data.x, data.xdot, data.u + data.u_fb, plant.p_true)
+        return plant.outputs(signals)[0][1:].ravel()
+
+    y0 = outputs(drive)
+    P = np.empty((len(y0), N * nu))
+    step = rel_step * max(1.0, float(np.abs(u_star).max()))
+    for col in range(N * nu):
+        d = drive.copy()
+        d[col // nu, col % nu] += step
+        P[:, col] = (outputs(d) - y0) / step
+    return P
+
+
+def linearised_numbers(exp, max_size: int = 1000) -> dict | None:
+    """The lifted check's numbers for a law linear in e on a nonlinear plant, with the plant
+    linearised along the reference (:func:`linearised_lifted`): the predicted asymptotic rate
+    (spectral radius of E = (1 - gamma) I - P Q) and the monotone bound (its norm)."""
+    N, plant = exp.engine.N, exp.plant
+    if N * plant.nu > max_size or N * plant.ny > 3 * max_size:    # N nu + 1 trials
+        return None
+    try:
+        P = linearised_lifted(exp)
+    except FloatingPointError:
+        return None
+    Q = lifted_law(exp.law, plant, N, exp.engine.h, exp.t)
+    gamma = float(getattr(exp.law.spec, "forgetting", 0.0) or 0.0)
+    # more outputs than inputs: the error's uncontrolled directions keep eigenvalue 1, so
+    # the iteration is measured on the input, I - Q P (the same non-zero spectrum of PQ)
+    space = "error" if plant.ny <= plant.nu else "input"
+    PQ = P @ Q if space == "error" else Q @ P
+    E = (1.0 - gamma) * np.eye(PQ.shape[0]) - PQ
+    return {"norm": float(np.linalg.norm(E, 2)),
+            "spectral_radius": float(np.max(np.abs(np.linalg.eigvals(E)))), "space": space,
+            "about": "the reference trajectory (inverse dynamics), forward differences"}
 
 
 def lifted_iteration(law, plant, N: int, h: float, t) -> tuple[np.ndarray, np.ndarray]:

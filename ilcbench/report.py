@@ -101,6 +101,28 @@ def _verdict(summary: dict) -> str:
     return f"convergence condition{f' {eq}' if eq else ''}:{shown} {verdict}"
 
 
+def _views(details: dict) -> list[list]:
+    """The lifted iteration (exact, or of the plant linearised along the reference) and
+    the frequency-domain test, as the run's condition recorded them."""
+    rows = []
+    if "spectral_radius" in details:
+        rows.append([f"lifted ({details.get('space', 'error')} iteration)",
+                     f"norm {_fmt(details.get('norm'))}, spectral radius "
+                     f"{_fmt(details['spectral_radius'])}"])
+    lin = details.get("linearised")
+    if lin:
+        rows.append([f"lifted, linearised along the reference ({lin.get('space')})",
+                     f"norm {_fmt(lin['norm'])}, spectral radius "
+                     f"{_fmt(lin['spectral_radius'])} (the predicted asymptotic rate)"])
+    f = details.get("frequency")
+    if f:
+        band = f"fails on {f['band_hz'][0]:.4g}-{f['band_hz'][1]:.4g} Hz" if f["band_hz"] \
+            else "holds at every frequency"
+        rows.append(["frequency test sup|Q(1 - LG)|", f"{_fmt(f['sup'])} at "
+                     f"{f['at_hz']:.4g} Hz; {band}"])
+    return rows
+
+
 def _run_section(run_dir: Path, fig_dir: Path) -> Section:
     from .plots import draw_run_plots
     from .results import Result
@@ -119,6 +141,9 @@ def _run_section(run_dir: Path, fig_dir: Path) -> Section:
         f"{trend} (a rise below {summary.get('monotone_tolerance', 1e-6):g} e0 does not count)"
         + ("; the error alternates (2-cycle)" if summary.get("cycling") else "")
         + f". {_verdict(summary)}.")
+    views = _views((_meta(run_dir).get("condition") or {}).get("details") or {})
+    if views:
+        sec.tables.append(("the lifted and frequency-domain views", ["view", "numbers"], views))
     sec.tables.append(("spec", ["", ""], _brief(spec)))
     m = res.metrics
     shown = m if len(m) <= 16 else m.iloc[list(range(8)) + list(range(len(m) - 8, len(m)))]

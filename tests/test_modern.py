@@ -275,3 +275,28 @@ def test_the_servo_comparison_table():
         e10[law["kind"]] = r.max_errors[10]
     assert e10["norm_optimal"] < e10["inverse_model"] < e10["q_filtered"] < e10["one_step"]
     assert e10["gradient"] == pytest.approx(e10["model_free_gradient"], rel=0.1)
+
+
+def test_a_nonlinear_plant_linearised_along_the_reference(tmp_path):
+    """The one-step law on Wang 1998's Euler-discretised link: the linearised lifted
+    iteration I - Q P is lower triangular with diagonal 1 - L h g_x B, so its spectral
+    radius is Wang's condition (4) along the reference, 1/6 here."""
+    c = api.check(config("wang_discrete"))
+    lin = c.details["linearised"]
+    assert lin["spectral_radius"] == pytest.approx(c.value, rel=1e-6)
+    assert lin["space"] == "input"                    # two outputs, one input
+    r = api.simulate(config("wang_discrete"), keep=False)
+    e = r.max_errors
+    rate = np.exp(np.mean(np.log(e[3:10] / e[2:9])))   # before the round-off floor
+    assert rate < 0.5 and lin["spectral_radius"] < 0.5
+
+
+def test_the_report_shows_both_views(tmp_path):
+    from conftest import cli
+
+    r = cli("run", config("learning_transient"), "iterations=20", "--out", tmp_path / "r", "-q")
+    assert r.returncode == 0, r.stderr
+    r = cli("report", tmp_path / "r", "--out", tmp_path / "rep")
+    assert r.returncode == 0, r.stderr
+    page = (tmp_path / "rep" / "report.html").read_text()
+    assert "frequency test sup|Q(1 - LG)|" in page and "spectral radius" in page

@@ -129,7 +129,7 @@ def no_bias(x, p):
     return (np.nan,)
 
 
-inertia = None   # bound per plant by ilcbench.jit.specialise (see inertia_rows)
+inertia = bias = None   # bound per plant by ilcbench.jit.specialise (see inertia_rows)
 
 
 def inertia_rows(X, p, out):
@@ -138,6 +138,14 @@ def inertia_rows(X, p, out):
         a = inertia(X[k], p)
         for j in range(out.shape[1]):
             out[k, j] = a[j]
+
+
+def bias_rows(X, p, out):
+    """out[k] = h(X[k]; p), the bias (Coriolis, gravity, friction) of A(q) qdd + h = u."""
+    for k in range(X.shape[0]):
+        b = bias(X[k], p)
+        for j in range(out.shape[1]):
+            out[k, j] = b[j]
 
 
 class Plant:
@@ -284,6 +292,16 @@ class Plant:
         out = np.empty((len(X), self.npos * self.npos))
         call(rows, np.ascontiguousarray(X, dtype=np.float64), p, out)
         return out
+
+    def inverse_dynamics(self, X: np.ndarray, qdd: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """u = A(q) qdd + h(q, qd) for every state X[k] (a mechanical plant): the input that
+        moves the plant along a trajectory."""
+        n = self.npos
+        rows = specialise(bias_rows, cache=":" not in self.kind, bias=self.bias)
+        h = np.empty((len(X), n))
+        call(rows, np.ascontiguousarray(X, dtype=np.float64), p, h)
+        A = self.inertia_batch(X, p).reshape(-1, n, n)
+        return np.einsum("kij,kj->ki", A, qdd) + h
 
     def output_jacobian(self, p) -> np.ndarray:
         """g_x = dy/dx (ny, nx) of a mechanical plant: outputs are q/gear and qd/gear."""
