@@ -261,24 +261,28 @@ def lifted_condition(exp, max_size: int = 3000) -> Condition:
                      details=details)
 
 
-def linearised_lifted(exp, rel_step: float = 1e-6) -> np.ndarray:
+def linearised_lifted(exp, rel_step: float = 1e-6, which: str = "true") -> np.ndarray:
     """P = dy(1..N)/du(0..N-1) of the simulated (nonlinear) closed loop, linearised along the
     reference trajectory: the trial kernel run noise-free from the desired state, around the
     input that moves the plant along the reference (inverse dynamics, u* = A(q_d) q_d'' +
-    h(q_d, q_d')), by forward differences of each input sample (N nu + 1 trials)."""
+    h(q_d, q_d')), by forward differences of each input sample (N nu + 1 trials);
+    ``which``: the real plant's parameter set, or the model's."""
     plant, eng = exp.plant, exp.engine
     N, nu = eng.N, plant.nu
-    g = plant.gear(plant.p_true)
-    u_star = plant.inverse_dynamics(reference_states(exp), exp.pd[2] * g, plant.p_true)
+    p = plant.p_true if which == "true" else plant.p_model
+    g = plant.gear(p)
+    xd = np.concatenate([exp.pd[0] * g, exp.pd[1] * g], axis=1) if plant.nx == 2 * plant.npos \
+        else reference_states(exp)
+    u_star = plant.inverse_dynamics(xd, exp.pd[2] * g, p)
     drive = np.zeros((N + 1, exp.law.drive_width))
     drive[:, :nu] = u_star
     dist = np.zeros((N, plant.nx))
 
     def outputs(d):
-        data = eng.run(d, exp.x0, dist)
+        data = eng.run(d, xd[0], dist, p)
         if not data.ok:
             raise FloatingPointError("a linearisation trial diverged")
-        signals = plant.positions(data.x, data.xdot, data.u + data.u_fb, plant.p_true)
+        signals = plant.positions(data.x, data.xdot, data.u + data.u_fb, p)
         return plant.outputs(signals)[0][1:].ravel()
 
     y0 = outputs(drive)

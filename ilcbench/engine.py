@@ -232,16 +232,20 @@ class Engine:
                     _REF_TABLES[key] = self._ref
         return self._ref
 
-    def run(self, drive: np.ndarray, x0: np.ndarray, dist: np.ndarray) -> TrialData:
+    def run(self, drive: np.ndarray, x0: np.ndarray, dist: np.ndarray,
+            p: np.ndarray | None = None) -> TrialData:
         """One trial with the law's drive samples (N+1, columns): the feed-forward, plus any
-        on-line part. With ``hold`` the last sample (N) is never applied (it starts at T)."""
+        on-line part. With ``hold`` the last sample (N) is never applied (it starts at T).
+        ``p``: simulate another parameter set than the real plant's (the analysis of a
+        model)."""
         n1, nx, nu = self.N + 1, self.plant.nx, self.plant.nu
         xs, xdots = np.full((n1, nx), np.nan), np.full((n1, nx), np.nan)
         ufs, ufbs = np.full((n1, nu), np.nan), np.full((n1, nu), np.nan)
         done = call(self.kernel, self.method, self.interpolation == "linear",
                     np.ascontiguousarray(x0, dtype=np.float64), self.h,
                     self.substeps, np.ascontiguousarray(drive, dtype=np.float64),
-                    self.sat, self.ref, np.ascontiguousarray(dist), self.plant.p_true,
+                    self.sat, self.ref, np.ascontiguousarray(dist),
+                    self.plant.p_true if p is None else p,
                     self.plant.p_model, self.gains, self.gear, xs, xdots, ufs, ufbs)
         return TrialData(xs, xdots, ufs, ufbs, int(done))
 

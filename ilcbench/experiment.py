@@ -225,10 +225,12 @@ def build(spec: Spec, source: Source) -> Experiment:
     measure = MeasurementModel(plant, noise, t, h, yd, yd_dot, (pd, vd, ad),
                                difference=law.derivative == "difference")
     exogenous = plant.exogenous(yd)       # e.g. the reference into a closed loop
-    return Experiment(spec=resolved, plant=plant, reference=reference, feedback=feedback,
-                      law=law, engine=engine, noise=noise, measure=measure, t=t, yd=yd,
-                      yd_dot=yd_dot, pd=(pd, vd, ad), x0=x0, tracked=tracked,
-                      warnings=warnings, exogenous=exogenous)
+    exp = Experiment(spec=resolved, plant=plant, reference=reference, feedback=feedback,
+                     law=law, engine=engine, noise=noise, measure=measure, t=t, yd=yd,
+                     yd_dot=yd_dot, pd=(pd, vd, ad), x0=x0, tracked=tracked,
+                     warnings=warnings, exogenous=exogenous)
+    law.bind(exp)
+    return exp
 
 
 def _checked_feedback(feedback):

@@ -300,3 +300,20 @@ def test_the_report_shows_both_views(tmp_path):
     assert r.returncode == 0, r.stderr
     page = (tmp_path / "rep" / "report.html").read_text()
     assert "frequency test sup|Q(1 - LG)|" in page and "spectral radius" in page
+
+
+def test_model_based_laws_on_the_papers_link_use_its_linearisation():
+    """norm-optimal and gradient ILC on Wang 2000's nonlinear link: the model is the plant
+    linearised along the reference; both converge monotonically to the paper law's floor."""
+    cfg = config("wang_anticipatory")
+    exp = api.validate(cfg, ["law={kind: gradient, beta: 1.0}"])
+    beta = 1.0 / np.linalg.norm(exp.law.P, 2) ** 2               # half the monotone bound
+    for law in ("{kind: norm_optimal, weights: {error: 1.0, change: 1.0e-3}}",
+                f"{{kind: gradient, beta: {beta}}}"):
+        r = api.simulate(cfg, [f"law={law}", "iterations=30"], keep=False)
+        assert r.status == "completed" and r.summary["monotone"], law
+        assert r.max_errors[-1] < 2e-3
+    from ilcbench.errors import SpecError
+
+    with pytest.raises(SpecError, match="as many inputs as outputs"):
+        api.validate(cfg, ["law={kind: inverse_model}"])

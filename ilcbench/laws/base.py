@@ -105,6 +105,9 @@ class Law:
     def _update_impl(self, u, m) -> np.ndarray:
         raise NotImplementedError
 
+    def bind(self, exp) -> None:
+        """Called once the experiment is built (a law that needs more than its plant)."""
+
     def probe_drive(self, u: np.ndarray, m) -> np.ndarray:
         """The drive of an extra experiment after the trial (u, m), for laws with probes."""
         raise NotImplementedError

@@ -35,19 +35,40 @@ class ModelLaw(Law):
     needs_model = True
     default_interpolation = "hold"
 
+    MAX_LINEARISED = 3000       # rows/columns of a linearised lifted model
+
     def __init__(self, spec, plant, grid):
         super().__init__(spec, plant, grid)
-        if self.needs_model and not hasattr(plant, "lifted"):
-            raise Invalid.at("kind", f"'{self.kind}' needs a linear plant's model (kind "
-                             f"linear, transfer_function or state_space); '{plant.kind}' has "
-                             f"none")
+        self.linear = hasattr(plant, "lifted")
+        if self.needs_model and not self.linear:
+            if not plant.mechanical:
+                raise Invalid.at("kind", f"'{self.kind}' needs a model: a linear plant "
+                                 f"(linear, transfer_function, state_space) or a mechanical "
+                                 f"one to linearise; '{plant.kind}' is neither")
+            size = self.N * max(plant.ny, plant.nu)
+            if size > self.MAX_LINEARISED:
+                raise Invalid.at("kind", f"'{self.kind}' on '{plant.kind}' uses the plant "
+                                 f"linearised along the reference, a {size} x {size} lifted "
+                                 f"model here (at most {self.MAX_LINEARISED}): use a coarser "
+                                 f"grid")
         self._P = None
+        self._exp = None
+
+    def bind(self, exp) -> None:
+        self._exp = exp
 
     @property
     def P(self) -> np.ndarray:
-        """The model's lifted map, made on the first update (never while validating)."""
+        """The model's lifted map, made on the first update (never while validating): a
+        linear plant's own, or the nonlinear plant's linearised along the reference
+        (:func:`ilcbench.analysis.linearised_lifted`, on the model parameter set)."""
         if self._P is None:
-            self._P = self.plant.lifted(self.N, self.h, which="model")
+            if self.linear:
+                self._P = self.plant.lifted(self.N, self.h, which="model")
+            else:
+                from ..analysis import linearised_lifted
+
+                self._P = linearised_lifted(self._exp, which="model")
         return self._P
 
     def finish(self, u, du):
@@ -193,6 +214,8 @@ class Gradient(ModelLaw):
         return out
 
     def _update_impl(self, u, m):
+        if not self.linear:         # a linearised (time-varying) model: its transpose
+            return self.finish(u, self.spec.beta * (self.P.T @ m.e[1:].ravel()))
         return self.finish(u, self.spec.beta * self.adjoint(m.e[1:]))
 
     def frequency(self, G, w):
