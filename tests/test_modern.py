@@ -171,6 +171,8 @@ def test_each_update_by_hand(tmp_path):
                         np.zeros(N)])
     want = np.linalg.lstsq(A, b, rcond=None)[0]
     np.testing.assert_allclose(no._update_impl(u, m)[:N, 0], want, rtol=1e-8)
+    ql = law("{kind: norm_optimal, form: ql, weights: {error: 2.0, change: 0.05, input: 0.01}}")
+    np.testing.assert_allclose(ql._update_impl(u, m)[:N, 0], want, rtol=1e-8)
     # q-filtered: filtfilt(u + L e(t + l)), even ends
     qf = law("{kind: q_filtered, gains: {L: 0.7}, lookahead: 2, filter: {cutoff: 5, order: 3, "
              "ends: even}}")

@@ -19,6 +19,8 @@ sup_w |Q(e^{jwh}) (1 - L(e^{jwh}) G(e^{jwh}))| < 1 (see :mod:`ilcbench.analysis`
 
 from __future__ import annotations
 
+from typing import Literal
+
 import numpy as np
 from pydantic import Field
 
@@ -139,6 +141,9 @@ class Weights(StrictModel):
 
 class NormOptimalSpec(LawSpec):
     weights: Weights = Field(default_factory=Weights)
+    form: Literal["direct", "ql"] = Field(
+        "direct", description="solve the optimum each update (direct), or apply its (Q, L) "
+                              "form (Norrlof & Gunnarsson 2002): the same input")
 
 
 @LAWS.register("norm_optimal")
@@ -150,6 +155,10 @@ class NormOptimal(ModelLaw):
     on the lifted model, so u_{k+1} = u_k + (P'WP + R + S)^{-1} (P'W e_k - S u_k), with
     W = w I, R = r I, S = s I. The matrix is Cholesky-factorised once per experiment. With
     s = 0 and r > 0 the error decreases monotonically on the model for any plant with P = P.
+
+    ``form: ql`` applies the same optimum as u_{k+1} = Q (u_k + L e_k) with
+    Q = (P'WP + R + S)^{-1} (P'WP + R) and L = (P'WP + R)^{-1} P'W (Norrlof & Gunnarsson
+    2002, their rho = s and lambda = r with w = 1).
     """
 
     Spec = NormOptimalSpec
@@ -169,9 +178,19 @@ class NormOptimal(ModelLaw):
 
         w = self.spec.weights
         P = self.P
+        n = P.shape[1]
+        H = w.error * P.T @ P
+        if self.spec.form == "ql":
+            if self._factor is None:
+                inner = cho_factor(H + w.change * np.eye(n))
+                Q = cho_solve(cho_factor(H + (w.change + w.input) * np.eye(n)),
+                              H + w.change * np.eye(n))
+                self._factor = (Q, cho_solve(inner, w.error * P.T))
+            Q, L = self._factor
+            v = Q @ (u[:-1].ravel() + L @ m.e[1:].ravel())
+            return self.finish(u, v - u[:-1].ravel())
         if self._factor is None:
-            n = P.shape[1]
-            self._factor = cho_factor(w.error * P.T @ P + (w.change + w.input) * np.eye(n))
+            self._factor = cho_factor(H + (w.change + w.input) * np.eye(n))
         rhs = w.error * P.T @ m.e[1:].ravel() - w.input * u[:-1].ravel()
         return self.finish(u, cho_solve(self._factor, rhs))
 
