@@ -311,7 +311,11 @@ def linearised_numbers(exp, max_size: int = 1000) -> dict | None:
     # more outputs than inputs: the error's uncontrolled directions keep eigenvalue 1, so
     # the iteration is measured on the input, I - Q P (the same non-zero spectrum of PQ)
     space = "error" if plant.ny <= plant.nu else "input"
-    PQ = P @ Q if space == "error" else Q @ P
+    if space == "error":
+        PQ = P @ Q
+    else:                  # inputs the law never updates (no error reaches them) keep an
+        keep = np.any(Q != 0, axis=1)        # eigenvalue 1 that the error does not see
+        PQ = Q[keep] @ P[:, keep]
     E = (1.0 - gamma) * np.eye(PQ.shape[0]) - PQ
     return {"norm": float(np.linalg.norm(E, 2)),
             "spectral_radius": float(np.max(np.abs(np.linalg.eigvals(E)))), "space": space,

@@ -319,3 +319,20 @@ def test_model_based_laws_on_the_papers_link_use_its_linearisation():
 
     with pytest.raises(SpecError, match="as many inputs as outputs"):
         api.validate(cfg, ["law={kind: inverse_model}"])
+
+
+def test_the_new_laws_sweep_and_tune_like_the_papers(tmp_path):
+    from ilcbench import executors
+    from ilcbench import sweep as sw
+    from ilcbench import tune as tn
+
+    p = sw.plan(config("learning_transient_q"), ["law.filter.cutoff=1.5,2.0"],
+                ["iterations=30", "storage.trajectories=none"])
+    out = sw.run_sweep(p, tmp_path / "s", executor=executors.Inline())
+    assert [r["status"] for r in out["results"]] == ["completed", "completed"]
+    setup = tn.Setup(base_text=config("learning_transient_q").read_text(),
+                     base_name="lt", base_dir=str(config("learning_transient_q").parent),
+                     overrides=["iterations=30", "storage.trajectories=none"],
+                     space=["law.filter.cutoff=1:3"], trials=4, seed=0)
+    result = tn.tune(setup, tmp_path / "t", executors.Inline())
+    assert result["best"] and result["reference"].params == {"law.filter.cutoff": 2.0}
