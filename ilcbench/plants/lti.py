@@ -180,8 +180,15 @@ def close_loop(A, B, C, D, controller, h, method, inject):
     return Acl, Bw, Ccl, y_w, Bw, y_w
 
 
+class Sampled(Linear):
+    """A continuous description sampled at the plant's h: a discrete linear plant."""
+
+    def time_domain(self, spec) -> str:
+        return "discrete"
+
+
 @PLANTS.register("transfer_function")
-class TransferFunction(Linear):
+class TransferFunction(Sampled):
     title = "transfer function(s) in s, sampled (python-control); optional feedback loop"
     source = "classic ILC: plants as control engineers write them"
     Spec = TransferSpec
@@ -201,9 +208,6 @@ class TransferFunction(Linear):
             raise Invalid.at("den", "the sampled plant is not finite")
         return tuple(true), tuple(model)
 
-    def time_domain(self, spec) -> str:
-        return "discrete"
-
     def model_name(self, spec) -> str:
         return "model_num/model_den" if spec.model_num is not None else "standard"
 
@@ -216,7 +220,7 @@ class TransferFunction(Linear):
 
 
 @PLANTS.register("state_space")
-class StateSpace(Linear):
+class StateSpace(Sampled):
     title = "continuous state space (A, B, C, D), sampled (python-control)"
     source = "classic ILC"
     Spec = StateSpaceSpec
@@ -233,9 +237,6 @@ class StateSpace(Linear):
         model = _guarded("model_A", lambda: sample(spec.model_A or spec.A, spec.model_B or
                                                    spec.B, spec.model_C or spec.C, spec.D))
         return true, model
-
-    def time_domain(self, spec) -> str:
-        return "discrete"
 
     def model_name(self, spec) -> str:
         return "model_A/model_B/model_C" if any(
