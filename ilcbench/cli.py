@@ -427,10 +427,13 @@ def tune(spec: ResumableSpecArg = None,
                 stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
                 out = new_directory(Path("results") / name, f"tune-{stamp}")
             elif out.exists() and (not out.is_dir() or any(out.iterdir())):
-                raise UsageError(f"--out {out}: exists and is not an empty directory; use "
-                                 f"--resume {out} to continue a study")
+                if not tn.same_study(setup, out):
+                    raise UsageError(f"--out {out}: exists and is not an empty directory nor "
+                                     f"this study's; use --resume {out} to continue the "
+                                     f"study there")
+                resume = out                # the same command again: it continues
             out.mkdir(parents=True, exist_ok=True)
-            if design is not None and setup.method == "optuna":
+            if design is not None and setup.method == "optuna" and resume is None:
                 typer.echo("the spec's own design is trial 0: " + ", ".join(
                     f"{k}={v}" for k, v in design.items()), err=True)
         executor = executors.start_local(executor_kind, workers, scheduler)

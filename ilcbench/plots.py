@@ -425,6 +425,15 @@ def _optuna_figures(study, setup, plot_dir) -> list[Path]:
                                        constraints_func=None)
             made.append(_save(ax.figure, plot_dir / "pareto.png"))
         complete = [t for t in study.get_trials(deepcopy=False) if t.state.name == "COMPLETE"]
+        if len(setup.params) >= 2 and len(complete) >= 4 and len(setup.objective_list) == 1:
+            keys = (setup.map_keys or list(setup.params))[:2]
+            try:
+                ax = ovm.plot_contour(study, params=keys, target_name=setup.objectives[0])
+                fig = (ax.flat[0] if hasattr(ax, "flat") else ax).figure
+                fig.set_size_inches(6.5, 4.5)
+                made.append(_save(fig, plot_dir / "contour.png"))
+            except (ValueError, RuntimeError):       # e.g. a categorical gain
+                pass
         if len(setup.params) >= 2 and len(complete) >= 4:
             try:
                 ax = ovm.plot_param_importances(

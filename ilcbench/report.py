@@ -203,6 +203,7 @@ def _sweep_section(sweep_dir: Path, fig_dir: Path) -> Section:
 TUNE_FIGURES = {"history.png": "Optuna's optimisation history",
                 "pareto.png": "Optuna's Pareto front",
                 "importances.png": "Optuna's parameter importances",
+                "contour.png": "Optuna's contour of the objective over two gains",
                 "path.png": "the stepwise path: every step of each gain raised, the one kept "
                             "bold (Delchev Figs. 6-7)",
                 "map.png": "every trial over two gains (crosses: infeasible)",

@@ -223,6 +223,18 @@ class Setup:
         return cls(base_text=base, **info)
 
 
+def same_study(setup: Setup, out: Path) -> bool:
+    """Whether ``out`` holds a study of exactly this command (rerunning it continues it).
+    The number of trials may grow: a rerun with more trials extends the study."""
+    try:
+        other = Setup.load(out)
+    except (UsageError, OSError):
+        return False
+    a, b = setup.to_dict(), other.to_dict()
+    a.pop("trials"), b.pop("trials")
+    return a == b and setup.base_text == other.base_text
+
+
 @dataclass
 class Evaluation:
     """One trial: its design, what its run gave, and how it scores."""
@@ -743,7 +755,7 @@ def tune(setup: Setup, out: Path, executor, progress=None, resume: bool = False)
     from .signals import Terminated
 
     out = Path(out)
-    if not resume:
+    if not resume or setup.trials != _saved_trials(out):
         out.mkdir(parents=True, exist_ok=True)
         setup.save(out)
     path = design = None
@@ -781,6 +793,13 @@ def tune(setup: Setup, out: Path, executor, progress=None, resume: bool = False)
     except Exception as exc:  # noqa: BLE001 - a figure never costs the study
         result["plot_error"] = f"{type(exc).__name__}: {exc}"
     return result
+
+
+def _saved_trials(out: Path):
+    try:
+        return yaml.safe_load((out / "tune.yaml").read_text()).get("trials")
+    except (OSError, yaml.YAMLError, AttributeError):
+        return None
 
 
 def _count_rows(out: Path) -> int:

@@ -173,6 +173,7 @@ def test_constraints_mark_infeasible_trials_and_the_map(tmp_path):
     assert (table["feasible"] == (table["violation e_final<=1e-3"] <= 0)).all()
     assert all(e.feasible for e in result["best"])
     assert (tmp_path / "c" / "plots" / "map.png").exists()
+    assert (tmp_path / "c" / "plots" / "contour.png").exists()
 
 
 def test_several_objectives_give_a_pareto_front(tmp_path):
@@ -262,6 +263,12 @@ def test_the_tune_command_prints_the_best_design(tmp_path):
             "--workers", "1", "--out", tmp_path / "t")
     assert r.returncode == 0, r.stderr
     assert "best: trial" in r.stdout and "the spec's design (trial 0)" in r.stdout
+    again = cli("tune", LINEAR, "law.gains.L=1:9", "--set", "iterations=10", "--trials", "8",
+                "--workers", "1", "--out", tmp_path / "t")      # the same command: continues
+    assert again.returncode == 0, again.stderr
+    assert len(pd.read_csv(tmp_path / "t" / "trials.csv")) == 8
+    other = cli("tune", LINEAR, "law.gains.L=1:5", "--trials", "2", "--out", tmp_path / "t")
+    assert other.returncode == 2 and "nor this study's" in other.stderr
     r = cli("report", tmp_path / "t", "--out", tmp_path / "rep")
     assert r.returncode == 0, r.stderr
     report = (tmp_path / "rep" / "report.html").read_text()
