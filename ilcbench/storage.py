@@ -172,6 +172,7 @@ class RunWriter(Observer):
             errors, "running", self.condition, exp.spec.metrics.monotone_tolerance,
             exp.spec.stop.tolerance)
         self.errors = []
+        self.last_progress = time.perf_counter()   # a short run writes progress only at its end
         write_json(self.dir / "summary.json", self.summarize(self.errors), durable=False)
         write_json(self.dir / "meta.json", self.meta, durable=False)
         self.exp = exp
