@@ -177,6 +177,30 @@ def error_stats(e, tracked, out):
         out[2 + nt + n] = np.sqrt(out[2 + nt + n] / rows)
 
 
+@njit(cache=True, error_model="numpy")
+def measure_exact(x, xdot, gear, index, order, yd, yd_dot, pd, vd, ad, y, e, edot, ep, ep_dot,
+                  ep_ddot):
+    """The noise-free measurement of a mechanical trial in one pass (see
+    :class:`ilcbench.measurement.MeasurementModel`): position signals p = q/gear, p', p'' from
+    the state and its derivative; outputs y by the plant's layout (position or rate of a
+    joint); e = y_d - y, e' = y_d' - y', and the position-signal errors."""
+    n = gear.shape[0]
+    for k in range(x.shape[0]):
+        for i in range(n):
+            ep[k, i] = pd[k, i] - x[k, i] / gear[i]
+            ep_dot[k, i] = vd[k, i] - x[k, n + i] / gear[i]
+            ep_ddot[k, i] = ad[k, i] - xdot[k, n + i] / gear[i]
+        for c in range(index.shape[0]):
+            i = index[c]
+            if order[c] == 0:
+                value, rate = x[k, i] / gear[i], x[k, n + i] / gear[i]
+            else:
+                value, rate = x[k, n + i] / gear[i], xdot[k, n + i] / gear[i]
+            y[k, c] = value
+            e[k, c] = yd[k, c] - value
+            edot[k, c] = yd_dot[k, c] - rate
+
+
 _REF_TABLES: dict[str, np.ndarray] = {}   # reference tables by (reference, grid), see Engine.ref
 
 

@@ -48,9 +48,24 @@ class MeasurementModel:
             near = [col.get((idx, min(order, 1)), col[(idx, 0)]) for idx in range(plant.npos)]
             self.channel_map.append(([(idx, col[(idx, order)]) for idx in range(plant.npos)
                                       if (idx, order) in col], bound[near]))
+        # noise-free, exact rates, the base mechanical maps: one compiled pass (measured
+        # 0.4 ms -> 0.05 ms per Delchev trial) computing exactly what the numpy path does
+        from .plants.base import Plant
+
+        self.compiled = (plant.mechanical and not difference and not noise.spec.output.active
+                         and type(plant).positions is Plant.positions
+                         and type(plant).outputs is Plant.outputs
+                         and type(plant).assemble is Plant.assemble
+                         and all(order < 2 for _, _, order in plant.layout))
+        if self.compiled:
+            self.layout = (np.array([i for _, i, _ in plant.layout], dtype=np.int64),
+                           np.array([o for _, _, o in plant.layout], dtype=np.int64))
+            self.gear = np.ascontiguousarray(plant.gear(plant.p_true), dtype=np.float64)
 
     def __call__(self, i: int, data) -> tuple[Measured, np.ndarray]:
         """(what the law sees, the measured outputs y) of trial i."""
+        if self.compiled:
+            return self._compiled(data)
         plant, n1, noise = self.plant, len(self.t), self.noise
         u_total = data.u + data.u_fb
         signals = plant.positions(data.x, data.xdot, u_total, plant.p_true)
@@ -64,6 +79,19 @@ class MeasurementModel:
         if plant.mechanical:
             m.ep, m.ep_dot, m.ep_ddot = self._position_errors(i, signals, y)
         return m, y
+
+    def _compiled(self, data):
+        from .engine import measure_exact
+        from .jit import call
+
+        plant, n1 = self.plant, len(self.t)
+        y, e, edot = (np.empty((n1, plant.ny)) for _ in range(3))
+        ep, ep_dot, ep_ddot = (np.empty((n1, plant.npos)) for _ in range(3))
+        pd, vd, ad = self.pd
+        call(measure_exact, data.x, data.xdot, self.gear, *self.layout, self.yd, self.yd_dot,
+             pd, vd, ad, y, e, edot, ep, ep_dot, ep_ddot)
+        return Measured(t=self.t, h=self.h, e=e, edot=edot, x=data.x, ep=ep, ep_dot=ep_dot,
+                        ep_ddot=ep_ddot), y
 
     def _position_errors(self, i, signals, y):
         plant, n1 = self.plant, len(self.t)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import config
 from scipy.integrate import solve_ivp
 
 from ilcbench.engine import Engine
@@ -152,3 +153,20 @@ def test_every_plant_runs_a_trial(kind):
     data = eng.run(np.full((grid.n + 1, plant.nu), 0.01), np.zeros(plant.nx),
                    np.zeros((grid.n, plant.nx)))
     assert data.ok and np.all(np.isfinite(data.x))
+
+
+@pytest.mark.parametrize("name", ["delchev_pdp_matched", "wang_anticipatory", "wang_discrete",
+                                  "wang_scara"])
+def test_the_compiled_measurement_is_the_numpy_one_bit_for_bit(name):
+    import numpy as np
+
+    from ilcbench import api
+
+    exp = api.validate(config(name))
+    data, m, y = exp.trial(0, exp.law.initial_drive())
+    assert exp.measure.compiled
+    exp.measure.compiled = False
+    m2, y2 = exp.measure(0, data)
+    assert np.array_equal(y, y2)
+    for k in ("e", "edot", "ep", "ep_dot", "ep_ddot"):
+        assert np.array_equal(getattr(m, k), getattr(m2, k)), k
