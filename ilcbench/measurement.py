@@ -50,13 +50,10 @@ class MeasurementModel:
                                       if (idx, order) in col], bound[near]))
         # noise-free, exact rates, the base mechanical maps: one compiled pass (measured
         # 0.4 ms -> 0.05 ms per Delchev trial) computing exactly what the numpy path does
-        from .plants.base import Plant
-
+        base = all(getattr(type(plant), name).__qualname__ == f"Plant.{name}"
+                   for name in ("positions", "outputs", "assemble"))   # not overridden
         self.compiled = (plant.mechanical and not difference and not noise.spec.output.active
-                         and type(plant).positions is Plant.positions
-                         and type(plant).outputs is Plant.outputs
-                         and type(plant).assemble is Plant.assemble
-                         and all(order < 2 for _, _, order in plant.layout))
+                         and base and all(order < 2 for _, _, order in plant.layout))
         if self.compiled:
             self.layout = (np.array([i for _, i, _ in plant.layout], dtype=np.int64),
                            np.array([o for _, _, o in plant.layout], dtype=np.int64))
