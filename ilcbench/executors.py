@@ -96,8 +96,11 @@ def _in_worker(fn, arg):
 def _worker_init(parent: int) -> None:
     """A local worker ignores Ctrl-C (the driver stops it), ends its run as ``terminated``
     on SIGTERM, and exits by itself when the driver is gone."""
+    from .signals import keep_interrupts
+
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _on_sigterm)
+    keep_interrupts()
 
     def watch():
         while os.getppid() == parent:

@@ -30,6 +30,30 @@ def install() -> None:
     KeyboardInterrupt). Called by the command line and by sweep workers."""
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _raise_terminated)
+    keep_interrupts()
+
+
+def keep_interrupts() -> None:
+    """A signal's exception raised while Python runs a finaliser or a weakref callback is
+    "ignored" (printed with a traceback, and the interrupt is lost): send the signal again,
+    so that it is raised at the next ordinary line instead."""
+    import os
+    import sys
+
+    default = sys.__unraisablehook__
+
+    def hook(unraisable):
+        if isinstance(unraisable.exc_value, KeyboardInterrupt | Terminated):
+            sig = signal.SIGINT if isinstance(unraisable.exc_value, KeyboardInterrupt) \
+                else signal.SIGTERM
+            try:        # from another thread: sent now, it would be raised inside this hook
+                threading.Timer(0.001, os.kill, (os.getpid(), sig)).start()
+            except RuntimeError:        # the interpreter is shutting down: nothing to stop
+                pass
+            return
+        default(unraisable)
+
+    sys.unraisablehook = hook
 
 
 def ignore() -> None:

@@ -457,3 +457,15 @@ def test_a_read_only_output_is_exit_2(small_fs, tmp_path):
     subprocess.run(["mount", "-o", "remount,ro", str(fs)], check=True)
     proc = cli("run", config("wang_discrete"), "--out", fs / "r")
     assert proc.returncode == 2 and "Read-only file system" in proc.stderr, proc.stderr
+
+
+def test_an_interrupt_raised_inside_a_finaliser_is_not_lost():
+    """A Ctrl-C (or SIGTERM) that Python delivers inside a __del__ or a weakref callback is
+    "ignored" with a traceback and lost; ilcbench sends it again so it lands in the code."""
+    code = ("from ilcbench import signals\nsignals.install()\n"
+            "class A:\n    def __del__(self):\n        raise KeyboardInterrupt\n"
+            "import time\ntry:\n    A()\n    for _ in range(200):\n        time.sleep(0.001)\n"
+            "    print('lost')\nexcept KeyboardInterrupt:\n    print('kept')\n")
+    proc = subprocess.run([PY, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.stdout.strip() == "kept", proc.stderr
+    assert "Exception ignored" not in proc.stderr and "Traceback" not in proc.stderr
