@@ -411,6 +411,15 @@ def run_sweep(p: Plan, out: Path, workers: int | None = None, resume: bool = Fal
         status = "interrupted"
     except Terminated:
         status = "terminated"
+    if status != "completed":     # runs that finished while the stop was on its way count
+        for index, combo, args in jobs:
+            run_dir = Path(args[1])
+            if index not in rows and is_complete(run_dir):
+                try:
+                    summary = json.loads((run_dir / "summary.json").read_text())
+                except (OSError, ValueError):
+                    continue
+                rows[index] = _row(index, combo, p.seeds[index], summary, run_dir)
     ordered = [rows[i] for i in sorted(rows)]
     write_results(out, ordered)
     if p.replicate_axis:
