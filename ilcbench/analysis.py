@@ -104,11 +104,12 @@ def condition_of(exp, **options) -> Condition:
 # --- states -------------------------------------------------------------------------------
 
 
-def reference_states(exp) -> np.ndarray:
-    """x_d(t_k) along the reference, (N+1, nx)."""
+def reference_states(exp, p: np.ndarray | None = None) -> np.ndarray:
+    """x_d(t_k) along the reference, (N+1, nx), in the coordinates of parameter set p (the
+    real plant's by default: its gear ratios)."""
     plant = exp.plant
     pd, vd, _ = exp.pd
-    g = plant.gear(plant.p_true)
+    g = plant.gear(plant.p_true if p is None else p)
     n = plant.npos
     if plant.nx != 2 * n:
         return np.zeros((len(pd), plant.nx))
@@ -270,10 +271,8 @@ def linearised_lifted(exp, rel_step: float = 1e-6, which: str = "true") -> np.nd
     plant, eng = exp.plant, exp.engine
     N, nu = eng.N, plant.nu
     p = plant.p_true if which == "true" else plant.p_model
-    g = plant.gear(p)
-    xd = np.concatenate([exp.pd[0] * g, exp.pd[1] * g], axis=1) if plant.nx == 2 * plant.npos \
-        else reference_states(exp)
-    u_star = plant.inverse_dynamics(xd, exp.pd[2] * g, p)
+    xd = reference_states(exp, p)
+    u_star = plant.inverse_dynamics(xd, exp.pd[2] * plant.gear(p), p)
     drive = np.zeros((N + 1, exp.law.drive_width))
     drive[:, :nu] = u_star
     dist = np.zeros((N, plant.nx))

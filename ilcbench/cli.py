@@ -406,6 +406,7 @@ def tune(spec: ResumableSpecArg = None,
                                  "no KEY=RANGE, --objective, --constraint, --stage or --set")
             setup = tn.Setup.load(resume)
             out = resume
+            design = None
         else:
             if spec is None:
                 raise UsageError("give a SPEC (or --resume DIR)")
@@ -432,7 +433,12 @@ def tune(spec: ResumableSpecArg = None,
                                      f"this study's; use --resume {out} to continue the "
                                      f"study there")
                 resume = out                # the same command again: it continues
-            out.mkdir(parents=True, exist_ok=True)
+            try:
+                out.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                from .storage import _os_failure
+
+                raise _os_failure(out, exc) from None
             if design is not None and setup.method == "optuna" and resume is None:
                 typer.echo("the spec's own design is trial 0: " + ", ".join(
                     f"{k}={v}" for k, v in design.items()), err=True)
@@ -440,7 +446,7 @@ def tune(spec: ResumableSpecArg = None,
         total = setup.trials if setup.method == "optuna" else None
         with _Progress(total or 1, total is not None, "trials") as progress:
             result = tn.tune(setup, out, executor, progress=progress.set if progress.bar
-                             else None, resume=resume is not None)
+                             else None, resume=resume is not None, spec_values=design)
         executor.close()
         executor = None
     except tn.TuneInterrupted as stop:
@@ -483,6 +489,10 @@ def _tune_summary(setup, result) -> str:
     best, ref = result["best"], result["reference"]
     if not best:
         lines.append("no feasible design found")
+        failed = next((ev for ev in evs if ev.status == "failed"), None)
+        if failed is not None:
+            lines.append(f"first failure (trial {failed.number}): "
+                         f"{failed.summary.get('error') or 'see its run directory'}")
     for ev in best[:5]:
         lines.append(f"best: trial {ev.number}: {design(ev)}: {scores(ev)}")
     if ref is not None and best:
@@ -490,8 +500,8 @@ def _tune_summary(setup, result) -> str:
             setup.objective_list, ref.values, best[0].values, strict=True))
         lines.append(f"the spec's design (trial {ref.number}): {design(ref)}: {scores(ref)}"
                      f"{'' if ref.feasible else ' (infeasible)'}; best vs it: {gain}")
-    lines.append(f"tuning directory: {result['out']} (best.yaml: ilcbench run "
-                 f"{result['out']}/best.yaml)")
+    lines.append(f"tuning directory: {result['out']}" + (
+        f" (best.yaml: ilcbench run {result['out']}/best.yaml)" if best else ""))
     return "\n".join(lines)
 
 

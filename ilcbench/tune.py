@@ -120,6 +120,9 @@ def parse_param(text: str) -> Param:
             raise UsageError(f"'{text}': log(a,b) needs 0 < a < b")
         return Param(key, low, high, bool(log))
     values = parse_values(rng)
+    if not all(isinstance(v, int | float | str | bool) for v in values):
+        raise UsageError(f"'{text}': a tuned value is a number, a string or true/false; tune "
+                         f"a vector gain by its parts or list whole specs in a sweep")
     if len(values) > 1000:
         raise UsageError(f"'{text}': {len(values)} values; a tuned key may have at most 1000")
     if len(set(map(json.dumps, values))) != len(values):
@@ -190,6 +193,9 @@ class Setup:
             raise UsageError("--method stepwise needs its stages, e.g. --stage "
                              "'feedback.kp,feedback.kv: e0<=0.061' --stage "
                              "'law.gains.lp,law.gains.lv: monotone'")
+        if self.prune_above is not None and not (math.isfinite(self.prune_above)
+                                                 and self.prune_above > 0):
+            raise UsageError(f"--prune-above {self.prune_above}: give a positive number")
         if not 1 <= self.trials <= MAX_TRIALS:
             raise UsageError(f"--trials {self.trials}: give 1..{MAX_TRIALS}")
         for k in self.map_keys:
@@ -451,7 +457,7 @@ def open_study(setup: Setup, out: Path):
     from optuna.storages import JournalStorage
     from optuna.storages.journal import JournalFileBackend
 
-    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    optuna.logging.set_verbosity(optuna.logging.ERROR)   # ilcbench says what happened
     warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
     storage = JournalStorage(JournalFileBackend(str(out / "study.log")))
     # constraints reach the samplers through Trial.set_constraint (see run_optuna)
@@ -473,7 +479,9 @@ def open_study(setup: Setup, out: Path):
                                directions=["minimize"] * len(setup.objective_list))
 
 
-def run_optuna(setup: Setup, out: Path, executor, progress=None) -> list[Evaluation]:
+def run_optuna(setup: Setup, out: Path, executor, progress=None, design=None):
+    """The study's trials, run or read back; returns (evaluations, the Optuna study).
+    ``design``: the spec's own values of the tuned keys, enqueued as trial 0 of a new study."""
     import optuna
     from optuna.trial import TrialState
 
@@ -527,7 +535,6 @@ def run_optuna(setup: Setup, out: Path, executor, progress=None) -> list[Evaluat
                    if t.state.is_finished() and not t.user_attrs.get("lost"))
 
     if not study.get_trials(deepcopy=False):
-        design = spec_design(setup)
         if design is not None:
             study.enqueue_trial(design, user_attrs={"design": "spec"})
     capacity = max(1, int(getattr(executor, "workers", 1) or 1))
@@ -568,7 +575,7 @@ def run_optuna(setup: Setup, out: Path, executor, progress=None) -> list[Evaluat
             write_table(out, setup, list(evaluations.values()), study)
             raise
     write_table(out, setup, list(evaluations.values()), study)
-    return [evaluations[n] for n in sorted(evaluations)]
+    return [evaluations[n] for n in sorted(evaluations)], study
 
 
 def write_table(out: Path, setup: Setup, evaluations: list[Evaluation], study=None,
@@ -610,15 +617,15 @@ def run_stepwise(setup: Setup, out: Path, executor, progress=None):
     counter = {"n": 0}
 
     def evaluate(designs: list[dict], stage: int, key: str) -> list[Evaluation]:
-        todo, order = [], []
+        todo, order = {}, []
         for d in designs:
             k = json.dumps(d, sort_keys=True)
             order.append(k)
-            if k not in seen and k not in [json.dumps(t[1], sort_keys=True) for t in todo]:
-                todo.append((counter["n"], d))
+            if k not in seen and k not in todo:
+                todo[k] = (counter["n"], d)
                 extra[counter["n"]] = {"stage": stage, "raised": key}
                 counter["n"] += 1
-        for ev in trials.run_all(todo, on_done=lambda e: progress and progress(
+        for ev in trials.run_all(list(todo.values()), on_done=lambda e: progress and progress(
                 len(evaluations) + 1, None)):
             seen[json.dumps(ev.params, sort_keys=True)] = ev
             evaluations.append(ev)
@@ -749,27 +756,30 @@ def write_best(out: Path, setup: Setup, best: Evaluation, reference: Evaluation 
     storage.write_json(out / "best.json", info)
 
 
-def tune(setup: Setup, out: Path, executor, progress=None, resume: bool = False) -> dict:
+def tune(setup: Setup, out: Path, executor, progress=None, resume: bool = False,
+         spec_values: dict | None = None) -> dict:
     """Run (or resume) a study in ``out``; write trials.csv, best.yaml, best.json and the
-    figures. Ctrl-C / SIGTERM raise :class:`TuneInterrupted` after the table is written."""
+    figures. ``spec_values``: :func:`spec_design` if the caller has it already. Ctrl-C /
+    SIGTERM raise :class:`TuneInterrupted` after the table is written."""
     from .signals import Terminated
 
     out = Path(out)
     if not resume or setup.trials != _saved_trials(out):
         out.mkdir(parents=True, exist_ok=True)
         setup.save(out)
-    path = design = None
+    path = design = study = None
+    if spec_values is None:
+        spec_values = spec_design(setup)
     try:
         if setup.method == "stepwise":
             evaluations, path, design, final = run_stepwise(setup, out, executor, progress)
         else:
-            evaluations = run_optuna(setup, out, executor, progress)
+            evaluations, study = run_optuna(setup, out, executor, progress, spec_values)
     except KeyboardInterrupt:
         raise TuneInterrupted("interrupted", out, _count_rows(out)) from None
     except Terminated:
         raise TuneInterrupted("terminated", out, _count_rows(out)) from None
     reference = None
-    spec_values = spec_design(setup)
     if spec_values is not None:
         for ev in evaluations:
             if ev.params == spec_values:
@@ -788,7 +798,6 @@ def tune(setup: Setup, out: Path, executor, progress=None, resume: bool = False)
     try:
         from .plots import tune_plots
 
-        study = open_study(setup, out) if setup.method == "optuna" else None
         result["plots"] = tune_plots(out, setup, evaluations, best, reference, path, study)
     except Exception as exc:  # noqa: BLE001 - a figure never costs the study
         result["plot_error"] = f"{type(exc).__name__}: {exc}"

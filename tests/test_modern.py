@@ -96,6 +96,18 @@ iterations: 2
     np.testing.assert_allclose(q.B, b, rtol=1e-10, atol=1e-16)
 
 
+def test_a_lifted_model_too_large_is_refused_before_it_is_built(tmp_path):
+    from ilcbench.errors import SpecError
+
+    long = TF.replace("grid: {T: 0.5, h: 0.01}", "grid: {T: 100.0, h: 0.01}")
+    with pytest.raises(SpecError, match="10000 x 10000 matrix"):
+        api.validate(write_spec(tmp_path, long.replace(
+            "law: {kind: one_step, gains: {L: 1.0}}", "law: {kind: norm_optimal}")))
+    # the gradient law needs no lifted matrix on a linear plant (its adjoint is O(N))
+    api.validate(write_spec(tmp_path, long.replace(
+        "law: {kind: one_step, gains: {L: 1.0}}", "law: {kind: gradient, beta: 1.0}"), "g.yaml"))
+
+
 def test_the_plant_must_be_sampled_at_the_grid_step(tmp_path):
     from ilcbench.errors import SpecError
 

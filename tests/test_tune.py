@@ -251,6 +251,8 @@ def test_a_killed_study_resumes_to_the_same_number_of_trials_without_duplicates(
     (["law.gains.L=0:9", "--method", "stepwise", "--stage", "feedback.kp: e0<=1"],
      "not a tuned key"),
     (["law.gains.L=0:9", "--set", "law.gainz.L=1"], "gainz"),
+    (["law.gains.L=0:9", "--prune-above", "nan"], "give a positive number"),
+    (["law.gains.L=[1,2]"], "a tuned value is a number"),
 ])
 def test_bad_tune_commands_exit_2(tmp_path, args, words):
     r = cli("tune", LINEAR, *args, "--out", tmp_path / "x", "--trials", "2")

@@ -37,22 +37,24 @@ class ModelLaw(Law):
     needs_model = True
     default_interpolation = "hold"
 
-    MAX_LINEARISED = 3000       # rows/columns of a linearised lifted model
+    MAX_LIFTED = 3000          # rows/columns of a lifted model a law may build (N^2 memory)
+    uses_lifted = True         # the update needs the lifted matrix P (not only the model)
 
     def __init__(self, spec, plant, grid):
         super().__init__(spec, plant, grid)
         self.linear = hasattr(plant, "lifted")
-        if self.needs_model and not self.linear:
-            if not plant.mechanical:
-                raise Invalid.at("kind", f"'{self.kind}' needs a model: a linear plant "
-                                 f"(linear, transfer_function, state_space) or a mechanical "
-                                 f"one to linearise; '{plant.kind}' is neither")
-            size = self.N * max(plant.ny, plant.nu)
-            if size > self.MAX_LINEARISED:
-                raise Invalid.at("kind", f"'{self.kind}' on '{plant.kind}' uses the plant "
-                                 f"linearised along the reference, a {size} x {size} lifted "
-                                 f"model here (at most {self.MAX_LINEARISED}): use a coarser "
-                                 f"grid")
+        if self.needs_model and not self.linear and not plant.mechanical:
+            raise Invalid.at("kind", f"'{self.kind}' needs a model: a linear plant (linear, "
+                             f"transfer_function, state_space) or a mechanical one to "
+                             f"linearise; '{plant.kind}' is neither")
+        size = self.N * max(plant.ny, plant.nu)
+        if self.needs_model and (self.uses_lifted or not self.linear) and \
+                size > self.MAX_LIFTED:
+            what = "its lifted model" if self.linear else \
+                "the plant linearised along the reference"
+            raise Invalid.at("kind", f"'{self.kind}' uses {what}, a {size} x {size} matrix "
+                             f"here (at most {self.MAX_LIFTED}): use a coarser grid or a "
+                             f"shorter trial")
         self._P = None
         self._exp = None
 
@@ -221,10 +223,13 @@ class Gradient(ModelLaw):
     Spec = GradientSpec
     title = "gradient (adjoint) ILC"
     equation = "u+ = u + beta P' e"
+    uses_lifted = False        # on a linear plant P'e is the adjoint recursion, O(N)
 
     def adjoint(self, e: np.ndarray) -> np.ndarray:
         """P' e for e(1..N) (N, ny), by time reversal of the sampled model."""
-        A, B, C, _ = self.plant.discrete(self.h, "model")
+        if self._model is None:                   # sampled once (expm for a continuous plant)
+            self._model = self.plant.discrete(self.h, "model")
+        A, B, C, _ = self._model
         out = np.empty((self.N, B.shape[1]))
         mu = np.zeros(A.shape[0])
         for j in range(self.N - 1, -1, -1):
@@ -239,6 +244,8 @@ class Gradient(ModelLaw):
 
     def frequency(self, G, w):
         return np.ones_like(G), self.spec.beta * np.conj(G)
+
+    _model = None
 
     def lifted_note(self) -> tuple[dict, str]:
         """The monotone bound on beta, added to the lifted check's result."""
@@ -280,6 +287,7 @@ class ModelFreeGradient(ModelLaw):
     equation = "u+ = u + beta J (e - e_probe) / gamma"
     probes = 1
     lifted = False          # its step is measured, not computed: see condition()
+    uses_lifted = False
 
     def __init__(self, spec, plant, grid):
         super().__init__(spec, plant, grid)
@@ -306,6 +314,9 @@ class ModelFreeGradient(ModelLaw):
     def condition(self, exp, **options):
         from ..analysis import Condition
 
+        if self.N > self.MAX_LIFTED:
+            return Condition.not_applicable(f"lifted system too large ({self.N} > "
+                                            f"{self.MAX_LIFTED})", "||I - beta P P'||")
         P = exp.plant.lifted(self.N, self.h)           # the plant the probes measure
         s = float(np.linalg.norm(P, 2))
         bound = 2.0 / s**2
