@@ -7,6 +7,7 @@ so ``ilcbench --help`` answers at once.
 from __future__ import annotations
 
 import json
+import os
 import sys
 import threading
 import time
@@ -257,7 +258,6 @@ def sweep(spec: ResumableSpecArg = None,
             raise UsageError(f"--executor {executor_kind}: choose local or dask")
         if not dry_run:      # workers start (and warm up) while the driver plans
             executor = executors.start_local(executor_kind, workers, scheduler)
-            threading.Thread(target=_import_plotting, daemon=True).start()
         if resume is not None:
             if spec is not None and "=" in str(spec):   # SPEC is optional with --resume
                 assignments = [str(spec), *(assignments or [])]
@@ -277,6 +277,8 @@ def sweep(spec: ResumableSpecArg = None,
                 typer.echo(line)
             typer.echo(f"{len(plan.combos)} combination(s), each validated")
             return
+        # after planning: the import holds the GIL, which the plan needs
+        threading.Thread(target=_import_plotting, daemon=True).start()
         from .storage import _os_failure, new_directory
 
         try:
@@ -300,7 +302,7 @@ def sweep(spec: ResumableSpecArg = None,
         from .results import load_sweep
 
         try:
-            sweep_plots(load_sweep(out), out / "plots")
+            sweep_plots(load_sweep(out), out / "plots", parallel=(os.cpu_count() or 1) > 1)
         except Exception as exc:  # noqa: BLE001 - a figure never costs the sweep
             _warn([f"the sweep figures failed: {type(exc).__name__}: {exc}"])
     except sw.SweepInterrupted as stop:

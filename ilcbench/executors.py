@@ -65,11 +65,17 @@ class Inline(Executor):
         return future.fn(future.arg)
 
 
-def _warm() -> int:
-    """A worker's first task: import what a run needs (the kernel loads on its first trial)."""
-    from . import api, storage  # noqa: F401
+def _warm() -> None:
+    """Import what a run needs and start numba's compiler runtime, which the first compiled
+    call of a process loads (a third of a second, measured): each worker pays it while the
+    driver plans, not on its first combination."""
+    import numpy as np
 
-    return os.getpid()
+    from . import api, storage  # noqa: F401
+    from .engine import error_stats
+
+    # called directly: a SIGTERM now leaves at once (_on_sigterm), nothing to defer
+    error_stats(np.zeros((1, 1)), np.zeros(1, dtype=np.int64), np.empty(4))
 
 
 _busy = threading.Event()     # set while a local worker runs a combination
@@ -95,7 +101,8 @@ def _in_worker(fn, arg):
 
 def _worker_init(parent: int) -> None:
     """A local worker ignores Ctrl-C (the driver stops it), ends its run as ``terminated``
-    on SIGTERM, and exits by itself when the driver is gone."""
+    on SIGTERM, exits by itself when the driver is gone, and warms up (every worker: a
+    warm-up task could be taken twice by the first worker to start)."""
     from .signals import keep_interrupts
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -110,10 +117,15 @@ def _worker_init(parent: int) -> None:
         os._exit(143)
 
     threading.Thread(target=watch, daemon=True, name="ilcbench-parent-watch").start()
+    try:
+        _warm()
+    except Exception:  # noqa: BLE001 - the first combination reports what is wrong
+        pass
 
 
 class LocalPool(Executor):
-    """Worker processes on this machine, started once and warmed up.
+    """Worker processes on this machine, started at once and warmed up (while the driver
+    plans).
 
     ``start="spawn"`` (the default) is safe from any program, threads included. The command
     line, which has no thread of its own yet when it starts the pool, asks for ``fork`` after
@@ -129,7 +141,8 @@ class LocalPool(Executor):
         self.pool = ProcessPoolExecutor(max_workers=self.workers,
                                         mp_context=get_context(start),
                                         initializer=_worker_init, initargs=(os.getpid(),))
-        self.warming = [self.pool.submit(_warm) for _ in range(self.workers)]
+        # ProcessPoolExecutor starts its workers on demand: one no-op task each starts them
+        self.warming = [self.pool.submit(os.getpid) for _ in range(self.workers)]
 
     def submit(self, fn, arg):
         return self.pool.submit(_in_worker, fn, arg)

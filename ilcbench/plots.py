@@ -3,6 +3,7 @@ redrawn without simulating again. Made for reading: units on axes, log scales fo
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 STYLE = {"figure.dpi": 110, "savefig.dpi": 150, "axes.grid": True, "grid.alpha": 0.3,
@@ -253,9 +254,10 @@ def frequency_curve(condition, out_dir: Path, name: str) -> Path:
     return _save(fig, path)
 
 
-def sweep_plots(sweep, plot_dir: Path) -> list[Path]:
+def sweep_plots(sweep, plot_dir: Path, parallel: bool = False) -> list[Path]:
     """Curve families (Delchev Figs. 6-7) and, for two swept keys, heat maps, from a
-    :class:`~ilcbench.results.SweepData`."""
+    :class:`~ilcbench.results.SweepData`; ``parallel``: side by side (see
+    :func:`draw_side_by_side`)."""
     plot_dir = Path(plot_dir)
     info, results = sweep.info, sweep.results
     keys = [k for k in info["grid"] if k != "seed"]
@@ -266,11 +268,48 @@ def sweep_plots(sweep, plot_dir: Path) -> list[Path]:
         ("seed" if "seed" in info["grid"] else None)
     if axis:
         return [replicate_curves(sweep, keys, plot_dir / "curves.png", title, axis)]
-    out = [sweep_curves(sweep, keys, plot_dir / "curves.png", title)]
+    jobs = [(plot_dir / "curves.png", lambda path: sweep_curves(sweep, keys, path, title))]
     if len(keys) == 2 and not info.get("zip"):
-        for metric in ("e_final", "peak_ratio"):
-            out.append(sweep_heatmap(results, keys, metric, plot_dir / f"heatmap_{metric}.png"))
-    return out
+        jobs += [(plot_dir / f"heatmap_{metric}.png",
+                  functools.partial(sweep_heatmap, results, keys, metric))
+                 for metric in ("e_final", "peak_ratio")]
+    return draw_side_by_side(jobs, parallel)
+
+
+def draw_side_by_side(jobs, parallel: bool = False) -> list[Path]:
+    """Draw figures ``(path, draw)`` (``draw(path)`` makes the file); ``parallel``: the first
+    here, each other one at the same time in a forked copy of this process (matplotlib is
+    loaded once, before; drawing holds the GIL, so threads would not help). A figure whose
+    copy failed is drawn again here, so that its error is raised here."""
+    import os
+    import signal
+
+    if not parallel or len(jobs) <= 1 or not hasattr(os, "fork"):
+        return [draw(path) for path, draw in jobs]
+    _plt()
+    children: dict[int, int] = {}         # pid -> job index
+    drawn = [False] * len(jobs)
+    try:
+        for n, (path, draw) in enumerate(jobs[1:], start=1):
+            pid = os.fork()
+            if pid == 0:                   # the copy: draw, and leave without any cleanup
+                code = 1
+                try:
+                    draw(path)
+                    code = 0
+                finally:
+                    os._exit(code)
+            children[pid] = n
+        path, draw = jobs[0]
+        draw(path)
+        drawn[0] = True
+        for pid in list(children):
+            drawn[children.pop(pid)] = os.waitpid(pid, 0)[1] == 0
+    finally:
+        for pid in children:               # interrupted: stop the copies still drawing
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+    return [path if ok else draw(path) for ok, (path, draw) in zip(drawn, jobs, strict=True)]
 
 
 LEGEND_LIMIT = 12      # curves with a legend; more get a colour bar of their index

@@ -327,6 +327,10 @@ def check_space(run_dir: Path, exp) -> list[str]:
     return []
 
 
+_IMAGES: dict[bytes, bytes] = {}     # new trials.h5 files by content (see TrialWriter._image)
+IMAGE_CACHE_BYTES = 4_000_000        # larger grids build their file each time (cheap beside)
+
+
 class TrialWriter:
     """/time, /reference and /iterations/{u,u_fb,y,e,x}, one chunk per iteration.
 
@@ -365,8 +369,44 @@ class TrialWriter:
                  "y": attrs["output_channels"], "e": attrs["output_channels"],
                  "x": attrs["state_channels"]}
         tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
+        own = {k: v for k, v in attrs.items() if k != "spec"}
+        image = self._image(time, reference, dims, own, names, units)
+        with open(tmp, "wb") as fh:
+            fh.write(image)
+        if "spec" in attrs:          # the one attribute that differs between a sweep's runs
+            with h5py.File(tmp, "r+", libver="latest") as f:
+                f.attrs["spec"] = attrs["spec"]
+        os.replace(tmp, self.path)
+        self.count = 0
+        self.file = None           # (h5py.File, datasets, index), opened at the first append
+
+    def _image(self, time, reference, dims, attrs, names, units) -> bytes:
+        """The new file's bytes, built in memory and kept for the next run of the same
+        layout: a sweep's runs differ only in their spec, and writing 30 HDF5 attributes
+        costs 3 ms, copying a file image 0.5 ms (measured)."""
+        small = time.nbytes + reference.nbytes <= IMAGE_CACHE_BYTES
+        if small:
+            digest = hashlib.sha256(json.dumps(
+                [sorted(dims.items()), attrs, names, units, self.gzip,
+                 self.storage.trajectories], default=_jsonable).encode())
+            digest.update(np.ascontiguousarray(time).data)
+            digest.update(np.ascontiguousarray(reference).data)
+            key = digest.digest()
+            if key in _IMAGES:
+                return _IMAGES[key]
+        image = self._build_image(time, reference, dims, attrs, names, units)
+        if small:
+            if len(_IMAGES) >= 4:
+                _IMAGES.pop(next(iter(_IMAGES)))
+            _IMAGES[key] = image
+        return image
+
+    def _build_image(self, time, reference, dims, attrs, names, units) -> bytes:
+        import h5py
+
         n = len(time)
-        with h5py.File(tmp, "w", libver="latest") as f:
+        with h5py.File(f"trials-{id(self)}", "w", driver="core", backing_store=False,
+                       libver="latest") as f:
             ds = f.create_dataset("time", data=time)
             ds.attrs["units"] = "s"
             ds = f.create_dataset("reference", data=reference)
@@ -390,9 +430,8 @@ class TrialWriter:
             f.attrs["schema_version"] = SCHEMA_VERSION
             f.attrs["iterations_completed"] = 0
             f.attrs["storage"] = self.storage.trajectories
-        os.replace(tmp, self.path)
-        self.count = 0
-        self.file = None           # (h5py.File, datasets, index), opened at the first append
+            f.flush()
+            return f.id.get_file_image()
 
     LEVEL = 1        # gzip level: higher levels measured no smaller here, only slower
 
