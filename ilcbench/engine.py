@@ -223,15 +223,18 @@ class Engine:
         self.gear = np.ascontiguousarray(plant.gear(plant.p_model), dtype=np.float64)
         self.reference = reference
         self._ref = None   # tabulated on the first trial: validation never pays for it
+        self._kernel = None
 
     @property
     def kernel(self):
         """The compiled trial (loaded from numba's cache, or compiled, on first use)."""
-        # a plugin's source is not covered by the cache directory's hash: never cache it
-        plugin = ":" in self.plant.kind or ":" in getattr(self.feedback, "kind", "")
-        return specialise(simulate, cache=not plugin, rhs=self.plant.rhs,
-                          fb=self.feedback.kernel, ff=self.input_stage,
-                          inertia=self.plant.inertia, bias=self.plant.bias)
+        if self._kernel is None:
+            # a plugin's source is not covered by the cache directory's hash: never cache it
+            plugin = ":" in self.plant.kind or ":" in getattr(self.feedback, "kind", "")
+            self._kernel = specialise(simulate, cache=not plugin, rhs=self.plant.rhs,
+                                      fb=self.feedback.kernel, ff=self.input_stage,
+                                      inertia=self.plant.inertia, bias=self.plant.bias)
+        return self._kernel
 
     @property
     def ref(self) -> np.ndarray:
@@ -263,14 +266,16 @@ class Engine:
         ``p``: simulate another parameter set than the real plant's (the analysis of a
         model)."""
         n1, nx, nu = self.N + 1, self.plant.nx, self.plant.nu
-        xs, xdots = np.full((n1, nx), np.nan), np.full((n1, nx), np.nan)
-        ufs, ufbs = np.full((n1, nu), np.nan), np.full((n1, nu), np.nan)
+        xs, xdots = np.empty((n1, nx)), np.empty((n1, nx))
+        ufs, ufbs = np.empty((n1, nu)), np.empty((n1, nu))
         done = call(self.kernel, self.method, self.interpolation == "linear",
                     np.ascontiguousarray(x0, dtype=np.float64), self.h,
                     self.substeps, np.ascontiguousarray(drive, dtype=np.float64),
                     self.sat, self.ref, np.ascontiguousarray(dist),
                     self.plant.p_true if p is None else p,
                     self.plant.p_model, self.gains, self.gear, xs, xdots, ufs, ufbs)
+        for samples in (xs, xdots, ufs, ufbs):   # the kernel wrote the samples it completed
+            samples[done:] = np.nan
         return TrialData(xs, xdots, ufs, ufbs, int(done))
 
 

@@ -9,6 +9,7 @@ that time is not another error.
 
 from __future__ import annotations
 
+import _signal
 import signal
 import threading
 from contextlib import contextmanager
@@ -69,6 +70,10 @@ _depth = 0
 _pending: list[int] = []
 
 
+def _defer(signum, frame):
+    _pending.append(signum)
+
+
 @contextmanager
 def deferred_signals(reraise: bool = True):
     """SIGINT and SIGTERM wait until the block is done; then the first one is raised (or,
@@ -81,16 +86,18 @@ def deferred_signals(reraise: bool = True):
         finally:
             _depth -= bool(_depth)
         return
-    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    # the C functions: signal.signal's enum conversions cost 10x the system calls, and
+    # this runs twice per iteration
+    previous = {s: _signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     for s in previous:
-        signal.signal(s, lambda signum, frame: _pending.append(signum))
+        _signal.signal(s, _defer)
     _depth = 1
     try:
         yield
     finally:
         _depth = 0
         for s, handler in previous.items():
-            signal.signal(s, handler)
+            _signal.signal(s, handler)
         pending, _pending[:] = list(_pending), []
         if pending and reraise:
             if pending[0] == signal.SIGINT:
