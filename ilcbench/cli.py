@@ -7,9 +7,7 @@ so ``ilcbench --help`` answers at once.
 from __future__ import annotations
 
 import json
-import os
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import Annotated
@@ -252,12 +250,14 @@ def sweep(spec: ResumableSpecArg = None,
     from . import sweep as sw
     from .errors import UsageError
 
-    executor = None
+    executor = figures = None
     try:
         if executor_kind not in ("local", "dask"):
             raise UsageError(f"--executor {executor_kind}: choose local or dask")
-        if not dry_run:      # workers start (and warm up) while the driver plans
-            executor = executors.start_local(executor_kind, workers, scheduler)
+        if not dry_run:      # loads the plotting libraries on the idle core while we plan
+            from .drawing import FigureHelper
+
+            figures = FigureHelper.start()
         if resume is not None:
             if spec is not None and "=" in str(spec):   # SPEC is optional with --resume
                 assignments = [str(spec), *(assignments or [])]
@@ -277,8 +277,8 @@ def sweep(spec: ResumableSpecArg = None,
                 typer.echo(line)
             typer.echo(f"{len(plan.combos)} combination(s), each validated")
             return
-        # after planning: the import holds the GIL, which the plan needs
-        threading.Thread(target=_import_plotting, daemon=True).start()
+        # the workers fork from a driver that has loaded the compiled runtime once
+        executor = executors.start_local(executor_kind, workers, scheduler)
         from .storage import _os_failure, new_directory
 
         try:
@@ -298,11 +298,10 @@ def sweep(spec: ResumableSpecArg = None,
                                   plots=run_plots, executor=executor)
         executor.close()
         executor = None
-        from .plots import sweep_plots
-        from .results import load_sweep
+        from .drawing import sweep_figures
 
         try:
-            sweep_plots(load_sweep(out), out / "plots", parallel=(os.cpu_count() or 1) > 1)
+            figures.sweep_figures(out) if figures else sweep_figures(out)
         except Exception as exc:  # noqa: BLE001 - a figure never costs the sweep
             _warn([f"the sweep figures failed: {type(exc).__name__}: {exc}"])
     except sw.SweepInterrupted as stop:
@@ -315,6 +314,9 @@ def sweep(spec: ResumableSpecArg = None,
                  f"and in {out}/results.csv", f"ilcbench sweep --resume {out}")
     except BaseException as exc:  # noqa: BLE001
         _give_up(executor, exc)
+    finally:
+        if figures is not None:
+            figures.close()
     rows = result["results"]
     typer.echo(_sweep_table(rows, [k for k in plan.grid if k != "seed"]))
     typer.echo(f"sweep directory: {out} ({len(rows)} runs, {result['failed']} failed)")
@@ -332,17 +334,6 @@ def _give_up(executor, exc: BaseException):
     if executor is not None:
         executor.stop()
     _fail(exc)
-
-
-def _import_plotting() -> None:
-    """Load matplotlib and pandas while the workers run (the driver only waits)."""
-    try:
-        from . import plots
-
-        plots._plt()
-        import pandas  # noqa: F401
-    except Exception:  # noqa: BLE001 - the figures will say so later
-        pass
 
 
 @app.command()

@@ -65,17 +65,21 @@ class Inline(Executor):
         return future.fn(future.arg)
 
 
-def _warm() -> None:
+def _warm(worker: bool = True) -> None:
     """Import what a run needs and start numba's compiler runtime, which the first compiled
-    call of a process loads (a third of a second, measured): each worker pays it while the
-    driver plans, not on its first combination."""
+    call of a process loads (a third of a second, measured): a forked worker inherits it
+    from the driver, a spawned one pays it at its start, not on its first combination."""
     import numpy as np
 
     from . import api, storage  # noqa: F401
     from .engine import error_stats
+    from .jit import call
 
-    # called directly: a SIGTERM now leaves at once (_on_sigterm), nothing to defer
-    error_stats(np.zeros((1, 1)), np.zeros(1, dtype=np.int64), np.empty(4))
+    args = (np.zeros((1, 1)), np.zeros(1, dtype=np.int64), np.empty(4))
+    if worker:
+        error_stats(*args)       # a SIGTERM now leaves at once (_on_sigterm): nothing to defer
+    else:
+        call(error_stats, *args)     # the driver: Ctrl-C waits for the load (see jit.call)
 
 
 _busy = threading.Event()     # set while a local worker runs a combination
@@ -129,9 +133,10 @@ class LocalPool(Executor):
 
     ``start="spawn"`` (the default) is safe from any program, threads included. The command
     line, which has no thread of its own yet when it starts the pool, asks for ``fork`` after
-    importing the run machinery (see :func:`start_local`): the workers then inherit numpy,
-    numba, h5py and ilcbench instead of importing them again (a second of CPU each, measured
-    0.9 s of wall time on the 64-combination sweep of ``make bench``)."""
+    importing the run machinery and starting numba's runtime (see :func:`start_local`): the
+    workers then inherit numpy, numba, h5py and ilcbench instead of loading them again (a
+    second of CPU each, measured 0.9 s of wall time on the 64-combination sweep of
+    ``make bench``)."""
 
     def __init__(self, workers: int | None = None, start: str = "spawn"):
         from concurrent.futures import ProcessPoolExecutor
@@ -240,11 +245,11 @@ def make(kind: str = "local", workers: int | None = None, scheduler: str | None 
 
 def start_local(kind: str, workers: int | None, scheduler: str | None) -> Executor:
     """The command line's executor: local workers forked (where the platform can) from a
-    driver that has imported the run machinery and started no thread yet."""
+    driver that has imported the run machinery, started numba's runtime (:func:`_warm`) and
+    started no thread yet."""
     import multiprocessing
 
     if kind != "dask" and "fork" in multiprocessing.get_all_start_methods():
-        from . import api, experiment, loop, storage  # noqa: F401 - inherited by the workers
-
+        _warm(worker=False)      # once, here: every worker inherits it
         return make(kind, workers, scheduler, start="fork")
     return make(kind, workers, scheduler)

@@ -99,7 +99,7 @@ def call(dispatcher, *args):
     cache) waits for Ctrl-C and SIGTERM: llvmlite runs ctypes callbacks then, and a
     KeyboardInterrupt raised inside one is swallowed ("Exception ignored"), so the interrupt
     would be lost."""
-    if dispatcher.signatures:
+    if dispatcher.overloads:        # (``signatures`` builds a list: 2 us a call)
         return dispatcher(*args)
     from .signals import deferred_signals
 

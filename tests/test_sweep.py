@@ -235,3 +235,50 @@ def test_the_command_line_runs_a_dask_sweep_with_replicates(tmp_path):
     assert len(pd.read_csv(tmp_path / "d" / "replicates.csv")) == 2
     bad = cli("sweep", config("wang_discrete"), "iterations=1", "--executor", "ray")
     assert bad.returncode == 2 and "choose local or dask" in bad.stderr
+
+
+HELPER_SCRIPT = """
+import sys
+from pathlib import Path
+from ilcbench import sweep as sw
+from ilcbench.drawing import FigureHelper, sweep_figures
+from ilcbench.plots import sweep_plots
+from ilcbench.results import load_sweep
+
+out = Path(sys.argv[1])
+helper = FigureHelper.start()
+p = sw.plan(sys.argv[2], ["law.gains.L=[[1,2]],[[2,2]]", "iterations=2,3"], [])
+sw.run_sweep(p, out / "s", workers=1)
+drawn = helper.sweep_figures(out / "s")
+alone = sweep_plots(load_sweep(out / "s"), out / "alone")      # here, one after another
+assert [p.name for p in drawn] == [p.name for p in alone], (drawn, alone)
+assert all(a.read_bytes() == b.read_bytes() for a, b in zip(drawn, alone)), "figures differ"
+try:
+    helper.sweep_figures(out / "nothing")
+except RuntimeError as exc:
+    print("error:", exc)
+helper.process.kill()
+helper.process.join()
+for path in drawn:
+    path.unlink()
+again = helper.sweep_figures(out / "s")            # the helper is gone: drawn here
+assert all(path.exists() for path in again)
+print("ok", len(drawn))
+"""
+
+
+def test_the_figure_helper_draws_what_the_driver_would_and_the_driver_takes_over(tmp_path):
+    """The sweep command's figures come from a helper process loaded while the sweep runs:
+    the same files as drawn in the driver, an error reported as such, and the driver draws
+    them itself once the helper is gone."""
+    import multiprocessing
+    import os
+
+    if "fork" not in multiprocessing.get_all_start_methods() or (os.cpu_count() or 1) < 2:
+        pytest.skip("no fork or a single core: the driver draws the figures itself")
+    proc = subprocess.run([sys.executable, "-c", HELPER_SCRIPT, str(tmp_path),
+                           str(config("wang_discrete"))], capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert "ok 3" in proc.stdout
+    assert "error: " in proc.stdout and "nothing" in proc.stdout

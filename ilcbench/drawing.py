@@ -1,0 +1,107 @@
+"""A helper process that loads the plotting libraries while a sweep runs, then draws its figures.
+
+A sweep's figures need matplotlib and pandas (0.6 s of imports, measured) before they take
+about as long again to draw. The sweep command forks this helper first thing, while the
+driver imports the run machinery on one core and the other is idle: the imports happen there,
+not beside the workers. When the sweep is done the driver names its directory; the helper
+draws the figures (side by side, :func:`ilcbench.plots.draw_side_by_side`) and answers with
+their paths or the error. If the helper cannot start or dies, the driver draws them itself.
+
+The helper ignores Ctrl-C (the driver decides what an interrupt stops) and leaves when the
+driver's end of the pipe closes or the driver is gone, however the driver ended.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+
+def _serve(conn, drivers_end, driver: int) -> None:
+    import signal
+
+    drivers_end.close()          # else this copy of it would keep the pipe open forever
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    try:
+        import pandas  # noqa: F401
+
+        from . import plots, results  # noqa: F401
+
+        plots._plt()
+    except Exception:  # noqa: BLE001 - drawing will say what is missing
+        pass
+    while True:
+        try:
+            while not conn.poll(0.25):
+                if os.getppid() != driver:   # killed (its workers may still hold the pipe)
+                    os._exit(0)
+            out = conn.recv()
+        except (EOFError, OSError):
+            os._exit(0)
+        try:
+            answer = (True, [str(p) for p in sweep_figures(Path(out))])
+        except BaseException as exc:  # noqa: BLE001 - reported by the driver
+            answer = (False, f"{type(exc).__name__}: {exc}")
+        try:
+            conn.send(answer)
+        except (OSError, ValueError):
+            os._exit(0)
+
+
+def sweep_figures(out: Path, parallel: bool = False) -> list[Path]:
+    """The figures of the sweep in ``out``, drawn from its files into ``out/plots``."""
+    from .plots import sweep_plots
+    from .results import load_sweep
+
+    return sweep_plots(load_sweep(out), Path(out) / "plots",
+                       parallel=parallel or (os.cpu_count() or 1) > 1)
+
+
+class FigureHelper:
+    """The helper process; ``FigureHelper.start()`` is None where it cannot be forked."""
+
+    def __init__(self, process, conn):
+        self.process, self.conn = process, conn
+
+    @classmethod
+    def start(cls) -> FigureHelper | None:
+        import multiprocessing
+
+        if "fork" not in multiprocessing.get_all_start_methods() or (os.cpu_count() or 1) < 2:
+            return None
+        ctx = multiprocessing.get_context("fork")
+        try:
+            mine, theirs = ctx.Pipe()
+            process = ctx.Process(target=_serve, args=(theirs, mine, os.getpid()),
+                                  daemon=True, name="ilcbench-figures")
+            process.start()
+        except OSError:
+            return None
+        theirs.close()
+        return cls(process, mine)
+
+    def sweep_figures(self, out: Path, timeout: float = 600.0) -> list[Path]:
+        """The sweep's figures, drawn by the helper; by this process if the helper is gone.
+        A figure that fails raises RuntimeError with the helper's message."""
+        try:
+            self.conn.send(str(out))
+            if self.conn.poll(timeout):
+                ok, value = self.conn.recv()
+                if not ok:
+                    raise RuntimeError(value)
+                return [Path(p) for p in value]
+        except (OSError, EOFError):
+            pass
+        self.close()
+        return sweep_figures(out)
+
+    def close(self) -> None:
+        """Stop the helper (it leaves by itself when the pipe closes; this does not wait)."""
+        try:
+            self.conn.close()
+        except OSError:
+            pass
+        if self.process.is_alive():
+            self.process.kill()
+        self.process.join(1.0)
