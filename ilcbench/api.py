@@ -98,11 +98,12 @@ def simulate(spec, overrides: list[str] | None = None, progress=None, keep: bool
 
 def run(spec, overrides: list[str] | None = None, out: str | Path | None = None,
         argv: list[str] | None = None, progress=None, results_root: str | Path = "results",
-        plots: bool = True, experiment=None):
+        plots: bool = True, experiment=None, figures=None):
     """Run one experiment, streaming it into a run directory (``out``, or a new one under
     ``results_root``); return its :class:`~ilcbench.results.Result` (``result.path``).
     ``experiment``: the already built spec + overrides (the CLI builds it once, to show its
-    warnings first)."""
+    warnings first). ``figures``: who draws them (the CLI's
+    :class:`~ilcbench.drawing.FigureHelper`); this process by default."""
     from . import storage
     from .loop import run_loop
     from .results import channel_info
@@ -124,9 +125,12 @@ def run(spec, overrides: list[str] | None = None, out: str | Path | None = None,
     if plots and len(result.max_errors):
         t0 = time.perf_counter()
         try:
-            from .plots import draw_run_plots
+            if figures is not None:
+                figures.run_figures(run_dir)
+            else:
+                from .plots import draw_run_plots
 
-            draw_run_plots(result, run_dir / "plots")
+                draw_run_plots(result, run_dir / "plots")
         except KeyboardInterrupt:
             result.status = "interrupted"
             result.message = "interrupted while drawing the figures; every iteration is kept"

@@ -170,17 +170,24 @@ def run(spec: SpecArg, overrides: OverridesArg = None,
     Example: ilcbench run configs/delchev_pdp.yaml law.gains.lv=4 iterations=20
     """
     from . import api, signals
+    from .drawing import FigureHelper
 
+    # loads matplotlib on the idle core while this process loads the run machinery
+    figures = None if no_plots else FigureHelper.start()
     try:
         exp = api.prepare(spec, overrides or [])      # validated once here, warnings shown
         _warn(exp.warnings)
         shown = list(exp.warnings)        # api.run may add some (the disk may fill)
         with _Progress(exp.spec.iterations + 1, not quiet) as progress:
             result = api.run(spec, overrides or [], out=out, progress=progress,
-                             argv=sys.argv, plots=not no_plots, experiment=exp)
+                             argv=sys.argv, plots=not no_plots, experiment=exp,
+                             figures=figures)
         signals.ignore()              # the files are final: only the report is left
     except BaseException as exc:  # noqa: BLE001 - every error leaves through _fail
         _fail(exc)
+    finally:
+        if figures is not None:
+            figures.close()
     if not quiet:
         typer.echo(_table(result.columns))
     s = result.summary

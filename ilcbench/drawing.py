@@ -1,14 +1,17 @@
-"""A helper process that loads the plotting libraries while a sweep runs, then draws its figures.
+"""A helper process that loads the plotting libraries while a run or a sweep goes on, then
+draws its figures.
 
-A sweep's figures need matplotlib and pandas (0.6 s of imports, measured) before they take
-about as long again to draw. The sweep command forks this helper first thing, while the
-driver imports the run machinery on one core and the other is idle: the imports happen there,
-not beside the workers. When the sweep is done the driver names its directory; the helper
-draws the figures (side by side, :func:`ilcbench.plots.draw_side_by_side`) and answers with
-their paths or the error. If the helper cannot start or dies, the driver draws them itself.
+Figures need matplotlib (and a sweep's, pandas): 0.35-0.6 s of imports, measured, before they
+take about as long again to draw. ``ilcbench run`` and ``ilcbench sweep`` fork this helper
+first thing, while the driver imports the run machinery on one core and the other is idle:
+the imports happen there. When the work is done the driver names its directory; the helper
+reads it back, draws the figures (side by side, :func:`ilcbench.plots.draw_side_by_side`)
+and answers with their paths or the error. If the helper cannot start or dies, the driver
+draws them itself.
 
-The helper ignores Ctrl-C (the driver decides what an interrupt stops) and leaves when the
-driver's end of the pipe closes or the driver is gone, however the driver ended.
+The helper and its copies are a process group of their own: Ctrl-C reaches the driver only
+(which decides what an interrupt stops), ``close`` ends them all, and the helper leaves by
+itself when the driver's end of the pipe closes or the driver is gone.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ def _serve(conn, drivers_end, driver: int) -> None:
     import signal
 
     drivers_end.close()          # else this copy of it would keep the pipe open forever
+    os.setpgid(0, 0)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     try:
@@ -36,11 +40,11 @@ def _serve(conn, drivers_end, driver: int) -> None:
             while not conn.poll(0.25):
                 if os.getppid() != driver:   # killed (its workers may still hold the pipe)
                     os._exit(0)
-            out = conn.recv()
+            kind, where = conn.recv()
         except (EOFError, OSError):
             os._exit(0)
         try:
-            answer = (True, [str(p) for p in sweep_figures(Path(out))])
+            answer = (True, [str(p) for p in DRAW[kind](Path(where), parallel=True)])
         except BaseException as exc:  # noqa: BLE001 - reported by the driver
             answer = (False, f"{type(exc).__name__}: {exc}")
         try:
@@ -54,8 +58,18 @@ def sweep_figures(out: Path, parallel: bool = False) -> list[Path]:
     from .plots import sweep_plots
     from .results import load_sweep
 
-    return sweep_plots(load_sweep(out), Path(out) / "plots",
-                       parallel=parallel or (os.cpu_count() or 1) > 1)
+    return sweep_plots(load_sweep(out), Path(out) / "plots", parallel=parallel)
+
+
+def run_figures(run_dir: Path, parallel: bool = False) -> list[Path]:
+    """The figures of the run in ``run_dir``, drawn from its files into ``run_dir/plots``."""
+    from .plots import draw_run_plots
+    from .results import Result
+
+    return draw_run_plots(Result.from_dir(run_dir), Path(run_dir) / "plots", parallel=parallel)
+
+
+DRAW = {"sweep": sweep_figures, "run": run_figures}
 
 
 class FigureHelper:
@@ -81,11 +95,12 @@ class FigureHelper:
         theirs.close()
         return cls(process, mine)
 
-    def sweep_figures(self, out: Path, timeout: float = 600.0) -> list[Path]:
-        """The sweep's figures, drawn by the helper; by this process if the helper is gone.
-        A figure that fails raises RuntimeError with the helper's message."""
+    def draw(self, kind: str, where: Path, timeout: float = 600.0) -> list[Path]:
+        """The figures of the ``kind`` ("run" or "sweep") directory ``where``, drawn by the
+        helper; by this process if the helper is gone. A figure that fails raises
+        RuntimeError with the helper's message."""
         try:
-            self.conn.send(str(out))
+            self.conn.send((kind, str(where)))
             if self.conn.poll(timeout):
                 ok, value = self.conn.recv()
                 if not ok:
@@ -94,14 +109,24 @@ class FigureHelper:
         except (OSError, EOFError):
             pass
         self.close()
-        return sweep_figures(out)
+        return DRAW[kind](Path(where), parallel=(os.cpu_count() or 1) > 1)
+
+    def sweep_figures(self, out: Path) -> list[Path]:
+        return self.draw("sweep", out)
+
+    def run_figures(self, run_dir: Path) -> list[Path]:
+        return self.draw("run", run_dir)
 
     def close(self) -> None:
-        """Stop the helper (it leaves by itself when the pipe closes; this does not wait)."""
+        """End the helper and any copy of it still drawing."""
+        import signal
+
         try:
             self.conn.close()
         except OSError:
             pass
-        if self.process.is_alive():
+        try:
+            os.killpg(self.process.pid, signal.SIGKILL)
+        except OSError:         # gone already, or not yet a group of its own
             self.process.kill()
         self.process.join(1.0)

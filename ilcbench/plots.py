@@ -31,19 +31,23 @@ def _unit(units: dict, name: str) -> str:
     return f" [{u}]" if u else ""
 
 
-def draw_run_plots(result, plot_dir: Path, error_over_time: bool = False) -> list[Path]:
+def draw_run_plots(result, plot_dir: Path, error_over_time: bool = False,
+                   parallel: bool = False) -> list[Path]:
     """The run figures of a :class:`~ilcbench.results.Result` as PNG files in ``plot_dir``:
-    convergence, and (where trajectories were kept) tracking and input."""
+    convergence, and (where trajectories were kept) tracking and input; ``parallel``: side
+    by side (see :func:`draw_side_by_side`)."""
     plot_dir = Path(plot_dir)
     plot_dir.mkdir(parents=True, exist_ok=True)
-    out = [_save(convergence_figure(result), plot_dir / "convergence.png", SINGLE)]
-    trials = result.trials
+    jobs = [(plot_dir / "convergence.png",
+             lambda path: _save(convergence_figure(result), path, SINGLE))]
+    trials = result.trials          # read once, before any copy is made
     if trials is not None and len(trials.iterations):
-        out.append(_save(tracking_figure(result), plot_dir / "tracking.png", "keep"))
-        out.append(_save(input_figure(result), plot_dir / "input.png", "keep"))
+        jobs += [(plot_dir / "tracking.png",
+                  lambda path: _save(tracking_figure(result), path, "keep")),
+                 (plot_dir / "input.png", lambda path: _save(input_figure(result), path, "keep"))]
         if error_over_time:
-            out.append(_save(error_figure(result), plot_dir / "error.png"))
-    return out
+            jobs.append((plot_dir / "error.png", lambda path: _save(error_figure(result), path)))
+    return draw_side_by_side(jobs, parallel)
 
 
 def _info(result) -> dict:
@@ -139,14 +143,23 @@ def convergence_figure(result):
 def _save(fig, path: Path, margins: dict | None = None) -> Path:
     """Fixed margins for the run figures (tight_layout would draw each figure twice: half of
     the plotting time); measured layouts elsewhere."""
+    import os
+
+    import matplotlib.pyplot as plt
+
     if margins is None:
         fig.tight_layout()
     elif margins != "keep":          # "keep": the figure set its own margins
         fig.subplots_adjust(**margins)
-    fig.savefig(path)
-    import matplotlib.pyplot as plt
-
-    plt.close(fig)
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+    try:            # renamed into place: an interrupted figure leaves no half a PNG
+        fig.savefig(tmp)
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        if tmp.exists():
+            tmp.unlink()
     return path
 
 

@@ -240,9 +240,9 @@ def test_the_command_line_runs_a_dask_sweep_with_replicates(tmp_path):
 HELPER_SCRIPT = """
 import sys
 from pathlib import Path
-from ilcbench import sweep as sw
-from ilcbench.drawing import FigureHelper, sweep_figures
-from ilcbench.plots import sweep_plots
+from ilcbench import api, sweep as sw
+from ilcbench.drawing import FigureHelper
+from ilcbench.plots import draw_run_plots, sweep_plots
 from ilcbench.results import load_sweep
 
 out = Path(sys.argv[1])
@@ -253,6 +253,12 @@ drawn = helper.sweep_figures(out / "s")
 alone = sweep_plots(load_sweep(out / "s"), out / "alone")      # here, one after another
 assert [p.name for p in drawn] == [p.name for p in alone], (drawn, alone)
 assert all(a.read_bytes() == b.read_bytes() for a, b in zip(drawn, alone)), "figures differ"
+# a run's figures: from its files there, from the result in memory here
+run = api.run(sys.argv[2], ["iterations=2"], out=out / "r", figures=helper)
+drawn_run = sorted((out / "r" / "plots").iterdir())
+alone_run = draw_run_plots(run, out / "r-alone")
+assert [p.name for p in drawn_run] == sorted(p.name for p in alone_run), drawn_run
+assert all(a.read_bytes() == (out / "r-alone" / a.name).read_bytes() for a in drawn_run)
 try:
     helper.sweep_figures(out / "nothing")
 except RuntimeError as exc:
@@ -263,14 +269,14 @@ for path in drawn:
     path.unlink()
 again = helper.sweep_figures(out / "s")            # the helper is gone: drawn here
 assert all(path.exists() for path in again)
-print("ok", len(drawn))
+print("ok", len(drawn), len(drawn_run))
 """
 
 
 def test_the_figure_helper_draws_what_the_driver_would_and_the_driver_takes_over(tmp_path):
-    """The sweep command's figures come from a helper process loaded while the sweep runs:
-    the same files as drawn in the driver, an error reported as such, and the driver draws
-    them itself once the helper is gone."""
+    """The figures of ``ilcbench run`` and ``sweep`` come from a helper process loaded while
+    the work runs: the same files as drawn in the driver, an error reported as such, and the
+    driver draws them itself once the helper is gone."""
     import multiprocessing
     import os
 
@@ -280,5 +286,5 @@ def test_the_figure_helper_draws_what_the_driver_would_and_the_driver_takes_over
                            str(config("wang_discrete"))], capture_output=True, text=True,
                           timeout=300)
     assert proc.returncode == 0, proc.stderr
-    assert "ok 3" in proc.stdout
+    assert "ok 3 3" in proc.stdout
     assert "error: " in proc.stdout and "nothing" in proc.stdout
