@@ -69,11 +69,14 @@ def _warm(worker: bool = True) -> None:
     """Import what a run needs and start numba's compiler runtime, which the first compiled
     call of a process loads (a third of a second, measured): a forked worker inherits it
     from the driver, a spawned one pays it at its start, not on its first combination."""
+    import h5py  # noqa: F401 - each of these cost a worker's first run 30 ms
     import numpy as np
 
     from . import api, storage  # noqa: F401
     from .engine import error_stats
     from .jit import call
+
+    api._versions(), api._git_info()      # every run's meta.json names them (cached)
 
     args = (np.zeros((1, 1)), np.zeros(1, dtype=np.int64), np.empty(4))
     if worker:
