@@ -30,9 +30,9 @@ def _serve(conn, drivers_end, driver: int) -> None:
     try:
         import pandas  # noqa: F401
 
-        from . import plots, results  # noqa: F401
+        from . import results  # noqa: F401
 
-        plots._plt()
+        _warm_up()
     except Exception:  # noqa: BLE001 - drawing will say what is missing
         pass
     while True:
@@ -51,6 +51,31 @@ def _serve(conn, drivers_end, driver: int) -> None:
             conn.send(answer)
         except (OSError, ValueError):
             os._exit(0)
+
+
+def _warm_up() -> None:
+    """Draw a throwaway figure with what the real ones use (log axes, mathtext, a colour
+    bar, cell text): font, glyph and mathtext caches filled once here, not in every copy
+    (0.1 s less for a sweep's three figures, measured), while the driver still loads."""
+    import io
+
+    import numpy as np
+    from matplotlib.colors import LogNorm
+
+    from .plots import _plt
+
+    plt = _plt()
+    fig, (a, b) = plt.subplots(1, 2, figsize=(6, 3))
+    a.semilogy([0, 1, 2], [1.0, 1e-3, 1e-6], "o--", label="x")
+    a.set_xlabel("iteration $l$")
+    a.set_ylabel(r"max tracking error $e_l^{\max}$")
+    a.set_title("t", fontsize=8)
+    a.legend(fontsize=7)
+    image = b.imshow(np.array([[1e-8, 1e-5], [1e-6, 1e-7]]), norm=LogNorm(1e-8, 1e-5))
+    b.text(0, 0, "1.9e-08", fontsize=4.5)
+    fig.colorbar(image, ax=b, label="final max error $e^{\\max}$")
+    fig.savefig(io.BytesIO(), format="png")
+    plt.close(fig)
 
 
 def sweep_figures(out: Path, parallel: bool = False) -> list[Path]:

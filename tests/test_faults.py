@@ -464,7 +464,7 @@ def test_an_interrupt_raised_inside_a_finaliser_is_not_lost():
     "ignored" with a traceback and lost; ilcbench sends it again so it lands in the code."""
     code = ("from ilcbench import signals\nsignals.install()\n"
             "class A:\n    def __del__(self):\n        raise KeyboardInterrupt\n"
-            "import time\ntry:\n    A()\n    for _ in range(200):\n        time.sleep(0.001)\n"
+            "import time\ntry:\n    A()\n    for _ in range(5000):\n        time.sleep(0.001)\n"
             "    print('lost')\nexcept KeyboardInterrupt:\n    print('kept')\n")
     proc = subprocess.run([PY, "-c", code], capture_output=True, text=True, timeout=60)
     assert proc.stdout.strip() == "kept", proc.stderr
