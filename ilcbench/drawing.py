@@ -24,7 +24,10 @@ def _serve(conn, drivers_end, driver: int) -> None:
     import signal
 
     drivers_end.close()          # else this copy of it would keep the pipe open forever
-    os.setpgid(0, 0)
+    try:
+        os.setpgid(0, 0)
+    except OSError:              # close() then ends this process alone
+        pass
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     try:
@@ -134,7 +137,7 @@ class FigureHelper:
         except (OSError, EOFError):
             pass
         self.close()
-        return DRAW[kind](Path(where), parallel=(os.cpu_count() or 1) > 1)
+        return DRAW[kind](Path(where))      # here, one by one: this process has threads now
 
     def sweep_figures(self, out: Path) -> list[Path]:
         return self.draw("sweep", out)
