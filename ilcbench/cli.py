@@ -240,6 +240,8 @@ def sweep(spec: ResumableSpecArg = None,
           override: FixedOpt = None,
           run_plots: Annotated[bool, typer.Option(
               "--run-plots", help="also draw each run's figures")] = False,
+          no_plots: Annotated[bool, typer.Option(
+              "--no-plots", help="skip the sweep's figures (curves, heat maps)")] = False,
           replicates: Annotated[int, typer.Option(
               "--replicates", min=1, help="runs of each combination with independent noise "
                                           "seeds; aggregated in replicates.csv")] = 1,
@@ -261,7 +263,7 @@ def sweep(spec: ResumableSpecArg = None,
     try:
         if executor_kind not in ("local", "dask"):
             raise UsageError(f"--executor {executor_kind}: choose local or dask")
-        if not dry_run:      # loads the plotting libraries on the idle core while we plan
+        if not (dry_run or no_plots):     # loads matplotlib on the idle core while we plan
             from .drawing import FigureHelper
 
             figures = FigureHelper.start()
@@ -308,7 +310,8 @@ def sweep(spec: ResumableSpecArg = None,
         from .drawing import sweep_figures
 
         try:
-            figures.sweep_figures(out) if figures else sweep_figures(out)
+            if not no_plots:
+                figures.sweep_figures(out) if figures else sweep_figures(out)
         except Exception as exc:  # noqa: BLE001 - a figure never costs the sweep
             _warn([f"the sweep figures failed: {type(exc).__name__}: {exc}"])
     except sw.SweepInterrupted as stop:

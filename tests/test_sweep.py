@@ -69,6 +69,10 @@ def test_results_do_not_depend_on_the_number_of_workers(tmp_path):
         assert _arrays(tmp_path / "w1" / run) == _arrays(tmp_path / "w2" / run)
     assert (tmp_path / "w1" / "plots" / "curves.png").exists()
     assert (tmp_path / "w1" / "plots" / "heatmap_e_final.png").exists()
+    proc = cli("sweep", *args, "--no-plots", "--out", tmp_path / "quiet")
+    assert proc.returncode == 0, proc.stderr
+    pd.testing.assert_frame_equal(a, pd.read_csv(tmp_path / "quiet" / "results.csv"))
+    assert not list((tmp_path / "quiet").glob("plots/*.png"))
 
 
 def test_an_invalid_combination_is_refused_before_anything_runs(tmp_path):
