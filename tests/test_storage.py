@@ -130,3 +130,36 @@ def test_sweeping_the_seed_is_a_replicate_axis_too(tmp_path):
     sw.run_sweep(p, tmp_path / "s", workers=1)
     text = (tmp_path / "s" / "replicates.csv").read_text()
     assert text.splitlines()[1].startswith("3,seed,3,")
+
+
+def test_runs_of_one_layout_share_a_file_image_but_not_their_spec(tmp_path):
+    """A new trials.h5 is copied from an image built once per layout (a sweep's runs differ
+    only in their spec): every file still holds its own run's spec, and the same structure
+    as a file built from nothing."""
+    from ilcbench import storage
+
+    storage._IMAGES.clear()
+    first = api.run(config("wang_discrete"), ["iterations=2"], out=tmp_path / "a", plots=False)
+    second = api.run(config("wang_discrete"), ["iterations=2", "law.gains.L=[[1.5,2]]"],
+                     out=tmp_path / "b", plots=False)
+    assert len(storage._IMAGES) == 1
+    storage._IMAGES.clear()
+    fresh = api.run(config("wang_discrete"), ["iterations=2", "law.gains.L=[[1.5,2]]"],
+                    out=tmp_path / "c", plots=False)
+
+    def layout(path):
+        with h5py.File(path / "trials.h5") as f:
+            items = {}
+            f.visititems(lambda name, obj: items.update({name: (
+                getattr(obj, "shape", None), {k: str(v) for k, v in obj.attrs.items()})}))
+            return items, {k: str(v) for k, v in f.attrs.items()}
+
+    for result in (first, second, fresh):
+        with h5py.File(result.path / "trials.h5") as f:
+            # spec.yaml is a comment header, then the resolved spec the file holds
+            assert (result.path / "spec.yaml").read_text().endswith(f.attrs["spec"])
+    a, b, c = (layout(r.path) for r in (first, second, fresh))
+    assert b == c
+    assert a[0] == b[0] and a[1]["spec"] != b[1]["spec"]
+    assert {k: v for k, v in a[1].items() if k != "spec"} == \
+        {k: v for k, v in b[1].items() if k != "spec"}
