@@ -152,32 +152,18 @@ def close_loop(A, B, C, D, controller, h, method, inject):
     if np.any(D != 0):
         raise Invalid.at("controller", "a closed loop needs a strictly proper plant (no "
                          "direct feedthrough from u to y)")
-    # inputs [u_ilc, r]: u_plant = K (r - y) + u_ilc   (input)  or  K (r + u_ilc - y)
+    # y = C x (strictly proper); the controller K = (Kx, Kb, Kc, Kd) sees w - y and adds v:
+    # u_plant = Kc z + Kd (w - C x) + v,  (w, v) = (r, u_ilc) or (r + u_ilc, 0)
     Kx, Kb, Kc, Kd = K.A, K.B, K.C, K.D
-    n, m = A.shape[0], Kx.shape[0]
-    den = 1.0 + float(D[0, 0] * Kd[0, 0])
-    if den == 0:
-        raise Invalid.at("controller", "the loop has an algebraic loop without a solution "
-                         "(1 + D_plant D_controller = 0)")
-    # y = C x + D u_p ; u_p = Kc z + Kd (w - y) + v, with (w, v) = (r, u) or (r + u, 0)
-    # solve for u_p: u_p (1 + D Kd) = Kc z + Kd w - Kd C x + v
-    Acl = np.zeros((n + m, n + m))
-    up_x = -(Kd @ C) / den
-    up_z = Kc / den
-    Acl[:n, :n] = A + B @ up_x
-    Acl[:n, n:] = B @ up_z
-    y_x = C + D @ up_x
-    y_z = D @ up_z
-    Acl[n:, :n] = -Kb @ y_x
-    Acl[n:, n:] = Kx - Kb @ y_z
-    up_w, up_v = Kd / den, np.ones((1, 1)) / den
-    y_w, y_v = D @ up_w, D @ up_v
-    Bw = np.vstack([B @ up_w, Kb @ (np.eye(1) - y_w)])
-    Bv = np.vstack([B @ up_v, -Kb @ y_v])
-    Ccl = np.hstack([y_x, y_z])
+    m = Kx.shape[0]
+    Acl = np.block([[A - B @ Kd @ C, B @ Kc], [-Kb @ C, Kx]])
+    Bw = np.vstack([B @ Kd, Kb])              # the path of w
+    Bv = np.vstack([B, np.zeros((m, 1))])     # the path of v
+    Ccl = np.hstack([C, np.zeros((1, m))])
+    zero = np.zeros((1, 1))
     if inject == "input":
-        return Acl, Bv, Ccl, y_v, Bw, y_w
-    return Acl, Bw, Ccl, y_w, Bw, y_w
+        return Acl, Bv, Ccl, zero, Bw, zero
+    return Acl, Bw, Ccl, zero, Bw, zero
 
 
 class Sampled(Linear):
