@@ -180,19 +180,20 @@ class NormOptimal(ModelLaw):
 
         w = self.spec.weights
         P = self.P
-        n = P.shape[1]
-        H = w.error * P.T @ P
+        if self._factor is None:         # P'WP (an N^3 product) once per experiment
+            n = P.shape[1]
+            H = w.error * P.T @ P
+            full = cho_factor(H + (w.change + w.input) * np.eye(n))
+            if self.spec.form == "ql":
+                Q = cho_solve(full, H + w.change * np.eye(n))
+                L = cho_solve(cho_factor(H + w.change * np.eye(n)), w.error * P.T)
+                self._factor = (Q, L)
+            else:
+                self._factor = full
         if self.spec.form == "ql":
-            if self._factor is None:
-                inner = cho_factor(H + w.change * np.eye(n))
-                Q = cho_solve(cho_factor(H + (w.change + w.input) * np.eye(n)),
-                              H + w.change * np.eye(n))
-                self._factor = (Q, cho_solve(inner, w.error * P.T))
             Q, L = self._factor
             v = Q @ (u[:-1].ravel() + L @ m.e[1:].ravel())
             return self.finish(u, v - u[:-1].ravel())
-        if self._factor is None:
-            self._factor = cho_factor(H + (w.change + w.input) * np.eye(n))
         rhs = w.error * P.T @ m.e[1:].ravel() - w.input * u[:-1].ravel()
         return self.finish(u, cho_solve(self._factor, rhs))
 
@@ -224,6 +225,7 @@ class Gradient(ModelLaw):
     title = "gradient (adjoint) ILC"
     equation = "u+ = u + beta P' e"
     uses_lifted = False        # on a linear plant P'e is the adjoint recursion, O(N)
+    _model = None              # the sampled model (A, B, C, D), on the first update
 
     def adjoint(self, e: np.ndarray) -> np.ndarray:
         """P' e for e(1..N) (N, ny), by time reversal of the sampled model."""
@@ -244,8 +246,6 @@ class Gradient(ModelLaw):
 
     def frequency(self, G, w):
         return np.ones_like(G), self.spec.beta * np.conj(G)
-
-    _model = None
 
     def lifted_note(self) -> tuple[dict, str]:
         """The monotone bound on beta, added to the lifted check's result."""
