@@ -321,9 +321,10 @@ def linearised_numbers(exp, max_size: int = 1000) -> dict | None:
             "about": "the reference trajectory (inverse dynamics), forward differences"}
 
 
-def lifted_iteration(law, plant, N: int, h: float, t) -> tuple[np.ndarray, np.ndarray]:
+def lifted_iteration(law, plant, N: int, h: float, t,
+                     with_input: bool = True) -> tuple[np.ndarray | None, np.ndarray]:
     """(M, K) with u_{i+1}(0..N) = M u_i(0..N) + K e_i(1..N) + c, probed from the law's own
-    update (it is linear in u and e)."""
+    update (it is linear in u and e); ``with_input=False`` skips M (None)."""
     from .measurement import Measured
 
     ny, nu = plant.ny, plant.nu
@@ -334,8 +335,8 @@ def lifted_iteration(law, plant, N: int, h: float, t) -> tuple[np.ndarray, np.nd
 
     zu, ze = np.zeros((N + 1, nu)), np.zeros((N + 1, ny))
     offset = response(zu, ze)
-    M = np.zeros(((N + 1) * nu, (N + 1) * nu))
-    for col in range(M.shape[1]):
+    M = np.zeros(((N + 1) * nu, (N + 1) * nu)) if with_input else None
+    for col in range(M.shape[1] if with_input else 0):
         u = zu.copy()
         u[col // nu, col % nu] = 1.0
         M[:, col] = response(u, ze) - offset
@@ -378,4 +379,4 @@ def frequency_test(exp, points: int = 1024) -> dict | None:
 
 def lifted_law(law, plant, N: int, h: float, t) -> np.ndarray:
     """Q with du(0..N-1) = Q e(1..N) (the K of :func:`lifted_iteration` on samples 0..N-1)."""
-    return lifted_iteration(law, plant, N, h, t)[1][:N * plant.nu]
+    return lifted_iteration(law, plant, N, h, t, with_input=False)[1][:N * plant.nu]
