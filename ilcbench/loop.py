@@ -99,9 +99,8 @@ def run_loop(exp, observers=(), progress=None, condition=None, timings=None) -> 
                            f"{1e100:g} at t = {exp.t[min(data.completed, len(exp.t) - 1)]:.4g} s"
                            f"; iterations 0..{i - 1} are kept")
                 break
-            row = {"iteration": i, **iteration_metrics(m.e, exp.channels, exp.tracked)}
-            record = IterationRecord(i, {"u": data.u, "u_fb": data.u_fb, "y": y, "e": m.e,
-                                         "x": data.x}, row)
+            record = _record(exp, i, data, m, y)
+            row = record.row
             t2 = time.perf_counter()
             with deferred_signals():      # an iteration is stored whole, or not at all
                 for obs in observers:
@@ -132,10 +131,7 @@ def run_loop(exp, observers=(), progress=None, condition=None, timings=None) -> 
                     raise ProbeDiverged(f"iteration {i}: the law's probe experiment {p} "
                                         f"diverged; iterations 0..{i} are kept")
                 exp.law.take_probe(pm)
-                prow = {"iteration": i, "probe": p,
-                        **iteration_metrics(pm.e, exp.channels, exp.tracked)}
-                precord = IterationRecord(i, {"u": pdata.u, "u_fb": pdata.u_fb, "y": py,
-                                              "e": pm.e, "x": pdata.x}, prow)
+                precord = _record(exp, i, pdata, pm, py, probe=p)
                 with deferred_signals():
                     for obs in observers:
                         obs.probe(precord)
@@ -178,6 +174,13 @@ def run_loop(exp, observers=(), progress=None, condition=None, timings=None) -> 
                         _describe(exc)
                     result.summary["status"] = result.status
     return result
+
+
+def _record(exp, i: int, data, m, y, **extra) -> IterationRecord:
+    """A trial's trajectories and its row of metrics (``extra`` after the iteration)."""
+    row = {"iteration": i, **extra, **iteration_metrics(m.e, exp.channels, exp.tracked)}
+    return IterationRecord(i, {"u": data.u, "u_fb": data.u_fb, "y": y, "e": m.e, "x": data.x},
+                           row)
 
 
 def _count(columns) -> int:
