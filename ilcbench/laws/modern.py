@@ -229,7 +229,7 @@ class Gradient(ModelLaw):
 
     def adjoint(self, e: np.ndarray) -> np.ndarray:
         """P' e for e(1..N) (N, ny), by time reversal of the sampled model."""
-        if self._model is None:                   # sampled once (expm for a continuous plant)
+        if self._model is None:        # sampled once (a matrix exponential, if continuous)
             self._model = self.plant.discrete(self.h, "model")
         A, B, C, _ = self._model
         out = np.empty((self.N, B.shape[1]))

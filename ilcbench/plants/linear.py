@@ -154,17 +154,14 @@ class Linear(Plant):
 
     def discrete(self, h: float, which: str = "true"):
         """(A_d, B_d, C, D) sampled at h with a zero-order hold (as given if discrete)."""
-        from scipy.linalg import expm
+        from scipy.signal import cont2discrete
 
         A, B, C, D = (self.A, self.B, self.C, self.D) if which == "true" else \
             (self.Am, self.Bm, self.Cm, self.Dm)
         if self.time != "continuous":
             return A, B, C, D
-        nx, nu = B.shape
-        M = np.zeros((nx + nu, nx + nu))
-        M[:nx, :nx], M[:nx, nx:] = A * h, B * h
-        E = expm(M)
-        return E[:nx, :nx], E[:nx, nx:], C, D
+        Ad, Bd, _, _, _ = cont2discrete((A, B, C, D), h, method="zoh")
+        return Ad, Bd, C, D
 
     def frequency_response(self, w: np.ndarray, h: float, which: str = "model") -> np.ndarray:
         """G(e^{j w h}) of the sampled plant, (len(w), ny, nu), at angular frequencies w."""
