@@ -23,6 +23,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from .memo import Memo
+
 VERDICTS = ("satisfied", "violated", "asymptotic only", "not applicable")
 
 
@@ -67,7 +69,7 @@ def below_one(value: float) -> str:
 
 # --- memo ----------------------------------------------------------------------------------
 
-_MEMO: dict = {}
+_MEMO = Memo(64)
 CONDITION_SECTIONS = ("plant", "reference", "grid", "integrator", "law")
 
 
@@ -95,8 +97,6 @@ def condition_of(exp, **options) -> Condition:
         if linear is not None:               # the reference trajectory
             result.details["linearised"] = linear
     if key is not None:
-        if len(_MEMO) > 64:
-            _MEMO.clear()
         _MEMO[key] = result
     return result
 

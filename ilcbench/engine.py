@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .jit import call, kernel, njit, specialise
+from .memo import Memo
 
 METHODS = {"rk4": 0, "euler": 1, "map": 2}
 BLOWUP = 1e100  # a state this large means the trial has diverged (keeps inf/nan out of files)
@@ -201,7 +202,7 @@ def measure_exact(x, xdot, gear, index, order, yd, yd_dot, pd, vd, ad, y, e, edo
             edot[k, c] = yd_dot[k, c] - rate
 
 
-_REF_TABLES: dict[str, np.ndarray] = {}   # reference tables by (reference, grid), see Engine.ref
+_REF_TABLES = Memo(8)       # reference tables by (reference, grid), see Engine.ref
 
 
 class Engine:
@@ -254,8 +255,6 @@ class Engine:
                 self._ref = np.ascontiguousarray(np.concatenate([p, v, a], axis=1)
                                                  .reshape(ts.shape[0], 3, -1))
                 if key:
-                    if len(_REF_TABLES) >= 8:
-                        _REF_TABLES.pop(next(iter(_REF_TABLES)))
                     _REF_TABLES[key] = self._ref
         return self._ref
 

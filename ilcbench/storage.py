@@ -29,6 +29,7 @@ import numpy as np
 
 from .errors import EnvironmentFailure, UsageError
 from .loop import Observer
+from .memo import Memo
 from .results import LOCK, TRAJECTORIES
 
 SCHEMA_VERSION = 2
@@ -327,7 +328,7 @@ def check_space(run_dir: Path, exp) -> list[str]:
     return []
 
 
-_IMAGES: dict[bytes, bytes] = {}     # new trials.h5 files by content (see TrialWriter._image)
+_IMAGES = Memo(4)            # new trials.h5 files by content (see TrialWriter._image)
 IMAGE_CACHE_BYTES = 4_000_000        # larger grids build their file each time (cheap beside)
 
 
@@ -396,8 +397,6 @@ class TrialWriter:
                 return _IMAGES[key]
         image = self._build_image(time, reference, dims, attrs, names, units)
         if small:
-            if len(_IMAGES) >= 4:
-                _IMAGES.pop(next(iter(_IMAGES)))
             _IMAGES[key] = image
         return image
 

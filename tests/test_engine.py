@@ -170,3 +170,13 @@ def test_the_compiled_measurement_is_the_numpy_one_bit_for_bit(name):
     assert np.array_equal(y, y2)
     for k in ("e", "edot", "ep", "ep_dot", "ep_ddot"):
         assert np.array_equal(getattr(m, k), getattr(m2, k)), k
+
+
+def test_a_memo_forgets_its_oldest_entry_beyond_its_size():
+    from ilcbench.memo import Memo
+
+    memo = Memo(2)
+    memo["a"], memo["b"] = 1, 2
+    memo["a"] = 3                    # replacing an entry forgets nothing
+    memo["c"] = 4
+    assert dict(memo) == {"b": 2, "c": 4}
