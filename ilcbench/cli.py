@@ -259,6 +259,7 @@ def sweep(spec: ResumableSpecArg = None,
     from . import sweep as sw
     from .errors import UsageError
 
+    executors.one_blas_thread()       # before anything imports numpy
     executor = figures = None
     try:
         if executor_kind not in ("local", "dask"):
@@ -394,6 +395,8 @@ def tune(spec: ResumableSpecArg = None,
     import datetime as dt
 
     from . import executors
+
+    executors.one_blas_thread()       # before anything imports numpy
     from . import tune as tn
     from .errors import UsageError
 

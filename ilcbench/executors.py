@@ -65,6 +65,20 @@ class Inline(Executor):
         return future.fn(future.arg)
 
 
+BLAS_THREADS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def one_blas_thread() -> None:
+    """Make this process's linear algebra single-threaded, unless the user chose a thread
+    count: a sweep already runs a process per core, and more threads only compete for the
+    cores. It must come before numpy is imported. OpenBLAS's idle threads also spin after
+    it loads: 0.23 s of CPU per process, measured (numpy and scipy bring one library each),
+    taken from the driver and the figure helper while the sweep starts. Dask's nanny does
+    the same for its workers."""
+    for name in BLAS_THREADS:
+        os.environ.setdefault(name, "1")
+
+
 def _warm(worker: bool = True) -> None:
     """Import what a run needs and start numba's compiler runtime, which the first compiled
     call of a process loads (a third of a second, measured): a forked worker inherits it
@@ -124,6 +138,7 @@ def _worker_init(parent: int) -> None:
         os._exit(143)
 
     threading.Thread(target=watch, daemon=True, name="ilcbench-parent-watch").start()
+    one_blas_thread()     # a spawned worker has not imported numpy yet (a forked one has)
     try:
         _warm()
     except Exception:  # noqa: BLE001 - the first combination reports what is wrong
