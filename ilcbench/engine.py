@@ -39,15 +39,38 @@ def _bad(x):
     return False
 
 
+@kernel
+def _state_array(x):
+    return x
+
+
+@kernel
+def _state_2(x):
+    return (x[0], x[1])
+
+
+@kernel
+def _state_4(x):
+    return (x[0], x[1], x[2], x[3])
+
+
+# The stage state as the input stage, the feedback and the plant see it: a tuple for the
+# states of the one- and two-joint arms. numba keeps a tuple in registers, so cos q2 and
+# sin q2 of A(q) and h(q, q') are computed once a stage for the feedback and the plant
+# (from the array, LLVM reloads q2 after the stores in between and calls sincos again):
+# 6 % less time per Delchev trial, measured. Other states, and plugins, whose functions may
+# use array methods, get the array.
+STATE_VIEWS = {2: _state_2, 4: _state_4}
+
 # Bound per (plant, feedback, input stage) by ilcbench.jit.specialise: the template's globals.
-rhs = fb = ff = inertia = bias = None
+rhs = fb = ff = inertia = bias = state = None
 
 
 def simulate(method, linear, x0, h, substeps, drive, sat, ref, dist, pt, pm, gains, gear, xs,
              xdots, ufs, ufbs):
     """Run one trial; fill xs, xdots, ufs, ufbs at the N+1 samples; return samples completed.
 
-    A template: ``rhs``, ``fb``, ``ff``, ``inertia`` and ``bias`` are globals bound by
+    A template: ``rhs``, ``fb``, ``ff``, ``inertia``, ``bias`` and ``state`` are globals bound by
     :func:`ilcbench.jit.specialise` (see there why not arguments).
 
     The stage evaluation is written once, inside the loop over RK4 stages, rather than as a
@@ -93,16 +116,17 @@ def simulate(method, linear, x0, h, substeps, drive, sat, ref, dist, pt, pm, gai
                     xt[i] = x[i] + 0.5 * hs * K[st - 1, i]
             # ---- u = sat(ff(drive)) + fb(x, r);  x' = f(t, x, u) + eta ----
             frac = ((mm % substeps) + 0.5 * slot) / substeps if linear else 0.0
-            ff(xt, drive, k, frac, pm, inertia, uf)
+            xv = state(xt)
+            ff(xv, drive, k, frac, pm, inertia, uf)
             for j in range(nu):
                 if uf[j] > sat[j]:
                     uf[j] = sat[j]
                 elif uf[j] < -sat[j]:
                     uf[j] = -sat[j]
-            fb(xt, ref, mm, slot, pm, gains, gear, inertia, bias, A, hb, ab, ufb)
+            fb(xv, ref, mm, slot, pm, gains, gear, inertia, bias, A, hb, ab, ufb)
             for j in range(nu):
                 u[j] = uf[j] + ufb[j]
-            rhs(tt, xt, u, pt, inertia, bias, A, hb, kout)
+            rhs(tt, xv, u, pt, inertia, bias, A, hb, kout)
             for i in range(nx):
                 K[st, i] = kout[i] + dist[k, i]
             if st == 0 and (last or m % substeps == 0):
@@ -232,9 +256,10 @@ class Engine:
         if self._kernel is None:
             # a plugin's source is not covered by the cache directory's hash: never cache it
             plugin = ":" in self.plant.kind or ":" in getattr(self.feedback, "kind", "")
-            self._kernel = specialise(simulate, cache=not plugin, rhs=self.plant.rhs,
-                                      fb=self.feedback.kernel, ff=self.input_stage,
-                                      inertia=self.plant.inertia, bias=self.plant.bias)
+            self._kernel = specialise(
+                simulate, cache=not plugin, rhs=self.plant.rhs, fb=self.feedback.kernel,
+                ff=self.input_stage, inertia=self.plant.inertia, bias=self.plant.bias,
+                state=_state_array if plugin else STATE_VIEWS.get(self.plant.nx, _state_array))
         return self._kernel
 
     @property

@@ -28,7 +28,7 @@ from .base import PLANTS, Plant
 @inlined
 def linear_rhs(t, x, u, p, inertia, bias, A, h, out):
     """out = A x + B u with p = (A row-major, B row-major)."""
-    nx = x.shape[0]
+    nx = len(x)         # x: an array, or a tuple (see engine.STATE_VIEWS)
     nu = u.shape[0]
     for i in range(nx):
         s = 0.0
