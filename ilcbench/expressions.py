@@ -23,6 +23,7 @@ BINARY = {ast.Add: operator.add, ast.Sub: operator.sub, ast.Mult: operator.mul,
           ast.Div: operator.truediv, ast.Pow: operator.pow, ast.Mod: operator.mod}
 COMPARE = {ast.Lt: operator.lt, ast.LtE: operator.le, ast.Gt: operator.gt, ast.GtE: operator.ge}
 MAX_LENGTH = 2000
+CHUNK = 1 << 13     # samples evaluated at a time: each operation's temporary stays in cache
 MAX_DEPTH = 60                      # nesting of operators and calls
 ARITY = {"where": 3, "clip": 3}     # the others are numpy ufuncs: their .nin says
 
@@ -47,11 +48,18 @@ def compile_expression(text: str):
     _check(tree.body)
 
     def evaluate(t):
+        """The expression at every time in ``t``, CHUNK samples at a time (not one fresh
+        array of megabytes per operation)."""
         t = np.asarray(t, dtype=float)
+        flat = t.ravel()
+        out = np.empty(flat.shape)
         try:
             with np.errstate(all="ignore"):
-                value = _eval(tree.body, t)
-            return np.broadcast_to(np.asarray(value, dtype=float), t.shape).copy()
+                for start in range(0, max(flat.size, 1), CHUNK):
+                    part = flat[start:start + CHUNK]
+                    out[start:start + CHUNK] = np.broadcast_to(
+                        np.asarray(_eval(tree.body, part), dtype=float), part.shape)
+            return out.reshape(t.shape)
         except (ArithmeticError, ValueError, TypeError) as exc:
             raise ExpressionError(f"cannot evaluate {text[:60]!r}: {exc}") from None
 

@@ -78,8 +78,8 @@ class TrialsKeeper(Observer):
 
 def run_loop(exp, observers=(), progress=None, condition=None, timings=None) -> Result:
     spec = exp.spec
-    timings = {"simulate_s": 0.0, "update_s": 0.0, "write_s": 0.0, "plot_s": 0.0} | \
-        (timings or {})
+    timings = {"simulate_s": 0.0, "update_s": 0.0, "write_s": 0.0, "plot_s": 0.0,
+               "reference_s": 0.0} | (timings or {})
     result = Result(spec=spec, experiment=exp, condition=condition, timings=timings,
                     warnings=list(exp.warnings))
     columns: dict[str, array] = {}
@@ -89,6 +89,9 @@ def run_loop(exp, observers=(), progress=None, condition=None, timings=None) -> 
         for obs in observers:
             obs.start(exp)
         drive = exp.law.initial_drive()
+        t0 = time.perf_counter()
+        exp.engine.ref  # noqa: B018 - the reference tabulated (once a run), timed apart
+        timings["reference_s"] = time.perf_counter() - t0
         for i in range(spec.iterations + 1):
             t1 = time.perf_counter()
             data, m, y = exp.trial(i, drive)

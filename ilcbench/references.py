@@ -175,13 +175,20 @@ class Expression(Reference):
 
     def _evaluate_impl(self, t):
         d = 1e-5
-        p = np.stack([f(t) for f in self.f], 1)
-        v = (np.stack([f(t) for f in self.fd], 1) if self.fd else
-             np.stack([(f(t + d) - f(t - d)) / (2 * d) for f in self.f], 1))
-        a = (np.stack([f(t) for f in self.fdd], 1) if self.fdd else
-             np.stack([(f(t + d) - 2 * f(t) + f(t - d)) / d**2 for f in self.f], 1)
-             if not self.fd else np.stack([(f(t + d) - f(t - d)) / (2 * d) for f in self.fd], 1))
-        return p, v, a
+        p = [f(t) for f in self.f]          # each expression once at t, t + d and t - d
+        if self.fd:
+            v = [f(t) for f in self.fd]
+        else:
+            ahead, behind = [f(t + d) for f in self.f], [f(t - d) for f in self.f]
+            v = [(up - down) / (2 * d) for up, down in zip(ahead, behind, strict=True)]
+        if self.fdd:
+            a = [f(t) for f in self.fdd]
+        elif self.fd:
+            a = [(f(t + d) - f(t - d)) / (2 * d) for f in self.fd]
+        else:
+            a = [(up - 2 * here + down) / d**2
+                 for here, up, down in zip(p, ahead, behind, strict=True)]
+        return np.stack(p, 1), np.stack(v, 1), np.stack(a, 1)
 
 
 class CsvSpec(ReferenceSpec):

@@ -38,19 +38,32 @@ def keep_interrupts() -> None:
     """A signal's exception raised while Python runs a finaliser or a weakref callback is
     "ignored" (printed with a traceback, and the interrupt is lost): send the signal again,
     so that it is raised at the next ordinary line instead."""
+    import _thread
     import os
     import sys
+    import time
 
     default = sys.__unraisablehook__
+
+    def resend(sig, inside):
+        with inside:            # the hook has returned (all but its last few bytecodes)
+            time.sleep(0.01)
+        os.kill(os.getpid(), sig)
 
     def hook(unraisable):
         if isinstance(unraisable.exc_value, KeyboardInterrupt | Terminated):
             sig = signal.SIGINT if isinstance(unraisable.exc_value, KeyboardInterrupt) \
                 else signal.SIGTERM
-            try:        # from another thread: sent now, it would be raised inside this hook
-                threading.Timer(0.001, os.kill, (os.getpid(), sig)).start()
+            # from another thread, once this hook is done: a signal that arrives while it
+            # runs is raised inside it, and lost again (threading.Timer's start() waits for
+            # its thread, which under load could fire first: a test caught it)
+            inside = _thread.allocate_lock()
+            inside.acquire()
+            try:
+                _thread.start_new_thread(resend, (sig, inside))
             except RuntimeError:        # the interpreter is shutting down: nothing to stop
                 pass
+            inside.release()
             return
         default(unraisable)
 

@@ -25,7 +25,7 @@ def test_complete_run_directory(run):
         assert key in meta
     assert meta["status"] == "completed" and meta["iterations_completed"] == 6
     assert set(meta["timings"]) == {"simulate_s", "update_s", "write_s", "plot_s",
-                                    "condition_s"}
+                                    "reference_s", "condition_s"}
     assert {"numpy", "numba", "h5py"} <= set(meta["versions"])
     summary = read_json(p / "summary.json")
     for key in ("e0", "e_final", "e_peak", "peak_ratio", "monotone", "first_nonmonotone",
