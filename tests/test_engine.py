@@ -180,3 +180,23 @@ def test_a_memo_forgets_its_oldest_entry_beyond_its_size():
     memo["a"] = 3                    # replacing an entry forgets nothing
     memo["c"] = 4
     assert dict(memo) == {"b": 2, "c": 4}
+
+
+def test_the_reference_table_is_tabulated_in_chunks_exactly():
+    """Engine.ref fills its table REF_CHUNK stage times at a time (and an expression is
+    evaluated in chunks): the table is the reference evaluated at every stage time at once,
+    bit for bit, across chunk boundaries."""
+    from ilcbench import engine as eng
+    from ilcbench.api import prepare
+    from ilcbench.engine import stage_times
+
+    n = 2 * eng.REF_CHUNK // 3 + 7        # 3 stage times a step: a few chunks and a tail
+    exp = prepare(config("linear_discrete"), ["grid.h=null", f"grid.N={n}", "grid.T=3.7",
+                                              "reference.position=['sin(2*pi*t)**2 + t/3']"])
+    ts = stage_times(exp.engine.N, exp.engine.h, exp.engine.substeps)
+    t = ts.ravel()
+    p = np.sin(2 * np.pi * t) ** 2 + t / 3
+    d = 1e-5
+    up, down = (np.sin(2 * np.pi * s) ** 2 + s / 3 for s in (t + d, t - d))
+    whole = np.stack([p, (up - down) / (2 * d), (up - 2 * p + down) / d**2], 1)
+    assert np.array_equal(exp.engine._tabulate(), whole.reshape(ts.shape[0], 3, 3))
