@@ -57,8 +57,12 @@ def floor_two_cores(iterations: int, repeats: int) -> float:
             f"floor_numba.run(1); t = time.perf_counter(); "
             f"[floor_numba.run({iterations}) for _ in range({repeats})]; "
             f"print(time.perf_counter() - t)")
-    procs = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
-             for _ in range(2)]
+    # one BLAS thread each, as a sweep's processes run: OpenBLAS's idle threads would spin
+    # on the other process's core
+    env = os.environ | {name: "1" for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS",
+                                               "MKL_NUM_THREADS")}
+    procs = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True,
+                              env=env) for _ in range(2)]
     seconds = max(float(p.communicate()[0]) for p in procs)
     return 2 * repeats * (iterations + 1) / seconds
 
