@@ -180,7 +180,7 @@ def main(quick: bool = False):
 
     # sweeps and the floor alternate, so that both see the same machine
     sweeps, floors = [], []
-    for _ in range(1 if quick else 3):
+    for _ in range(1 if quick else 5):     # the machine drifts: five pairs, not three
         sweeps.append(one_sweep())
         floors.append(floor_two_cores(40, 4 if not quick else 1))
     sweep_s = statistics.median(sweeps)
