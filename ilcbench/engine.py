@@ -19,7 +19,6 @@ Methods: 0 = classic RK4, 1 = forward Euler, 2 = discrete map (the plant's rhs r
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 
 import numpy as np
@@ -270,10 +269,7 @@ class Engine:
         not for a plugin, whose code may change between calls, nor a file, which may be
         rewritten)."""
         if self._ref is None:
-            kind = self.reference.kind
-            key = None if ":" in kind or kind == "csv" else json.dumps(
-                [kind, self.reference.spec.model_dump(mode="json"), self.N, self.h,
-                 self.substeps], sort_keys=True)
+            key = self.reference.memo_key("stages", self.N, self.h, self.substeps)
             self._ref = _REF_TABLES.get(key) if key else None
             if self._ref is None:
                 self._ref = self._tabulate()

@@ -18,6 +18,7 @@ import numpy as np
 from .engine import Engine
 from .errors import Invalid, Problem, SpecError
 from .measurement import MeasurementModel
+from .memo import Memo
 from .noise import NoiseGenerator
 from .registry import suggest
 from .schema import MAX_STEPS, Spec
@@ -94,6 +95,35 @@ class _Problems:
         if self.items:
             raise SpecError([f"{self.source.where(p.loc)}: {_dotted(p.loc)}: {p.message}"
                              for p in self.items])
+
+
+_SAMPLED = Memo(8)       # a reference at the samples, by (reference, grid): see _sampled
+
+
+def _sampled(reference, t, N: int, h: float, problems):
+    """(p_d, p_d', p_d'') at the samples, checked finite; memoised per process (a sweep
+    builds every combination, and each run again: half of a build's time, measured), read-only
+    since experiments share them."""
+    key = reference.memo_key("samples", N, h)
+    if key and key in _SAMPLED:
+        return _SAMPLED[key]
+    try:
+        with np.errstate(all="ignore"):
+            values = reference.evaluate(t)
+    except ValueError as exc:              # an expression that cannot be evaluated
+        problems.add(("reference",), str(exc))
+        problems.raise_if_any()
+    for name, v in zip(("position", "rate", "acceleration"), values, strict=True):
+        bad = ~np.all(np.isfinite(v), axis=1)
+        if bad.any():
+            problems.add(("reference",), f"the reference's {name} is not finite at t = "
+                         f"{t[np.argmax(bad)]:.6g} s")
+    problems.raise_if_any()
+    for v in values:
+        v.setflags(write=False)
+    if key:
+        _SAMPLED[key] = values
+    return values
 
 
 def build(spec: Spec, source: Source) -> Experiment:
@@ -198,18 +228,7 @@ def build(spec: Spec, source: Source) -> Experiment:
 
     N, h = grid.n, grid.dt
     t = np.arange(N + 1) * h
-    try:
-        with np.errstate(all="ignore"):
-            pd, vd, ad = reference.evaluate(t)
-    except ValueError as exc:              # an expression that cannot be evaluated
-        problems.add(("reference",), str(exc))
-        problems.raise_if_any()
-    for name, values in (("position", pd), ("rate", vd), ("acceleration", ad)):
-        bad = ~np.all(np.isfinite(values), axis=1)
-        if bad.any():
-            problems.add(("reference",), f"the reference's {name} is not finite at t = "
-                         f"{t[np.argmax(bad)]:.6g} s")
-    problems.raise_if_any()
+    pd, vd, ad = _sampled(reference, t, N, h, problems)
 
     resolved = spec.model_copy(update={
         "plant": plant.resolved_spec(), "reference": reference.resolved_spec(),

@@ -7,6 +7,7 @@ outputs); the plant assembles the desired outputs y_d from them (e.g. Wang's y_d
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import ClassVar, Literal
 
@@ -25,6 +26,7 @@ class Reference:
     Spec: ClassVar[type[ReferenceSpec]] = ReferenceSpec
     title: ClassVar[str] = ""
     npos: int = 1
+    memoised: ClassVar[bool] = True     # its values on a grid depend on its spec alone
 
     def __init__(self, spec, base_dir: Path | None = None, h: float | None = None):
         self.spec = spec
@@ -32,6 +34,14 @@ class Reference:
 
     def resolved_spec(self):
         return self.spec
+
+    def memo_key(self, *grid) -> str | None:
+        """The key under which its values on ``grid`` are memoised in a process (a sweep's
+        runs share them): None for a plugin, whose code may change between calls, or a
+        reference whose values are not its spec's alone (a file, which may be rewritten)."""
+        if ":" in self.kind or not self.memoised:
+            return None
+        return json.dumps([self.kind, self.spec.model_dump(mode="json"), *grid], sort_keys=True)
 
     def evaluate(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(p_d, p_d', p_d'') at times t, each of shape (len(t), npos)."""
@@ -203,6 +213,7 @@ class Csv(Reference):
 
     Spec = CsvSpec
     title = "samples from a CSV file (cubic spline)"
+    memoised = False
 
     def resolved_spec(self):
         """The file named absolutely, so that a rerun from the run directory finds it."""

@@ -259,3 +259,24 @@ def test_plugin_with_plain_python_functions_is_a_spec_error(tmp_path, monkeypatc
     with pytest.raises(SpecError, match=r"plant\.kind: '_plain_python_plant:Bad' inertia is a "
                                         r"plain Python function; decorate it"):
         api.prepare(path)
+
+
+def test_a_reference_is_memoised_per_grid_read_only_but_a_file_is_read_again(tmp_path):
+    """A sweep builds every combination: the reference on the samples is evaluated once per
+    (reference, grid) and shared, read-only; a CSV file may be rewritten between runs, so it
+    is read again."""
+    a = api.prepare(config("delchev_pdp_matched"), ["law.gains.lp=1"])
+    b = api.prepare(config("delchev_pdp_matched"), ["law.gains.lp=2"])
+    assert a.pd[0] is b.pd[0] and not a.pd[0].flags.writeable
+    c = api.prepare(config("delchev_pdp_matched"), ["grid.h=0.002"])
+    assert c.pd[0] is not a.pd[0] and len(c.t) != len(a.t)
+    spec = config("delchev_pdp").read_text().replace("kind: delchev",
+                                                     "kind: csv\n  file: ref.csv")
+    (tmp_path / "s.yaml").write_text(spec)
+    tt = np.linspace(0, 2 * np.pi + 0.01, 400)
+    built = []
+    for scale in (1.0, 2.0):
+        (tmp_path / "ref.csv").write_text("t,q1,q2\n" + "\n".join(
+            f"{x},{scale * 0.1 * x},{scale * 0.2 * x}" for x in tt))
+        built.append(api.prepare(tmp_path / "s.yaml").pd[0])
+    np.testing.assert_allclose(built[1], 2 * built[0], atol=1e-12)
