@@ -225,7 +225,7 @@ def measure_exact(x, xdot, gear, index, order, yd, yd_dot, pd, vd, ad, y, e, edo
             edot[k, c] = yd_dot[k, c] - rate
 
 
-_REF_TABLES = Memo(8)       # reference tables by (reference, grid), see Engine.ref
+_REF_TABLES = Memo(8, 256 << 20)    # reference tables by (reference, grid): Engine.ref
 REF_CHUNK = 1 << 13         # stage times tabulated at a time (Engine._tabulate)
 
 

@@ -97,7 +97,7 @@ class _Problems:
                              for p in self.items])
 
 
-_SAMPLED = Memo(8)       # a reference at the samples, by (reference, grid): see _sampled
+_SAMPLED = Memo(8, 128 << 20)     # a reference at the samples, by (reference, grid)
 
 
 def _sampled(reference, t, N: int, h: float, problems):

@@ -4,14 +4,41 @@ reference table, a convergence condition, a new trials.h5's bytes)."""
 from __future__ import annotations
 
 
-class Memo(dict):
-    """A dict that keeps at most ``size`` entries, forgetting the oldest first."""
+def _nbytes(value) -> int:
+    """The bytes of the arrays (or bytes) in ``value``, a tuple of them, or 0."""
+    if isinstance(value, tuple | list):
+        return sum(_nbytes(v) for v in value)
+    if isinstance(value, bytes | bytearray):
+        return len(value)
+    return int(getattr(value, "nbytes", 0))
 
-    def __init__(self, size: int):
+
+class Memo(dict):
+    """A dict that keeps at most ``size`` entries and, with ``max_bytes``, at most that many
+    bytes of arrays, forgetting the oldest first; a value larger than ``max_bytes`` is not
+    kept (a long-lived process that meets many large grids keeps its memory)."""
+
+    def __init__(self, size: int, max_bytes: int | None = None):
         super().__init__()
-        self.size = size
+        self.size, self.max_bytes = size, max_bytes
+        self._bytes: dict = {}
 
     def __setitem__(self, key, value) -> None:
-        if key not in self and len(self) >= self.size:
-            del self[next(iter(self))]
+        weight = _nbytes(value) if self.max_bytes is not None else 0
+        if self.max_bytes is not None and weight > self.max_bytes:
+            if key in self:                  # nor an older value under the same key
+                del self[key]
+            return
+        self._bytes[key] = weight            # a replaced entry keeps its place
+        while self._full(key):
+            del self[next(k for k in self if k != key)]
         super().__setitem__(key, value)
+
+    def _full(self, key) -> bool:
+        others = len(self) - (key in self)
+        return others > 0 and (others >= self.size or self.max_bytes is not None and
+                               sum(self._bytes.values()) > self.max_bytes)
+
+    def __delitem__(self, key) -> None:
+        super().__delitem__(key)
+        self._bytes.pop(key, None)

@@ -180,6 +180,19 @@ def test_a_memo_forgets_its_oldest_entry_beyond_its_size():
     memo["a"] = 3                    # replacing an entry forgets nothing
     memo["c"] = 4
     assert dict(memo) == {"b": 2, "c": 4}
+    sized = Memo(8, max_bytes=100)   # and it keeps at most max_bytes of arrays
+    sized["a"], sized["b"] = np.zeros(5), (np.zeros(3), np.zeros(2))      # 40 + 40 bytes
+    sized["c"] = np.zeros(4)         # 32 more: "a", the oldest, goes
+    assert list(sized) == ["b", "c"]
+    sized["big"] = np.zeros(13)      # 104 bytes: never kept, nothing forgotten for it
+    assert list(sized) == ["b", "c"]
+    del sized["b"]
+    sized["d"] = np.zeros(8)
+    assert list(sized) == ["c", "d"]
+    sized["c"] = np.zeros(13)        # too big for its key: the old value is gone too
+    assert list(sized) == ["d"]
+    sized["e"] = np.zeros(4)         # 64 + 32 bytes fit: nothing of "c" is still counted
+    assert list(sized) == ["d", "e"]
 
 
 def test_the_reference_table_is_tabulated_in_chunks_exactly():
