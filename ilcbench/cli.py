@@ -209,15 +209,23 @@ def run(spec: SpecArg, overrides: OverridesArg = None,
 
 
 def _sweep_table(rows: list[dict], keys: list[str]) -> str:
+    """The combinations with their results; a swept float to 6 digits (results.csv has it
+    exactly), a label too long for the column cut with an ellipsis, never mid-number."""
     def num(v, fmt="10.3e"):
         return format(v, fmt) if isinstance(v, float) and v == v else "-".rjust(10)
 
-    lines = [f"{'combination':<30} {'status':<10} {'e0':>10} {'e_final':>10} {'peak/e0':>10} "
-             f"monotone"]
-    for r in rows:
-        label = ", ".join(f"{k.split('.')[-1]}={r[k]}" for k in keys)[:30]
-        lines.append(f"{label:<30} {r['status']:<10} {num(r.get('e0'))} {num(r.get('e_final'))} "
-                     f"{num(r.get('peak_ratio'), '10.3f')} {r.get('monotone')}")
+    def value(v):
+        return format(v, ".6g") if isinstance(v, float) else str(v)
+
+    labels = [", ".join(f"{k.split('.')[-1]}={value(r[k])}" for k in keys) for r in rows]
+    width = min(max([30, *map(len, labels)]), 60)
+    lines = [f"{'combination':<{width}} {'status':<10} {'e0':>10} {'e_final':>10} "
+             f"{'peak/e0':>10} monotone"]
+    for r, label in zip(rows, labels, strict=True):
+        label = label if len(label) <= width else label[:width - 1] + "…"
+        lines.append(f"{label:<{width}} {r['status']:<10} {num(r.get('e0'))} "
+                     f"{num(r.get('e_final'))} {num(r.get('peak_ratio'), '10.3f')} "
+                     f"{r.get('monotone')}")
     return "\n".join(lines)
 
 

@@ -292,3 +292,17 @@ def test_the_figure_helper_draws_what_the_driver_would_and_the_driver_takes_over
     assert proc.returncode == 0, proc.stderr
     assert "ok 3 3" in proc.stdout
     assert "error: " in proc.stdout and "nothing" in proc.stdout
+
+
+def test_the_sweep_table_rounds_floats_and_never_cuts_a_number():
+    from ilcbench.cli import _sweep_table
+
+    row = {"status": "completed", "e0": 0.05, "e_final": 1e-8, "peak_ratio": 1.0,
+           "monotone": True}
+    gains = {"law.gains.lp": 1.6666666666666667, "law.gains.lv": 5.666666666666667}
+    text = _sweep_table([row | gains], list(gains))
+    assert "lp=1.66667, lv=5.66667 " in text and "5.66 " not in text
+    keys = [f"law.gains.k{i}" for i in range(12)]
+    text = _sweep_table([row | {k: 123456.0 for k in keys}], keys)
+    label = text.splitlines()[1][:60]
+    assert label.endswith("…") and "k0=123456" in label
