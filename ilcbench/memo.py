@@ -21,24 +21,12 @@ class Memo(dict):
     def __init__(self, size: int, max_bytes: int | None = None):
         super().__init__()
         self.size, self.max_bytes = size, max_bytes
-        self._bytes: dict = {}
 
     def __setitem__(self, key, value) -> None:
-        weight = _nbytes(value) if self.max_bytes is not None else 0
-        if self.max_bytes is not None and weight > self.max_bytes:
-            if key in self:                  # nor an older value under the same key
-                del self[key]
+        if self.max_bytes is not None and _nbytes(value) > self.max_bytes:
+            self.pop(key, None)              # nor an older value under the same key
             return
-        self._bytes[key] = weight            # a replaced entry keeps its place
-        while self._full(key):
+        super().__setitem__(key, value)      # a replaced entry keeps its place
+        while len(self) > self.size or self.max_bytes is not None and \
+                _nbytes(list(self.values())) > self.max_bytes:
             del self[next(k for k in self if k != key)]
-        super().__setitem__(key, value)
-
-    def _full(self, key) -> bool:
-        others = len(self) - (key in self)
-        return others > 0 and (others >= self.size or self.max_bytes is not None and
-                               sum(self._bytes.values()) > self.max_bytes)
-
-    def __delitem__(self, key) -> None:
-        super().__delitem__(key)
-        self._bytes.pop(key, None)

@@ -293,13 +293,17 @@ def _run_one(args) -> dict:
     return summary
 
 
-def is_complete(run_dir: Path) -> bool:
+def completed_summary(run_dir: Path) -> dict | None:
+    """The summary of a run directory that ended (completed, diverged or failed); None for
+    one that did not, or whose meta.json or summary.json is missing or damaged: it is run
+    again."""
     try:
         meta = json.loads((run_dir / "meta.json").read_text())
-        return meta.get("status") in ("completed", "diverged", "failed") and \
-            (run_dir / "summary.json").exists()
+        summary = json.loads((run_dir / "summary.json").read_text())
     except (OSError, ValueError):
-        return False
+        return None
+    ended = isinstance(meta, dict) and meta.get("status") in ("completed", "diverged", "failed")
+    return summary if ended and isinstance(summary, dict) else None
 
 
 def write_sweep_files(out: Path, p: Plan) -> None:
@@ -354,9 +358,9 @@ def run_sweep(p: Plan, out: Path, workers: int | None = None, resume: bool = Fal
     jobs, rows = [], {}
     for index, combo in enumerate(p.combos):
         run_dir = runs / run_name(index, combo)
-        if resume and is_complete(run_dir):
-            rows[index] = _row(index, combo, p.seeds[index],
-                               json.loads((run_dir / "summary.json").read_text()), run_dir)
+        summary = completed_summary(run_dir) if resume else None
+        if summary is not None:
+            rows[index] = _row(index, combo, p.seeds[index], summary, run_dir)
             continue
         if run_dir.exists():
             shutil.rmtree(run_dir)
@@ -413,13 +417,9 @@ def run_sweep(p: Plan, out: Path, workers: int | None = None, resume: bool = Fal
         status = "terminated"
     if status != "completed":     # runs that finished while the stop was on its way count
         for index, combo, args in jobs:
-            run_dir = Path(args[1])
-            if index not in rows and is_complete(run_dir):
-                try:
-                    summary = json.loads((run_dir / "summary.json").read_text())
-                except (OSError, ValueError):
-                    continue
-                rows[index] = _row(index, combo, p.seeds[index], summary, run_dir)
+            summary = None if index in rows else completed_summary(Path(args[1]))
+            if summary is not None:
+                rows[index] = _row(index, combo, p.seeds[index], summary, Path(args[1]))
     ordered = [rows[i] for i in sorted(rows)]
     write_results(out, ordered)
     if p.replicate_axis:

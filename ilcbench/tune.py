@@ -316,13 +316,13 @@ class Trials:
     def from_disk(self, number: int, params: dict) -> Evaluation | None:
         """The trial's evaluation if its run directory is complete (a resumed study)."""
         from .results import read_json, read_metrics
-        from .sweep import is_complete
+        from .sweep import completed_summary
 
         run_dir = self.run_dir(number, params)
-        if not is_complete(run_dir):
+        summary = completed_summary(run_dir)
+        if summary is None:
             return None
         try:
-            summary = read_json(run_dir / "summary.json")
             meta = read_json(run_dir / "meta.json")
             errors = [float(v) for v in read_metrics(run_dir / "metrics.csv")["max_error"]]
         except Exception:  # noqa: BLE001 - a damaged directory is run again

@@ -306,3 +306,19 @@ def test_the_sweep_table_rounds_floats_and_never_cuts_a_number():
     text = _sweep_table([row | {k: 123456.0 for k in keys}], keys)
     label = text.splitlines()[1][:60]
     assert label.endswith("…") and "k0=123456" in label
+
+
+def test_resume_runs_again_a_run_whose_summary_is_damaged(tmp_path):
+    """A run directory that says it completed but whose summary.json is empty (a power cut,
+    a full disk) is not a result: --resume runs it again instead of failing."""
+    out = tmp_path / "s"
+    args = [config("wang_discrete"), "law.gains.L=1,2", "--set", "iterations=2", "--no-plots"]
+    first = cli("sweep", *args, "--out", out)
+    assert first.returncode == 0, first.stderr
+    before = pd.read_csv(out / "results.csv")
+    damaged = sorted((out / "runs").iterdir())[0] / "summary.json"
+    damaged.write_text("")
+    again = cli("sweep", "--resume", out, "--no-plots")
+    assert again.returncode == 0 and "internal error" not in again.stderr, again.stderr
+    assert json.loads(damaged.read_text())["status"] == "completed"
+    pd.testing.assert_frame_equal(pd.read_csv(out / "results.csv"), before)
