@@ -325,7 +325,7 @@ def lifted_iteration(law, plant, N: int, h: float, t,
                      with_input: bool = True) -> tuple[np.ndarray | None, np.ndarray]:
     """(M, K) with u_{i+1}(0..N) = M u_i(0..N) + K e_i(1..N) + c, probed from the law's own
     update (it is linear in u and e); ``with_input=False`` skips M (None)."""
-    from .measurement import Measured
+    from .simulation.measurement import Measured
 
     ny, nu = plant.ny, plant.nu
 

@@ -5,7 +5,7 @@
     >>> res.summary["e_final"]
 
 A spec is a path to a YAML file, a dict of the same content, or a validated
-:class:`~ilcbench.schema.Spec`; overrides are ``dotted.key=value`` strings.
+:class:`~ilcbench.spec.model.Spec`; overrides are ``dotted.key=value`` strings.
 """
 
 from __future__ import annotations
@@ -23,8 +23,8 @@ from .version import __version__
 
 
 def _load(spec, overrides):
-    from .schema import Spec
-    from .spec import load, load_data
+    from .spec.load import load, load_data
+    from .spec.model import Spec
 
     if isinstance(spec, Spec):
         spec = spec.to_dict()
@@ -34,9 +34,9 @@ def _load(spec, overrides):
 
 
 def prepare(spec, overrides: list[str] | None = None):
-    """Load, validate and build: the :class:`~ilcbench.experiment.Experiment` (its ``spec``
-    is the resolved one). SpecError lists every problem."""
-    from .experiment import build
+    """Load, validate and build: the :class:`~ilcbench.simulation.experiment.Experiment`
+    (its ``spec`` is the resolved one). SpecError lists every problem."""
+    from .simulation.experiment import build
 
     return build(*_load(spec, overrides or []))
 
@@ -55,8 +55,8 @@ def check(spec, overrides: list[str] | None = None, plot_dir: Path | None = None
     condition = exp.condition(**options)
     if plot_dir is None:
         return condition
-    from . import plots
     from .errors import UsageError
+    from .figures import plots
 
     for key, draw, label in (("curve", plots.condition_curve, "plot"),
                              ("frequency_curve", plots.frequency_curve, "frequency_plot")):
@@ -83,14 +83,14 @@ def _timed_condition(exp):
 
 
 def simulate(spec, overrides: list[str] | None = None, progress=None, keep: bool = True):
-    """Run an experiment in memory and write nothing: a :class:`~ilcbench.results.Result`
+    """Run an experiment in memory and write nothing: a :class:`~ilcbench.result.Result`
     with metrics, summary, condition and (``keep``) every iteration's trajectories."""
-    from .loop import TrialsKeeper, run_loop
-    from .results import channel_info
+    from .rundir.reader import channel_info
+    from .simulation.loop import TrajectoryKeeper, run_loop
 
     exp = prepare(spec, overrides)
     condition, seconds = _timed_condition(exp)
-    result = run_loop(exp, [TrialsKeeper()] if keep else [], progress=progress,
+    result = run_loop(exp, [TrajectoryKeeper()] if keep else [], progress=progress,
                       condition=condition, timings={"condition_s": seconds})
     result.info = channel_info(exp)
     return result
@@ -100,13 +100,13 @@ def run(spec, overrides: list[str] | None = None, out: str | Path | None = None,
         argv: list[str] | None = None, progress=None, results_root: str | Path = "results",
         plots: bool = True, experiment=None, figures=None):
     """Run one experiment, streaming it into a run directory (``out``, or a new one under
-    ``results_root``); return its :class:`~ilcbench.results.Result` (``result.path``).
+    ``results_root``); return its :class:`~ilcbench.result.Result` (``result.path``).
     ``experiment``: the already built spec + overrides (the CLI builds it once, to show its
     warnings first). ``figures``: who draws them (the CLI's
-    :class:`~ilcbench.drawing.FigureHelper`); this process by default."""
-    from . import storage
-    from .loop import run_loop
-    from .results import channel_info
+    :class:`~ilcbench.figures.helper.FigureHelper`); this process by default."""
+    from .rundir import writer as storage
+    from .rundir.reader import channel_info
+    from .simulation.loop import run_loop
 
     exp = experiment if experiment is not None else prepare(spec, overrides)
     spec_yaml = exp.spec.to_yaml()
@@ -128,7 +128,7 @@ def run(spec, overrides: list[str] | None = None, out: str | Path | None = None,
             if figures is not None:
                 figures.run_figures(run_dir)
             else:
-                from .plots import draw_run_plots
+                from .figures.plots import draw_run_plots
 
                 draw_run_plots(result, run_dir / "plots")
         except KeyboardInterrupt:
@@ -151,7 +151,7 @@ def _remove_if_empty(run_dir: Path) -> None:
 
 
 def _finalise_plots(writer, result) -> None:
-    from .signals import deferred_signals
+    from .interrupts import deferred_signals
 
     with deferred_signals(reraise=False):
         try:
@@ -159,7 +159,7 @@ def _finalise_plots(writer, result) -> None:
                                timings=result.timings, warnings=result.warnings)
             if result.summary.get("status") != result.status:
                 result.summary["status"] = result.status
-                from .storage import write_json
+                from .rundir.writer import write_json
 
                 write_json(writer.dir / "summary.json", result.summary)
         except OSError as exc:
@@ -167,8 +167,8 @@ def _finalise_plots(writer, result) -> None:
 
 
 def load_result(path: str | Path):
-    """A run directory read back as a :class:`~ilcbench.results.Result`."""
-    from .results import Result
+    """A run directory read back as a :class:`~ilcbench.result.Result`."""
+    from .result import Result
 
     return Result.from_dir(path)
 
@@ -197,10 +197,12 @@ def _versions() -> dict:
 
 
 def run_metadata(argv, spec, source) -> dict:
+    from .rundir.layout import SCHEMA_VERSION
+
     return {"ilcbench_version": __version__, "versions": _versions(), "git": _git_info(),
             "argv": list(argv if argv is not None else sys.argv),
             "spec_file": str(source) if isinstance(source, str | Path) else None,
-            "seed": spec.seed, "platform": platform.platform(), "schema_version": 2}
+            "seed": spec.seed, "platform": platform.platform(), "schema_version": SCHEMA_VERSION}
 
 
 @functools.cache
@@ -223,7 +225,7 @@ def catalogue() -> dict:
     """Everything a spec can name: plants (with parameter sets), references, feedback, laws;
     and the example configs shipped with ilcbench."""
     from .shipped import shipped_configs
-    from .spec import SECTIONS
+    from .spec.load import SECTIONS
 
     out = {}
     for section, registry in SECTIONS.items():

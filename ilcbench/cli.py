@@ -67,7 +67,7 @@ def main_options(
 
 def _fail(exc: BaseException) -> None:
     from .errors import IlcbenchError, SpecError
-    from .signals import Terminated, ignore
+    from .interrupts import Terminated, ignore
 
     ignore()                 # reporting this must not be cut short by another signal
     if isinstance(exc, typer.Exit | SystemExit):
@@ -169,8 +169,9 @@ def run(spec: SpecArg, overrides: OverridesArg = None,
 
     Example: ilcbench run configs/delchev_pdp.yaml law.gains.lv=4 iterations=20
     """
-    from . import api, signals
-    from .drawing import FigureHelper
+    from . import api
+    from . import interrupts as signals
+    from .figures.helper import FigureHelper
 
     # loads matplotlib on the idle core while this process loads the run machinery
     figures = None if no_plots else FigureHelper.start()
@@ -263,8 +264,8 @@ def sweep(spec: ResumableSpecArg = None,
     """
     import datetime as dt
 
-    from . import executors
-    from . import sweep as sw
+    from .campaign import executors
+    from .campaign import sweep as sw
     from .errors import UsageError
 
     executors.one_blas_thread()       # before anything imports numpy
@@ -273,7 +274,7 @@ def sweep(spec: ResumableSpecArg = None,
         if executor_kind not in ("local", "dask"):
             raise UsageError(f"--executor {executor_kind}: choose local or dask")
         if not (dry_run or no_plots):     # loads matplotlib on the idle core while we plan
-            from .drawing import FigureHelper
+            from .figures.helper import FigureHelper
 
             figures = FigureHelper.start()
         if resume is not None:
@@ -297,7 +298,7 @@ def sweep(spec: ResumableSpecArg = None,
             return
         # the workers fork from a driver that has loaded the compiled runtime once
         executor = executors.start_local(executor_kind, workers, scheduler)
-        from .storage import _os_failure, new_directory
+        from .rundir.writer import _os_failure, new_directory
 
         try:
             if out is None:
@@ -316,7 +317,7 @@ def sweep(spec: ResumableSpecArg = None,
                                   plots=run_plots, executor=executor)
         executor.close()
         executor = None
-        from .drawing import sweep_figures
+        from .figures.helper import sweep_figures
 
         try:
             if not no_plots:
@@ -324,7 +325,7 @@ def sweep(spec: ResumableSpecArg = None,
         except Exception as exc:  # noqa: BLE001 - a figure never costs the sweep
             _warn([f"the sweep figures failed: {type(exc).__name__}: {exc}"])
     except sw.SweepInterrupted as stop:
-        from .signals import ignore
+        from .interrupts import ignore
 
         ignore()
         executor = None
@@ -402,10 +403,10 @@ def tune(spec: ResumableSpecArg = None,
     """
     import datetime as dt
 
-    from . import executors
+    from .campaign import executors
 
     executors.one_blas_thread()       # before anything imports numpy
-    from . import tune as tn
+    from .campaign import tune as tn
     from .errors import UsageError
 
     executor = None
@@ -424,7 +425,7 @@ def tune(spec: ResumableSpecArg = None,
         else:
             if spec is None:
                 raise UsageError("give a SPEC (or --resume DIR)")
-            from .spec import read_spec_file
+            from .spec.load import read_spec_file
 
             read_spec_file(spec)                     # a clear error for a bad file
             setup = tn.Setup(
@@ -437,7 +438,7 @@ def tune(spec: ResumableSpecArg = None,
             design = tn.spec_design(setup)             # the base spec validates
             name = Path(spec).stem
             if out is None:
-                from .storage import new_directory
+                from .rundir.writer import new_directory
 
                 stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
                 out = new_directory(Path("results") / name, f"tune-{stamp}")
@@ -450,7 +451,7 @@ def tune(spec: ResumableSpecArg = None,
             try:
                 out.mkdir(parents=True, exist_ok=True)
             except OSError as exc:
-                from .storage import _os_failure
+                from .rundir.writer import _os_failure
 
                 raise _os_failure(out, exc) from None
             if design is not None and setup.method == "optuna" and resume is None:
@@ -464,7 +465,7 @@ def tune(spec: ResumableSpecArg = None,
         executor.close()
         executor = None
     except tn.TuneInterrupted as stop:
-        from .signals import ignore
+        from .interrupts import ignore
 
         ignore()
         _stopped(stop.status, f"{stop.done} trial(s) completed and in {stop.out}/trials.csv",
@@ -609,7 +610,7 @@ def report(dirs: Annotated[list[Path], typer.Argument(help="run, sweep or tuning
     """
     import datetime as dt
 
-    from .report import build
+    from .figures.report import build
 
     if out is None:
         out = Path("results") / ("report-" + dt.datetime.now(dt.UTC)
@@ -618,7 +619,7 @@ def report(dirs: Annotated[list[Path], typer.Argument(help="run, sweep or tuning
         html_path, md_path = build(dirs, out)
     except BaseException as exc:  # noqa: BLE001
         _fail(exc)
-    from .results import REPAIRS
+    from .rundir.reader import REPAIRS
 
     _warn(REPAIRS)
     typer.echo(f"report: {html_path}\nmarkdown: {md_path}")
@@ -669,7 +670,7 @@ def examples(target: Annotated[Path, typer.Argument(help="directory to copy into
 def main() -> None:
     """The console entry point: SIGTERM raises like Ctrl-C does, and an interrupt at any
     moment (even while loading) exits 130 without a traceback."""
-    from . import signals
+    from . import interrupts as signals
 
     signals.install()
     try:

@@ -15,7 +15,7 @@ from pydantic import Field
 from .errors import Invalid
 from .jit import inlined
 from .registry import Registry
-from .schema import FeedbackSpec
+from .spec.model import FeedbackSpec
 
 FEEDBACK: Registry = Registry("feedback controller")
 

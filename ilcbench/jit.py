@@ -101,7 +101,7 @@ def call(dispatcher, *args):
     would be lost."""
     if dispatcher.overloads:        # (``signatures`` builds a list: 2 us a call)
         return dispatcher(*args)
-    from .signals import deferred_signals
+    from .interrupts import deferred_signals
 
     with deferred_signals():
         return dispatcher(*args)

@@ -16,7 +16,7 @@ from pydantic import Field, field_validator
 
 from .errors import Invalid
 from .registry import Registry
-from .schema import ReferenceSpec
+from .spec.model import ReferenceSpec
 
 REFERENCES: Registry = Registry("reference")
 
@@ -157,7 +157,7 @@ class ExpressionSpec(ReferenceSpec):
     @field_validator("position", "velocity", "acceleration")
     @classmethod
     def _compiles(cls, v):
-        from .expressions import compile_expression
+        from .spec.expressions import compile_expression
 
         for text in v or []:
             compile_expression(text)
@@ -166,7 +166,7 @@ class ExpressionSpec(ReferenceSpec):
 
 @REFERENCES.register("expression")
 class Expression(Reference):
-    """User expressions in t (restricted evaluator, see ilcbench.expressions).
+    """User expressions in t (restricted evaluator, see ilcbench.spec.expressions).
 
     Derivatives not given are taken by central differences of the expression (step 1e-5 s).
     """
@@ -175,7 +175,7 @@ class Expression(Reference):
     title = "expressions in t"
 
     def __init__(self, spec, base_dir=None, h=None):
-        from .expressions import compile_expression
+        from .spec.expressions import compile_expression
 
         super().__init__(spec, base_dir, h)
         self.npos = len(spec.position)

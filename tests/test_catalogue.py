@@ -10,7 +10,7 @@ import pytest
 from conftest import CONFIGS, ROOT, cli, config
 
 from ilcbench import api
-from ilcbench.results import read_trials
+from ilcbench.rundir.reader import read_trials
 
 ALL_CONFIGS = sorted(p.stem for p in CONFIGS.glob("*.yaml"))
 

@@ -7,12 +7,12 @@ import pytest
 from conftest import config
 from scipy.integrate import solve_ivp
 
-from ilcbench.engine import Engine
 from ilcbench.feedback import FEEDBACK
 from ilcbench.laws.base import feedforward
 from ilcbench.plants import PLANTS
 from ilcbench.references import REFERENCES
-from ilcbench.schema import Grid
+from ilcbench.simulation.engine import Engine
+from ilcbench.spec.model import Grid
 
 
 def _engine(plant_kind, plant_opts, feedback_kind, fb_opts, ref_kind, T, h, substeps,
@@ -199,9 +199,9 @@ def test_the_reference_table_is_tabulated_in_chunks_exactly():
     """Engine.ref fills its table REF_CHUNK stage times at a time (and an expression is
     evaluated in chunks): the table is the reference evaluated at every stage time at once,
     bit for bit, across chunk boundaries."""
-    from ilcbench import engine as eng
     from ilcbench.api import prepare
-    from ilcbench.engine import stage_times
+    from ilcbench.simulation import engine as eng
+    from ilcbench.simulation.engine import stage_times
 
     n = 2 * eng.REF_CHUNK // 3 + 7        # 3 stage times a step: a few chunks and a tail
     exp = prepare(config("linear_discrete"), ["grid.h=null", f"grid.N={n}", "grid.T=3.7",

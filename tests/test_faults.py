@@ -19,8 +19,9 @@ import numpy as np
 import pytest
 from conftest import ROOT, cli, config, read_json, write_spec
 
-from ilcbench import api, storage
+from ilcbench import api
 from ilcbench.errors import SpecError
+from ilcbench.rundir import writer as storage
 
 PY = sys.executable
 
@@ -201,7 +202,7 @@ def test_kill_9_in_the_first_moments_leaves_nothing_unreadable(tmp_path, delay):
     os.killpg(proc.pid, signal.SIGKILL)
     proc.communicate(timeout=60)
     if (out / "trials.h5").exists():
-        from ilcbench.results import read_trials
+        from ilcbench.rundir.reader import read_trials
 
         read_trials(out / "trials.h5")                      # repairs a file left open
         with h5py.File(out / "trials.h5", "r") as f:
@@ -216,14 +217,14 @@ def test_a_repaired_file_is_trimmed_to_whole_iterations(tmp_path):
     with h5py.File(path, "a", libver="latest") as f:
         f["iterations"]["u"].resize(4, axis=0)                  # half an iteration
     raw = bytearray(path.read_bytes())
-    from ilcbench.h5repair import lookup3
+    from ilcbench.rundir.repair import lookup3
 
     raw[11] = 5                                                  # "open for SWMR write"
     raw[44:48] = lookup3(bytes(raw[:44])).to_bytes(4, "little")
     path.write_bytes(bytes(raw))
     with pytest.raises(OSError):
         h5py.File(path, "r")
-    from ilcbench.results import REPAIRS, read_trials
+    from ilcbench.rundir.reader import REPAIRS, read_trials
 
     trials = read_trials(path)
     assert trials["u"].shape[0] == 3 and REPAIRS and str(path) in REPAIRS[-1]
@@ -313,7 +314,7 @@ def test_two_sweeps_started_at_once_never_collide(tmp_path):
 
 
 def test_sweeping_the_seed_uses_it(tmp_path):
-    from ilcbench import sweep as sw
+    from ilcbench.campaign import sweep as sw
 
     p = sw.plan(config("wang_anticipatory_noisy"), ["seed=1,2"], ["iterations=3"], False)
     rows = sw.run_sweep(p, tmp_path / "s", workers=1)["results"]
@@ -420,7 +421,7 @@ def test_report_escapes_every_user_string(tmp_path):
     evil = "<img src=x onerror=alert(1)>"
     r = api.run(config("wang_discrete"), ["iterations=1", f"description={json.dumps(evil)}"],
                 out=tmp_path / "r", plots=False)
-    from ilcbench import sweep as sw
+    from ilcbench.campaign import sweep as sw
 
     p = sw.plan(config("wang_discrete"), ["iterations=0,1"],
                 [f"description={json.dumps(evil)}"], False)
@@ -462,7 +463,7 @@ def test_a_read_only_output_is_exit_2(small_fs, tmp_path):
 def test_an_interrupt_raised_inside_a_finaliser_is_not_lost():
     """A Ctrl-C (or SIGTERM) that Python delivers inside a __del__ or a weakref callback is
     "ignored" with a traceback and lost; ilcbench sends it again so it lands in the code."""
-    code = ("from ilcbench import signals\nsignals.install()\n"
+    code = ("from ilcbench import interrupts as signals\nsignals.install()\n"
             "class A:\n    def __del__(self):\n        raise KeyboardInterrupt\n"
             "import time\ntry:\n    A()\n    for _ in range(5000):\n        time.sleep(0.001)\n"
             "    print('lost')\nexcept KeyboardInterrupt:\n    print('kept')\n")

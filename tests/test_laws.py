@@ -7,9 +7,9 @@ import pytest
 
 from ilcbench.laws import LAWS
 from ilcbench.laws.shifted import ShiftedLaw
-from ilcbench.measurement import Measured
 from ilcbench.plants import PLANTS
-from ilcbench.schema import Grid
+from ilcbench.simulation.measurement import Measured
+from ilcbench.spec.model import Grid
 
 GRID = Grid(T=0.5, h=0.1)   # samples k = 0..5
 N = GRID.n

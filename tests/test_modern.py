@@ -161,7 +161,7 @@ def test_simulated_errors_equal_the_lifted_prediction(tmp_path, law):
 
 def test_each_update_by_hand(tmp_path):
     """One update of each law against a direct computation from its equation."""
-    from ilcbench.measurement import Measured
+    from ilcbench.simulation.measurement import Measured
 
     def law(text):
         spec = TF.replace("law: {kind: one_step, gains: {L: 1.0}}", f"law: {text}")
@@ -334,9 +334,9 @@ def test_model_based_laws_on_the_papers_link_use_its_linearisation():
 
 
 def test_the_new_laws_sweep_and_tune_like_the_papers(tmp_path):
-    from ilcbench import executors
-    from ilcbench import sweep as sw
-    from ilcbench import tune as tn
+    from ilcbench.campaign import executors
+    from ilcbench.campaign import sweep as sw
+    from ilcbench.campaign import tune as tn
 
     p = sw.plan(config("learning_transient_q"), ["law.filter.cutoff=1.5,2.0"],
                 ["iterations=30", "storage.trajectories=none"])

@@ -16,7 +16,7 @@ from conftest import ROOT, cli, config, read_json, write_spec
 
 from ilcbench import api
 from ilcbench.errors import SpecError
-from ilcbench.expressions import ExpressionError, compile_expression
+from ilcbench.spec.expressions import ExpressionError, compile_expression
 
 GOOD = config("wang_anticipatory").read_text()
 DELCHEV = config("delchev_pdp").read_text()

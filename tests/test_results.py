@@ -80,14 +80,14 @@ def test_error_figure_floor_follows_the_data():
     ax = res.plot("error").axes[0]
     low, high = ax.get_ylim()
     assert high / low < 1e14, (low, high)
-    from ilcbench.plots import error_floor
+    from ilcbench.figures.plots import error_floor
 
     assert error_floor([0.0, 1e-20, 1.0]) == pytest.approx(1e-12)
     assert error_floor([0.0, 1e-3, 1.0]) == 1e-3
 
 
 def test_a_failing_figure_never_costs_the_run(run, monkeypatch):
-    from ilcbench import plots
+    from ilcbench.figures import plots
 
     def broken(result):
         raise RuntimeError("no fonts")

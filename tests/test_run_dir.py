@@ -9,6 +9,7 @@ import pytest
 from conftest import cli, config, read_json
 
 from ilcbench.errors import UsageError
+from ilcbench.rundir.layout import SCHEMA_VERSION
 
 
 def test_complete_run_directory(run):
@@ -53,7 +54,7 @@ def test_complete_run_directory(run):
         assert list(f["iterations"]["y"].attrs["units"]) == ["rad", "rad/s"]
         assert list(f["iterations"]["u"].attrs["channels"]) == ["u"]
         assert f["time"].attrs["units"] == "s"
-        assert f.attrs["schema_version"] == 2
+        assert f.attrs["schema_version"] == SCHEMA_VERSION
         assert "sampled_data" in f.attrs["spec"]
         assert list(f.attrs["output_channels"]) == ["theta_l", "omega_l"]
         e = f["iterations"]["e"][()]

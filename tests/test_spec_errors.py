@@ -8,7 +8,7 @@ import pytest
 from conftest import cli, config, write_spec
 
 from ilcbench.errors import SpecError
-from ilcbench.spec import load
+from ilcbench.spec.load import load
 
 GOOD = config("wang_anticipatory").read_text()
 

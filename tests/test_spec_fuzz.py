@@ -16,8 +16,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from ilcbench.errors import SpecError
-from ilcbench.experiment import build
-from ilcbench.spec import Source, validate
+from ilcbench.simulation.experiment import build
+from ilcbench.spec.load import Source, validate
 
 CONFIG_DATA = {p.stem: yaml.safe_load(p.read_text()) for p in sorted(CONFIGS.glob("*.yaml"))}
 

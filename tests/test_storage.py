@@ -89,10 +89,10 @@ def test_replicates_aggregate_independent_noise_seeds(tmp_path):
     spread of e_final, and the curve bands are the quantiles of the per-seed runs."""
     import csv
 
-    from ilcbench import sweep as sw
-    from ilcbench.metrics import bands
-    from ilcbench.plots import sweep_plots
-    from ilcbench.results import load_sweep
+    from ilcbench.campaign import sweep as sw
+    from ilcbench.campaign.results import load_sweep
+    from ilcbench.figures.plots import sweep_plots
+    from ilcbench.simulation.metrics import bands
 
     p = sw.plan(config("wang_anticipatory_noisy"), ["law.gains.L=[[2,2]],[[1,1]]"],
                 ["iterations=4"], False, replicates=5)
@@ -122,7 +122,7 @@ def test_replicates_aggregate_independent_noise_seeds(tmp_path):
 
 
 def test_sweeping_the_seed_is_a_replicate_axis_too(tmp_path):
-    from ilcbench import sweep as sw
+    from ilcbench.campaign import sweep as sw
 
     p = sw.plan(config("wang_anticipatory_noisy"), ["seed=range(0,3)"], ["iterations=2"],
                 False)
@@ -136,7 +136,7 @@ def test_runs_of_one_layout_share_a_file_image_but_not_their_spec(tmp_path):
     """A new trials.h5 is copied from an image built once per layout (a sweep's runs differ
     only in their spec): every file still holds its own run's spec, and the same structure
     as a file built from nothing."""
-    from ilcbench import storage
+    from ilcbench.rundir import writer as storage
 
     storage._IMAGES.clear()
     first = api.run(config("wang_discrete"), ["iterations=2"], out=tmp_path / "a", plots=False)

@@ -69,7 +69,8 @@ def find_cycle(graph):
 
 def test_no_import_cycles():
     graph = import_graph()
-    assert "ilcbench.spec" in graph and "ilcbench.plants.base" in graph["ilcbench.plants.scara"]
+    assert "ilcbench.spec.load" in graph
+    assert "ilcbench.plants.base" in graph["ilcbench.plants.scara"]
     assert find_cycle(graph) is None, " -> ".join(find_cycle(graph))
 
 
@@ -82,14 +83,15 @@ def test_compile_cache_is_keyed_by_the_kernel_sources_only():
     from ilcbench import jit
 
     names = {p.relative_to(PACKAGE).as_posix() for p in jit.kernel_sources()}
-    assert {"engine.py", "jit.py", "feedback.py", "plants/scara.py", "plants/base.py",
+    assert {"simulation/engine.py", "jit.py", "feedback.py", "plants/scara.py", "plants/base.py",
             "laws/model_based.py", "laws/base.py"} <= names
-    assert not names & {"cli.py", "api.py", "spec.py", "report.py", "sweep.py", "plots.py"}
+    assert not names & {"cli.py", "api.py", "spec/load.py", "figures/report.py",
+                        "campaign/sweep.py", "figures/plots.py"}
 
 
 def test_importing_changes_no_environment_variable():
     code = ("import os, json; before = dict(os.environ); import ilcbench.api, ilcbench.jit, "
-            "ilcbench.spec; print(json.dumps(dict(os.environ) == before))")
+            "ilcbench.spec.load; print(json.dumps(dict(os.environ) == before))")
     env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
     assert out.stdout.strip() == "true", out.stderr

@@ -13,7 +13,7 @@ import pandas as pd
 import pytest
 from conftest import ROOT, cli, config
 
-from ilcbench import sweep as sw
+from ilcbench.campaign import sweep as sw
 from ilcbench.errors import UsageError
 
 
@@ -183,7 +183,7 @@ def test_the_results_table_is_the_same_for_every_backend(tmp_path):
     """Local pool with 1 and 2 workers, and a 2-worker Dask LocalCluster: identical
     results.csv (seeds depend only on the combination's values)."""
     pytest.importorskip("distributed")
-    from ilcbench import executors
+    from ilcbench.campaign import executors
 
     p = sw.plan(config("wang_anticipatory_noisy"), *SMALL, False)
     sw.run_sweep(p, tmp_path / "w1", workers=1)
@@ -204,7 +204,7 @@ def test_a_dask_worker_killed_mid_sweep_is_retried(tmp_path):
     import os
     import threading
 
-    from ilcbench import executors
+    from ilcbench.campaign import executors
 
     p = sw.plan(config("delchev_pdp_matched"), ["law.gains.lv=1,2,3,4,5,6,7,8"],
                 ["iterations=12"], False)
@@ -244,10 +244,11 @@ def test_the_command_line_runs_a_dask_sweep_with_replicates(tmp_path):
 HELPER_SCRIPT = """
 import sys
 from pathlib import Path
-from ilcbench import api, sweep as sw
-from ilcbench.drawing import FigureHelper
-from ilcbench.plots import draw_run_plots, sweep_plots
-from ilcbench.results import load_sweep
+from ilcbench import api
+from ilcbench.campaign import sweep as sw
+from ilcbench.figures.helper import FigureHelper
+from ilcbench.figures.plots import draw_run_plots, sweep_plots
+from ilcbench.campaign.results import load_sweep
 
 out = Path(sys.argv[1])
 helper = FigureHelper.start()

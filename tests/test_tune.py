@@ -15,8 +15,8 @@ import pandas as pd
 import pytest
 from conftest import ROOT, cli, config
 
-from ilcbench import objectives as ob
-from ilcbench import tune as tn
+from ilcbench.campaign import objectives as ob
+from ilcbench.campaign import tune as tn
 from ilcbench.errors import UsageError
 
 LINEAR = config("linear_discrete")
@@ -83,7 +83,7 @@ def test_stepwise_retraces_delchevs_path(tmp_path):
     """Kp where e_0 is least (about 1, his Fig. 6a), Kv until e_0 is acceptable (8, Fig. 6b),
     Lp the best step whose peak stays below e_0 (2: Lp = 4 and 8 exceed it, Fig. 7a), Lv
     until monotone and accurate (Fig. 7b)."""
-    from ilcbench import executors
+    from ilcbench.campaign import executors
 
     setup = tn.Setup(
         base_text=config("delchev_pdp_matched").read_text(), base_name="delchev",
@@ -129,7 +129,7 @@ def _optuna_setup(**kw):
 
 
 def test_optuna_study_is_reproducible_and_beats_the_spec_design(tmp_path):
-    from ilcbench import executors
+    from ilcbench.campaign import executors
 
     runs = []
     for name in ("a", "b"):
@@ -149,7 +149,7 @@ def test_optuna_study_is_reproducible_and_beats_the_spec_design(tmp_path):
 
 
 def test_a_diverging_trial_is_pruned_and_the_study_goes_on(tmp_path):
-    from ilcbench import executors
+    from ilcbench.campaign import executors
 
     setup = _optuna_setup(space=["law.gains.L=2,5,14,4"], trials=4)
     tn.tune(setup, tmp_path / "p", executors.Inline())
@@ -164,7 +164,7 @@ def test_a_diverging_trial_is_pruned_and_the_study_goes_on(tmp_path):
 
 
 def test_constraints_mark_infeasible_trials_and_the_map(tmp_path):
-    from ilcbench import executors
+    from ilcbench.campaign import executors
 
     setup = _optuna_setup(space=["law.gains.L=0.5:9", "law.saturation=1:50"],
                           constraints=["e_final<=1e-3"], trials=10)
@@ -177,7 +177,7 @@ def test_constraints_mark_infeasible_trials_and_the_map(tmp_path):
 
 
 def test_several_objectives_give_a_pareto_front(tmp_path):
-    from ilcbench import executors
+    from ilcbench.campaign import executors
 
     setup = _optuna_setup(objectives=["e_final", "e_peak"], trials=8)
     result = tn.tune(setup, tmp_path / "m", executors.Inline())
@@ -196,7 +196,8 @@ def test_several_objectives_give_a_pareto_front(tmp_path):
 
 
 def test_best_yaml_reruns_the_best_trial(tmp_path):
-    from ilcbench import api, executors
+    from ilcbench import api
+    from ilcbench.campaign import executors
 
     tn.tune(_optuna_setup(trials=5), tmp_path / "s", executors.Inline())
     best = json.loads((tmp_path / "s" / "best.json").read_text())

@@ -13,7 +13,7 @@ from conftest import ROOT, cli, config
 
 import ilcbench
 from ilcbench import api
-from ilcbench import sweep as sw
+from ilcbench.campaign import sweep as sw
 from ilcbench.errors import SpecError
 
 
@@ -94,7 +94,7 @@ def test_a_misspelt_top_level_override_names_the_override(tmp_path):
 
 def test_monotone_means_no_rise_above_the_tolerance_times_e0():
     """Defect 8: a rise of exactly the tolerance is allowed; a hair more is not."""
-    from ilcbench.metrics import summarize
+    from ilcbench.simulation.metrics import summarize
 
     e0, tol = 2.0, 1e-3
     ok = summarize([e0, 1.0, 1.0 + tol * e0], "completed", tolerance=tol)

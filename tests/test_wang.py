@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ilcbench.results import read_trials
+from ilcbench.rundir.reader import read_trials
 
 
 def _u_change(path):

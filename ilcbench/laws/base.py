@@ -16,7 +16,7 @@ import numpy as np
 from ..errors import Invalid
 from ..jit import inlined
 from ..registry import Registry
-from ..schema import LawSpec
+from ..spec.model import LawSpec
 
 LAWS: Registry = Registry("learning law")
 

@@ -22,7 +22,7 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from ..errors import Invalid
-from ..schema import StrictModel
+from ..spec.model import StrictModel
 
 
 class FilterSpec(StrictModel):

@@ -29,7 +29,7 @@ from pydantic import Field
 
 from ..errors import Invalid
 from ..jit import call, inlined, specialise
-from ..schema import LawSpec, StrictModel
+from ..spec.model import LawSpec, StrictModel
 from .base import LAWS, Law, feedforward
 
 

@@ -17,7 +17,7 @@ import numpy as np
 from pydantic import Field
 
 from ..errors import Invalid
-from ..schema import LawSpec, Matrix, StrictModel
+from ..spec.model import LawSpec, Matrix, StrictModel
 from .base import LAWS, Law, apply_gain, as_gain
 
 

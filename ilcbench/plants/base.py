@@ -31,7 +31,7 @@ import numpy as np
 from ..errors import Invalid
 from ..jit import call, inlined, kernel, specialise
 from ..registry import Registry, suggest
-from ..schema import PlantSpec
+from ..spec.model import PlantSpec
 
 PLANTS: Registry = Registry("plant")
 

@@ -21,7 +21,7 @@ from pydantic import Field, model_validator
 
 from ..errors import Invalid
 from ..jit import inlined
-from ..schema import PlantSpec
+from ..spec.model import PlantSpec
 from .base import PLANTS, Plant
 
 

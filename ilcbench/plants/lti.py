@@ -28,7 +28,7 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from ..errors import Invalid
-from ..schema import PlantSpec, Positive
+from ..spec.model import PlantSpec, Positive
 from .base import PLANTS
 from .linear import Linear
 

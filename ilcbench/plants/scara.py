@@ -32,7 +32,7 @@ import numpy as np
 from pydantic import Field
 
 from ..jit import kernel
-from ..schema import PlantSpec
+from ..spec.model import PlantSpec
 from .base import PLANTS, Plant
 
 PARAMS = {

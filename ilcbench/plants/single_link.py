@@ -47,7 +47,7 @@ import math
 import numpy as np
 
 from ..jit import kernel
-from ..schema import PlantSpec
+from ..spec.model import PlantSpec
 from .base import PLANTS, Plant
 
 PARAMS = {

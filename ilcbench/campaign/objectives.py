@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import UsageError
+from ..errors import UsageError
 
 _CALL = re.compile(r"^\s*iterations_to\s*\(\s*([^)]*)\)\s*$")
 _TEST = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_]*(?:\s*\([^)]*\))?)\s*(<=|>=|<|>)\s*(\S+)\s*$")

@@ -1,4 +1,4 @@
-"""Gain grids: many runs of one spec, on an executor (:mod:`ilcbench.executors`: this
+"""Gain grids: many runs of one spec, on an executor (:mod:`ilcbench.campaign.executors`: this
 process, local worker processes, or a Dask cluster), and one table of them.
 
 A sweep directory holds ``sweep.yaml`` (the grid, the fixed overrides, how they combine),
@@ -35,7 +35,7 @@ from pathlib import Path
 
 import yaml
 
-from .errors import SpecError, UsageError
+from ..errors import SpecError, UsageError
 
 FUNCTION = re.compile(r"^\s*(linspace|logspace|range)\s*\((.*)\)\s*$")
 RESULT_COLUMNS = ("seed", "e0", "e_final", "e_peak", "peak_ratio", "monotone",
@@ -107,7 +107,7 @@ def parse_values(text) -> list:
     items.append(text[start:])
     if len(items) > MAX_VALUES:
         raise UsageError(f"{len(items)} values; a key may have at most {MAX_VALUES}")
-    from .spec import parse_yaml
+    from ..spec.load import parse_yaml
 
     try:
         return [parse_yaml(item, f"value '{item[:40]}'", document=False)[0] for item in items]
@@ -200,8 +200,8 @@ def plan(spec_path=None, assignments: list[str] | None = None,
          base_dir: Path | None = None, replicates: int = 1) -> Plan:
     """The combinations a sweep will run: ``grid``, else CLI assignments, else the spec's
     ``sweep:`` section. Every combination is validated and built (all problems at once)."""
-    from .experiment import build
-    from .spec import apply_overrides, parse_yaml, read_spec_file, validate
+    from ..simulation.experiment import build
+    from ..spec.load import apply_overrides, parse_yaml, read_spec_file, validate
 
     overrides = list(overrides or [])
     if base_text is None:
@@ -266,8 +266,8 @@ def _run_one(args) -> dict:
     """Worker: one combination into its run directory (written beside it, then renamed into
     place: it appears whole, once); never raises for a failing run."""
     spec_data, final, plots = args
-    from . import api
-    from .signals import Terminated
+    from .. import api
+    from ..interrupts import Terminated
 
     final = Path(final)
     tmp = final.with_name(f".tmp-{final.name}-{os.getpid()}")
@@ -307,7 +307,7 @@ def completed_summary(run_dir: Path) -> dict | None:
 
 
 def write_sweep_files(out: Path, p: Plan) -> None:
-    from . import storage
+    from ..rundir import writer as storage
 
     storage.write_atomic(out / "base.yaml", p.base_text)
     storage.write_atomic(out / "sweep.yaml", yaml.safe_dump({
@@ -322,7 +322,7 @@ def plan_resume(out: Path) -> Plan:
     if not (out / "sweep.yaml").exists() or not (out / "base.yaml").exists():
         raise UsageError(f"--resume {out}: not a sweep directory (no sweep.yaml and "
                          f"base.yaml there)")
-    from .storage import EnvironmentFailure
+    from ..rundir.writer import EnvironmentFailure
 
     try:
         info = yaml.safe_load((out / "sweep.yaml").read_text())
@@ -346,8 +346,8 @@ def run_sweep(p: Plan, out: Path, workers: int | None = None, resume: bool = Fal
     raise :class:`SweepInterrupted` once the completed rows are written."""
     import signal
 
+    from ..interrupts import Terminated, signals_as_flag
     from . import executors
-    from .signals import Terminated, signals_as_flag
 
     out = Path(out)
     runs = out / "runs"
@@ -452,7 +452,7 @@ def write_results(out: Path, rows: list[dict], name: str = "results.csv") -> Non
     import csv
     import io
 
-    from . import storage
+    from ..rundir import writer as storage
 
     columns = list(dict.fromkeys(k for r in rows for k in r)) or ["index"]
     buffer = io.StringIO()

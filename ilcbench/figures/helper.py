@@ -5,7 +5,7 @@ Figures need matplotlib (and a sweep's, pandas): 0.35-0.6 s of imports, measured
 take about as long again to draw. ``ilcbench run`` and ``ilcbench sweep`` fork this helper
 first thing, while the driver imports the run machinery on one core and the other is idle:
 the imports happen there. When the work is done the driver names its directory; the helper
-reads it back, draws the figures (side by side, :func:`ilcbench.plots.draw_side_by_side`)
+reads it back, draws the figures (side by side, :func:`ilcbench.figures.plots.draw_side_by_side`)
 and answers with their paths or the error. If the helper cannot start or dies, the driver
 draws them itself.
 
@@ -33,7 +33,7 @@ def _serve(conn, drivers_end, driver: int) -> None:
     try:
         import pandas  # noqa: F401
 
-        from . import results  # noqa: F401
+        from ..rundir import reader as results  # noqa: F401
 
         _warm_up()
     except Exception:  # noqa: BLE001 - drawing will say what is missing
@@ -83,16 +83,16 @@ def _warm_up() -> None:
 
 def sweep_figures(out: Path, parallel: bool = False) -> list[Path]:
     """The figures of the sweep in ``out``, drawn from its files into ``out/plots``."""
+    from ..campaign.results import load_sweep
     from .plots import sweep_plots
-    from .results import load_sweep
 
     return sweep_plots(load_sweep(out), Path(out) / "plots", parallel=parallel)
 
 
 def run_figures(run_dir: Path, parallel: bool = False) -> list[Path]:
     """The figures of the run in ``run_dir``, drawn from its files into ``run_dir/plots``."""
+    from ..result import Result
     from .plots import draw_run_plots
-    from .results import Result
 
     return draw_run_plots(Result.from_dir(run_dir), Path(run_dir) / "plots", parallel=parallel)
 

@@ -78,8 +78,8 @@ class MeasurementModel:
         return m, y
 
     def _compiled(self, data):
+        from ..jit import call
         from .engine import measure_exact
-        from .jit import call
 
         plant, n1 = self.plant, len(self.t)
         y, e, edot = (np.empty((n1, plant.ny)) for _ in range(3))

@@ -27,13 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import EnvironmentFailure, UsageError
-from .loop import Observer
-from .memo import Memo
-from .results import LOCK, TRAJECTORIES
-
-SCHEMA_VERSION = 2
-
+from ..errors import EnvironmentFailure, UsageError
+from ..memo import Memo
+from ..simulation.loop import Observer
+from .layout import LOCK, SCHEMA_VERSION, TRAJECTORIES
 
 # --- small files ----------------------------------------------------------------------------
 
@@ -160,8 +157,8 @@ class RunWriter(Observer):
         self.count = 0
 
     def start(self, exp):
-        from .metrics import summarize
-        from .results import channel_info
+        from ..simulation.metrics import summarize
+        from .reader import channel_info
 
         self.lock = open(self.dir / LOCK, "w")
         fcntl.flock(self.lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -178,7 +175,7 @@ class RunWriter(Observer):
         write_json(self.dir / "meta.json", self.meta, durable=False)
         self.exp = exp
         self.trials = self._trial_writer(exp, self.dir / "trials.h5")
-        from .metrics import metric_names
+        from ..simulation.metrics import metric_names
 
         self.metrics = open(self.dir / "metrics.csv", "w", encoding="utf-8")
         self.metrics.write(",".join(metric_names(exp.channels, exp.tracked)) + "\n")
@@ -213,7 +210,7 @@ class RunWriter(Observer):
         """A law's extra experiment: its metrics in probes.csv, its trajectories in
         probes.h5 (the layout of trials.h5, the same storage choice)."""
         if self.probes is None:
-            from .metrics import metric_names
+            from ..simulation.metrics import metric_names
 
             exp = self.exp
             self.probes = open(self.dir / "probes.csv", "w", encoding="utf-8")
@@ -346,7 +343,7 @@ class TrialWriter:
     first, then the root attribute ``iterations_completed``, the count of iterations written
     whole): SWMR orders HDF5's metadata writes so that the file on disk is consistent at any
     moment, readers follow a running run with ``swmr=True``, and a file left open by
-    ``kill -9`` is restored by :func:`ilcbench.h5repair.clear_write_flags` and trimmed to
+    ``kill -9`` is restored by :func:`ilcbench.rundir.repair.clear_write_flags` and trimmed to
     ``iterations_completed`` on ilcbench's first read. (Opening and closing the file per
     iteration, which left it clean between iterations, measured 2.9 ms per Delchev iteration
     against 1.0-1.5 ms kept open, more than simulating it.)
@@ -359,7 +356,7 @@ class TrialWriter:
                  attrs: dict, units: dict | None = None, storage=None):
         import h5py
 
-        from .schema import Storage
+        from ..spec.model import Storage
 
         units = units or {}
         self.path = Path(path)

@@ -17,8 +17,8 @@ def iteration_metrics(e: np.ndarray, channels: list[str], tracked: list[int]) ->
     ``max_error`` is max over t of the Euclidean norm of the tracked error, Delchev's e_l^max;
     ``rms_error`` the root mean square over t of that norm.
     """
+    from ..jit import call
     from .engine import error_stats  # compiled: importing metrics stays numba-free
-    from .jit import call
 
     stats = np.empty(2 + 2 * len(tracked))
     call(error_stats, np.ascontiguousarray(e, dtype=np.float64),

@@ -15,14 +15,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..errors import Invalid, Problem, SpecError
+from ..memo import Memo
+from ..registry import suggest
+from ..spec.load import SECTIONS, Source, _dotted
+from ..spec.model import MAX_STEPS, Spec
 from .engine import Engine
-from .errors import Invalid, Problem, SpecError
 from .measurement import MeasurementModel
-from .memo import Memo
 from .noise import NoiseGenerator
-from .registry import suggest
-from .schema import MAX_STEPS, Spec
-from .spec import SECTIONS, Source, _dotted
 
 
 @dataclass
@@ -69,7 +69,7 @@ class Experiment:
 
     def condition(self, **options):
         """The convergence condition (memoised; see :func:`ilcbench.analysis.condition_of`)."""
-        from .analysis import condition_of
+        from ..analysis import condition_of
 
         return condition_of(self, **options)
 

@@ -23,8 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .jit import call, kernel, njit, specialise
-from .memo import Memo
+from ..jit import call, kernel, njit, specialise
+from ..memo import Memo
 
 METHODS = {"rk4": 0, "euler": 1, "map": 2}
 BLOWUP = 1e100  # a state this large means the trial has diverged (keeps inf/nan out of files)
@@ -205,9 +205,9 @@ def error_stats(e, tracked, out):
 def measure_exact(x, xdot, gear, index, order, yd, yd_dot, pd, vd, ad, y, e, edot, ep, ep_dot,
                   ep_ddot):
     """The noise-free measurement of a mechanical trial in one pass (see
-    :class:`ilcbench.measurement.MeasurementModel`): position signals p = q/gear, p', p'' from
-    the state and its derivative; outputs y by the plant's layout (position or rate of a
-    joint); e = y_d - y, e' = y_d' - y', and the position-signal errors."""
+    :class:`~ilcbench.simulation.measurement.MeasurementModel`): position signals p = q/gear,
+    p', p'' from the state and its derivative; outputs y by the plant's layout (position or
+    rate of a joint); e = y_d - y, e' = y_d' - y', and the position-signal errors."""
     n = gear.shape[0]
     for k in range(x.shape[0]):
         for i in range(n):

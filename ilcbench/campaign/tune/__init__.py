@@ -44,8 +44,8 @@ from pathlib import Path
 
 import yaml
 
-from .errors import SpecError, UsageError
-from .objectives import Constraint, Quantity, parse_constraint, parse_quantity, parse_tests
+from ...errors import SpecError, UsageError
+from ..objectives import Constraint, Quantity, parse_constraint, parse_quantity, parse_tests
 
 MAX_TRIALS = 10_000
 STUDY = "ilcbench-tune"
@@ -100,7 +100,7 @@ class Param:
 
 
 def parse_param(text: str) -> Param:
-    from .sweep import parse_values
+    from ..sweep import parse_values
 
     key, sep, rng = str(text).partition("=")
     key, rng = key.strip(), rng.strip()
@@ -208,7 +208,7 @@ class Setup:
         return {k: getattr(self, k) for k in keys}
 
     def save(self, out: Path) -> None:
-        from . import storage
+        from ...rundir import writer as storage
 
         storage.write_atomic(out / "base.yaml", self.base_text)
         storage.write_atomic(out / "tune.yaml", yaml.safe_dump(self.to_dict(), sort_keys=False))
@@ -223,7 +223,7 @@ class Setup:
             raise UsageError(f"--resume {out}: not a tuning directory (no tune.yaml and "
                              f"base.yaml there)") from None
         except (OSError, yaml.YAMLError) as exc:
-            from .errors import EnvironmentFailure
+            from ...errors import EnvironmentFailure
 
             raise EnvironmentFailure(f"{out}/tune.yaml: damaged ({exc})") from None
         return cls(base_text=base, **info)
@@ -298,7 +298,7 @@ class Trials:
     def plan(self, params: dict):
         """(resolved spec, seed) of a design, by the sweep's rules; None and the problems if
         the design is not a valid spec."""
-        from .sweep import plan
+        from ..sweep import plan
 
         try:
             p = plan(self.setup.base_name, overrides=self.overrides,
@@ -309,14 +309,14 @@ class Trials:
         return (p.specs[0], p.seeds[0]), ""
 
     def run_dir(self, number: int, params: dict) -> Path:
-        from .sweep import run_name
+        from ..sweep import run_name
 
         return self.out / "trials" / run_name(number, params)
 
     def from_disk(self, number: int, params: dict) -> Evaluation | None:
         """The trial's evaluation if its run directory is complete (a resumed study)."""
-        from .results import read_json, read_metrics
-        from .sweep import completed_summary
+        from ...rundir.reader import read_json, read_metrics
+        from ..sweep import completed_summary
 
         run_dir = self.run_dir(number, params)
         summary = completed_summary(run_dir)
@@ -334,7 +334,7 @@ class Trials:
 
     def submit(self, number: int, params: dict):
         """A future of the trial's run, or an Evaluation at once (from disk, or invalid)."""
-        from .sweep import _run_one
+        from ..sweep import _run_one
 
         done = self.from_disk(number, params)
         if done is not None:
@@ -350,7 +350,7 @@ class Trials:
         return future
 
     def collect(self, future) -> Evaluation:
-        from .signals import Terminated
+        from ...interrupts import Terminated
 
         number, params, seed = self._pending.pop(id(future))
         try:
@@ -375,7 +375,7 @@ class Trials:
 
     def run_all(self, items: list[tuple[int, dict]], on_done=None) -> list[Evaluation]:
         """Evaluate designs in parallel; results in the order given."""
-        from .signals import signals_as_flag
+        from ...interrupts import signals_as_flag
 
         results: dict[int, Evaluation] = {}
         waiting = {}
@@ -402,7 +402,7 @@ class Trials:
 
 
 def _inline(executor) -> bool:
-    from . import executors
+    from .. import executors
 
     return isinstance(executor, executors.Inline)
 
@@ -410,7 +410,7 @@ def _inline(executor) -> bool:
 def _stopped(stop):
     import signal
 
-    from .signals import Terminated
+    from ...interrupts import Terminated
 
     return KeyboardInterrupt() if stop[0] == signal.SIGINT else Terminated()
 
@@ -424,8 +424,8 @@ class TuneInterrupted(Exception):
 def spec_design(setup: Setup) -> dict | None:
     """The values the tuned keys have in the spec itself (the paper's design), if all of
     them lie in the search space."""
-    from .experiment import build
-    from .spec import apply_overrides, parse_yaml, validate
+    from ...simulation.experiment import build
+    from ...spec.load import apply_overrides, parse_yaml, validate
 
     data, source = parse_yaml(setup.base_text, setup.base_name)
     source.base_dir = Path(setup.base_dir)
@@ -467,7 +467,7 @@ def open_study(setup: Setup, out: Path):
         sampler = optuna.samplers.NSGAIISampler(seed=setup.seed)
     bound = setup.prune_above
     if bound is None:
-        from .spec import parse_yaml
+        from ...spec.load import parse_yaml
 
         data, _ = parse_yaml(setup.base_text, setup.base_name)
         stop = (data.get("stop") or {}) if isinstance(data, dict) else {}
@@ -539,7 +539,7 @@ def run_optuna(setup: Setup, out: Path, executor, progress=None, design=None):
             study.enqueue_trial(design, user_attrs={"design": "spec"})
     capacity = max(1, int(getattr(executor, "workers", 1) or 1))
     in_flight: dict = {}
-    from .signals import signals_as_flag
+    from ...interrupts import signals_as_flag
 
     done_count = counted()
     written = time.perf_counter()
@@ -580,7 +580,7 @@ def run_optuna(setup: Setup, out: Path, executor, progress=None, design=None):
 
 def write_table(out: Path, setup: Setup, evaluations: list[Evaluation], study=None,
                 extra: dict[int, dict] | None = None) -> None:
-    from .sweep import write_results
+    from ..sweep import write_results
 
     states = {}
     if study is not None:
@@ -687,7 +687,7 @@ def _fmt(v) -> str:
 
 
 def write_path(out: Path, setup: Setup, path: list[Step]) -> None:
-    from .sweep import write_results
+    from ..sweep import write_results
 
     rows = []
     for n, st in enumerate(path):
@@ -723,9 +723,9 @@ def write_best(out: Path, setup: Setup, best: Evaluation, reference: Evaluation 
                extra: dict | None = None) -> None:
     """best.yaml: the base spec with the best design's values (and its seed), resolved, with
     the base spec's own storage choice (a tune's trials keep first and last only)."""
-    from . import storage
-    from .experiment import build
-    from .spec import apply_overrides, parse_yaml, validate
+    from ...rundir import writer as storage
+    from ...simulation.experiment import build
+    from ...spec.load import apply_overrides, parse_yaml, validate
 
     data, source = parse_yaml(setup.base_text, setup.base_name)
     source.base_dir = Path(setup.base_dir)
@@ -761,7 +761,7 @@ def tune(setup: Setup, out: Path, executor, progress=None, resume: bool = False,
     """Run (or resume) a study in ``out``; write trials.csv, best.yaml, best.json and the
     figures. ``spec_values``: :func:`spec_design` if the caller has it already. Ctrl-C /
     SIGTERM raise :class:`TuneInterrupted` after the table is written."""
-    from .signals import Terminated
+    from ...interrupts import Terminated
 
     out = Path(out)
     if not resume or setup.trials != _saved_trials(out):
@@ -796,7 +796,7 @@ def tune(setup: Setup, out: Path, executor, progress=None, resume: bool = False,
                    {"method": setup.method} | ({"pareto": [e.number for e in best]}
                                                if len(setup.objective_list) > 1 else {}))
     try:
-        from .plots import tune_plots
+        from ...figures.plots import tune_plots
 
         result["plots"] = tune_plots(out, setup, evaluations, best, reference, path, study)
     except Exception as exc:  # noqa: BLE001 - a figure never costs the study

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import UsageError
+from ..errors import UsageError
 
 
 @dataclass
@@ -43,7 +43,7 @@ def build(dirs: list[Path], out: Path) -> tuple[Path, Path]:
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        from .storage import _os_failure
+        from ..rundir.writer import _os_failure
 
         raise _os_failure(out, exc) from None
     sections: list[Section] = []
@@ -55,7 +55,7 @@ def build(dirs: list[Path], out: Path) -> tuple[Path, Path]:
         sections.append(section(d, fig_dir))
     title = "ilcbench report: " + ", ".join(d.name for d in dirs)
     html_path, md_path = out / "report.html", out / "report.md"
-    from .storage import write_atomic
+    from ..rundir.writer import write_atomic
 
     write_atomic(html_path, _html(title, sections))
     write_atomic(md_path, _markdown(title, sections, out))
@@ -124,8 +124,8 @@ def _views(details: dict) -> list[list]:
 
 
 def _run_section(run_dir: Path, fig_dir: Path) -> Section:
+    from ..result import Result
     from .plots import draw_run_plots
-    from .results import Result
 
     res = Result.from_dir(run_dir)
     spec, summary = res.spec, res.summary
@@ -162,14 +162,14 @@ def _run_section(run_dir: Path, fig_dir: Path) -> Section:
 
 
 def _meta(run_dir: Path) -> dict:
-    from .results import read_json
+    from ..rundir.reader import read_json
 
     return read_json(run_dir / "meta.json")
 
 
 def _sweep_section(sweep_dir: Path, fig_dir: Path) -> Section:
+    from ..campaign.results import load_sweep
     from .plots import sweep_plots
-    from .results import load_sweep
 
     sweep = load_sweep(sweep_dir)
     info, results = sweep.info, sweep.results
@@ -218,7 +218,7 @@ def _tune_section(tune_dir: Path, fig_dir: Path) -> Section:
     import pandas as pd
     import yaml
 
-    from .results import read_json
+    from ..rundir.reader import read_json
 
     info = yaml.safe_load((tune_dir / "tune.yaml").read_text())
     trials = pd.read_csv(tune_dir / "trials.csv")
@@ -265,8 +265,8 @@ def _tune_section(tune_dir: Path, fig_dir: Path) -> Section:
 
 
 def _comparison(dirs, kinds, out: Path) -> Section:
+    from ..result import Result
     from .plots import overlay
-    from .results import Result
 
     sec = Section("Comparison")
     rows, runs = [], []

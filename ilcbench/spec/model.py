@@ -1,7 +1,7 @@
 """The spec's pydantic models: every section of an experiment, without the loading machinery.
 
 Component modules (plants, laws, references, feedback) subclass the base section models
-here; :mod:`ilcbench.spec` loads YAML into them. This module imports no registry, so there is
+here; :mod:`ilcbench.spec.load` loads YAML into them. This module imports no registry, so there is
 no import cycle between the spec and the components.
 """
 

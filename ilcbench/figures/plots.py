@@ -33,7 +33,7 @@ def _unit(units: dict, name: str) -> str:
 
 def draw_run_plots(result, plot_dir: Path, error_over_time: bool = False,
                    parallel: bool = False) -> list[Path]:
-    """The run figures of a :class:`~ilcbench.results.Result` as PNG files in ``plot_dir``:
+    """The run figures of a :class:`~ilcbench.result.Result` as PNG files in ``plot_dir``:
     convergence, and (where trajectories were kept) tracking and input; ``parallel``: side
     by side (see :func:`draw_side_by_side`)."""
     plot_dir = Path(plot_dir)
@@ -269,7 +269,7 @@ def frequency_curve(condition, out_dir: Path, name: str) -> Path:
 
 def sweep_plots(sweep, plot_dir: Path, parallel: bool = False) -> list[Path]:
     """Curve families (Delchev Figs. 6-7) and, for two swept keys, heat maps, from a
-    :class:`~ilcbench.results.SweepData`; ``parallel``: side by side (see
+    :class:`~ilcbench.campaign.results.SweepData`; ``parallel``: side by side (see
     :func:`draw_side_by_side`)."""
     plot_dir = Path(plot_dir)
     info, results = sweep.info, sweep.results
@@ -330,7 +330,7 @@ LEGEND_LIMIT = 12      # curves with a legend; more get a colour bar of their in
 
 def replicate_curves(sweep, keys, path: Path, title: str, axis: str) -> Path:
     """Per combination, the median of e_l^max over its replicates and the 5-95 % band."""
-    from .metrics import bands
+    from ..simulation.metrics import bands
 
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 3.8))

@@ -1,10 +1,10 @@
 """The iteration loop: trial -> metrics -> observers -> stop rules -> learning update.
 
-The loop owns no file. It produces a :class:`~ilcbench.results.Result` in memory and tells
-its observers about each iteration: the run writer (:mod:`ilcbench.storage`) streams it to a
+The loop owns no file. It produces a :class:`~ilcbench.result.Result` in memory and tells
+its observers about each iteration: the run writer (:mod:`ilcbench.rundir.writer`) streams it to a
 run directory, a keeper holds trajectories in memory, a progress bar counts. Every observer's
 ``finish`` is called in a ``finally``, whatever ended the loop: completion, divergence, a
-failing law, Ctrl-C or SIGTERM (see :mod:`ilcbench.signals`).
+failing law, Ctrl-C or SIGTERM (see :mod:`ilcbench.interrupts`).
 """
 
 from __future__ import annotations
@@ -15,10 +15,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .laws.base import LawContractError, NonFiniteUpdate
+from ..interrupts import Terminated, deferred_signals
+from ..laws.base import LawContractError, NonFiniteUpdate
+from ..result import Result
 from .metrics import iteration_metrics, summarize
-from .results import Result
-from .signals import Terminated, deferred_signals
 
 
 class ProbeDiverged(Exception):
@@ -48,7 +48,7 @@ class Observer:
     def finish(self, result: Result) -> None: ...
 
 
-class TrialsKeeper(Observer):
+class TrajectoryKeeper(Observer):
     """Keeps trajectories in memory (``ilcbench.simulate``), as the spec's ``storage`` says:
     every iteration, every K-th and the last, the first and the last, or none."""
 
@@ -68,11 +68,11 @@ class TrialsKeeper(Observer):
         self._keep(self.select.offer(record.i, record.arrays))
 
     def finish(self, result):
-        from .results import Trials
+        from ..rundir.reader import Trajectories
 
         self._keep(self.select.last())
         exp = result.experiment
-        result.trials = Trials.from_experiment(
+        result.trials = Trajectories.from_experiment(
             exp, self.iterations, {k: np.stack(v) for k, v in self.arrays.items()})
 
 

@@ -4,11 +4,11 @@ Validation runs in two stages so that every problem is reported at once with its
 
 1. each *kinded* section (``plant``, ``reference``, ``law``, ``feedback``) is validated by the
    model of the class its ``kind:`` names (plugins included);
-2. the whole document is validated by :class:`~ilcbench.schema.Spec`, with the sections of
+2. the whole document is validated by :class:`~ilcbench.spec.model.Spec`, with the sections of
    stage 1 already objects.
 
 Problems read ``file:line: field.path: message`` (or ``override 'k=v': field: message``); a
-misspelt key or kind gets a suggestion. The models themselves live in :mod:`ilcbench.schema`.
+misspelt key or kind gets a suggestion. The models themselves live in :mod:`ilcbench.spec.model`.
 
 Hostile input is refused before it costs anything: a spec (or an override value) larger than
 ``MAX_BYTES``, nested deeper than ``MAX_DEPTH``, or expanding through YAML aliases to more than
@@ -25,13 +25,13 @@ from typing import Any
 import yaml
 from pydantic import BaseModel, ValidationError
 
-from .errors import SpecError
-from .feedback import FEEDBACK
-from .laws import LAWS
-from .plants import PLANTS
-from .references import REFERENCES
-from .registry import suggest
-from .schema import Spec
+from ..errors import SpecError
+from ..feedback import FEEDBACK
+from ..laws import LAWS
+from ..plants import PLANTS
+from ..references import REFERENCES
+from ..registry import suggest
+from .model import Spec
 
 SECTIONS = {"plant": PLANTS, "reference": REFERENCES, "law": LAWS, "feedback": FEEDBACK}
 """Every registry a spec's ``kind:`` can name, by spec section."""
@@ -357,7 +357,7 @@ def validate(data: dict, source: Source) -> Spec:
 
 def load(path: str | Path, overrides: list[str] | None = None) -> tuple[Spec, Source]:
     """Read, override and validate a spec file. Semantic checks against the plant come later
-    (:func:`ilcbench.experiment.build`)."""
+    (:func:`ilcbench.simulation.experiment.build`)."""
     data, source = read_spec_file(path)
     data = apply_overrides(data, overrides or [], source)
     return validate(data, source), source

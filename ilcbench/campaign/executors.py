@@ -86,9 +86,10 @@ def _warm(worker: bool = True) -> None:
     import h5py  # noqa: F401 - each of these cost a worker's first run 30 ms
     import numpy as np
 
-    from . import api, storage  # noqa: F401
-    from .engine import error_stats
-    from .jit import call
+    from .. import api
+    from ..jit import call
+    from ..rundir import writer as storage  # noqa: F401
+    from ..simulation.engine import error_stats
 
     api._versions(), api._git_info()      # every run's meta.json names them (cached)
 
@@ -106,7 +107,7 @@ def _on_sigterm(signum, frame):
     """In a run: end it as ``terminated`` (its files final). Otherwise (importing, idle):
     leave at once and quietly."""
     if _busy.is_set():
-        from .signals import Terminated
+        from ..interrupts import Terminated
 
         raise Terminated()
     os._exit(143)
@@ -124,7 +125,7 @@ def _worker_init(parent: int) -> None:
     """A local worker ignores Ctrl-C (the driver stops it), ends its run as ``terminated``
     on SIGTERM, exits by itself when the driver is gone, and warms up (every worker: a
     warm-up task could be taken twice by the first worker to start)."""
-    from .signals import keep_interrupts
+    from ..interrupts import keep_interrupts
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _on_sigterm)
@@ -204,7 +205,7 @@ class DaskExecutor(Executor):
         try:
             from distributed import Client, LocalCluster
         except ImportError:
-            from .errors import UsageError
+            from ..errors import UsageError
 
             raise UsageError("--executor dask needs Dask: pip install 'ilcbench[dask]'") \
                 from None
@@ -215,7 +216,7 @@ class DaskExecutor(Executor):
             try:
                 self.client = Client(address, timeout=10)
             except (OSError, TimeoutError, ValueError) as exc:
-                from .errors import EnvironmentFailure
+                from ..errors import EnvironmentFailure
 
                 raise EnvironmentFailure(f"cannot reach the Dask scheduler at {address}: "
                                          f"{exc}") from None

@@ -1,0 +1,125 @@
+"""Results as objects: what a run measured, in memory first and on disk second.
+
+``ilcbench.simulate`` returns a :class:`Result` without touching the disk; ``ilcbench run``
+returns the same object for the run directory it wrote, and :meth:`Result.from_dir` reads one
+back. Plots are drawn from a Result, wherever it came from.
+
+    >>> res = ilcbench.simulate("configs/wang_discrete.yaml", ["iterations=5"])
+    >>> res.metrics            # pandas DataFrame, one row per iteration
+    >>> res.summary["e_final"], res.condition.verdict
+    >>> res.trials["e"].shape  # (kept iterations, N+1, channels)
+    >>> res.plot()             # the convergence figure (matplotlib Figure)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .rundir.layout import STATUS_EXIT
+from .rundir.reader import (
+    Trajectories,
+    read_json,
+    read_metrics,
+    read_spec_yaml,
+    read_trials,
+    run_status,
+)
+
+
+@dataclass
+class Result:
+    """A finished (or stopped) run."""
+
+    spec: object                       # the resolved Spec (or its dict, read from disk)
+    status: str = "running"
+    message: str = ""
+    columns: dict = field(default_factory=dict)    # metrics: name -> values per iteration
+    summary: dict = field(default_factory=dict)
+    condition: object = None           # analysis.Condition, or its dict from disk
+    timings: dict = field(default_factory=dict)
+    warnings: list = field(default_factory=list)
+    path: Path | None = None           # the run directory, if written
+    experiment: object = None          # the built experiment (in memory only)
+    info: dict = field(default_factory=dict)       # channels and units
+    _trials: Trajectories | None = None
+
+    # --- what a user reads -------------------------------------------------------------------
+    @property
+    def metrics(self):
+        """One row per iteration: iteration, max_error, rms_error, per-channel columns."""
+        import pandas as pd
+
+        frame = pd.DataFrame({k: np.asarray(v) for k, v in self.columns.items()})
+        if "iteration" in frame:
+            frame["iteration"] = frame["iteration"].astype(int)
+        return frame
+
+    @property
+    def max_errors(self) -> np.ndarray:
+        """e_l^max per iteration."""
+        return np.asarray(self.columns.get("max_error", []), float)
+
+    @property
+    def trials(self) -> Trajectories | None:
+        """The kept trajectories (read from ``trials.h5`` on first use for a run on disk)."""
+        if self._trials is None and self.path is not None and \
+                (Path(self.path) / "trials.h5").exists():
+            self._trials = read_trials(Path(self.path) / "trials.h5")
+        return self._trials
+
+    @property
+    def trajectories(self) -> Trajectories | None:
+        """The same as :attr:`trials`: the stored trajectories of the run's trials."""
+        return self.trials
+
+    @trials.setter
+    def trials(self, value: Trajectories | None) -> None:
+        self._trials = value
+        if value is not None and not self.info:
+            self.info = value.info
+
+    @property
+    def exit_code(self) -> int:
+        return STATUS_EXIT.get(self.status, 1)
+
+    @property
+    def spec_dict(self) -> dict:
+        return self.spec if isinstance(self.spec, dict) else self.spec.to_dict()
+
+    def plot(self, kind: str = "convergence"):
+        """A figure of this result: ``convergence`` (default), ``tracking``, ``input`` or
+        ``error`` (error over time); a matplotlib Figure."""
+        from .figures import plots
+
+        return plots.FIGURES[kind](self)
+
+    # --- from disk ---------------------------------------------------------------------------
+    @classmethod
+    def from_dir(cls, path: str | Path) -> Result:
+        """A run directory read back (metrics, summary, meta; trajectories on first use).
+        A damaged file is an :class:`~ilcbench.errors.EnvironmentFailure` naming it."""
+        path = Path(path)
+        summary = read_json(path / "summary.json")
+        meta = read_json(path / "meta.json")
+        status = run_status(path, meta)
+        spec = read_spec_yaml(path / "spec.yaml")
+        columns = read_metrics(path / "metrics.csv")
+        if status in ("killed", "running"):     # metrics.csv is ahead of the last summary
+            from .simulation.metrics import summarize
+
+            fresh = summarize(columns["max_error"], status,
+                              tolerance=summary.get("monotone_tolerance", 1e-6),
+                              stop_tolerance=(spec.get("stop") or {}).get("tolerance"))
+            summary = summary | {k: v for k, v in fresh.items() if not k.startswith("cond")}
+        res = cls(spec=spec, status=status,
+                  message=meta.get("message", ""), columns=columns,
+                  summary=summary | {"status": status}, timings=meta.get("timings", {}),
+                  warnings=meta.get("warnings", []), path=path,
+                  condition=meta.get("condition"))
+        res.info = meta.get("channels") or {}
+        return res
+
+

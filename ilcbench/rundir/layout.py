@@ -1,0 +1,86 @@
+"""The run directory's format in one place: every file and dataset name, and the schema version.
+
+The writer (:mod:`.writer`), the reader (:mod:`.reader`), the repair of a killed run's HDF5
+file (:mod:`.repair`), the sweep, the tuning study and the machine session all name files
+through these constants, never through literals.
+
+Schema versions (``schema_version`` in ``meta.json`` and in ``trials.h5``'s root attributes):
+
+1. the first run directories: ``trials.h5`` without ``/stored_iterations`` (every iteration
+   kept, in order) and without ``u_fb``; ``meta.json`` without ``schema_version``.
+2. ``/stored_iterations`` (the iteration number of each stored trajectory, for storage
+   choices that keep some), ``/iterations/u_fb``, ``probes.csv`` / ``probes.h5``.
+3. ``metrics.csv`` may carry an ``accepted`` column (a machine session: 0 for a trial
+   rejected as an outlier), and a session's ``session.json`` and ``notebook.csv``.
+
+A reader reads every version up to :data:`SCHEMA_VERSION` and refuses a newer one with a
+message that names the file and the ilcbench version that wrote it
+(:func:`check_schema`).
+"""
+
+from __future__ import annotations
+
+from ..errors import EnvironmentFailure
+from ..interrupts import EXIT_CODES
+
+SCHEMA_VERSION = 3
+
+# --- a run directory ------------------------------------------------------------------------
+SPEC = "spec.yaml"              # the resolved spec: `ilcbench run DIR/spec.yaml` reruns it
+META = "meta.json"              # versions, argv, seed, status, timings
+SUMMARY = "summary.json"        # e0, e_final, monotone, ... of the whole run
+METRICS = "metrics.csv"         # one row per iteration
+TRIALS = "trials.h5"            # the stored trajectories
+PROBES_CSV = "probes.csv"       # a probing law's extra experiments: metrics ...
+PROBES_H5 = "probes.h5"         # ... and trajectories (the layout of trials.h5)
+PLOTS = "plots"                 # the figures
+LOCK = ".lock"                  # held (flock) by the process writing the directory
+
+# --- trials.h5 -------------------------------------------------------------------------------
+TIME = "time"                           # (N+1,) seconds
+REFERENCE = "reference"                 # (N+1, ny)
+ITERATIONS = "iterations"               # the group of trajectories, each (K, N+1, width)
+STORED = "stored_iterations"            # (K,) the iteration number of each stored row
+TRAJECTORIES = ("u", "u_fb", "y", "e", "x")
+AXES = ("iteration", "sample", "channel")
+
+# --- collections of runs ---------------------------------------------------------------------
+SWEEP = "sweep.yaml"            # a sweep's grid, fixed overrides and how they combine
+BASE = "base.yaml"              # the base spec's text, so a resume needs nothing else
+RESULTS = "results.csv"         # a sweep's table, one row per combination
+REPLICATES = "replicates.csv"   # the spread over a combination's replicates
+RUNS = "runs"                   # a sweep's run directories
+TUNE = "tune.yaml"              # a tuning study's command
+STUDY_LOG = "study.log"         # Optuna's journal
+CANDIDATES = "trials.csv"       # a study's table, one row per candidate design
+CANDIDATE_RUNS = "trials"       # a study's run directories, one per candidate
+PATH = "path.csv"               # the stepwise procedure's decisions
+BEST_SPEC = "best.yaml"
+BEST_JSON = "best.json"
+
+# --- a machine session -----------------------------------------------------------------------
+SESSION = "session.json"        # what the session is: spec, next trial, pending input, gates
+NOTEBOOK = "notebook.csv"       # the lab notebook, one row per recorded trial
+NEXT_INPUT = "next_input.csv"   # what to send to the machine next
+LOGS = "logs"                   # the raw logs, copied in with their hashes
+
+STATUS_EXIT = {"completed": 0, "diverged": 1, "failed": 1, "killed": 1} | EXIT_CODES
+
+
+def check_schema(version, where) -> int:
+    """The schema version of a file (absent: 1); a newer one than this ilcbench reads is an
+    :class:`~ilcbench.errors.EnvironmentFailure` naming ``where``."""
+    if version is None:
+        return 1
+    try:
+        version = int(version)
+    except (TypeError, ValueError):
+        raise EnvironmentFailure(f"{where}: damaged (schema_version {version!r} is not a "
+                                 f"number)") from None
+    if version > SCHEMA_VERSION:
+        from ..version import __version__
+
+        raise EnvironmentFailure(
+            f"{where}: written with run-directory schema {version}, newer than this ilcbench "
+            f"({__version__}) reads (up to {SCHEMA_VERSION}); upgrade ilcbench to read it")
+    return version
