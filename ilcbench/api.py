@@ -10,35 +10,10 @@ A spec is a path to a YAML file, a dict of the same content, or a validated
 
 from __future__ import annotations
 
-import functools
-import platform
-import subprocess
-import sys
-import time
-from importlib import metadata
 from pathlib import Path
 
-from .errors import SpecError
-from .version import __version__
-
-
-def _load(spec, overrides):
-    from .spec.load import load, load_data
-    from .spec.model import Spec
-
-    if isinstance(spec, Spec):
-        spec = spec.to_dict()
-    if isinstance(spec, dict):
-        return load_data(spec, name=str(spec.get("name", "spec")), overrides=overrides)
-    return load(spec, overrides)
-
-
-def prepare(spec, overrides: list[str] | None = None):
-    """Load, validate and build: the :class:`~ilcbench.simulation.experiment.Experiment`
-    (its ``spec`` is the resolved one). SpecError lists every problem."""
-    from .simulation.experiment import build
-
-    return build(*_load(spec, overrides or []))
+from .errors import SpecError, UsageError
+from .runner import prepare, run, run_metadata, simulate  # noqa: F401 (the API)
 
 
 def validate(spec, overrides: list[str] | None = None):
@@ -69,101 +44,119 @@ def check(spec, overrides: list[str] | None = None, plot_dir: Path | None = None
     return condition
 
 
-def _timed_condition(exp):
-    """The condition and the seconds it took; an analysis failure never costs the run."""
-    t0 = time.perf_counter()
+def _executor(executor, workers, scheduler, jobs):
+    """(an executor, whether this call owns it): a kind ("local", "dask"), a factory
+    (called now, once the campaign is validated), or an executor given (the caller's)."""
+    from .campaign import executors
+
+    if isinstance(executor, str):
+        if executor not in ("local", "dask"):
+            raise UsageError(f"--executor {executor}: choose local or dask")
+        return executors.make(executor, workers, scheduler, jobs=jobs), True
+    if not isinstance(executor, executors.Executor) and callable(executor):
+        return executor(), True
+    return executor, False
+
+
+def sweep(spec=None, grid=None, *, fixed=(), zipped: bool = False, replicates: int = 1,
+          out: str | Path | None = None, resume: str | Path | None = None,
+          executor="local", workers: int | None = None, scheduler: str | None = None,
+          run_plots: bool = False, plots: bool = True, progress=None,
+          results_root: str | Path = "results", figures=None, on_plan=None):
+    """Run a grid of experiments; a :class:`~ilcbench.campaign.results.SweepResult`.
+
+    ``grid``: ``{"law.gains.lv": [1, 2, 4], "feedback.kp": "linspace(0, 8, 5)"}`` (values
+    or value texts, as on the command line) or ``["law.gains.lv=1,2,4", ...]``; ``fixed``:
+    overrides for every run; ``zipped``: pair the keys' values instead of a full grid;
+    ``replicates``: runs of each combination with independent noise seeds.
+    ``out``: the sweep directory (must not exist or be empty; default
+    ``results_root/<name>/sweep-<UTC time>``); ``resume``: finish the interrupted sweep in
+    that directory (give neither ``spec`` nor ``grid``). ``executor``: ``"local"`` (worker
+    processes), ``"dask"``, any :class:`~ilcbench.campaign.executors.Executor` (left open), or
+    a function returning one (called once the plan is validated; closed after).
+    ``plots``: the sweep's figures; ``run_plots``: each run's too. ``on_plan(plan)`` is
+    called once every combination is validated, before any runs.
+
+    Ctrl-C or SIGTERM raise :class:`~ilcbench.campaign.sweep.SweepInterrupted` once every
+    completed run is in ``results.csv`` (its ``result`` is the partial SweepResult).
+    """
+    from .campaign import sweep as sw
+
+    resume = None if resume is None else Path(resume)
+    p = sw.plan_for(spec, grid, fixed, zipped, replicates, resume)
+    if on_plan is not None:
+        on_plan(p)
+    ex, own = _executor(executor, workers, scheduler, len(p.combos))
     try:
-        condition = exp.condition()
-    except Exception as exc:  # noqa: BLE001 - reported as the condition's reason
-        from .analysis import Condition
-
-        condition = Condition.not_applicable(f"the analysis failed: {type(exc).__name__}: "
-                                             f"{exc}")
-    return condition, time.perf_counter() - t0
-
-
-def simulate(spec, overrides: list[str] | None = None, progress=None, keep: bool = True):
-    """Run an experiment in memory and write nothing: a :class:`~ilcbench.result.Result`
-    with metrics, summary, condition and (``keep``) every iteration's trajectories."""
-    from .rundir.reader import channel_info
-    from .simulation.loop import TrajectoryKeeper, run_loop
-
-    exp = prepare(spec, overrides)
-    condition, seconds = _timed_condition(exp)
-    result = run_loop(exp, [TrajectoryKeeper()] if keep else [], progress=progress,
-                      condition=condition, timings={"condition_s": seconds})
-    result.info = channel_info(exp)
-    return result
-
-
-def run(spec, overrides: list[str] | None = None, out: str | Path | None = None,
-        argv: list[str] | None = None, progress=None, results_root: str | Path = "results",
-        plots: bool = True, experiment=None, figures=None):
-    """Run one experiment, streaming it into a run directory (``out``, or a new one under
-    ``results_root``); return its :class:`~ilcbench.result.Result` (``result.path``).
-    ``experiment``: the already built spec + overrides (the CLI builds it once, to show its
-    warnings first). ``figures``: who draws them (the CLI's
-    :class:`~ilcbench.figures.helper.FigureHelper`); this process by default."""
-    from .rundir import writer as storage
-    from .rundir.reader import channel_info
-    from .simulation.loop import run_loop
-
-    exp = experiment if experiment is not None else prepare(spec, overrides)
-    spec_yaml = exp.spec.to_yaml()
-    run_dir = storage.make_run_dir(out, exp.spec.name, spec_yaml, results_root)
-    try:
-        exp.warnings += storage.check_space(run_dir, exp)
-    except BaseException:
-        _remove_if_empty(run_dir)
-        raise
-    condition, seconds = _timed_condition(exp)
-    writer = storage.RunWriter(run_dir, run_metadata(argv, exp.spec, spec), spec_yaml,
-                               condition, header=_spec_header(spec, overrides))
-    result = run_loop(exp, [writer], progress=progress, condition=condition,
-                      timings={"condition_s": seconds})
-    result.info = channel_info(exp)
-    if plots and len(result.max_errors):
-        t0 = time.perf_counter()
+        where = sw.campaign_directory(None if out is None else Path(out), p.name, "sweep",
+                                      resume, results_root)
+        result = sw.run_sweep(p, where, resume=resume is not None, progress=progress,
+                              plots=run_plots, executor=ex)
+    finally:
+        if own:
+            ex.close()
+    if plots:
         try:
             if figures is not None:
-                figures.run_figures(run_dir)
+                figures.sweep_figures(where)
             else:
-                from .figures.plots import draw_run_plots
+                from .figures.helper import sweep_figures
 
-                draw_run_plots(result, run_dir / "plots")
-        except KeyboardInterrupt:
-            result.status = "interrupted"
-            result.message = "interrupted while drawing the figures; every iteration is kept"
-        except Exception as exc:  # noqa: BLE001 - a figure never costs the run
-            result.warnings.append(f"the figures failed: {type(exc).__name__}: {exc}")
-        result.timings["plot_s"] = time.perf_counter() - t0
-        _finalise_plots(writer, result)
+                sweep_figures(where)
+        except Exception as exc:  # noqa: BLE001 - a figure never costs the sweep
+            result.warnings.append(f"the sweep figures failed: {type(exc).__name__}: {exc}")
     return result
 
 
-def _remove_if_empty(run_dir: Path) -> None:
-    """A run refused before it started leaves no directory behind."""
+def tune(spec=None, space=(), *, objectives=None, constraints=(), method: str = "optuna",
+         trials: int = 100, seed: int = 0, stages=(), fixed=(),
+         prune_above: float | None = None, map_keys=(), out: str | Path | None = None,
+         resume: str | Path | None = None, executor="local", workers: int | None = None,
+         scheduler: str | None = None, progress=None, results_root: str | Path = "results",
+         on_plan=None):
+    """Search gains by simulation; a :class:`~ilcbench.campaign.results.TuneResult`.
+
+    ``space``: ``["feedback.kp=0:8", "law.gains.lv=log(0.1,10)", "law.gains.lp=1,2,4"]``;
+    ``objectives``: quantities to minimise (``e_final`` by default; several: NSGA-II);
+    ``constraints``: ``"monotone"`` or ``"QUANTITY<=VALUE"``; ``method``: ``optuna`` or
+    ``stepwise`` (Delchev's procedure, with its ``stages``); ``trials``: how many candidate
+    designs Optuna tries. ``out`` / ``resume`` / ``executor`` as for :func:`sweep`; an
+    ``out`` that holds this very study continues it. ``on_plan(setup, design, resumed)``
+    is called before the first run (``design``: the spec's own values of the tuned keys,
+    the study's first candidate). Ctrl-C or SIGTERM raise
+    :class:`~ilcbench.campaign.tune.TuneInterrupted` once the table is written."""
+    from .campaign import tune as tn
+
+    setup, where, resumed, design = tn.prepare(
+        spec, list(space or []), objectives=list(objectives or []) or None,
+        constraints=list(constraints or []), method=method, trials=trials, seed=seed,
+        stages=list(stages or []), fixed=list(fixed or []), prune_above=prune_above,
+        map_keys=list(map_keys or []), out=None if out is None else Path(out),
+        resume=None if resume is None else Path(resume), root=results_root)
+    if on_plan is not None:
+        on_plan(setup, design, resumed)
+    ex, own = _executor(executor, workers, scheduler, None)
     try:
-        (run_dir / "plots").rmdir()
-        run_dir.rmdir()
-    except OSError:
-        pass
+        result = tn.tune(setup, where, ex, progress=progress, resume=resumed,
+                         spec_values=design)
+    finally:
+        if own:
+            ex.close()
+    return result
 
 
-def _finalise_plots(writer, result) -> None:
-    from .interrupts import deferred_signals
+def load_sweep(path: str | Path):
+    """A sweep directory read back as a :class:`~ilcbench.campaign.results.SweepResult`."""
+    from .campaign.results import load_sweep as load
 
-    with deferred_signals(reraise=False):
-        try:
-            writer.update_meta(status=result.status, message=result.message,
-                               timings=result.timings, warnings=result.warnings)
-            if result.summary.get("status") != result.status:
-                result.summary["status"] = result.status
-                from .rundir.writer import write_json
+    return load(path)
 
-                write_json(writer.dir / "summary.json", result.summary)
-        except OSError as exc:
-            result.warnings.append(f"could not record the figures' timing: {exc}")
+
+def load_tune(path: str | Path):
+    """A tuning directory read back as a :class:`~ilcbench.campaign.results.TuneResult`."""
+    from .campaign.tune import load_tune as load
+
+    return load(path)
 
 
 def load_result(path: str | Path):
@@ -171,54 +164,6 @@ def load_result(path: str | Path):
     from .result import Result
 
     return Result.from_dir(path)
-
-
-def _spec_header(spec, overrides) -> str:
-    import json
-
-    source = spec if isinstance(spec, str | Path) else "a spec given as data"
-    lines = [f"# Resolved spec written by ilcbench {__version__} from {json.dumps(str(source))}"]
-    # one comment line per override, JSON-quoted: a newline in a value stays inside the line
-    lines += [f"# override: {json.dumps(str(o))}" for o in overrides or []]
-    lines.append("# `ilcbench run <this file>` reproduces the run bit for bit.\n")
-    return "\n".join(lines) + "\n"
-
-
-@functools.cache
-def _versions() -> dict:
-    versions = {"python": platform.python_version()}
-    for pkg in ("numpy", "scipy", "numba", "llvmlite", "h5py", "pydantic", "pandas",
-                "matplotlib", "pyyaml", "typer"):
-        try:
-            versions[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            pass
-    return versions
-
-
-def run_metadata(argv, spec, source) -> dict:
-    from .rundir.layout import SCHEMA_VERSION
-
-    return {"ilcbench_version": __version__, "versions": _versions(), "git": _git_info(),
-            "argv": list(argv if argv is not None else sys.argv),
-            "spec_file": str(source) if isinstance(source, str | Path) else None,
-            "seed": spec.seed, "platform": platform.platform(), "schema_version": SCHEMA_VERSION}
-
-
-@functools.cache
-def _git_info() -> dict:
-    root = Path(__file__).resolve().parent.parent
-    try:
-        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"],
-                                capture_output=True, text=True, timeout=5)
-        if commit.returncode != 0:
-            return {"commit": None, "dirty": None}
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain",
-                                "--untracked-files=no"], capture_output=True, text=True,
-                               timeout=5)
-        return {"commit": commit.stdout.strip(), "dirty": bool(dirty.stdout.strip())}
-    except (OSError, subprocess.SubprocessError):
-        return {"commit": None, "dirty": None}
 
 
 def catalogue() -> dict:
@@ -243,5 +188,5 @@ def catalogue() -> dict:
     return out
 
 
-__all__ = ["simulate", "run", "check", "validate", "prepare", "load_result", "catalogue",
-           "SpecError"]
+__all__ = ["simulate", "run", "check", "validate", "prepare", "sweep", "tune", "load_result",
+           "load_sweep", "load_tune", "catalogue", "SpecError"]

@@ -262,85 +262,63 @@ def sweep(spec: ResumableSpecArg = None,
 
     Resume an interrupted sweep: ilcbench sweep --resume results/NAME/sweep-TIME
     """
-    import datetime as dt
-
     from .campaign import executors
-    from .campaign import sweep as sw
-    from .errors import UsageError
 
     executors.one_blas_thread()       # before anything imports numpy
-    executor = figures = None
+    from . import api
+    from .campaign import sweep as sw
+
+    if resume is not None and spec is not None and "=" in str(spec):
+        assignments = [str(spec), *(assignments or [])]    # SPEC is optional with --resume
+        spec = None
+    figures = None
+    planned = []
     try:
         if executor_kind not in ("local", "dask"):
+            from .errors import UsageError
+
             raise UsageError(f"--executor {executor_kind}: choose local or dask")
-        if not (dry_run or no_plots):     # loads matplotlib on the idle core while we plan
+        if dry_run:
+            p = sw.plan_for(spec, assignments, override or [], zipped, replicates, resume)
+            _warn(p.warnings)
+            for line in sw.dry_run_lines(p):
+                typer.echo(line)
+            typer.echo(f"{len(p.combos)} combination(s), each validated")
+            return
+        if not no_plots:              # loads matplotlib on the idle core while we plan
             from .figures.helper import FigureHelper
 
             figures = FigureHelper.start()
-        if resume is not None:
-            if spec is not None and "=" in str(spec):   # SPEC is optional with --resume
-                assignments = [str(spec), *(assignments or [])]
-            if assignments or override:
-                raise UsageError("--resume takes the grid from the sweep directory; give no "
-                                 "KEY=VALUES or --set with it")
-            plan = sw.plan_resume(resume)
-            out = resume
-        else:
-            if spec is None:
-                raise UsageError("give a SPEC (or --resume DIR)")
-            plan = sw.plan(spec, assignments or [], override or [], zipped,
-                           replicates=replicates)
-        _warn(plan.warnings)
-        if dry_run:
-            for line in sw.dry_run_lines(plan):
-                typer.echo(line)
-            typer.echo(f"{len(plan.combos)} combination(s), each validated")
-            return
-        # the workers fork from a driver that has loaded the compiled runtime once
-        executor = executors.start_local(executor_kind, workers, scheduler)
-        from .rundir.writer import _os_failure, new_directory
 
-        try:
-            if out is None:
-                stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
-                out = new_directory(Path("results") / plan.name, f"sweep-{stamp}")
-            elif resume is None:
-                if out.exists() and (not out.is_dir() or any(out.iterdir())):
-                    raise UsageError(f"--out {out}: exists and is not an empty directory; use "
-                                     f"--resume {out} to finish an interrupted sweep")
-                out.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise _os_failure(out, exc) from None
-        with _Progress(len(plan.combos), True, "runs") as progress:
-            result = sw.run_sweep(plan, out, workers=workers, resume=resume is not None,
-                                  progress=progress.set if progress.bar else None,
-                                  plots=run_plots, executor=executor)
-        executor.close()
-        executor = None
-        from .figures.helper import sweep_figures
+        def on_plan(p):
+            planned.append(p)
+            _warn(p.warnings)
 
-        try:
-            if not no_plots:
-                figures.sweep_figures(out) if figures else sweep_figures(out)
-        except Exception as exc:  # noqa: BLE001 - a figure never costs the sweep
-            _warn([f"the sweep figures failed: {type(exc).__name__}: {exc}"])
+        with _Progress(1, True, "runs") as progress:
+            result = api.sweep(spec, assignments or [], fixed=override or [], zipped=zipped,
+                               replicates=replicates, out=out, resume=resume,
+                               executor=_workers(executor_kind, workers, scheduler),
+                               run_plots=run_plots, plots=not no_plots,
+                               progress=progress.set if progress.bar else None,
+                               figures=figures, on_plan=on_plan)
     except sw.SweepInterrupted as stop:
         from .interrupts import ignore
 
         ignore()
-        executor = None
-        done = stop.result["results"]
-        _stopped(stop.status, f"{len(done)} of {len(plan.combos)} combination(s) completed "
-                 f"and in {out}/results.csv", f"ilcbench sweep --resume {out}")
+        total = len(planned[0].combos) if planned else len(stop.result)
+        _stopped(stop.status, f"{len(stop.result)} of {total} combination(s) completed "
+                 f"and in {stop.result.path}/results.csv",
+                 f"ilcbench sweep --resume {stop.result.path}")
     except BaseException as exc:  # noqa: BLE001
-        _give_up(executor, exc)
+        _fail(exc)
     finally:
         if figures is not None:
             figures.close()
-    rows = result["results"]
-    typer.echo(_sweep_table(rows, [k for k in plan.grid if k != "seed"]))
-    typer.echo(f"sweep directory: {out} ({len(rows)} runs, {result['failed']} failed)")
-    raise typer.Exit(1 if result["failed"] else 0)
+    _warn(result.warnings)
+    rows = result.table.to_dict("records")
+    typer.echo(_sweep_table(rows, result.keys))
+    typer.echo(f"sweep directory: {result.path} ({len(result)} runs, {result.failed} failed)")
+    raise typer.Exit(result.exit_code)
 
 
 def _stopped(status: str, what: str, resume: str):
@@ -350,10 +328,12 @@ def _stopped(status: str, what: str, resume: str):
     raise typer.Exit(130 if status == "interrupted" else 143) from None
 
 
-def _give_up(executor, exc: BaseException):
-    if executor is not None:
-        executor.stop()
-    _fail(exc)
+def _workers(kind: str, workers: int | None, scheduler: str | None):
+    """The campaign's executor, made once the plan is validated: local workers forked from
+    this driver, which has loaded the compiled runtime once for all of them by then."""
+    from .campaign import executors
+
+    return lambda: executors.start_local(kind, workers, scheduler)
 
 
 @app.command()
@@ -370,7 +350,8 @@ def tune(spec: ResumableSpecArg = None,
          method: Annotated[str, typer.Option(
              "--method", help="optuna (TPE / NSGA-II) or stepwise (Delchev's procedure)")]
          = "optuna",
-         trials: Annotated[int, typer.Option("--trials", "-n", help="trials (optuna)")] = 100,
+         trials: Annotated[int, typer.Option(
+             "--trials", "-n", help="candidate designs to try (Optuna's trials)")] = 100,
          seed: Annotated[int, typer.Option("--seed", help="the sampler's seed")] = 0,
          stage: Annotated[list[str] | None, typer.Option(
              "--stage", help="stepwise: 'KEY,KEY: TEST, TEST', in order")] = None,
@@ -381,7 +362,7 @@ def tune(spec: ResumableSpecArg = None,
              "--resume", help="continue the study in this directory (no SPEC needed)")] = None,
          override: FixedOpt = None,
          prune_above: Annotated[float | None, typer.Option(
-             "--prune-above", help="stop and prune a trial whose error exceeds this "
+             "--prune-above", help="stop and prune a candidate whose error exceeds this "
                                    "(default: the spec's stop.divergence)")] = None,
          map_keys: Annotated[str | None, typer.Option(
              "--map", help="the two gains of the map figure, KEY,KEY")] = None,
@@ -401,81 +382,49 @@ def tune(spec: ResumableSpecArg = None,
 
     Resume a killed study: ilcbench tune --resume results/NAME/tune-TIME
     """
-    import datetime as dt
-
     from .campaign import executors
 
     executors.one_blas_thread()       # before anything imports numpy
+    from . import api
     from .campaign import tune as tn
-    from .errors import UsageError
 
-    executor = None
+    if resume is not None and spec is not None and "=" in str(spec):
+        space = [str(spec), *(space or [])]       # SPEC is optional with --resume
+        spec = None
     try:
         if executor_kind not in ("local", "dask"):
+            from .errors import UsageError
+
             raise UsageError(f"--executor {executor_kind}: choose local or dask")
-        if resume is not None:
-            if spec is not None and "=" in str(spec):
-                space = [str(spec), *(space or [])]
-            if space or override or objective or constraint or stage:
-                raise UsageError("--resume takes the study from the tuning directory; give "
-                                 "no KEY=RANGE, --objective, --constraint, --stage or --set")
-            setup = tn.Setup.load(resume)
-            out = resume
-            design = None
-        else:
-            if spec is None:
-                raise UsageError("give a SPEC (or --resume DIR)")
-            from .spec.load import read_spec_file
 
-            read_spec_file(spec)                     # a clear error for a bad file
-            setup = tn.Setup(
-                base_text=spec.read_text(encoding="utf-8"), base_name=str(spec),
-                base_dir=str(spec.resolve().parent), overrides=list(override or []),
-                space=list(space or []), objectives=list(objective or ["e_final"]),
-                constraints=list(constraint or []), method=method, trials=trials, seed=seed,
-                stages=list(stage or []), prune_above=prune_above,
-                map_keys=[k.strip() for k in (map_keys or "").split(",") if k.strip()])
-            design = tn.spec_design(setup)             # the base spec validates
-            name = Path(spec).stem
-            if out is None:
-                from .rundir.writer import new_directory
-
-                stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
-                out = new_directory(Path("results") / name, f"tune-{stamp}")
-            elif out.exists() and (not out.is_dir() or any(out.iterdir())):
-                if not tn.same_study(setup, out):
-                    raise UsageError(f"--out {out}: exists and is not an empty directory nor "
-                                     f"this study's; use --resume {out} to continue the "
-                                     f"study there")
-                resume = out                # the same command again: it continues
-            try:
-                out.mkdir(parents=True, exist_ok=True)
-            except OSError as exc:
-                from .rundir.writer import _os_failure
-
-                raise _os_failure(out, exc) from None
-            if design is not None and setup.method == "optuna" and resume is None:
-                typer.echo("the spec's own design is trial 0: " + ", ".join(
+        def on_plan(setup, design, resumed):
+            on_plan.setup = setup
+            if design is not None and setup.method == "optuna" and not resumed:
+                typer.echo("the spec's own design is candidate 0: " + ", ".join(
                     f"{k}={v}" for k, v in design.items()), err=True)
-        executor = executors.start_local(executor_kind, workers, scheduler)
-        total = setup.trials if setup.method == "optuna" else None
-        with _Progress(total or 1, total is not None, "trials") as progress:
-            result = tn.tune(setup, out, executor, progress=progress.set if progress.bar
-                             else None, resume=resume is not None, spec_values=design)
-        executor.close()
-        executor = None
+            progress.set(0, setup.trials if setup.method == "optuna" else 1)
+
+        with _Progress(trials, method == "optuna", "candidates") as progress:
+            result = api.tune(spec, space or [], objectives=objective, constraints=constraint
+                              or [], method=method, trials=trials, seed=seed,
+                              stages=stage or [], fixed=override or [],
+                              prune_above=prune_above,
+                              map_keys=(map_keys or "").split(","), out=out, resume=resume,
+                              executor=_workers(executor_kind, workers, scheduler),
+                              progress=progress.set if progress.bar else None,
+                              on_plan=on_plan)
     except tn.TuneInterrupted as stop:
         from .interrupts import ignore
 
         ignore()
-        _stopped(stop.status, f"{stop.done} trial(s) completed and in {stop.out}/trials.csv",
-                 f"ilcbench tune --resume {stop.out}")
+        _stopped(stop.status, f"{stop.done} candidate(s) completed and in "
+                 f"{stop.out}/trials.csv", f"ilcbench tune --resume {stop.out}")
     except BaseException as exc:  # noqa: BLE001
-        _give_up(executor, exc)
-    typer.echo(_tune_summary(setup, result))
-    if result.get("plot_error"):
-        _warn([f"the tuning figures failed: {result['plot_error']}"])
-    raise typer.Exit(0 if result["best"] else 1)
+        _fail(exc)
+    typer.echo(_tune_summary(result.setup, result))
+    if result.plot_error:
+        _warn([f"the tuning figures failed: {result.plot_error}"])
+    raise typer.Exit(result.exit_code)
 
 
 def _tune_summary(setup, result) -> str:
@@ -487,10 +436,10 @@ def _tune_summary(setup, result) -> str:
                          zip(setup.objective_list, ev.values, strict=True))
 
     lines = []
-    evs = result["evaluations"]
-    if setup.method == "stepwise" and result["path"]:
+    evs = result.evaluations
+    if setup.method == "stepwise" and result.steps:
         lines.append("step  decision")
-        for n, st in enumerate(result["path"]):
+        for n, st in enumerate(result.steps):
             s = st.ev.summary
             lines.append(f"{n:>4}  {st.decision}  [e0 {_g(s.get('e0'))}, e_final "
                          f"{_g(s.get('e_final'))}, peak_ratio {_g(s.get('peak_ratio'))}, "
@@ -500,23 +449,25 @@ def _tune_summary(setup, result) -> str:
         key = ev.status if ev.status != "completed" else ("feasible" if ev.feasible
                                                           else "infeasible")
         states[key] = states.get(key, 0) + 1
-    lines.append(f"{len(evs)} trial(s): " + ", ".join(f"{v} {k}" for k, v in states.items()))
-    best, ref = result["best"], result["reference"]
+    lines.append(f"{len(evs)} candidate(s): " + ", ".join(f"{v} {k}"
+                                                        for k, v in states.items()))
+    best, ref = result.best_evaluations, result.reference
     if not best:
         lines.append("no feasible design found")
         failed = next((ev for ev in evs if ev.status == "failed"), None)
         if failed is not None:
-            lines.append(f"first failure (trial {failed.number}): "
+            lines.append(f"first failure (candidate {failed.number}): "
                          f"{failed.summary.get('error') or 'see its run directory'}")
     for ev in best[:5]:
-        lines.append(f"best: trial {ev.number}: {design(ev)}: {scores(ev)}")
+        lines.append(f"best: candidate {ev.number}: {design(ev)}: {scores(ev)}")
     if ref is not None and best:
         gain = ", ".join(f"{q.text} {r:.4g} -> {b:.4g}" for q, r, b in zip(
             setup.objective_list, ref.values, best[0].values, strict=True))
-        lines.append(f"the spec's design (trial {ref.number}): {design(ref)}: {scores(ref)}"
+        lines.append(f"the spec's design (candidate {ref.number}): {design(ref)}: "
+                     f"{scores(ref)}"
                      f"{'' if ref.feasible else ' (infeasible)'}; best vs it: {gain}")
-    lines.append(f"tuning directory: {result['out']}" + (
-        f" (best.yaml: ilcbench run {result['out']}/best.yaml)" if best else ""))
+    lines.append(f"tuning directory: {result.path}" + (
+        f" (best.yaml: ilcbench run {result.path}/best.yaml)" if best else ""))
     return "\n".join(lines)
 
 

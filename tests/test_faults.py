@@ -317,7 +317,7 @@ def test_sweeping_the_seed_uses_it(tmp_path):
     from ilcbench.campaign import sweep as sw
 
     p = sw.plan(config("wang_anticipatory_noisy"), ["seed=1,2"], ["iterations=3"], False)
-    rows = sw.run_sweep(p, tmp_path / "s", workers=1)["results"]
+    rows = sw.run_sweep(p, tmp_path / "s", workers=1).rows
     alone = api.simulate(config("wang_anticipatory_noisy"), ["iterations=3", "seed=2"],
                          keep=False)
     assert [r["seed"] for r in rows] == [1, 2]

@@ -341,10 +341,10 @@ def test_the_new_laws_sweep_and_tune_like_the_papers(tmp_path):
     p = sw.plan(config("learning_transient_q"), ["law.filter.cutoff=1.5,2.0"],
                 ["iterations=30", "storage.trajectories=none"])
     out = sw.run_sweep(p, tmp_path / "s", executor=executors.Inline())
-    assert [r["status"] for r in out["results"]] == ["completed", "completed"]
+    assert [r["status"] for r in out.rows] == ["completed", "completed"]
     setup = tn.Setup(base_text=config("learning_transient_q").read_text(),
                      base_name="lt", base_dir=str(config("learning_transient_q").parent),
                      overrides=["iterations=30", "storage.trajectories=none"],
                      space=["law.filter.cutoff=1:3"], trials=4, seed=0)
     result = tn.tune(setup, tmp_path / "t", executors.Inline())
-    assert result["best"] and result["reference"].params == {"law.filter.cutoff": 2.0}
+    assert result.best_evaluations and result.reference.params == {"law.filter.cutoff": 2.0}

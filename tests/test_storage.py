@@ -98,7 +98,7 @@ def test_replicates_aggregate_independent_noise_seeds(tmp_path):
                 ["iterations=4"], False, replicates=5)
     assert len(p.combos) == 10 and len(set(p.seeds)) == 10
     result = sw.run_sweep(p, tmp_path / "s", workers=1)
-    rows = result["results"]
+    rows = result.rows
     assert [r["replicate"] for r in rows] == [0, 1, 2, 3, 4] * 2
     with open(tmp_path / "s" / "replicates.csv") as fh:
         table = list(csv.DictReader(fh))

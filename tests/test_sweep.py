@@ -90,9 +90,9 @@ def test_a_combination_failing_at_run_time_is_a_row_and_exit_1(tmp_path, monkeyp
     p = sw.plan(config("linear_discrete"), ["law.gains.L=1,-1"],
                 ["law.kind=_plugins:FailsWhenNegative", "iterations=2"], False)
     result = sw.run_sweep(p, tmp_path / "f", workers=1)
-    assert [r["status"] for r in result["results"]] == ["completed", "failed"]
-    assert "cannot learn with a negative gain" in result["results"][1]["error"]
-    assert result["failed"] == 1
+    assert [r["status"] for r in result.rows] == ["completed", "failed"]
+    assert "cannot learn with a negative gain" in result.rows[1]["error"]
+    assert result.failed == 1
 
 
 def test_diverged_combination_is_a_result_not_a_failure(tmp_path):
@@ -224,7 +224,7 @@ def test_a_dask_worker_killed_mid_sweep_is_retried(tmp_path):
         killer.join(timeout=5)
     finally:
         dask.close()
-    assert result["failed"] == 0 and len(result["results"]) == 8
+    assert result.failed == 0 and len(result.rows) == 8
     assert _table(tmp_path / "storm") == _table(tmp_path / "calm")
 
 

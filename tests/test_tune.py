@@ -94,11 +94,11 @@ def test_stepwise_retraces_delchevs_path(tmp_path):
         stages=["feedback.kp,feedback.kv: e0<=0.061",
                 "law.gains.lp,law.gains.lv: e_final<=1e-5, monotone; peak_ratio<=1"])
     result = tn.tune(setup, tmp_path / "t", executors.make("local", 2))
-    assert result["design"] == {"feedback.kp": 1, "feedback.kv": 8.0, "law.gains.lp": 2.0,
+    assert result.design == {"feedback.kp": 1, "feedback.kv": 8.0, "law.gains.lp": 2.0,
                                 "law.gains.lv": 2.0}
-    raised = [st.key for st in result["path"] if st.key]
+    raised = [st.key for st in result.steps if st.key]
     assert raised == ["feedback.kp", "feedback.kv", "law.gains.lp", "law.gains.lv"]
-    by = {json.dumps(e.params, sort_keys=True): e for e in result["evaluations"]}
+    by = {json.dumps(e.params, sort_keys=True): e for e in result.evaluations}
 
     def ev(kp, kv, lp, lv):
         return by[json.dumps({"feedback.kp": kp, "feedback.kv": kv, "law.gains.lp": lp,
@@ -135,9 +135,9 @@ def test_optuna_study_is_reproducible_and_beats_the_spec_design(tmp_path):
     for name in ("a", "b"):
         result = tn.tune(_optuna_setup(), tmp_path / name, executors.Inline())
         runs.append(pd.read_csv(tmp_path / name / "trials.csv"))
-        assert result["reference"] is not None and result["reference"].number == 0
-        assert result["reference"].params == {"law.gains.L": 3.0}     # the spec's own L
-        assert result["best"][0].values[0] <= result["reference"].values[0]
+        assert result.reference is not None and result.reference.number == 0
+        assert result.reference.params == {"law.gains.L": 3.0}     # the spec's own L
+        assert result.best_evaluations[0].values[0] <= result.reference.values[0]
     cols = ["trial", "law.gains.L", "e_final", "state"]
     pd.testing.assert_frame_equal(runs[0][cols], runs[1][cols])
     table, best = runs[0], json.loads((tmp_path / "a" / "best.json").read_text())
@@ -171,7 +171,7 @@ def test_constraints_mark_infeasible_trials_and_the_map(tmp_path):
     result = tn.tune(setup, tmp_path / "c", executors.Inline())
     table = pd.read_csv(tmp_path / "c" / "trials.csv")
     assert (table["feasible"] == (table["violation e_final<=1e-3"] <= 0)).all()
-    assert all(e.feasible for e in result["best"])
+    assert all(e.feasible for e in result.best_evaluations)
     assert (tmp_path / "c" / "plots" / "map.png").exists()
     assert (tmp_path / "c" / "plots" / "contour.png").exists()
 
@@ -181,7 +181,7 @@ def test_several_objectives_give_a_pareto_front(tmp_path):
 
     setup = _optuna_setup(objectives=["e_final", "e_peak"], trials=8)
     result = tn.tune(setup, tmp_path / "m", executors.Inline())
-    front = result["best"]
+    front = result.best_evaluations
     assert front
     for a in front:          # no member of the front dominates another
         for b in front:
@@ -238,7 +238,8 @@ def test_a_killed_study_resumes_to_the_same_number_of_trials_without_duplicates(
 
     study = optuna.load_study(study_name=tn.STUDY, storage=optuna.storages.JournalStorage(
         optuna.storages.journal.JournalFileBackend(str(out / "study.log"))))
-    counted = [t for t in study.trials if t.state.is_finished() and not t.user_attrs.get("lost")]
+    lost = set(study.user_attrs.get("lost", []))
+    counted = [t for t in study.trials if t.state.is_finished() and t.number not in lost]
     assert len(counted) == 40
     assert len(table) == len({t.number for t in counted})
     assert not list((out / "trials").glob(".tmp-*"))
@@ -265,7 +266,7 @@ def test_the_tune_command_prints_the_best_design(tmp_path):
     r = cli("tune", LINEAR, "law.gains.L=1:9", "--set", "iterations=10", "--trials", "6",
             "--workers", "1", "--out", tmp_path / "t")
     assert r.returncode == 0, r.stderr
-    assert "best: trial" in r.stdout and "the spec's design (trial 0)" in r.stdout
+    assert "best: candidate" in r.stdout and "the spec's design (candidate 0)" in r.stdout
     again = cli("tune", LINEAR, "law.gains.L=1:9", "--set", "iterations=10", "--trials", "8",
                 "--workers", "1", "--out", tmp_path / "t")      # the same command: continues
     assert again.returncode == 0, again.stderr

@@ -86,12 +86,12 @@ def _warm(worker: bool = True) -> None:
     import h5py  # noqa: F401 - each of these cost a worker's first run 30 ms
     import numpy as np
 
-    from .. import api
+    from .. import runner
     from ..jit import call
     from ..rundir import writer as storage  # noqa: F401
     from ..simulation.engine import error_stats
 
-    api._versions(), api._git_info()      # every run's meta.json names them (cached)
+    runner._versions(), runner._git_info()   # every run's meta.json names them (cached)
 
     args = (np.zeros((1, 1)), np.zeros(1, dtype=np.int64), np.empty(4))
     if worker:

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import re
 import shutil
 import time
@@ -36,6 +35,8 @@ from pathlib import Path
 import yaml
 
 from ..errors import SpecError, UsageError
+from ..interrupts import Terminated
+from ..rundir import layout
 
 FUNCTION = re.compile(r"^\s*(linspace|logspace|range)\s*\((.*)\)\s*$")
 RESULT_COLUMNS = ("seed", "e0", "e_final", "e_peak", "peak_ratio", "monotone",
@@ -194,32 +195,75 @@ class Plan:
         return "replicate" if self.replicates > 1 else ("seed" if "seed" in self.grid else None)
 
 
+@dataclass
+class BaseSpec:
+    """A base spec with its fixed overrides, parsed once; a design (values of some keys) is
+    resolved against it by the rules every campaign shares: its seed derives from the base
+    seed and its own values (:func:`combination_seed`), and a run keeps the first and last
+    trajectories unless the spec or the design says otherwise (a campaign's tables and
+    figures need the metrics only)."""
+
+    text: str                       # the base spec file's text (copied into the campaign)
+    name: str                       # where it came from (for people; never read again)
+    dir: Path                       # relative file references in it resolve here
+    overrides: list[str]
+    data: dict
+    source: object
+
+    @classmethod
+    def read(cls, spec_path=None, overrides=(), text: str | None = None,
+             base_dir: Path | None = None) -> BaseSpec:
+        from ..spec.load import apply_overrides, parse_yaml, read_spec_file
+
+        overrides = list(overrides or [])
+        if text is None:
+            data, source = read_spec_file(spec_path)
+            text = Path(spec_path).read_text(encoding="utf-8")
+            source.base_dir = Path(spec_path).resolve().parent
+            name = str(spec_path)
+        else:
+            name = str(spec_path or layout.BASE)
+            data, source = parse_yaml(text, name)
+            source.base_dir = Path(base_dir or ".")
+        data = apply_overrides(data, overrides, source)
+        return cls(text, name, Path(source.base_dir).resolve(), overrides, data, source)
+
+    def keep_first_last(self, keys) -> None:
+        """The campaign's storage default, unless the spec or a swept key chooses one."""
+        if "storage" not in self.data and not any(k.startswith("storage") for k in keys):
+            self.data["storage"] = {"trajectories": "first_last"}
+
+    @property
+    def seed(self) -> int:
+        raw = self.data.get("seed", 0)
+        return raw if isinstance(raw, int) and raw >= 0 else 0
+
+    def seed_for(self, values: dict) -> int:
+        return values["seed"] if "seed" in values else combination_seed(self.seed, values)
+
+    def resolve(self, values: dict, seed: int):
+        """The built experiment of a design (SpecError with its problems)."""
+        from ..simulation.experiment import build
+        from ..spec.load import apply_overrides, validate
+
+        src = self.source
+        src = type(src)(src.name, dict(src.lines), dict(src.overrides), src.base_dir)
+        texts = [f"{k}={json.dumps(v)}" for k, v in values.items() if k not in NOT_SPEC]
+        data = apply_overrides(self.data, texts + [f"seed={json.dumps(seed)}"], src)
+        return build(validate(data, src), src)
+
+
 def plan(spec_path=None, assignments: list[str] | None = None,
          overrides: list[str] | None = None, zipped: bool = False,
          grid: dict[str, list] | None = None, base_text: str | None = None,
          base_dir: Path | None = None, replicates: int = 1) -> Plan:
     """The combinations a sweep will run: ``grid``, else CLI assignments, else the spec's
     ``sweep:`` section. Every combination is validated and built (all problems at once)."""
-    from ..simulation.experiment import build
-    from ..spec.load import apply_overrides, parse_yaml, read_spec_file, validate
-
-    overrides = list(overrides or [])
-    if base_text is None:
-        data, source = read_spec_file(spec_path)
-        base_text = Path(spec_path).read_text(encoding="utf-8")
-        base_dir = Path(spec_path).resolve().parent
-        base_name = str(spec_path)
-    else:
-        base_name = str(spec_path or "base.yaml")
-        data, source = parse_yaml(base_text, base_name)
-        source.base_dir = Path(base_dir or ".")
-    data = apply_overrides(data, overrides, source)
-    grid = dict(grid) if grid else parse_assignments(assignments or [])
-    if "storage" not in data and not any(k.startswith("storage") for k in grid):
-        # a sweep keeps the first and last trajectories of each run unless told otherwise:
-        # its curves and heat maps need the metrics only
-        data["storage"] = {"trajectories": "first_last"}
-    section = data.get("sweep") if isinstance(data.get("sweep"), dict) else None
+    base = BaseSpec.read(spec_path, overrides, base_text, base_dir)
+    grid = {k: parse_values(v) for k, v in grid.items()} if grid else \
+        parse_assignments(assignments or [])
+    base.keep_first_last(grid)
+    section = base.data.get("sweep") if isinstance(base.data.get("sweep"), dict) else None
     if not grid and section:
         grid = {k: parse_values(v) for k, v in (section.get("grid") or {}).items()}
         zipped = zipped or bool(section.get("zip"))
@@ -234,8 +278,6 @@ def plan(spec_path=None, assignments: list[str] | None = None,
             raise UsageError(f"{len(combos)} combinations x {replicates} replicates; a sweep "
                              f"may have at most {MAX_COMBINATIONS} runs")
         combos = [c | {"replicate": r} for c in combos for r in range(replicates)]
-    raw_seed = data.get("seed", 0)
-    base_seed = raw_seed if isinstance(raw_seed, int) and raw_seed >= 0 else 0
     seeds, specs, problems, warnings = [], [], [], []
     failing = 0
     for n, combo in enumerate(combos):
@@ -243,14 +285,10 @@ def plan(spec_path=None, assignments: list[str] | None = None,
             problems.append(f"(and the other {len(combos) - n} combination(s) were not checked: "
                             f"{failing} had failed already)")
             break
-        seed = combo["seed"] if "seed" in combo else combination_seed(base_seed, combo)
+        seed = base.seed_for(combo)
         seeds.append(seed)
-        texts = [f"{k}={json.dumps(v)}" for k, v in combo.items() if k not in NOT_SPEC]
         try:
-            src = type(source)(source.name, dict(source.lines), dict(source.overrides),
-                               source.base_dir)
-            d = apply_overrides(data, texts + [f"seed={json.dumps(seed)}"], src)
-            exp = build(validate(d, src), src)
+            exp = base.resolve(combo, seed)
             specs.append(exp.spec.to_dict())
             warnings += [w for w in exp.warnings if w not in warnings]
         except SpecError as exc:
@@ -258,99 +296,104 @@ def plan(spec_path=None, assignments: list[str] | None = None,
             problems += [m for m in exc.problems if m not in problems]
     if problems:
         raise SpecError(problems)
-    return Plan(base_text, base_name, Path(source.base_dir).resolve(), overrides, grid, zipped,
+    return Plan(base.text, base.name, base.dir, base.overrides, grid, zipped,
                 combos, seeds, specs, specs[0]["name"], warnings, replicates)
 
 
-def _run_one(args) -> dict:
-    """Worker: one combination into its run directory (written beside it, then renamed into
-    place: it appears whole, once); never raises for a failing run."""
-    spec_data, final, plots = args
-    from .. import api
-    from ..interrupts import Terminated
-
-    final = Path(final)
-    tmp = final.with_name(f".tmp-{final.name}-{os.getpid()}")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    try:
-        result = api.run(spec_data, [], out=tmp, plots=plots, argv=["ilcbench sweep"])
-        summary = dict(result.summary)
-        summary["error"] = result.message if result.status == "failed" else ""
-        summary["max_errors"] = [float(v) for v in result.max_errors]   # for tune's objectives
-    except (KeyboardInterrupt, Terminated):
-        raise
-    except Exception as exc:  # a combination that raises is a result, not a sweep failure
-        summary = {"status": "failed", "error": f"{type(exc).__name__}: {exc}"}
-    if summary.get("status") == "interrupted":    # left as .tmp-*: resume runs it again
-        raise KeyboardInterrupt
-    if summary.get("status") == "terminated":
-        raise Terminated()
-    try:
-        os.rename(tmp, final)              # atomic; fails if a duplicate got there first
-    except OSError:
-        shutil.rmtree(tmp, ignore_errors=True)
-    return summary
-
-
-def completed_summary(run_dir: Path) -> dict | None:
-    """The summary of a run directory that ended (completed, diverged or failed); None for
-    one that did not, or whose meta.json or summary.json is missing or damaged: it is run
-    again."""
-    try:
-        meta = json.loads((run_dir / "meta.json").read_text())
-        summary = json.loads((run_dir / "summary.json").read_text())
-    except (OSError, ValueError):
-        return None
-    ended = isinstance(meta, dict) and meta.get("status") in ("completed", "diverged", "failed")
-    return summary if ended and isinstance(summary, dict) else None
+def sweep_info(p: Plan) -> dict:
+    """What sweep.yaml holds: the grid, the fixed overrides, how they combine."""
+    return {"spec": p.base_name, "base_dir": str(p.base_dir), "overrides": p.base_overrides,
+            "grid": p.grid, "zip": p.zipped, "replicates": p.replicates,
+            "combinations": len(p.combos)}
 
 
 def write_sweep_files(out: Path, p: Plan) -> None:
-    from ..rundir import writer as storage
+    from ..rundir.writer import write_atomic
 
-    storage.write_atomic(out / "base.yaml", p.base_text)
-    storage.write_atomic(out / "sweep.yaml", yaml.safe_dump({
-        "spec": p.base_name, "base_dir": str(p.base_dir), "overrides": p.base_overrides,
-        "grid": p.grid, "zip": p.zipped, "replicates": p.replicates,
-        "combinations": len(p.combos)}, sort_keys=False))
+    write_atomic(out / layout.BASE, p.base_text)
+    write_atomic(out / layout.SWEEP, yaml.safe_dump(sweep_info(p), sort_keys=False))
 
 
 def plan_resume(out: Path) -> Plan:
     """The plan of the sweep in ``out``, from its own files only."""
     out = Path(out)
-    if not (out / "sweep.yaml").exists() or not (out / "base.yaml").exists():
+    if not (out / layout.SWEEP).exists() or not (out / layout.BASE).exists():
         raise UsageError(f"--resume {out}: not a sweep directory (no sweep.yaml and "
                          f"base.yaml there)")
-    from ..rundir.writer import EnvironmentFailure
+    from ..errors import EnvironmentFailure
 
     try:
-        info = yaml.safe_load((out / "sweep.yaml").read_text())
-        base = (out / "base.yaml").read_text()
-    except (OSError, yaml.YAMLError) as exc:
-        raise EnvironmentFailure(f"{out}/sweep.yaml: damaged ({exc})") from None
+        info = yaml.safe_load((out / layout.SWEEP).read_text())
+        base = (out / layout.BASE).read_text()
+        if not isinstance(info, dict) or not isinstance(info.get("grid"), dict):
+            raise ValueError("not a sweep's grid")
+    except (OSError, UnicodeDecodeError, yaml.YAMLError, ValueError) as exc:
+        raise EnvironmentFailure(f"{out}/{layout.SWEEP}: damaged ({exc}); the completed "
+                                 f"runs are in {out}/{layout.RUNS}") from None
     return plan(info.get("spec"), [], info.get("overrides") or [], bool(info.get("zip")),
                 grid=info["grid"], base_text=base, base_dir=Path(info.get("base_dir", out)),
                 replicates=int(info.get("replicates") or 1))
 
 
+def plan_for(spec=None, grid=None, fixed=(), zipped: bool = False, replicates: int = 1,
+             resume: Path | None = None) -> Plan:
+    """The plan of a new sweep (``spec`` and ``grid``: a dict of values or value texts, or
+    ``KEY=VALUES`` strings), or, with ``resume``, of the sweep in that directory, which
+    then takes nothing else."""
+    if resume is not None:
+        if grid or fixed:
+            raise UsageError("--resume takes the grid from the sweep directory; give no "
+                             "KEY=VALUES or --set with it")
+        return plan_resume(resume)
+    if spec is None:
+        raise UsageError("give a SPEC (or --resume DIR)")
+    if isinstance(grid, dict):
+        return plan(spec, [], list(fixed), zipped, grid=grid, replicates=replicates)
+    return plan(spec, list(grid or []), list(fixed), zipped, replicates=replicates)
+
+
+def campaign_directory(out: Path | None, name: str, kind: str, resume: Path | None = None,
+                       root: Path | str = "results") -> Path:
+    """Where a campaign goes: ``resume`` itself; ``out`` as given (it must not exist or be
+    empty); else a new ``root/<name>/<kind>-<UTC time>`` claimed atomically."""
+    import datetime as dt
+
+    from ..rundir.writer import _os_failure, new_directory
+
+    if resume is not None:
+        return Path(resume)
+    try:
+        if out is None:
+            stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
+            return new_directory(Path(root) / name, f"{kind}-{stamp}")
+        out = Path(out)
+        if out.exists() and (not out.is_dir() or any(out.iterdir())):
+            raise UsageError(f"--out {out}: exists and is not an empty directory; use "
+                             f"--resume {out} to finish an interrupted {kind}")
+        out.mkdir(parents=True, exist_ok=True)
+        return out
+    except OSError as exc:
+        raise _os_failure(out or root, exc) from None
+
+
 class SweepInterrupted(Exception):
-    def __init__(self, status: str, result: dict):
+    """Ctrl-C or SIGTERM stopped the sweep; ``result`` holds every completed combination."""
+
+    def __init__(self, status: str, result):
+        super().__init__(status)
         self.status, self.result = status, result
 
 
 def run_sweep(p: Plan, out: Path, workers: int | None = None, resume: bool = False,
-              progress=None, plots: bool = False, executor=None) -> dict:
-    """Run (or finish) a sweep on ``executor`` (default: local worker processes); return
-    {'results': rows, 'failed': n, 'path': out, 'status': 'completed'}. Ctrl-C or SIGTERM
-    raise :class:`SweepInterrupted` once the completed rows are written."""
-    import signal
-
-    from ..interrupts import Terminated, signals_as_flag
-    from . import executors
+              progress=None, plots: bool = False, executor=None):
+    """Run (or finish) a sweep on ``executor`` (default: local worker processes) into
+    ``out``; a :class:`~ilcbench.campaign.results.SweepResult`. Ctrl-C or SIGTERM raise
+    :class:`SweepInterrupted` once the completed rows are written."""
+    from .batch import Batch, Job, completed_summary, remove_stale, stopped_status
+    from .results import SweepResult
 
     out = Path(out)
-    runs = out / "runs"
+    runs = out / layout.RUNS
     if not resume:
         out.mkdir(parents=True, exist_ok=True)
         write_sweep_files(out, p)
@@ -364,69 +407,47 @@ def run_sweep(p: Plan, out: Path, workers: int | None = None, resume: bool = Fal
             continue
         if run_dir.exists():
             shutil.rmtree(run_dir)
-        jobs.append((index, combo, (p.specs[index], str(run_dir), plots)))
-    for stale in runs.glob(".tmp-*"):           # runs cut short by an interrupt or a kill
-        shutil.rmtree(stale, ignore_errors=True)
-    own = executor is None
-    state = {"done": len(rows), "written": time.perf_counter()}
+        jobs.append(Job(index, p.specs[index], run_dir, plots))
+    remove_stale(runs)
+    state = {"written": time.perf_counter()}
 
-    def completed(index, combo, summary, run_dir):
-        rows[index] = _row(index, combo, p.seeds[index], summary, run_dir)
-        state["done"] += 1
+    def completed(job, summary):
+        rows[job.key] = _row(job.key, p.combos[job.key], p.seeds[job.key], summary, job.run_dir)
         if progress:
-            progress(state["done"], len(p.combos))
+            progress(len(rows), len(p.combos))
         if time.perf_counter() - state["written"] > 1.0:
             write_results(out, [rows[i] for i in sorted(rows)])
             state["written"] = time.perf_counter()
 
     if progress:
-        progress(state["done"], len(p.combos))
+        progress(len(rows), len(p.combos))
     status = "completed"
-    try:
-        if jobs:
-            executor = executor or executors.make("local", workers, jobs=len(jobs))
-            inline = isinstance(executor, executors.Inline)
-            with signals_as_flag(active=not inline) as stop:
-                try:
-                    futures = {executor.submit(_run_one, args): (index, combo, Path(args[1]))
-                               for index, combo, args in jobs}
-                    pending = set(futures)
-                    while pending and not stop:
-                        done, pending = executor.wait(pending, timeout=0.2)
-                        for future in done:
-                            index, combo, run_dir = futures[future]
-                            try:
-                                summary = executor.result(future)
-                            except (KeyboardInterrupt, Terminated):
-                                raise
-                            except Exception as exc:   # the backend gave up on it
-                                summary = {"status": "failed",
-                                           "error": f"{type(exc).__name__}: {exc}"}
-                            completed(index, combo, summary, run_dir)
-                except BaseException:
-                    executor.stop()
-                    raise
-                if stop:
-                    executor.stop()
-                    raise KeyboardInterrupt if stop[0] == signal.SIGINT else Terminated()
+    if jobs:
+        from . import executors
+
+        own = executor is None
+        executor = executor or executors.make("local", workers, jobs=len(jobs))
+        batch = Batch(executor)
+        try:
+            with batch:
+                for job, summary in batch.run_all(jobs):
+                    completed(job, summary)
             if own:
                 executor.close()
-    except KeyboardInterrupt:
-        status = "interrupted"
-    except Terminated:
-        status = "terminated"
-    if status != "completed":     # runs that finished while the stop was on its way count
-        for index, combo, args in jobs:
-            summary = None if index in rows else completed_summary(Path(args[1]))
-            if summary is not None:
-                rows[index] = _row(index, combo, p.seeds[index], summary, Path(args[1]))
+        except (KeyboardInterrupt, Terminated) as exc:
+            status = stopped_status(exc)
+            for job, summary in batch.salvage():     # finished while the stop was on its way
+                rows[job.key] = _row(job.key, p.combos[job.key], p.seeds[job.key], summary,
+                                     job.run_dir)
     ordered = [rows[i] for i in sorted(rows)]
     write_results(out, ordered)
     if p.replicate_axis:
         write_replicates(out, ordered, [k for k in p.grid if k not in NOT_SPEC],
                          p.replicate_axis)
-    result = {"results": ordered, "failed": sum(r["status"] == "failed" for r in ordered),
-              "path": out, "status": status}
+    import pandas as pd
+
+    result = SweepResult(out, sweep_info(p), pd.DataFrame(ordered), status)
+    result._rows = ordered
     if status != "completed":
         raise SweepInterrupted(status, result)
     return result
@@ -447,7 +468,7 @@ def _cell(value):
         json.dumps(value)
 
 
-def write_results(out: Path, rows: list[dict], name: str = "results.csv") -> None:
+def write_results(out: Path, rows: list[dict], name: str = layout.RESULTS) -> None:
     """results.csv: integers stay integers, None is an empty cell, floats read back exactly."""
     import csv
     import io
@@ -494,7 +515,7 @@ def write_replicates(out: Path, rows: list[dict], keys: list[str], axis: str) ->
             line |= {f"{metric}_{k}": v for k, v in
                      spread(m.get(metric) for m in members).items()}
         table.append(line)
-    write_results(out, table, "replicates.csv")
+    write_results(out, table, layout.REPLICATES)
 
 
 def dry_run_lines(p: Plan) -> list[str]:

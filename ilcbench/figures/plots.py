@@ -140,9 +140,10 @@ def convergence_figure(result):
     return fig
 
 
-def _save(fig, path: Path, margins: dict | None = None) -> Path:
+def _save(fig, path: Path | None, margins: dict | None = None):
     """Fixed margins for the run figures (tight_layout would draw each figure twice: half of
-    the plotting time); measured layouts elsewhere."""
+    the plotting time); measured layouts elsewhere. ``path`` None: the Figure itself, for a
+    notebook (``SweepResult.plot()``)."""
     import os
 
     import matplotlib.pyplot as plt
@@ -151,6 +152,8 @@ def _save(fig, path: Path, margins: dict | None = None) -> Path:
         fig.tight_layout()
     elif margins != "keep":          # "keep": the figure set its own margins
         fig.subplots_adjust(**margins)
+    if path is None:
+        return fig
     path = Path(path)
     tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
     try:            # renamed into place: an interrupted figure leaves no half a PNG
@@ -269,7 +272,7 @@ def frequency_curve(condition, out_dir: Path, name: str) -> Path:
 
 def sweep_plots(sweep, plot_dir: Path, parallel: bool = False) -> list[Path]:
     """Curve families (Delchev Figs. 6-7) and, for two swept keys, heat maps, from a
-    :class:`~ilcbench.campaign.results.SweepData`; ``parallel``: side by side (see
+    :class:`~ilcbench.campaign.results.SweepResult`; ``parallel``: side by side (see
     :func:`draw_side_by_side`)."""
     plot_dir = Path(plot_dir)
     info, results = sweep.info, sweep.results
@@ -436,6 +439,33 @@ def sweep_heatmap(results, keys, metric, path: Path) -> Path:
 
 
 # --- tuning studies ------------------------------------------------------------------------
+
+
+def tune_history(study):
+    """Each candidate's first objective against its number, infeasible ones hollow, the best
+    so far as a line (a :class:`~ilcbench.campaign.results.TuneResult`); a Figure."""
+    import numpy as np
+
+    plt = _plt()
+    table = study.table
+    objective = study.setup.objective_list[0].text
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    if len(table) and objective in table:
+        n = table["trial"].to_numpy()
+        v = table[objective].astype(float).to_numpy()
+        ok = np.isfinite(v) & (v > 0)
+        feasible = table["feasible"].astype(str).eq("True").to_numpy()
+        ax.semilogy(n[ok & feasible], v[ok & feasible], "o", ms=4, label="feasible")
+        ax.semilogy(n[ok & ~feasible], v[ok & ~feasible], "o", ms=4, mfc="none",
+                    label="infeasible")
+        best = np.where(ok & feasible, v, np.inf)
+        if np.isfinite(best).any():
+            ax.step(n, np.minimum.accumulate(best), where="post", lw=1.2, label="best so far")
+        ax.legend(fontsize=7)
+    ax.set_xlabel("candidate")
+    ax.set_ylabel(objective)
+    ax.set_title(f"{Path(str(study.path)).name}: {study.setup.method}", fontsize=8)
+    return _save(fig, None)
 
 
 def tune_plots(out: Path, setup, evaluations, best, reference, path=None,

@@ -1,0 +1,183 @@
+"""One experiment, in memory (:func:`simulate`) or streamed into a run directory
+(:func:`run`): what ``ilcbench run``, every campaign's worker and a machine session's
+rehearsal call. :mod:`ilcbench.api` presents these to users; they live here, below the
+campaigns, so that a worker needs no more than this.
+"""
+
+from __future__ import annotations
+
+import functools
+import platform
+import subprocess
+import sys
+import time
+from importlib import metadata
+from pathlib import Path
+
+from .version import __version__
+
+
+def _load(spec, overrides):
+    from .spec.load import load, load_data
+    from .spec.model import Spec
+
+    if isinstance(spec, Spec):
+        spec = spec.to_dict()
+    if isinstance(spec, dict):
+        return load_data(spec, name=str(spec.get("name", "spec")), overrides=overrides)
+    return load(spec, overrides)
+
+
+def prepare(spec, overrides: list[str] | None = None):
+    """Load, validate and build: the :class:`~ilcbench.simulation.experiment.Experiment`
+    (its ``spec`` is the resolved one). SpecError lists every problem."""
+    from .simulation.experiment import build
+
+    return build(*_load(spec, overrides or []))
+
+
+def _timed_condition(exp):
+    """The condition and the seconds it took; an analysis failure never costs the run."""
+    t0 = time.perf_counter()
+    try:
+        condition = exp.condition()
+    except Exception as exc:  # noqa: BLE001 - reported as the condition's reason
+        from .analysis import Condition
+
+        condition = Condition.not_applicable(f"the analysis failed: {type(exc).__name__}: "
+                                             f"{exc}")
+    return condition, time.perf_counter() - t0
+
+
+def simulate(spec, overrides: list[str] | None = None, progress=None, keep: bool = True):
+    """Run an experiment in memory and write nothing: a :class:`~ilcbench.result.Result`
+    with metrics, summary, condition and (``keep``) every iteration's trajectories."""
+    from .rundir.reader import channel_info
+    from .simulation.loop import TrajectoryKeeper, run_loop
+
+    exp = prepare(spec, overrides)
+    condition, seconds = _timed_condition(exp)
+    result = run_loop(exp, [TrajectoryKeeper()] if keep else [], progress=progress,
+                      condition=condition, timings={"condition_s": seconds})
+    result.info = channel_info(exp)
+    return result
+
+
+def run(spec, overrides: list[str] | None = None, out: str | Path | None = None,
+        argv: list[str] | None = None, progress=None, results_root: str | Path = "results",
+        plots: bool = True, experiment=None, figures=None):
+    """Run one experiment, streaming it into a run directory (``out``, or a new one under
+    ``results_root``); return its :class:`~ilcbench.result.Result` (``result.path``).
+    ``experiment``: the already built spec + overrides (the CLI builds it once, to show its
+    warnings first). ``figures``: who draws them (the CLI's
+    :class:`~ilcbench.figures.helper.FigureHelper`); this process by default."""
+    from .rundir import writer as storage
+    from .rundir.reader import channel_info
+    from .simulation.loop import run_loop
+
+    exp = experiment if experiment is not None else prepare(spec, overrides)
+    spec_yaml = exp.spec.to_yaml()
+    run_dir = storage.make_run_dir(out, exp.spec.name, spec_yaml, results_root)
+    try:
+        exp.warnings += storage.check_space(run_dir, exp)
+    except BaseException:
+        _remove_if_empty(run_dir)
+        raise
+    condition, seconds = _timed_condition(exp)
+    writer = storage.RunWriter(run_dir, run_metadata(argv, exp.spec, spec), spec_yaml,
+                               condition, header=_spec_header(spec, overrides))
+    result = run_loop(exp, [writer], progress=progress, condition=condition,
+                      timings={"condition_s": seconds})
+    result.info = channel_info(exp)
+    if plots and len(result.max_errors):
+        t0 = time.perf_counter()
+        try:
+            if figures is not None:
+                figures.run_figures(run_dir)
+            else:
+                from .figures.plots import draw_run_plots
+
+                draw_run_plots(result, run_dir / "plots")
+        except KeyboardInterrupt:
+            result.status = "interrupted"
+            result.message = "interrupted while drawing the figures; every iteration is kept"
+        except Exception as exc:  # noqa: BLE001 - a figure never costs the run
+            result.warnings.append(f"the figures failed: {type(exc).__name__}: {exc}")
+        result.timings["plot_s"] = time.perf_counter() - t0
+        _finalise_plots(writer, result)
+    return result
+
+
+def _remove_if_empty(run_dir: Path) -> None:
+    """A run refused before it started leaves no directory behind."""
+    try:
+        (run_dir / "plots").rmdir()
+        run_dir.rmdir()
+    except OSError:
+        pass
+
+
+def _finalise_plots(writer, result) -> None:
+    from .interrupts import deferred_signals
+
+    with deferred_signals(reraise=False):
+        try:
+            writer.update_meta(status=result.status, message=result.message,
+                               timings=result.timings, warnings=result.warnings)
+            if result.summary.get("status") != result.status:
+                result.summary["status"] = result.status
+                from .rundir.writer import write_json
+
+                write_json(writer.dir / "summary.json", result.summary)
+        except OSError as exc:
+            result.warnings.append(f"could not record the figures' timing: {exc}")
+
+
+def _spec_header(spec, overrides) -> str:
+    import json
+
+    source = spec if isinstance(spec, str | Path) else "a spec given as data"
+    lines = [f"# Resolved spec written by ilcbench {__version__} from {json.dumps(str(source))}"]
+    # one comment line per override, JSON-quoted: a newline in a value stays inside the line
+    lines += [f"# override: {json.dumps(str(o))}" for o in overrides or []]
+    lines.append("# `ilcbench run <this file>` reproduces the run bit for bit.\n")
+    return "\n".join(lines) + "\n"
+
+
+@functools.cache
+def _versions() -> dict:
+    versions = {"python": platform.python_version()}
+    for pkg in ("numpy", "scipy", "numba", "llvmlite", "h5py", "pydantic", "pandas",
+                "matplotlib", "pyyaml", "typer"):
+        try:
+            versions[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            pass
+    return versions
+
+
+def run_metadata(argv, spec, source) -> dict:
+    from .rundir.layout import SCHEMA_VERSION
+
+    return {"ilcbench_version": __version__, "versions": _versions(), "git": _git_info(),
+            "argv": list(argv if argv is not None else sys.argv),
+            "spec_file": str(source) if isinstance(source, str | Path) else None,
+            "seed": spec.seed, "platform": platform.platform(), "schema_version": SCHEMA_VERSION}
+
+
+@functools.cache
+def _git_info() -> dict:
+    root = Path(__file__).resolve().parent.parent
+    try:
+        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"],
+                                capture_output=True, text=True, timeout=5)
+        if commit.returncode != 0:
+            return {"commit": None, "dirty": None}
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain",
+                                "--untracked-files=no"], capture_output=True, text=True,
+                               timeout=5)
+        return {"commit": commit.stdout.strip(), "dirty": bool(dirty.stdout.strip())}
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "dirty": None}
+
+
