@@ -91,8 +91,7 @@ def condition_of(exp, **options) -> Condition:
         law_result = exp.law.condition(exp, **options)
         if result is None or law_result.verdict != "not applicable":
             result = law_result
-    if not hasattr(exp.plant, "lifted") and exp.plant.mechanical \
-            and getattr(exp.law, "lifted", False):
+    if not exp.plant.linear and exp.plant.mechanical and exp.law.lifted:
         linear = linearised_numbers(exp)     # the same numbers as a linear plant's, along
         if linear is not None:               # the reference trajectory
             result.details["linearised"] = linear
@@ -210,7 +209,7 @@ def lifted_condition(exp, max_size: int = 3000) -> Condition:
     plant, law = exp.plant, exp.law
     N, h = exp.engine.N, exp.engine.h
     name, equation = "lifted ||(1 - gamma) I - P Q||", "e_{i+1} = (I - PQ) e_i"
-    if not getattr(law, "lifted", False):
+    if not law.lifted:
         return Condition.not_applicable("the lifted check covers laws linear in the error "
                                         "samples (not rate-based laws)", name, equation)
     if N * max(plant.ny, plant.nu) > max_size:
@@ -254,8 +253,9 @@ def lifted_condition(exp, max_size: int = 3000) -> Condition:
         details["frequency"] = {k: v for k, v in freq.items() if k != "curve"}
         details["frequency_curve"] = freq["curve"]
         reason += "; " + freq["summary"]
-    if hasattr(law, "lifted_note"):       # a law's own bound (the gradient law's beta)
-        extra, text = law.lifted_note()
+    note = law.lifted_note()            # a law's own bound (the gradient law's beta)
+    if note is not None:
+        extra, text = note
         details.update(extra)
         reason += "; " + text
     return Condition(name=name, equation=equation, verdict=verdict, value=norm, reason=reason,
@@ -354,8 +354,7 @@ def frequency_test(exp, points: int = 1024) -> dict | None:
     come from the law (``law.frequency`` evaluated on the model's response), G is the plant
     simulated. None where it does not apply."""
     plant, law = exp.plant, exp.law
-    if not hasattr(plant, "frequency_response") or plant.ny != 1 or plant.nu != 1 \
-            or not hasattr(law, "frequency"):
+    if not plant.linear or plant.ny != 1 or plant.nu != 1:
         return None
     h = exp.engine.h
     w = np.linspace(0.0, np.pi / h, points + 1)[1:]

@@ -27,6 +27,7 @@ class Reference:
     title: ClassVar[str] = ""
     npos: int = 1
     memoised: ClassVar[bool] = True     # its values on a grid depend on its spec alone
+    t_range: tuple[float, float] | None = None   # the span a file-based reference covers
 
     def __init__(self, spec, base_dir: Path | None = None, h: float | None = None):
         self.spec = spec

@@ -39,9 +39,9 @@ def keep_signal_handlers():
 
 
 def invoke(*args, codes=(0, 1, 2)):
-    t0 = time.perf_counter()
+    t0 = time.process_time()     # CPU time: a budget that a busy machine does not change
     result = RUNNER.invoke(app, [str(a) for a in args])
-    elapsed = time.perf_counter() - t0
+    elapsed = time.process_time() - t0
     out = result.output
     assert result.exit_code in codes, (args, result.exit_code, out[-800:], result.exception)
     assert "internal error" not in out and "Traceback" not in out, (args, out[-800:])

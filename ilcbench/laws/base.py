@@ -38,6 +38,35 @@ class NonFiniteUpdate(Exception):
 
 
 class Law:
+    """Base class of every learning law.
+
+    An implementer **must** define:
+
+    1. ``kind`` (the registry name), ``title`` and ``equation`` (the paper's update with its
+       equation number), and ``Spec`` (a subclass of :class:`~ilcbench.spec.model.LawSpec`)
+       for the law's own fields (gains, filters, ...);
+    2. ``_update_impl(u, m)``: the drive of the next trial, a float array (N+1,
+       drive_width), from the applied input u and the measured trial m (``m.e``, ``m.edot``,
+       ...). The public ``update`` checks its shape and finiteness and saturates it.
+
+    and **may** define (each declared here, so nothing is probed with ``hasattr``):
+
+    3. ``__init__(spec, plant, grid)`` checks of its own section, raising
+       :class:`~ilcbench.errors.Invalid` located in it; ``bind(exp)`` for what needs the whole
+       experiment (the reference, the model set);
+    4. ``condition(exp)``: its convergence condition (the law owns its theory);
+    5. ``lifted = True`` when the update is linear in the error samples (the lifted check
+       then probes it), ``frequency(G, w)`` -> (Q, L) for the frequency test, and
+       ``lifted_note()`` for a bound of its own beside the lifted norm;
+    6. an on-line part: ``drive_width`` > nu and an ``input_stage`` kernel (Delchev's
+       A^(q(t)) w(t));
+    7. ``probes`` > 0 extra experiments per iteration with ``probe_drive`` and
+       ``take_probe`` (model-free gradient ILC);
+    8. ``uses_rate`` / ``needs_mechanical`` / ``default_interpolation``, and
+       ``condition_inputs`` (the fields its condition reads, so a sweep over the others
+       reuses the memoised condition).
+    """
+
     kind: ClassVar[str]
     Spec: ClassVar[type[LawSpec]] = LawSpec
     title: ClassVar[str] = ""
@@ -115,6 +144,15 @@ class Law:
     def take_probe(self, m) -> None:
         """What the extra experiment measured; the next ``update`` uses it."""
         raise NotImplementedError
+
+    def frequency(self, G: np.ndarray, w: np.ndarray):
+        """(Q, L) on the frequencies w for the plant's response G (SISO), for the test
+        sup |Q (1 - L G)| < 1; None where the law has no such form (the default)."""
+        return None
+
+    def lifted_note(self) -> tuple[dict, str] | None:
+        """A bound of the law's own beside the lifted norm (details, text); None: none."""
+        return None
 
     def condition(self, exp, **options):
         """This law's convergence condition on exp's plant (default: none known)."""

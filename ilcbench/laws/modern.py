@@ -42,7 +42,7 @@ class ModelLaw(Law):
 
     def __init__(self, spec, plant, grid):
         super().__init__(spec, plant, grid)
-        self.linear = hasattr(plant, "lifted")
+        self.linear = plant.linear
         if self.needs_model and not self.linear and not plant.mechanical:
             raise Invalid.at("kind", f"'{self.kind}' needs a model: a linear plant (linear, "
                              f"transfer_function, state_space) or a mechanical one to "

@@ -74,7 +74,7 @@ class ShiftedLaw(Law):
                 "no sufficient condition of the papers applies to this law on a nonlinear "
                 "plant (Wang 2000 section 2.2 for P-type)")
         form = self.condition_form
-        if form == "integral" and getattr(exp.plant, "fixed_integrator", None):
+        if form == "integral" and exp.plant.fixed_integrator:
             form = "euler"
         G = as_gain(getattr(self.spec.gains, self.condition_gain), self.plant.nu,
                     self.plant.ny, self.N + 1, self.condition_gain)

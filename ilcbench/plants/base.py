@@ -149,7 +149,29 @@ def bias_rows(X, p, out):
 
 
 class Plant:
-    """Base class. Subclasses set the class attributes and the kernel functions.
+    """Base class of every plant (as SciPy's ``OdeSolver`` lists what a solver defines).
+
+    An implementer **must** define:
+
+    1. ``kind`` (the registry name), ``title``, ``source``, and ``Spec`` (a subclass of
+       :class:`~ilcbench.spec.model.PlantSpec`) if the section has fields of its own;
+    2. ``PARAMETERS`` (name -> "unit: meaning", in packing order) and ``PARAMETER_SETS``
+       (at least the set the spec's ``actual`` names, e.g. ``standard``);
+    3. ``state_names``, ``input_names``, ``position_names`` and ``layout`` (output channel ->
+       position signal and derivative order);
+    4. the kernel functions, decorated with :func:`ilcbench.jit.kernel`: either
+       ``mechanical = True`` with ``inertia(x, p)`` and ``bias(x, p)`` (A(q) qdd + h = u),
+       or an ``rhs(t, x, u, p, inertia, bias, A, h, out)``.
+
+    and **may** define (each declared here, so nothing is probed with ``hasattr``):
+
+    5. ``time = "discrete"`` (``rhs`` returns x_{k+1}); ``fixed_integrator`` = (method,
+       substeps) for a plant that is itself a discretisation (Wang 1998's Euler link);
+    6. ``units`` (channel -> unit) for tables, figures and ``trials.h5``;
+    7. ``linear = True`` with ``lifted(N, h, which)`` and ``frequency_response(w, h, which)``:
+       the lifted and frequency analyses and the model-based laws then use them;
+    8. ``condition(exp)``: a condition this plant knows better than the law's;
+       ``exogenous(yd)``: a known input besides u; ``_validate_values``: physical checks.
 
     A plant reports problems with its spec section by raising :class:`~ilcbench.errors.Invalid`
     with locations relative to the section (``("overrides", "actual", "alpa")``).
@@ -164,6 +186,10 @@ class Plant:
     PARAMETERS: ClassVar[dict[str, str]] = {}     # name -> "unit: meaning", packing order
     PARAMETER_SETS: ClassVar[dict[str, dict[str, float]]] = {}
     DEFAULT_MODEL_SET: ClassVar[str | None] = "estimated"
+    # --- capabilities (see the list above) ---
+    linear: ClassVar[bool] = False                # lifted() and frequency_response() exist
+    fixed_integrator: ClassVar[tuple[str, int] | None] = None
+    units: dict[str, str] = {}                    # channel -> unit
 
     rhs = None                     # a mechanical plant gets mechanical_rhs_for(its joints)
     inertia = staticmethod(no_inertia)
@@ -282,6 +308,14 @@ class Plant:
         return None
 
     # --- analysis (vectorised over states) -------------------------------------------------
+    def lifted(self, N: int, h: float, which: str = "true", substeps: int = 1) -> np.ndarray:
+        """The lifted input-output matrix P (y = P u on the samples) of a ``linear`` plant."""
+        raise NotImplementedError(f"plant '{self.kind}' is not linear (no lifted model)")
+
+    def frequency_response(self, w: np.ndarray, h: float, which: str = "model") -> np.ndarray:
+        """G(e^{jwh}) (len(w), ny, nu) of a ``linear`` plant."""
+        raise NotImplementedError(f"plant '{self.kind}' is not linear (no frequency response)")
+
     def condition(self, exp, **options):
         """A condition this plant knows better than the law's (None: ask the law)."""
         return None

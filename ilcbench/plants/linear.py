@@ -87,6 +87,7 @@ class Linear(Plant):
     source = "classic ILC; lifted-system analysis"
     Spec = LinearSpec
     DEFAULT_MODEL_SET = None
+    linear = True
     rhs = staticmethod(linear_rhs)
 
     def __init__(self, spec: LinearSpec):

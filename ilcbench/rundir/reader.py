@@ -47,7 +47,7 @@ def channel_info(exp) -> dict:
             "input_channels": list(plant.input_names),
             "state_channels": list(plant.state_names),
             "tracked_channels": [plant.output_names[j] for j in exp.tracked],
-            "units": dict(getattr(plant, "units", {}))}
+            "units": dict(plant.units)}
 
 
 def _read_mapping(path: Path, parse, errors: tuple, what: str) -> dict:

@@ -203,8 +203,8 @@ class RunWriter(Observer):
              "input_channels": list(plant.input_names),
              "state_channels": list(plant.state_names),
              "tracked_channels": [plant.output_names[j] for j in exp.tracked],
-             "units": json.dumps(getattr(plant, "units", {})), "h": exp.engine.h},
-            units=getattr(plant, "units", {}), storage=exp.spec.storage)
+             "units": json.dumps(plant.units), "h": exp.engine.h},
+            units=plant.units, storage=exp.spec.storage)
 
     def probe(self, record):
         """A law's extra experiment: its metrics in probes.csv, its trajectories in

@@ -174,7 +174,7 @@ def build(spec: Spec, source: Source) -> Experiment:
     law = None if law_cls is None else problems.collect(
         "law", lambda: law_cls(spec.law, plant, spec.grid))
 
-    fixed = getattr(plant, "fixed_integrator", None)
+    fixed = plant.fixed_integrator
     method, substeps = spec.integrator.method, spec.integrator.substeps
     if fixed is not None:
         if "integrator" in spec.model_fields_set and (method, substeps) != fixed:
@@ -219,7 +219,7 @@ def build(spec: Spec, source: Source) -> Experiment:
     if grid.h is not None and abs(grid.n * grid.h - grid.T) > 1e-9 * grid.T:
         warnings.append(f"grid: T/h = {grid.T / grid.h:.6g} is not whole; using N = {grid.n} "
                         f"intervals, h = {grid.dt:.9g} s")
-    if hasattr(reference, "t_range"):
+    if reference is not None and reference.t_range is not None:
         lo, hi = reference.t_range
         if lo > 0 or hi < grid.T:
             warnings.append(f"reference file covers [{lo:g}, {hi:g}] s, the trial [0, "
