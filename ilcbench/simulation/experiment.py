@@ -67,6 +67,15 @@ class Experiment:
             return data, None, None
         return data, *self.measure(i, data)
 
+    def record(self, i, data, m, y, **extra):
+        """A trial's trajectories and its row of metrics (``extra`` after the iteration)."""
+        from .loop import IterationRecord
+        from .metrics import iteration_metrics
+
+        row = {"iteration": i, **extra, **iteration_metrics(m.e, self.channels, self.tracked)}
+        return IterationRecord(i, {"u": data.u, "u_fb": data.u_fb, "y": y, "e": m.e,
+                                   "x": data.x}, row)
+
     def condition(self, **options):
         """The convergence condition (memoised; see :func:`ilcbench.analysis.condition_of`)."""
         from ..analysis import condition_of

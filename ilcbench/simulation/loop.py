@@ -18,11 +18,7 @@ import numpy as np
 from ..interrupts import Terminated, deferred_signals
 from ..laws.base import LawContractError, NonFiniteUpdate
 from ..result import Result
-from .metrics import iteration_metrics, summarize
-
-
-class ProbeDiverged(Exception):
-    """A law's probe experiment blew up."""
+from .metrics import summarize
 
 
 @dataclass
@@ -76,7 +72,92 @@ class TrajectoryKeeper(Observer):
             exp, self.iterations, {k: np.stack(v) for k, v in self.arrays.items()})
 
 
+@dataclass
+class StopRules:
+    """When the loop ends early: e_l^max above ``divergence`` or not finite (diverged), or at
+    most ``tolerance`` (completed)."""
+
+    divergence: float | None = 1e6
+    tolerance: float | None = None
+
+    @classmethod
+    def of(cls, spec) -> StopRules:
+        return cls(spec.stop.divergence, spec.stop.tolerance)
+
+    def verdict(self, i: int, max_error: float) -> tuple[str, str] | None:
+        """(status, message) if iteration i's error ends the loop, else None."""
+        bound = self.divergence
+        if not np.isfinite(max_error) or (bound is not None and max_error > bound):
+            why = (f"exceeds the divergence bound {bound:g}" if bound is not None
+                   and np.isfinite(max_error) else "is not finite")
+            return "diverged", (f"iteration {i}: max error {max_error:.4g} {why}; "
+                                f"iterations 0..{i} are kept")
+        if self.tolerance is not None and max_error <= self.tolerance:
+            return "completed", f"iteration {i}: max error {max_error:.4g} <= tolerance"
+        return None
+
+
+def iterate(problem, law, iterations: int, stop: StopRules | None = None,
+            timings: dict | None = None):
+    """The learning loop in its smallest form, as a generator:
+
+        drive_0 = u_0;  for i = 0, 1, ..., iterations:
+            run trial i with drive_i, measure it, yield its record, apply the stop rules,
+            drive_{i+1} = law.update(u_i, m_i)
+
+    It yields an :class:`IterationRecord` per trial (a law's probe experiments too, their
+    row carrying ``probe``) and returns ``(status, message)``, the value of its
+    ``StopIteration``: ``completed``, or ``diverged`` (the state blew up, the error crossed
+    the bound, the update overflowed), with the iteration it happened at. What the consumer
+    does with a record (store it, show progress) happens before the next trial runs.
+
+    ``problem`` is anything with ``trial(i, drive) -> (data, measured, y)`` (``measured``
+    None when the state blew up), ``record(i, data, measured, y, **extra)`` and ``t`` (the
+    sample times): an :class:`~ilcbench.simulation.experiment.Experiment` built from a spec
+    given as data (``ilcbench.api.prepare({...})``) is one. ``timings`` accumulates
+    ``simulate_s`` and ``update_s``.
+    """
+    stop = stop or StopRules()
+    timings = timings if timings is not None else {}
+    timings.setdefault("simulate_s", 0.0)
+    timings.setdefault("update_s", 0.0)
+    drive = law.initial_drive()
+    for i in range(iterations + 1):
+        t1 = time.perf_counter()
+        data, m, y = problem.trial(i, drive)
+        timings["simulate_s"] += time.perf_counter() - t1
+        if m is None:
+            at = problem.t[min(data.completed, len(problem.t) - 1)]
+            return "diverged", (f"iteration {i}: the state became non-finite or exceeded "
+                                f"{1e100:g} at t = {at:.4g} s; iterations 0..{i - 1} are kept")
+        record = problem.record(i, data, m, y)
+        yield record
+        verdict = stop.verdict(i, record.row["max_error"])
+        if verdict is not None:
+            return verdict
+        if i == iterations:
+            break
+        t3 = time.perf_counter()
+        for p in range(1, law.probes + 1):          # the law's extra experiments
+            pdata, pm, py = problem.trial((i, p), law.probe_drive(data.u, m))
+            if pm is None:
+                return "diverged", (f"iteration {i}: the law's probe experiment {p} "
+                                    f"diverged; iterations 0..{i} are kept")
+            law.take_probe(pm)
+            yield problem.record(i, pdata, pm, py, probe=p)
+        try:
+            drive = law.update(data.u, m)
+        except NonFiniteUpdate as exc:
+            return "diverged", f"iteration {i}: {exc}; iterations 0..{i} are kept"
+        timings["update_s"] += time.perf_counter() - t3
+    return "completed", ""
+
+
 def run_loop(exp, observers=(), progress=None, condition=None, timings=None) -> Result:
+    """:func:`iterate` with observers (the run writer, a keeper, ...), progress, signals and
+    timing: every iteration is stored whole (signals wait meanwhile), every observer's
+    ``finish`` is called whatever ended the loop, and what ended it is the result's
+    status."""
     spec = exp.spec
     timings = {"simulate_s": 0.0, "update_s": 0.0, "write_s": 0.0, "plot_s": 0.0,
                "reference_s": 0.0} | (timings or {})
@@ -88,63 +169,30 @@ def run_loop(exp, observers=(), progress=None, condition=None, timings=None) -> 
     try:
         for obs in observers:
             obs.start(exp)
-        drive = exp.law.initial_drive()
         t0 = time.perf_counter()
         exp.engine.ref  # noqa: B018 - the reference tabulated (once a run), timed apart
         timings["reference_s"] = time.perf_counter() - t0
-        for i in range(spec.iterations + 1):
-            t1 = time.perf_counter()
-            data, m, y = exp.trial(i, drive)
-            timings["simulate_s"] += time.perf_counter() - t1
-            if m is None:
-                status = "diverged"
-                message = (f"iteration {i}: the state became non-finite or exceeded "
-                           f"{1e100:g} at t = {exp.t[min(data.completed, len(exp.t) - 1)]:.4g} s"
-                           f"; iterations 0..{i - 1} are kept")
+        loop = iterate(exp, exp.law, spec.iterations, StopRules.of(spec), timings)
+        while True:
+            try:
+                record = next(loop)
+            except StopIteration as end:
+                status, message = end.value
                 break
-            record = _record(exp, i, data, m, y)
-            row = record.row
             t2 = time.perf_counter()
             with deferred_signals():      # an iteration is stored whole, or not at all
+                if "probe" in record.row:
+                    probes += 1
+                    for obs in observers:
+                        obs.probe(record)
+                    continue
                 for obs in observers:
                     obs.iteration(record)
-                for key, value in row.items():
+                for key, value in record.row.items():
                     columns.setdefault(key, array("d")).append(value)
             timings["write_s"] += time.perf_counter() - t2
             if progress is not None:
-                progress(i, row)
-            bound = spec.stop.divergence
-            if not np.isfinite(row["max_error"]) or (bound is not None and
-                                                     row["max_error"] > bound):
-                status = "diverged"
-                why = (f"exceeds the divergence bound {bound:g}" if bound is not None
-                       and np.isfinite(row["max_error"]) else "is not finite")
-                message = (f"iteration {i}: max error {row['max_error']:.4g} {why}; "
-                           f"iterations 0..{i} are kept")
-                break
-            if spec.stop.tolerance is not None and row["max_error"] <= spec.stop.tolerance:
-                message = f"iteration {i}: max error {row['max_error']:.4g} <= tolerance"
-                break
-            if i == spec.iterations:
-                break
-            t3 = time.perf_counter()
-            for p in range(1, exp.law.probes + 1):      # the law's extra experiments
-                pdata, pm, py = exp.trial((i, p), exp.law.probe_drive(data.u, m))
-                if pm is None:
-                    raise ProbeDiverged(f"iteration {i}: the law's probe experiment {p} "
-                                        f"diverged; iterations 0..{i} are kept")
-                exp.law.take_probe(pm)
-                precord = _record(exp, i, pdata, pm, py, probe=p)
-                with deferred_signals():
-                    for obs in observers:
-                        obs.probe(precord)
-                probes += 1
-            try:
-                drive = exp.law.update(data.u, m)
-            except NonFiniteUpdate as exc:
-                status, message = "diverged", f"iteration {i}: {exc}; iterations 0..{i} are kept"
-                break
-            timings["update_s"] += time.perf_counter() - t3
+                progress(record.i, record.row)
     except KeyboardInterrupt:
         status = "interrupted"
         message = f"interrupted after {_count(columns)} completed iteration(s); all are kept"
@@ -153,8 +201,6 @@ def run_loop(exp, observers=(), progress=None, condition=None, timings=None) -> 
         message = f"terminated after {_count(columns)} completed iteration(s); all are kept"
     except LawContractError as exc:
         status, message = "failed", str(exc)
-    except ProbeDiverged as exc:
-        status, message = "diverged", str(exc)
     except Exception as exc:  # a bug, a plugin error or the disk: keep what we have, report
         status, message = "failed", _describe(exc)
     finally:
@@ -166,24 +212,22 @@ def run_loop(exp, observers=(), progress=None, condition=None, timings=None) -> 
         if probes:          # extra experiments are trials too
             result.summary["probe_trials"] = probes
             result.summary["trials"] += probes
-        with deferred_signals(reraise=False):
-            for obs in observers:
-                try:
-                    obs.finish(result)
-                except Exception as exc:    # finishing one observer must not stop the others
-                    if result.status == "completed":
-                        result.status = "failed"
-                    result.message = (result.message + "; " if result.message else "") + \
-                        _describe(exc)
-                    result.summary["status"] = result.status
+        _finish(observers, result)
     return result
 
 
-def _record(exp, i: int, data, m, y, **extra) -> IterationRecord:
-    """A trial's trajectories and its row of metrics (``extra`` after the iteration)."""
-    row = {"iteration": i, **extra, **iteration_metrics(m.e, exp.channels, exp.tracked)}
-    return IterationRecord(i, {"u": data.u, "u_fb": data.u_fb, "y": y, "e": m.e, "x": data.x},
-                           row)
+def _finish(observers, result) -> None:
+    """Every observer's finish, whatever happened; a failing one marks the run failed."""
+    with deferred_signals(reraise=False):
+        for obs in observers:
+            try:
+                obs.finish(result)
+            except Exception as exc:    # finishing one observer must not stop the others
+                if result.status == "completed":
+                    result.status = "failed"
+                result.message = (result.message + "; " if result.message else "") + \
+                    _describe(exc)
+                result.summary["status"] = result.status
 
 
 def _count(columns) -> int:
