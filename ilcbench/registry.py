@@ -27,11 +27,15 @@ class Registry(Generic[T]):
         self.base = base        # a plugin must subclass it (set once the base class exists)
         self._items: dict[str, type[T]] = {}
 
-    def register(self, name: str):
+    def register(self, name: str, example: dict | None = None):
+        """Register a class as ``name``. ``example``: the spec sections of a short experiment
+        that uses it (a plant: plant, reference, grid, ...; a law: its own fields), from
+        which the tests build the matrix of every registered law on every plant."""
         def deco(cls: type[T]) -> type[T]:
             if name in self._items:
                 raise ValueError(f"{self.what} {name!r} registered twice")
             cls.kind = name
+            cls.example = example
             self._items[name] = cls
             return cls
 

@@ -12,52 +12,45 @@ from ilcbench.errors import SpecError
 from ilcbench.laws import LAWS
 from ilcbench.plants import PLANTS
 
-PLANT_SPECS = {
-    "single_link": {"plant": {"kind": "single_link"},
-                    "reference": {"kind": "wang_single_link"}, "grid": {"T": 1.0, "h": 0.05},
-                    "integrator": {"substeps": 5}},
-    "single_link_discrete": {"plant": {"kind": "single_link_discrete"},
-                             "reference": {"kind": "wang_single_link", "rate": "euler"},
-                             "grid": {"T": 1.0, "h": 0.05}},
-    "scara": {"plant": {"kind": "scara"}, "reference": {"kind": "delchev"},
-              "grid": {"T": 1.0, "h": 0.01}},
-    "linear": {"plant": {"kind": "linear", "time": "discrete", "A": [[0.6, 0.1], [-0.1, 0.6]],
-                         "B": [[0.2], [0.1]], "C": [[1.0, 0.0]]},
-               "reference": {"kind": "expression", "position": ["sin(pi*t)**2"]},
-               "grid": {"T": 1.0, "h": 0.05}},
-    "transfer_function": {"plant": {"kind": "transfer_function", "num": [25.0],
-                                    "den": [1.0, 7.0, 25.0], "h": 0.05,
-                                    "controller": {"num": [2.0, 1.0], "den": [0.1, 1.0]}},
-                          "reference": {"kind": "expression", "position": ["sin(pi*t)**2"]},
-                          "grid": {"T": 1.0, "h": 0.05}},
-    "state_space": {"plant": {"kind": "state_space", "A": [[0.0, 1.0], [-4.0, -1.0]],
-                              "B": [[0.0], [1.0]], "C": [[1.0, 0.0]], "h": 0.05},
-                    "reference": {"kind": "expression", "position": ["sin(pi*t)**2"]},
-                    "grid": {"T": 1.0, "h": 0.05}},
-}
-LAW_FIELDS = {
-    "p_type": {"gains": {"L": 0.1}}, "d_type": {"gains": {"L": 0.001}},
-    "numerical_d": {"gains": {"L": 0.001}}, "pd_type": {"gains": {"lp": 0.1, "ld": 0.001}},
-    "anticipatory": {"gains": {"L": 0.1}, "delta": 0.1}, "sampled_data": {"gains": {"L": 0.1}},
-    "one_step": {"gains": {"L": 0.1}}, "model_based_pdp": {"gains": {"lp": 1.0, "lv": 1.0}},
-    "q_filtered": {"gains": {"L": 0.5}, "filter": {"cutoff": 3.0}},
-    "norm_optimal": {"weights": {"change": 0.1}}, "gradient": {"beta": 1.0},
-    "model_free_gradient": {"beta": 1.0},
-    "inverse_model": {"alpha": 0.5, "filter": {"cutoff": 3.0}},
-}
+def example(law: str, plant: str, **extra) -> dict:
+    """A short experiment of a registered law on a registered plant, from the examples the
+    registrations declare (``Registry.register(name, example=...)``)."""
+    return {"name": f"{law}-on-{plant}", "iterations": 2, **PLANTS.get(plant).example,
+            "law": {"kind": law, **LAWS.get(law).example}, **extra}
 
 
-def test_every_registered_law_and_plant_is_covered():
-    assert set(LAWS) == set(LAW_FIELDS) and set(PLANTS) == set(PLANT_SPECS)
+PAIRS = [(law, plant) for law in LAWS for plant in PLANTS]
 
 
-@pytest.mark.parametrize("plant", sorted(PLANT_SPECS))
-@pytest.mark.parametrize("law", sorted(LAW_FIELDS))
-def test_law_on_plant_runs_or_is_refused_at_build_time(plant, law):
+def test_every_registered_law_and_plant_declares_an_example():
+    assert [k for k in LAWS if not isinstance(LAWS.get(k).example, dict)] == []
+    assert [k for k in PLANTS if not isinstance(PLANTS.get(k).example, dict)] == []
+    assert len(PAIRS) == len(list(LAWS)) * len(list(PLANTS)) >= 13 * 6
+
+
+def _digest(res) -> str:
+    import hashlib
+
+    import numpy as np
+
+    h = hashlib.sha256()
+    for name in sorted(res.columns):
+        h.update(np.asarray(res.columns[name], float).tobytes())
+    for name in sorted(res.trials.data):
+        h.update(np.ascontiguousarray(res.trials.data[name]).tobytes())
+    return h.hexdigest()
+
+
+@pytest.mark.parametrize("law, plant", PAIRS)
+def test_law_on_plant_runs_or_is_refused_at_build_time(law, plant):
     """Gymnasium style: every combination either runs a short experiment (with a condition
-    verdict) or is refused as a spec error; never an internal error."""
-    spec = {"name": f"{law}-on-{plant}", "iterations": 2, **PLANT_SPECS[plant],
-            "law": {"kind": law, **LAW_FIELDS[law]}}
+    verdict) or is refused as a spec error; never an internal error. A run is bit-identical
+    run again with the same seed (noise included); its numbers are finite and consistent:
+    e0 is e_0^max, and on a linear plant where the lifted model is exact the simulated
+    error obeys e_{k+1} = e_k - P (u_{k+1} - u_k) (the plant's own lifted matrix)."""
+    import numpy as np
+
+    spec = example(law, plant, noise={"output": {"bound": 1e-4}}, seed=7)
     try:
         res = ilcbench.simulate(spec)
     except SpecError as exc:
@@ -67,12 +60,29 @@ def test_law_on_plant_runs_or_is_refused_at_build_time(plant, law):
     assert isinstance(res.condition, Condition) and res.condition.verdict in VERDICTS
     assert res.condition.verdict != "not applicable" or res.condition.reason
     assert res.summary["condition_verdict"] == res.condition.verdict
+    assert _digest(ilcbench.simulate(spec)) == _digest(res)         # same seed, same bits
+    assert _digest(ilcbench.simulate(spec | {"seed": 8})) != _digest(res)   # noise matters
+    m = res.max_errors
+    assert np.all(np.isfinite(m)) and res.summary["e0"] == m[0]
+    e = res.trials["e"]
+    tracked = [res.info["output_channels"].index(c) for c in res.info["tracked_channels"]]
+    assert m[0] == pytest.approx(np.linalg.norm(e[0][:, tracked], axis=1).max(), rel=1e-12)
+    exp = res.experiment
+    if exp.plant.linear and (exp.plant.time == "discrete" or exp.law.interpolation == "hold") \
+            and not exp.plant.spec.model_dump().get("controller"):
+        clean = ilcbench.simulate(example(law, plant))              # noise-free
+        N = exp.engine.N
+        P = exp.plant.lifted(N, exp.engine.h)
+        u, e = clean.trials["u"], clean.trials["e"]
+        for k in range(len(u) - 1):
+            du = (u[k + 1][:N] - u[k][:N]).ravel()
+            predicted = e[k][1:].ravel() - P @ du
+            assert np.allclose(e[k + 1][1:].ravel(), predicted, rtol=1e-9, atol=1e-12)
 
 
 def test_model_based_pdp_on_a_one_joint_plant_has_a_condition():
     """Defect 3: Delchev's (11) on a plant that is not a two-joint arm."""
-    spec = {"name": "pdp-link", "iterations": 2, **PLANT_SPECS["single_link"],
-            "law": {"kind": "model_based_pdp", "gains": {"lp": 1.0, "lv": 1.0}}}
+    spec = example("model_based_pdp", "single_link")
     c = api.check(spec)
     J = 4.0e-3 + 0.80 / 100          # standard: Jm + Jl / n^2
     Jh = 3.5e-3 + 0.90 / 100         # estimated

@@ -90,7 +90,7 @@ class PDPSpec(LawSpec):
         "exact", description="e', e'' from the recorded state and dynamics, or by differences")
 
 
-@LAWS.register("model_based_pdp")
+@LAWS.register("model_based_pdp", example={"gains": {"lp": 1.0, "lv": 1.0}})
 class ModelBasedPDP(Law):
     __doc__ = __doc__
     Spec = PDPSpec

@@ -98,7 +98,7 @@ class QFilteredSpec(LawSpec):
     filter: FilterSpec | None = Field(None, description="Q, a Butterworth low-pass")
 
 
-@LAWS.register("q_filtered")
+@LAWS.register("q_filtered", example={"gains": {"L": 0.5}, "filter": {"cutoff": 3.0}})
 class QFiltered(ModelLaw):
     """Q-filtered ILC (Bristow, Tharayil & Alleyne 2006, eq. (9); Longman 2000):
 
@@ -148,7 +148,7 @@ class NormOptimalSpec(LawSpec):
                               "form (Norrlof & Gunnarsson 2002): the same input")
 
 
-@LAWS.register("norm_optimal")
+@LAWS.register("norm_optimal", example={"weights": {"change": 0.1}})
 class NormOptimal(ModelLaw):
     """Norm-optimal ILC (Amann, Owens & Rogers 1996): u_{k+1} minimises
 
@@ -212,7 +212,7 @@ class GradientSpec(LawSpec):
     beta: float = Field(gt=0, description="step size")
 
 
-@LAWS.register("gradient")
+@LAWS.register("gradient", example={"beta": 1.0})
 class Gradient(ModelLaw):
     """Gradient (adjoint) ILC: u_{k+1} = u_k + beta P' e_k (Owens 2016, ch. 7).
 
@@ -265,7 +265,7 @@ class ModelFreeSpec(LawSpec):
     probe_scale: float = Field(1.0, gt=0, description="gamma: the size of the probe input")
 
 
-@LAWS.register("model_free_gradient")
+@LAWS.register("model_free_gradient", example={"beta": 1.0})
 class ModelFreeGradient(ModelLaw):
     """Model-free gradient ILC (Huo, Freeman & Liu): the adjoint step P' e_k measured on the
     plant itself, with one extra experiment per iteration.
@@ -342,7 +342,7 @@ class InverseSpec(LawSpec):
                                                         "cannot be trusted")
 
 
-@LAWS.register("inverse_model")
+@LAWS.register("inverse_model", example={"alpha": 0.5, "filter": {"cutoff": 3.0}})
 class InverseModel(ModelLaw):
     """Inverse-model ILC with a Q-filter: u_{k+1} = Q(u_k + alpha P_d^{-1} e_k(. + d)).
 

@@ -135,7 +135,7 @@ class PTypeSpec(LawSpec):
     forgetting: float = Field(0.0, ge=0, lt=1, description="forgetting factor gamma of (7)")
 
 
-@LAWS.register("p_type")
+@LAWS.register("p_type", example={"gains": {"L": 0.1}})
 class PType(ShiftedLaw):
     """P-type ILC, Wang 2000 eq. (8), and eq. (7) with forgetting factor gamma in [0, 1):
 
@@ -157,7 +157,7 @@ class DTypeSpec(_Derivative):
     gains: LGain
 
 
-@LAWS.register("d_type")
+@LAWS.register("d_type", example={"gains": {"L": 0.001}})
 class DType(ShiftedLaw):
     """D-type ILC, Wang 2000 eq. (5):  u_{i+1}(t) = u_i(t) + L (y_d'(t) - y_i'(t)).
 
@@ -181,7 +181,7 @@ class NumericalDSpec(LawSpec):
     delta: float | None = Field(None, gt=0, description="Delta [s] (default: one grid step h)")
 
 
-@LAWS.register("numerical_d")
+@LAWS.register("numerical_d", example={"gains": {"L": 0.001}})
 class NumericalD(ShiftedLaw):
     """Numerical D-type ILC, Wang 2000 eq. (35) (Remark 3), h the sample interval:
 
@@ -206,7 +206,7 @@ class PDTypeSpec(_Derivative):
     gains: PDGains
 
 
-@LAWS.register("pd_type")
+@LAWS.register("pd_type", example={"gains": {"lp": 0.1, "ld": 0.001}})
 class PDType(ShiftedLaw):
     """PD-type ILC (Heinzinger et al. 1992, cited in Wang 2000 section 2.2):
 
@@ -233,7 +233,7 @@ class AnticipatorySpec(LawSpec):
     delta: float = Field(gt=0, description="anticipation Delta [s], a whole number of steps h")
 
 
-@LAWS.register("anticipatory")
+@LAWS.register("anticipatory", example={"gains": {"L": 0.1}, "delta": 0.1})
 class Anticipatory(ShiftedLaw):
     """Anticipatory ILC, Wang 2000 eqs. (4)/(10), with the end-of-trial rule (34):
 
@@ -261,7 +261,7 @@ class SampledDataSpec(LawSpec):
         None, description="hold (default, eq. (41)); linear is not the paper's law")
 
 
-@LAWS.register("sampled_data")
+@LAWS.register("sampled_data", example={"gains": {"L": 0.1}})
 class SampledData(ShiftedLaw):
     """Sampled-data anticipatory ILC, Wang 2000 eqs. (41)-(42); Delta = h, the sample interval:
 
@@ -289,7 +289,7 @@ class OneStepSpec(LawSpec):
     interpolation: Literal["hold", "linear"] | None = None
 
 
-@LAWS.register("one_step")
+@LAWS.register("one_step", example={"gains": {"L": 0.1}})
 class OneStep(ShiftedLaw):
     """One-step-ahead ILC for discrete-time plants, Wang 1998 eq. (3):
 

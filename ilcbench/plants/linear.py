@@ -81,7 +81,15 @@ def _as_matrix(value, rows: int) -> np.ndarray:
     return M
 
 
-@PLANTS.register("linear")
+@PLANTS.register("linear", example={
+    "plant": {
+        "kind": "linear",
+        "time": "discrete",
+        "A": [[0.6, 0.1], [-0.1, 0.6]],
+        "B": [[0.2], [0.1]],
+        "C": [[1.0, 0.0]]},
+    "reference": {"kind": "expression", "position": ["sin(pi*t)**2"]},
+    "grid": {"T": 1.0, "h": 0.05}})
 class Linear(Plant):
     title = "linear state-space plant (A, B, C, D)"
     source = "classic ILC; lifted-system analysis"

@@ -173,7 +173,15 @@ class Sampled(Linear):
         return "discrete"
 
 
-@PLANTS.register("transfer_function")
+@PLANTS.register("transfer_function", example={
+    "plant": {
+        "kind": "transfer_function",
+        "num": [25.0],
+        "den": [1.0, 7.0, 25.0],
+        "h": 0.05,
+        "controller": {"num": [2.0, 1.0], "den": [0.1, 1.0]}},
+    "reference": {"kind": "expression", "position": ["sin(pi*t)**2"]},
+    "grid": {"T": 1.0, "h": 0.05}})
 class TransferFunction(Sampled):
     title = "transfer function(s) in s, sampled (python-control); optional feedback loop"
     source = "classic ILC: plants as control engineers write them"
@@ -205,7 +213,15 @@ class TransferFunction(Sampled):
         return np.ascontiguousarray(yd[:-1] @ self.Br.T)
 
 
-@PLANTS.register("state_space")
+@PLANTS.register("state_space", example={
+    "plant": {
+        "kind": "state_space",
+        "A": [[0.0, 1.0], [-4.0, -1.0]],
+        "B": [[0.0], [1.0]],
+        "C": [[1.0, 0.0]],
+        "h": 0.05},
+    "reference": {"kind": "expression", "position": ["sin(pi*t)**2"]},
+    "grid": {"T": 1.0, "h": 0.05}})
 class StateSpace(Sampled):
     title = "continuous state space (A, B, C, D), sampled (python-control)"
     source = "classic ILC"

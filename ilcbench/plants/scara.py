@@ -90,7 +90,10 @@ class ScaraSpec(PlantSpec):
         "positions", description="y = q (Delchev) or y = (q1, qd1, q2, qd2) (Wang 2000 (62))")
 
 
-@PLANTS.register("scara")
+@PLANTS.register("scara", example={
+    "plant": {"kind": "scara"},
+    "reference": {"kind": "delchev"},
+    "grid": {"T": 1.0, "h": 0.01}})
 class Scara(Plant):
     title = "SEIKO TT3000 SCARA, joints 1-2 (horizontal)"
     source = "Delchev 2012, eqs. (6)-(8), Table 1"

@@ -75,7 +75,11 @@ def bias(x, p):
             + p[MASS] * p[GRAV] * p[ELL] / n * math.sin(x[0] / n),)
 
 
-@PLANTS.register("single_link")
+@PLANTS.register("single_link", example={
+    "plant": {"kind": "single_link"},
+    "reference": {"kind": "wang_single_link"},
+    "grid": {"T": 1.0, "h": 0.05},
+    "integrator": {"substeps": 5}})
 class SingleLink(Plant):
     title = "geared single link, continuous time"
     source = "Wang 2000, eqs. (53)-(58)"
@@ -112,7 +116,10 @@ class DiscreteSpec(PlantSpec):
     pass
 
 
-@PLANTS.register("single_link_discrete")
+@PLANTS.register("single_link_discrete", example={
+    "plant": {"kind": "single_link_discrete"},
+    "reference": {"kind": "wang_single_link", "rate": "euler"},
+    "grid": {"T": 1.0, "h": 0.05}})
 class SingleLinkDiscrete(SingleLink):
     """Wang 1998 eqs. (23)-(26): the Euler discretisation of (21) with step Delta = h.
 
