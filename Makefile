@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: run test lint bench clean
+.PHONY: run test test-fast lint bench clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -18,7 +18,12 @@ run: $(STAMP)
 	$(BIN)/ilcbench run configs/wang_anticipatory.yaml
 
 test: $(STAMP)
+	$(BIN)/ruff check ilcbench tests benchmarks examples
 	$(BIN)/python -m pytest
+
+# everything but the long fault-injection and fuzz tests (marker `slow`)
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -m "not slow"
 
 lint: $(STAMP)
 	$(BIN)/ruff check ilcbench tests benchmarks examples

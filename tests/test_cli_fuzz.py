@@ -17,6 +17,9 @@ from typer.testing import CliRunner
 
 from ilcbench.cli import app
 
+# long fault and fuzz tests: `make test` runs them (CI too); `make test-fast` skips them
+pytestmark = pytest.mark.slow
+
 RUNNER = CliRunner()
 # CI runs a fixed, derandomised set; ILCBENCH_FUZZ=N runs N fresh random examples per test
 FRESH = int(os.environ.get("ILCBENCH_FUZZ", "0"))

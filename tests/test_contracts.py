@@ -12,6 +12,7 @@ from ilcbench.errors import SpecError
 from ilcbench.laws import LAWS
 from ilcbench.plants import PLANTS
 
+
 def example(law: str, plant: str, **extra) -> dict:
     """A short experiment of a registered law on a registered plant, from the examples the
     registrations declare (``Registry.register(name, example=...)``)."""

@@ -23,6 +23,9 @@ from ilcbench import api
 from ilcbench.errors import SpecError
 from ilcbench.rundir import writer as storage
 
+# long fault and fuzz tests: `make test` runs them (CI too); `make test-fast` skips them
+pytestmark = pytest.mark.slow
+
 PY = sys.executable
 
 

@@ -19,6 +19,9 @@ from ilcbench.errors import SpecError
 from ilcbench.simulation.experiment import build
 from ilcbench.spec.load import Source, validate
 
+# long fault and fuzz tests: `make test` runs them (CI too); `make test-fast` skips them
+pytestmark = pytest.mark.slow
+
 CONFIG_DATA = {p.stem: yaml.safe_load(p.read_text()) for p in sorted(CONFIGS.glob("*.yaml"))}
 
 VALUES = st.one_of(

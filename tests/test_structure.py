@@ -105,3 +105,19 @@ def test_help_does_not_import_heavy_libraries():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert "HEAVY []" in out.stdout, out.stdout + out.stderr
     assert "ilcbench run configs/wang_anticipatory.yaml" in out.stdout
+
+
+COMPLEXITY_OFFENDERS = {"campaign/sweep.py": 1, "simulation/engine.py": 1,
+                        "simulation/experiment.py": 1, "spec/expressions.py": 1}
+
+
+def test_the_complexity_gate_only_shrinks():
+    """ruff's C901 (max-complexity 15, pyproject.toml) is waived only where it was waived when
+    the gate came in: a new `# noqa: C901` fails here (split the function instead)."""
+    found = {}
+    for path in PACKAGE.rglob("*.py"):
+        count = path.read_text().count("# noqa: C901")
+        if count:
+            found[path.relative_to(PACKAGE).as_posix()] = count
+    assert all(found.get(k, 0) <= n for k, n in COMPLEXITY_OFFENDERS.items())
+    assert set(found) <= set(COMPLEXITY_OFFENDERS), found

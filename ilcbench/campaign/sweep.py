@@ -57,7 +57,7 @@ def _count(kind: str, args: list[float]) -> float:
     return span if not math.isfinite(span) else max(0.0, math.ceil(span))
 
 
-def parse_values(text) -> list:
+def parse_values(text) -> list:  # noqa: C901
     """``a,b,c`` (each parsed as YAML), ``linspace(a,b,n)``, ``logspace(a,b,n)`` (10^a..10^b),
     ``range(a,b,step)`` (b excluded), or a YAML list. At most ``MAX_VALUES`` values, counted
     before any is made."""
@@ -389,7 +389,7 @@ def run_sweep(p: Plan, out: Path, workers: int | None = None, resume: bool = Fal
     """Run (or finish) a sweep on ``executor`` (default: local worker processes) into
     ``out``; a :class:`~ilcbench.campaign.results.SweepResult`. Ctrl-C or SIGTERM raise
     :class:`SweepInterrupted` once the completed rows are written."""
-    from .batch import Batch, Job, completed_summary, remove_stale, stopped_status
+    from .batch import Batch, remove_stale, stopped_status
     from .results import SweepResult
 
     out = Path(out)
@@ -398,16 +398,7 @@ def run_sweep(p: Plan, out: Path, workers: int | None = None, resume: bool = Fal
         out.mkdir(parents=True, exist_ok=True)
         write_sweep_files(out, p)
     runs.mkdir(exist_ok=True)
-    jobs, rows = [], {}
-    for index, combo in enumerate(p.combos):
-        run_dir = runs / run_name(index, combo)
-        summary = completed_summary(run_dir) if resume else None
-        if summary is not None:
-            rows[index] = _row(index, combo, p.seeds[index], summary, run_dir)
-            continue
-        if run_dir.exists():
-            shutil.rmtree(run_dir)
-        jobs.append(Job(index, p.specs[index], run_dir, plots))
+    jobs, rows = _still_to_run(p, runs, resume, plots)
     remove_stale(runs)
     state = {"written": time.perf_counter()}
 
@@ -451,6 +442,23 @@ def run_sweep(p: Plan, out: Path, workers: int | None = None, resume: bool = Fal
     if status != "completed":
         raise SweepInterrupted(status, result)
     return result
+
+
+def _still_to_run(p: Plan, runs: Path, resume: bool, plots: bool):
+    """(jobs to run, rows of the combinations a resumed sweep has completed on disk)."""
+    from .batch import Job, completed_summary
+
+    jobs, rows = [], {}
+    for index, combo in enumerate(p.combos):
+        run_dir = runs / run_name(index, combo)
+        summary = completed_summary(run_dir) if resume else None
+        if summary is not None:
+            rows[index] = _row(index, combo, p.seeds[index], summary, run_dir)
+            continue
+        if run_dir.exists():
+            shutil.rmtree(run_dir)
+        jobs.append(Job(index, p.specs[index], run_dir, plots))
+    return jobs, rows
 
 
 def _row(index, combo, seed, summary, run_dir) -> dict:

@@ -90,6 +90,12 @@ class Law:
         self.saturation = _per_input(spec.saturation, plant.nu, np.inf, "saturation")
         self.u0 = np.broadcast_to(_per_input(spec.u0, plant.nu, 0.0, "u0"),
                                   (self.N + 1, plant.nu)).copy()
+        self.warnings: list[str] = []
+        if self.uses_rate and plant.time == "discrete" and self.derivative == "exact":
+            raise Invalid.at("derivative", "a discrete-time plant has no output rate; use "
+                                           "derivative: difference")
+        if np.any(np.isfinite(self.saturation)) and np.any(np.abs(self.u0) > self.saturation):
+            self.warnings.append("law.u0 exceeds the saturation sigma; it is clipped")
 
     @property
     def drive_width(self) -> int:

@@ -228,6 +228,26 @@ class Plant:
         self.p_true = self.pack(true_set)
         self.p_model = self.pack(model_set)
         self._validate_values(problems)
+        if spec.x0 is not None and len(spec.x0) != self.nx:
+            problems.append((("x0",), f"expected {self.nx} values "
+                             f"({', '.join(self.state_names)}), got {len(spec.x0)}"))
+        if problems:
+            raise Invalid(*problems)
+        self._check_kernels()
+
+    def _check_kernels(self) -> None:
+        """A plugin's dynamics must be compiled functions: the kernel cannot call Python."""
+        problems = []
+        for name in ("rhs", "inertia", "bias"):
+            fn = getattr(self, name)
+            if fn is None:
+                problems.append((("kind",), f"'{self.kind}' has no {name}: set mechanical = "
+                                 f"True and give inertia and bias, or give an rhs (see "
+                                 f"examples/damped_pendulum.py)"))
+            elif not hasattr(fn, "py_func"):
+                problems.append((("kind",), f"'{self.kind}' {name} is a plain Python "
+                                 f"function; decorate it with @ilcbench.jit.kernel (see "
+                                 f"examples/damped_pendulum.py)"))
         if problems:
             raise Invalid(*problems)
 

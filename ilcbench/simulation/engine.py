@@ -65,8 +65,8 @@ STATE_VIEWS = {2: _state_2, 4: _state_4}
 rhs = fb = ff = inertia = bias = state = None
 
 
-def simulate(method, linear, x0, h, substeps, drive, sat, ref, dist, pt, pm, gains, gear, xs,
-             xdots, ufs, ufbs):
+def simulate(method, linear, x0, h, substeps, drive, sat, ref, dist, pt, pm, gains,  # noqa: C901
+             gear, xs, xdots, ufs, ufbs):
     """Run one trial; fill xs, xdots, ufs, ufbs at the N+1 samples; return samples completed.
 
     A template: ``rhs``, ``fb``, ``ff``, ``inertia``, ``bias`` and ``state`` are globals bound by

@@ -135,23 +135,11 @@ def _sampled(reference, t, N: int, h: float, problems):
     return values
 
 
-def build(spec: Spec, source: Source) -> Experiment:
+def build(spec: Spec, source: Source) -> Experiment:  # noqa: C901
     """Bind ``spec`` to objects; raise SpecError with every semantic problem found."""
     problems = _Problems(source)
     warnings: list[str] = []
     plant = problems.collect("plant", lambda: SECTIONS["plant"].get(spec.plant.kind)(spec.plant))
-    problems.raise_if_any()
-
-    for name in ("rhs", "inertia", "bias"):   # plugins: the kernel cannot run plain Python
-        fn = getattr(plant, name)
-        if fn is None:
-            problems.add(("plant", "kind"), f"'{plant.kind}' has no {name}: set mechanical = "
-                         f"True and give inertia and bias, or give an rhs (see "
-                         f"examples/damped_pendulum.py)")
-        elif not hasattr(fn, "py_func"):
-            problems.add(("plant", "kind"), f"'{plant.kind}' {name} is a plain Python "
-                         f"function; decorate it with @ilcbench.jit.kernel (see "
-                         f"examples/damped_pendulum.py)")
     problems.raise_if_any()
 
     steps = spec.grid.n * spec.integrator.substeps
@@ -214,16 +202,8 @@ def build(spec: Spec, source: Source) -> Experiment:
             problems.add(("noise", section, "bound"), f"expected a scalar or {len(names)} "
                          f"values ({', '.join(names)}), got {len(bound)}")
 
-    if spec.plant.x0 is not None and len(spec.plant.x0) != plant.nx:
-        problems.add(("plant", "x0"), f"expected {plant.nx} values "
-                     f"({', '.join(plant.state_names)}), got {len(spec.plant.x0)}")
-    if law is not None and law.uses_rate and plant.time == "discrete" \
-            and law.derivative == "exact":
-        problems.add(("law", "derivative"), "a discrete-time plant has no output rate; "
-                     "use derivative: difference")
-    if law is not None and np.any(np.isfinite(law.saturation)) and \
-            np.any(np.abs(law.u0) > law.saturation):
-        warnings.append("law.u0 exceeds the saturation sigma; it is clipped")
+    if law is not None:
+        warnings += law.warnings
     grid = spec.grid
     if grid.h is not None and abs(grid.n * grid.h - grid.T) > 1e-9 * grid.T:
         warnings.append(f"grid: T/h = {grid.T / grid.h:.6g} is not whole; using N = {grid.n} "

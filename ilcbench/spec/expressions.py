@@ -67,7 +67,7 @@ def compile_expression(text: str):
     return evaluate
 
 
-def _check(node, depth: int = 0) -> None:
+def _check(node, depth: int = 0) -> None:  # noqa: C901
     if depth > MAX_DEPTH:
         raise ExpressionError(f"expression nested more than {MAX_DEPTH} levels deep")
     if isinstance(node, ast.Constant):
