@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .rundir import layout
 from .rundir.layout import STATUS_EXIT
 from .rundir.reader import (
     Trajectories,
@@ -66,8 +67,8 @@ class Result:
     def trials(self) -> Trajectories | None:
         """The kept trajectories (read from ``trials.h5`` on first use for a run on disk)."""
         if self._trials is None and self.path is not None and \
-                (Path(self.path) / "trials.h5").exists():
-            self._trials = read_trials(Path(self.path) / "trials.h5")
+                (Path(self.path) / layout.TRIALS).exists():
+            self._trials = read_trials(Path(self.path) / layout.TRIALS)
         return self._trials
 
     @property
@@ -102,11 +103,12 @@ class Result:
         """A run directory read back (metrics, summary, meta; trajectories on first use).
         A damaged file is an :class:`~ilcbench.errors.EnvironmentFailure` naming it."""
         path = Path(path)
-        summary = read_json(path / "summary.json")
-        meta = read_json(path / "meta.json")
+        meta = read_json(path / layout.META)
+        layout.check_schema(meta.get("schema_version"), path / layout.META)
+        summary = read_json(path / layout.SUMMARY)
         status = run_status(path, meta)
-        spec = read_spec_yaml(path / "spec.yaml")
-        columns = read_metrics(path / "metrics.csv")
+        spec = read_spec_yaml(path / layout.SPEC)
+        columns = read_metrics(path / layout.METRICS)
         if status in ("killed", "running"):     # metrics.csv is ahead of the last summary
             from .simulation.metrics import summarize
 

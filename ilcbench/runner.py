@@ -14,6 +14,7 @@ import time
 from importlib import metadata
 from pathlib import Path
 
+from .rundir import layout
 from .version import __version__
 
 
@@ -97,7 +98,7 @@ def run(spec, overrides: list[str] | None = None, out: str | Path | None = None,
             else:
                 from .figures.plots import draw_run_plots
 
-                draw_run_plots(result, run_dir / "plots")
+                draw_run_plots(result, run_dir / layout.PLOTS)
         except KeyboardInterrupt:
             result.status = "interrupted"
             result.message = "interrupted while drawing the figures; every iteration is kept"
@@ -111,7 +112,7 @@ def run(spec, overrides: list[str] | None = None, out: str | Path | None = None,
 def _remove_if_empty(run_dir: Path) -> None:
     """A run refused before it started leaves no directory behind."""
     try:
-        (run_dir / "plots").rmdir()
+        (run_dir / layout.PLOTS).rmdir()
         run_dir.rmdir()
     except OSError:
         pass
@@ -128,7 +129,7 @@ def _finalise_plots(writer, result) -> None:
                 result.summary["status"] = result.status
                 from .rundir.writer import write_json
 
-                write_json(writer.dir / "summary.json", result.summary)
+                write_json(writer.dir / layout.SUMMARY, result.summary)
         except OSError as exc:
             result.warnings.append(f"could not record the figures' timing: {exc}")
 

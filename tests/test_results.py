@@ -3,6 +3,7 @@ figures from either."""
 
 from __future__ import annotations
 
+import json
 import os
 import stat
 import subprocess
@@ -10,10 +11,11 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import ROOT, config
+from conftest import ROOT, cli, config
 
 import ilcbench
 from ilcbench import api
+from ilcbench.errors import EnvironmentFailure
 
 
 def test_simulate_returns_a_result_in_memory():
@@ -109,3 +111,45 @@ def test_shipped_readme_quickstart_in_python():
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["completed", "(6,", "7)", "['e',", "'u',", "'u_fb',", "'x',",
                                   "'y']"]
+
+
+@pytest.mark.parametrize("version", [1, 2])
+def test_run_directories_of_every_older_schema_are_read(version, tmp_path):
+    """tests/data/schemaN was written by the code of schema N (commits aed4216 and f9fff4f):
+    read back, reported, its trajectories and metrics consistent."""
+    import numpy as np
+
+    from ilcbench.rundir.layout import SCHEMA_VERSION
+
+    assert version < SCHEMA_VERSION
+    src = ROOT / "tests" / "data" / f"schema{version}"
+    res = api.load_result(src)
+    assert res.status == "completed" and len(res.max_errors) == 4
+    assert res.trials.iterations == [0, 1, 2, 3]
+    info = res.trials.info
+    tracked = [info["output_channels"].index(c) for c in info["tracked_channels"]]
+    e = res.trials["e"][:, :, tracked]
+    assert np.linalg.norm(e[-1], axis=1).max() == pytest.approx(res.summary["e_final"],
+                                                                rel=1e-12)
+    proc = cli("report", src, "--out", tmp_path / "rep")
+    assert proc.returncode == 0, proc.stderr
+
+
+def test_a_newer_schema_is_refused_with_a_clear_message(tmp_path):
+    import shutil
+
+    import h5py
+
+    run = tmp_path / "new"
+    shutil.copytree(ROOT / "tests" / "data" / "schema2", run)
+    meta = json.loads((run / "meta.json").read_text())
+    (run / "meta.json").write_text(json.dumps(meta | {"schema_version": 99}))
+    with pytest.raises(EnvironmentFailure, match="schema 99, newer than this ilcbench"):
+        api.load_result(run)
+    proc = cli("report", run, "--out", tmp_path / "rep")
+    assert proc.returncode == 1 and "upgrade ilcbench" in proc.stderr, proc.stderr
+    (run / "meta.json").write_text(json.dumps(meta))
+    with h5py.File(run / "trials.h5", "r+") as f:
+        f.attrs["schema_version"] = 7
+    with pytest.raises(EnvironmentFailure, match="trials.h5: written with run-directory schema 7"):
+        _ = api.load_result(run).trials

@@ -19,6 +19,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from ..rundir import layout
+
 
 def _serve(conn, drivers_end, driver: int) -> None:
     import signal
@@ -86,7 +88,7 @@ def sweep_figures(out: Path, parallel: bool = False) -> list[Path]:
     from ..campaign.results import load_sweep
     from .plots import sweep_plots
 
-    return sweep_plots(load_sweep(out), Path(out) / "plots", parallel=parallel)
+    return sweep_plots(load_sweep(out), Path(out) / layout.PLOTS, parallel=parallel)
 
 
 def run_figures(run_dir: Path, parallel: bool = False) -> list[Path]:
@@ -94,7 +96,7 @@ def run_figures(run_dir: Path, parallel: bool = False) -> list[Path]:
     from ..result import Result
     from .plots import draw_run_plots
 
-    return draw_run_plots(Result.from_dir(run_dir), Path(run_dir) / "plots", parallel=parallel)
+    return draw_run_plots(Result.from_dir(run_dir), Path(run_dir) / layout.PLOTS, parallel=parallel)
 
 
 DRAW = {"sweep": sweep_figures, "run": run_figures}

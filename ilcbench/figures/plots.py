@@ -6,6 +6,8 @@ from __future__ import annotations
 import functools
 from pathlib import Path
 
+from ..rundir import layout
+
 STYLE = {"figure.dpi": 110, "savefig.dpi": 150, "axes.grid": True, "grid.alpha": 0.3,
          "axes.spines.top": False, "axes.spines.right": False, "font.size": 9,
          "legend.frameon": False}
@@ -473,7 +475,7 @@ def tune_plots(out: Path, setup, evaluations, best, reference, path=None,
     """A tuning study's figures: Optuna's optimisation history and parameter importances
     (method optuna), the path through the gains (stepwise), a map over two gains with the
     infeasible trials marked, and the best design's iteration curve beside the spec's."""
-    plot_dir = Path(out) / "plots"
+    plot_dir = Path(out) / layout.PLOTS
     plot_dir.mkdir(parents=True, exist_ok=True)
     made = []
     if study is not None:

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import UsageError
+from ..rundir import layout
 
 
 @dataclass
@@ -22,11 +23,11 @@ class Section:
 
 
 def kind_of(path: Path) -> str:
-    if (path / "sweep.yaml").exists() and (path / "results.csv").exists():
+    if (path / layout.SWEEP).exists() and (path / layout.RESULTS).exists():
         return "sweep"
-    if (path / "tune.yaml").exists() and (path / "trials.csv").exists():
+    if (path / layout.TUNE).exists() and (path / layout.CANDIDATES).exists():
         return "tune"
-    if (path / "summary.json").exists() and (path / "metrics.csv").exists():
+    if (path / layout.SUMMARY).exists() and (path / layout.METRICS).exists():
         return "run"
     raise UsageError(f"{path}: not a run directory (summary.json, metrics.csv), a sweep "
                      f"directory (sweep.yaml, results.csv) or a tuning directory (tune.yaml, "
@@ -164,7 +165,7 @@ def _run_section(run_dir: Path, fig_dir: Path) -> Section:
 def _meta(run_dir: Path) -> dict:
     from ..rundir.reader import read_json
 
-    return read_json(run_dir / "meta.json")
+    return read_json(run_dir / layout.META)
 
 
 def _sweep_section(sweep_dir: Path, fig_dir: Path) -> Section:
@@ -220,8 +221,8 @@ def _tune_section(tune_dir: Path, fig_dir: Path) -> Section:
 
     from ..rundir.reader import read_json
 
-    info = yaml.safe_load((tune_dir / "tune.yaml").read_text())
-    trials = pd.read_csv(tune_dir / "trials.csv")
+    info = yaml.safe_load((tune_dir / layout.TUNE).read_text())
+    trials = pd.read_csv(tune_dir / layout.CANDIDATES)
     keys = [p.partition("=")[0] for p in info.get("space", [])]
     sec = Section(f"Tuning study {tune_dir.name} ({info.get('method')}): " + ", ".join(keys))
     sec.paragraphs.append(
@@ -258,7 +259,7 @@ def _tune_section(tune_dir: Path, fig_dir: Path) -> Section:
                            [[_fmt(r[c]) for c in cols] for _, r in top.iterrows()]))
     fig_dir.mkdir(parents=True, exist_ok=True)
     for name, caption in TUNE_FIGURES.items():
-        src = tune_dir / "plots" / name
+        src = tune_dir / layout.PLOTS / name
         if src.exists():
             sec.figures.append((caption, Path(shutil.copy2(src, fig_dir / name))))
     return sec

@@ -7,15 +7,17 @@ through these constants, never through literals.
 Schema versions (``schema_version`` in ``meta.json`` and in ``trials.h5``'s root attributes):
 
 1. the first run directories: ``trials.h5`` without ``/stored_iterations`` (every iteration
-   kept, in order) and without ``u_fb``; ``meta.json`` without ``schema_version``.
+   kept, in order), without the root attribute ``iterations_completed`` and without the
+   datasets' ``axes`` / ``channels`` / ``units`` attributes (gzip level 4 chunks).
 2. ``/stored_iterations`` (the iteration number of each stored trajectory, for storage
-   choices that keep some), ``/iterations/u_fb``, ``probes.csv`` / ``probes.h5``.
+   choices that keep some), ``iterations_completed`` (the count written whole, for a killed
+   run), the datasets' axes and units, raw or gzip-1 chunks, ``probes.csv`` / ``probes.h5``.
 3. ``metrics.csv`` may carry an ``accepted`` column (a machine session: 0 for a trial
    rejected as an outlier), and a session's ``session.json`` and ``notebook.csv``.
 
-A reader reads every version up to :data:`SCHEMA_VERSION` and refuses a newer one with a
-message that names the file and the ilcbench version that wrote it
-(:func:`check_schema`).
+A reader reads every version up to :data:`SCHEMA_VERSION` (``tests/data/schema1`` and
+``schema2`` are directories written by those versions' code) and refuses a newer one with a
+message that names the file (:func:`check_schema`).
 """
 
 from __future__ import annotations

@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import EnvironmentFailure
-from .layout import LOCK, TRAJECTORIES
+from . import layout
+from .layout import LOCK, TRAJECTORIES, check_schema
 
 # --- reading a run directory ----------------------------------------------------------
 
@@ -156,12 +157,13 @@ def read_trials(path: Path) -> Trajectories:
     try:
         with f:
             attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
-            data = {name: f["iterations"][name][()] for name in f["iterations"]
+            data = {name: f[layout.ITERATIONS][name][()] for name in f[layout.ITERATIONS]
                     if name in TRAJECTORIES}
-            index = f["stored_iterations"][()] if "stored_iterations" in f else None
-            time, reference = f["time"][()], f["reference"][()]
+            index = f[layout.STORED][()] if layout.STORED in f else None
+            time, reference = f[layout.TIME][()], f[layout.REFERENCE][()]
     except (OSError, KeyError, ValueError) as exc:
         raise EnvironmentFailure(f"{path}: damaged ({exc})") from None
+    check_schema(attrs.get("schema_version"), path)
     count = min([v.shape[0] for v in data.values()]
                 + [int(attrs.get("iterations_completed", 10**12))])
     info = {k: [str(c) for c in attrs.get(k, [])] for k in
@@ -180,7 +182,7 @@ def _trim(path: Path) -> None:
     try:
         with h5py.File(path, "a", libver="latest", locking=False) as f:
             done = int(f.attrs.get("iterations_completed", 0))
-            for ds in [*f["iterations"].values(), f.get("stored_iterations")]:
+            for ds in [*f[layout.ITERATIONS].values(), f.get(layout.STORED)]:
                 if ds is not None and ds.shape[0] > done:
                     ds.resize(done, axis=0)
     except OSError:

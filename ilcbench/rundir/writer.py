@@ -30,6 +30,7 @@ import numpy as np
 from ..errors import EnvironmentFailure, UsageError
 from ..memo import Memo
 from ..simulation.loop import Observer
+from . import layout
 from .layout import LOCK, SCHEMA_VERSION, TRAJECTORIES
 
 # --- small files ----------------------------------------------------------------------------
@@ -127,7 +128,7 @@ def make_run_dir(out: str | Path | None, spec_name: str, spec_yaml: str,
         else:
             stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
             path = new_directory(Path(root) / spec_name, f"{stamp}-{spec_hash(spec_yaml)}")
-        (path / "plots").mkdir(exist_ok=True)
+        (path / layout.PLOTS).mkdir(exist_ok=True)
         return path
     except UsageError:
         raise
@@ -162,7 +163,7 @@ class RunWriter(Observer):
 
         self.lock = open(self.dir / LOCK, "w")
         fcntl.flock(self.lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        write_atomic(self.dir / "spec.yaml", self.header + self.spec_text)
+        write_atomic(self.dir / layout.SPEC, self.header + self.spec_text)
         self.meta.update(status="running", start=_now(), pid=os.getpid(),
                          host=os.uname().nodename, iterations_completed=0,
                          channels=channel_info(exp), warnings=exp.warnings)
@@ -171,13 +172,13 @@ class RunWriter(Observer):
             exp.spec.stop.tolerance)
         self.errors = []
         self.last_progress = time.perf_counter()   # a short run writes progress only at its end
-        write_json(self.dir / "summary.json", self.summarize(self.errors), durable=False)
-        write_json(self.dir / "meta.json", self.meta, durable=False)
+        write_json(self.dir / layout.SUMMARY, self.summarize(self.errors), durable=False)
+        write_json(self.dir / layout.META, self.meta, durable=False)
         self.exp = exp
-        self.trials = self._trial_writer(exp, self.dir / "trials.h5")
+        self.trials = self._trial_writer(exp, self.dir / layout.TRIALS)
         from ..simulation.metrics import metric_names
 
-        self.metrics = open(self.dir / "metrics.csv", "w", encoding="utf-8")
+        self.metrics = open(self.dir / layout.METRICS, "w", encoding="utf-8")
         self.metrics.write(",".join(metric_names(exp.channels, exp.tracked)) + "\n")
         self.metrics.flush()
 
@@ -190,8 +191,8 @@ class RunWriter(Observer):
         self.meta["iterations_completed"] = self.count
         now = time.perf_counter()
         if now - self.last_progress > 0.5:     # progress on disk at most twice a second
-            write_json(self.dir / "summary.json", self.summarize(self.errors), durable=False)
-            write_json(self.dir / "meta.json", self.meta, durable=False)
+            write_json(self.dir / layout.SUMMARY, self.summarize(self.errors), durable=False)
+            write_json(self.dir / layout.META, self.meta, durable=False)
             self.last_progress = now
 
     def _trial_writer(self, exp, path):
@@ -213,10 +214,10 @@ class RunWriter(Observer):
             from ..simulation.metrics import metric_names
 
             exp = self.exp
-            self.probes = open(self.dir / "probes.csv", "w", encoding="utf-8")
+            self.probes = open(self.dir / layout.PROBES_CSV, "w", encoding="utf-8")
             names = metric_names(exp.channels, exp.tracked)
             self.probes.write(",".join([names[0], "probe", *names[1:]]) + "\n")
-            self.probe_trials = self._trial_writer(exp, self.dir / "probes.h5")
+            self.probe_trials = self._trial_writer(exp, self.dir / layout.PROBES_H5)
         self.probe_count += 1
         self.probe_trials.offer(self.probe_count - 1, record.arrays,
                                 f"probe {record.row['probe']} of iteration {record.i}")
@@ -237,7 +238,7 @@ class RunWriter(Observer):
                          iterations_completed=self.count, timings=result.timings,
                          condition=None if result.condition is None else
                          result.condition.brief())
-        for name, data in (("summary.json", result.summary), ("meta.json", self.meta)):
+        for name, data in ((layout.SUMMARY, result.summary), (layout.META, self.meta)):
             try:
                 write_json(self.dir / name, data)
             except Exception as exc:
@@ -248,7 +249,7 @@ class RunWriter(Observer):
 
     def update_meta(self, **changes) -> None:
         self.meta.update(changes)
-        write_json(self.dir / "meta.json", self.meta)
+        write_json(self.dir / layout.META, self.meta)
 
     def release(self):
         if self.lock is not None:
@@ -418,7 +419,7 @@ class TrialWriter:
                     chunks=(1, n, width), **filters)
                 ds.attrs.update(axes=list(self.AXES), channels=names[name],
                                 units=[units.get(c, "") for c in names[name]])
-            ds = f.create_dataset("stored_iterations", shape=(0,), maxshape=(None,),
+            ds = f.create_dataset(layout.STORED, shape=(0,), maxshape=(None,),
                                   dtype="i8", chunks=(1024,))
             ds.attrs["meaning"] = "the iteration number of each stored trajectory"
             for key, value in attrs.items():
@@ -470,8 +471,8 @@ class TrialWriter:
 
             f = h5py.File(self.path, "a", libver="latest", locking=False)
             f.swmr_mode = True
-            self.file = (f, {name: f["iterations"][name] for name in self.FIELDS},
-                         f["stored_iterations"])
+            self.file = (f, {name: f[layout.ITERATIONS][name] for name in self.FIELDS},
+                         f[layout.STORED])
         return self.file
 
     def close(self) -> None:
