@@ -86,9 +86,13 @@ def open_study(setup: Setup, out: Path):
         bound = stop.get("divergence", 1e6) if isinstance(stop, dict) else 1e6
     pruner = optuna.pruners.ThresholdPruner(upper=float(bound)) if bound is not None else \
         optuna.pruners.NopPruner()
+    log = out / layout.STUDY_LOG
     try:
+        if log.exists() and log.stat().st_size:      # loading appends nothing to the journal
+            return optuna.load_study(study_name=STUDY, storage=storage, sampler=sampler,
+                                     pruner=pruner)
         return optuna.create_study(storage=storage, study_name=STUDY, sampler=sampler,
-                                   pruner=pruner, load_if_exists=True,
+                                   pruner=pruner,
                                    directions=["minimize"] * len(setup.objective_list))
     except (ValueError, KeyError, TypeError) as exc:
         raise EnvironmentFailure(f"{out / layout.STUDY_LOG}: damaged ({type(exc).__name__}: "
@@ -124,7 +128,8 @@ def _recover(study, candidates: Candidates, evaluations: dict) -> None:
     failed and enqueued again (see the module's text)."""
     from optuna.trial import TrialState
 
-    lost = set(study.user_attrs.get(LOST, []))
+    before = set(study.user_attrs.get(LOST, []))
+    lost = set(before)
     for t in study.get_trials(deepcopy=False):
         if t.state == TrialState.RUNNING:
             study.tell(t.number, state=TrialState.FAIL)
@@ -137,7 +142,8 @@ def _recover(study, candidates: Candidates, evaluations: dict) -> None:
             ev = candidates.from_disk(t.number, t.params, t.user_attrs.get(RESUMES))
             if ev is not None:
                 evaluations[t.number] = ev
-    study.set_user_attr(LOST, sorted(lost))
+    if lost != before:
+        study.set_user_attr(LOST, sorted(lost))
 
 
 def run_optuna(setup: Setup, out: Path, executor, progress=None, design=None):
