@@ -228,16 +228,18 @@ class Plant:
         self.p_true = self.pack(true_set)
         self.p_model = self.pack(model_set)
         self._validate_values(problems)
-        if spec.x0 is not None and len(spec.x0) != self.nx:
-            problems.append((("x0",), f"expected {self.nx} values "
-                             f"({', '.join(self.state_names)}), got {len(spec.x0)}"))
         if problems:
             raise Invalid(*problems)
-        self._check_kernels()
+        self._check_section()
 
-    def _check_kernels(self) -> None:
-        """A plugin's dynamics must be compiled functions: the kernel cannot call Python."""
+    def _check_section(self) -> None:
+        """What every plant checks of its section once built: x0 fits the state, and a
+        plugin's dynamics are compiled functions (the kernel cannot call Python)."""
         problems = []
+        x0 = self.spec.x0
+        if x0 is not None and len(x0) != self.nx:
+            problems.append((("x0",), f"expected {self.nx} values "
+                             f"({', '.join(self.state_names)}), got {len(x0)}"))
         for name in ("rhs", "inertia", "bias"):
             fn = getattr(self, name)
             if fn is None:

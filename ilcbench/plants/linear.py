@@ -40,7 +40,18 @@ def linear_rhs(t, x, u, p, inertia, bias, A, h, out):
         out[i] = s
 
 
-class LinearSpec(PlantSpec):
+class ChannelNames(PlantSpec):
+    """Names and units of a linear plant's channels (default u1.., y1..; no unit)."""
+
+    inputs: list[str] | None = Field(None, description="input channel names (default u1, u2, "
+                                                       "...)")
+    outputs: list[str] | None = Field(None, description="output channel names (default y1, "
+                                                        "y2, ...)")
+    units: dict[str, str] = Field(default_factory=dict, description="channel -> unit, e.g. "
+                                                                    "{y: rad, u: V}")
+
+
+class LinearSpec(ChannelNames):
     A: list[list[float]] | float
     B: list[list[float]] | list[float] | float
     C: list[list[float]] | list[float] | float
@@ -70,6 +81,15 @@ class LinearSpec(PlantSpec):
             if value is not None and _as_matrix(value, rows=nx).shape != ref.shape:
                 raise ValueError(f"{name} must have the shape of {name[-1]} {ref.shape}")
         return self
+
+
+def _names(given, prefix: str, n: int, field: str) -> tuple[str, ...]:
+    if given is None:
+        return tuple(f"{prefix}{i + 1}" for i in range(n))
+    if len(given) != n or len(set(given)) != n:
+        raise Invalid.at(field, f"expected {n} distinct names, got {len(given)}"
+                         + ("" if len(set(given)) == len(given) else " with repeats"))
+    return tuple(given)
 
 
 def _as_matrix(value, rows: int) -> np.ndarray:
@@ -104,10 +124,14 @@ class Linear(Plant):
         self.A, self.B, self.C, self.D = A, B, C, D
         self.time = self.time_domain(spec)
         self.state_names = tuple(f"x{i + 1}" for i in range(nx))
-        self.input_names = tuple(f"u{i + 1}" for i in range(B.shape[1]))
-        self.position_names = tuple(f"y{i + 1}" for i in range(C.shape[0]))
+        self.input_names = _names(spec.inputs, "u", B.shape[1], "inputs")
+        self.position_names = _names(spec.outputs, "y", C.shape[0], "outputs")
         self.layout = tuple((name, i, 0) for i, name in enumerate(self.position_names))
-        self.units = {}
+        unknown = sorted(set(spec.units) - set(self.input_names) - set(self.position_names))
+        if unknown:
+            raise Invalid.at(("units", unknown[0]), f"not a channel of this plant (channels: "
+                             f"{', '.join(self.input_names + self.position_names)})")
+        self.units = dict(spec.units)
         self.PARAMETER_SETS = {"standard": {}}
         self.spec = spec
         self.model_set_name = self.model_name(spec)
@@ -118,6 +142,7 @@ class Linear(Plant):
         if spec.actual != "standard":
             raise Invalid.at("actual", "a linear plant has one parameter set, 'standard' (its "
                              "A, B, C, D); use model_A/model_B for a model")
+        self._check_section()
 
     # --- what a subclass changes: where the matrices come from --------------------------------
     def matrices(self, spec):

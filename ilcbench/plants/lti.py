@@ -28,14 +28,14 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from ..errors import Invalid
-from ..spec.model import PlantSpec, Positive
+from ..spec.model import Positive
 from .base import PLANTS
-from .linear import Linear
+from .linear import ChannelNames, Linear
 
 Poly = list[float]
 
 
-class TransferSpec(PlantSpec):
+class TransferSpec(ChannelNames):
     num: Poly | list[list[Poly]] = Field(description="numerator(s) in s, highest power first")
     den: Poly | list[list[Poly]] = Field(description="denominator(s) in s")
     model_num: Poly | list[list[Poly]] | None = None
@@ -60,7 +60,7 @@ class TransferSpec(PlantSpec):
         return self
 
 
-class StateSpaceSpec(PlantSpec):
+class StateSpaceSpec(ChannelNames):
     A: list[list[float]]
     B: list[list[float]]
     C: list[list[float]]
