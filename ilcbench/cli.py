@@ -618,6 +618,189 @@ def examples(target: Annotated[Path, typer.Argument(help="directory to copy into
     typer.echo(f"next: ilcbench run {target}/configs/wang_anticipatory.yaml")
 
 
+session_app = typer.Typer(
+    help="ILC on a machine: ilcbench writes each trial's input, the machine runs and logs it, "
+         "ilcbench ingests the log, learns, gates the next input and keeps the record.\n\n"
+         "  ilcbench session start configs/machine_rehearsal.yaml --out results/rig\n\n"
+         "  ilcbench session record results/rig trial_000.csv --note 'cold start'\n\n"
+         "  ilcbench session reject results/rig 3 --why 'door opened'\n\n"
+         "  ilcbench session status results/rig\n\n"
+         "  ilcbench session rehearse configs/machine_rehearsal.yaml --out results/rehearsal",
+    no_args_is_help=True, rich_markup_mode=None)
+app.add_typer(session_app, name="session")
+SessionDir = Annotated[Path, typer.Argument(help="the session directory", show_default=False)]
+
+
+def _said(entry: dict) -> str:
+    a = entry["alignment"]
+    lines = [f"trial {entry['trial']}: max error {entry['metrics']['max_error']:.4e}, RMS "
+             f"{entry['metrics']['rms_error']:.4e}" + ("" if entry["accepted"] else
+                                                       " (rejected)"),
+             f"  log:        {entry['log']} (sha256 {entry['log_sha256'][:12]})",
+             f"  alignment:  {a['alignment']}", f"  resampling: {a['resampling']}"]
+    lines += [f"  note:       {n}" for n in entry.get("notes", [])]
+    lines += [f"  gate:       {g['text']}" for g in entry["gates"]]
+    return "\n".join(lines)
+
+
+def _waiting(session) -> str:
+    s = session.status()
+    if s["next_input"] is None:
+        return f"session complete: {s['accepted']} of {s['trials']} trial(s) accepted"
+    return f"{s['status']}: send {s['next_input']}"
+
+
+@session_app.command("start")
+def session_start(spec: SpecArg, overrides: OverridesArg = None,
+                  out: Annotated[Path | None, typer.Option(
+                      "--out", "-o", help="session directory (must not exist or be empty); "
+                      "default results/<name>/session-<UTC time>")] = None):
+    """Start a session: validate the spec and write the first input (next_input.csv).
+
+    Example: ilcbench session start configs/machine_rehearsal.yaml --out results/rig
+    """
+    from .machine import Session
+
+    try:
+        s = Session.start(spec, overrides or [], out=out, argv=sys.argv)
+        _warn(s.experiment.warnings)
+        typer.echo(f"session directory: {s.path}")
+        typer.echo(_waiting(s))
+    except BaseException as exc:  # noqa: BLE001
+        _fail(exc)
+
+
+@session_app.command("record")
+def session_record(directory: SessionDir,
+                   log: Annotated[Path, typer.Argument(help="the trial's log: CSV, Parquet or "
+                                                       "HDF5", show_default=False)],
+                   note: Annotated[str, typer.Option("--note", help="the operator's note")]
+                   = "",
+                   align: Annotated[str, typer.Option(
+                       "--align", help="xcorr (the logged input, or the outputs, against "
+                       "what was sent), trigger (with --trigger COLUMN) or none")] = "xcorr",
+                   trigger: Annotated[str | None, typer.Option(
+                       "--trigger", help="the trigger column (implies --align trigger)")]
+                   = None,
+                   time_column: Annotated[str | None, typer.Option(
+                       "--time", help="the log's time column (default: t, time, time_s or "
+                       "timestamp)")] = None,
+                   force: Annotated[bool, typer.Option(
+                       "--force", help="pass the growth guard")] = False):
+    """Ingest one logged trial, learn, gate and write the next input.
+
+    Exit 0 with the next input written, 1 if a safety gate refused it (the trial is kept,
+    next_input.csv is left as it was), 2 for a log that cannot be used (nothing changes).
+
+    Example: ilcbench session record results/rig logs/run_07.csv --note "new belt"
+    """
+    from .machine import Session
+    from .machine.gates import GateRefused
+
+    try:
+        s = Session(directory)
+        entry = s.record(log, note=note, align="trigger" if trigger else align,
+                         trigger=trigger, time_column=time_column, force=force)
+    except GateRefused as exc:
+        entry = Session(directory).ledger()["trials"][-1]
+        typer.echo(_said(entry))
+        typer.echo(f"refused: {exc}", err=True)
+        typer.echo(f"next_input.csv is left as it was: {_waiting(Session(directory))}",
+                   err=True)
+        raise typer.Exit(1) from None
+    except BaseException as exc:  # noqa: BLE001
+        _fail(exc)
+    typer.echo(_said(entry))
+    typer.echo(_waiting(s))
+
+
+@session_app.command("reject")
+def session_reject(directory: SessionDir,
+                   trial: Annotated[int, typer.Argument(help="the trial to reject",
+                                                        show_default=False)],
+                   why: Annotated[str, typer.Option("--why", help="the reason (kept in the "
+                                                    "notebook and the report)")] = ""):
+    """Reject an outlier trial: kept on disk and in the report, excluded from learning; the
+    next input is recomputed from the last accepted trial if it came from this one.
+
+    Example: ilcbench session reject results/rig 4 --why "a door was opened"
+    """
+    from .machine import Session
+
+    try:
+        s = Session(directory)
+        s.reject(trial, why)
+    except BaseException as exc:  # noqa: BLE001
+        _fail(exc)
+    typer.echo(f"trial {trial} rejected: {why}")
+    typer.echo(_waiting(s))
+
+
+@session_app.command("status")
+def session_status(directory: SessionDir,
+                   as_json: Annotated[bool, typer.Option("--json", help="print as JSON")]
+                   = False):
+    """What the session has recorded and what it waits for.
+
+    Example: ilcbench session status results/rig
+    """
+    from .machine import Session
+
+    try:
+        s = Session(directory)
+        st = s.status()
+        ledger = s.ledger()
+    except BaseException as exc:  # noqa: BLE001
+        _fail(exc)
+    if as_json:
+        typer.echo(json.dumps(st, indent=2))
+        return
+    typer.echo(f"{'trial':>5}  {'accepted':<8} {'max error':>11}  note")
+    for t in ledger["trials"]:
+        typer.echo(f"{t['trial']:>5}  {'yes' if t['accepted'] else 'no':<8} "
+                   f"{t['metrics']['max_error']:>11.4e}  {t['note'] or t['rejected_why']}")
+    typer.echo(f"{st['trials']} trial(s) recorded, {st['accepted']} accepted, "
+               f"{st['planned']} planned")
+    if st["refused"]:
+        typer.echo(f"last gate decision: refused after trial {st['refused']['trial']}: "
+                   f"{st['refused']['why']}")
+    typer.echo(_waiting(s))
+
+
+@session_app.command("rehearse")
+def session_rehearse(spec: SpecArg, overrides: OverridesArg = None,
+                     out: Annotated[Path | None, typer.Option(
+                         "--out", "-o", help="session directory (must not exist or be "
+                         "empty)")] = None,
+                     trials: Annotated[int | None, typer.Option(
+                         "--trials", "-n", min=1, help="trials to rehearse (default: all "
+                         "planned)")] = None,
+                     outlier: Annotated[list[int] | None, typer.Option(
+                         "--outlier", help="make this trial an outlier (a spike) and reject "
+                         "it")] = None):
+    """Rehearse a session against its simulated machine (plant.rehearsal): every trial's log
+    is written and recorded through the same path a real log takes.
+
+    Example: ilcbench session rehearse configs/machine_rehearsal.yaml --outlier 4
+    """
+    from .machine.rehearse import rehearse
+
+    def said(entry, refused):
+        typer.echo(_said(entry))
+        if refused is not None:
+            typer.echo(f"  refused:    {refused}")
+
+    try:
+        s = rehearse(spec, overrides or [], out=out, trials=trials, outliers=tuple(outlier
+                     or ()), argv=sys.argv, on_trial=said)
+    except BaseException as exc:  # noqa: BLE001
+        _fail(exc)
+    st = s.status()
+    typer.echo(f"session directory: {s.path}")
+    typer.echo(_waiting(s))
+    raise typer.Exit(1 if st["refused"] else 0)
+
+
 def main() -> None:
     """The console entry point: SIGTERM raises like Ctrl-C does, and an interrupt at any
     moment (even while loading) exits 130 without a traceback."""

@@ -14,6 +14,7 @@ import time
 from importlib import metadata
 from pathlib import Path
 
+from .errors import SpecError
 from .rundir import layout
 from .version import __version__
 
@@ -37,6 +38,16 @@ def prepare(spec, overrides: list[str] | None = None):
     return build(*_load(spec, overrides or []))
 
 
+def _simulable(exp):
+    """A machine's trials run on the machine: ``simulate`` and ``run`` refuse it."""
+    if exp.machine is not None:
+        raise SpecError([f"{exp.spec.name}: plant.kind: '{exp.machine.kind}' is a machine "
+                         f"ilcbench does not simulate: run its trials with `ilcbench session "
+                         f"start SPEC --out DIR`, or rehearse them on its model with "
+                         f"`ilcbench session rehearse SPEC --out DIR`"])
+    return exp
+
+
 def _timed_condition(exp):
     """The condition and the seconds it took; an analysis failure never costs the run."""
     t0 = time.perf_counter()
@@ -56,7 +67,7 @@ def simulate(spec, overrides: list[str] | None = None, progress=None, keep: bool
     from .rundir.reader import channel_info
     from .simulation.loop import TrajectoryKeeper, run_loop
 
-    exp = prepare(spec, overrides)
+    exp = _simulable(prepare(spec, overrides))
     condition, seconds = _timed_condition(exp)
     result = run_loop(exp, [TrajectoryKeeper()] if keep else [], progress=progress,
                       condition=condition, timings={"condition_s": seconds})
@@ -76,7 +87,7 @@ def run(spec, overrides: list[str] | None = None, out: str | Path | None = None,
     from .rundir.reader import channel_info
     from .simulation.loop import run_loop
 
-    exp = experiment if experiment is not None else prepare(spec, overrides)
+    exp = _simulable(experiment if experiment is not None else prepare(spec, overrides))
     spec_yaml = exp.spec.to_yaml()
     run_dir = storage.make_run_dir(out, exp.spec.name, spec_yaml, results_root)
     try:

@@ -233,8 +233,8 @@ def test_the_command_line_runs_a_dask_sweep_with_replicates(tmp_path):
     proc = cli("sweep", config("wang_anticipatory_noisy"), "law.gains.L=[[2,2]],[[1,1]]",
                "--set", "iterations=2", "--replicates", "3", "--executor", "dask",
                "--workers", "2", "--out", tmp_path / "d")
-    assert proc.returncode == 0, proc.stderr
     rows = pd.read_csv(tmp_path / "d" / "results.csv")
+    assert proc.returncode == 0, (proc.stderr, rows["error"].dropna().tolist())
     assert len(rows) == 6 and list(rows["replicate"]) == [0, 1, 2] * 2
     assert len(pd.read_csv(tmp_path / "d" / "replicates.csv")) == 2
     bad = cli("sweep", config("wang_discrete"), "iterations=1", "--executor", "ray")

@@ -170,7 +170,9 @@ class Plant:
     6. ``units`` (channel -> unit) for tables, figures and ``trials.h5``;
     7. ``linear = True`` with ``lifted(N, h, which)`` and ``frequency_response(w, h, which)``:
        the lifted and frequency analyses and the model-based laws then use them;
-    8. ``condition(exp)``: a condition this plant knows better than the law's;
+    8. ``runs_outside = True`` for a machine ilcbench does not simulate (its ``model``, a
+       plant, stands in for the analysis and the model-based laws; see plants/external.py);
+    9. ``condition(exp)``: a condition this plant knows better than the law's;
        ``exogenous(yd)``: a known input besides u; ``_validate_values``: physical checks.
 
     A plant reports problems with its spec section by raising :class:`~ilcbench.errors.Invalid`
@@ -190,6 +192,8 @@ class Plant:
     linear: ClassVar[bool] = False                # lifted() and frequency_response() exist
     fixed_integrator: ClassVar[tuple[str, int] | None] = None
     units: dict[str, str] = {}                    # channel -> unit
+    runs_outside: ClassVar[bool] = False          # a machine: its trials are logged, not run
+    model = None                                  # a machine's model plant, if it has one
 
     rhs = None                     # a mechanical plant gets mechanical_rhs_for(its joints)
     inertia = staticmethod(no_inertia)

@@ -63,7 +63,8 @@ BEST_JSON = "best.json"
 # --- a machine session -----------------------------------------------------------------------
 SESSION = "session.json"        # what the session is: spec, next trial, pending input, gates
 NOTEBOOK = "notebook.csv"       # the lab notebook, one row per recorded trial
-NEXT_INPUT = "next_input.csv"   # what to send to the machine next
+NEXT_INPUT = "next_input.csv"   # what to send to the machine next (also next_input.npy)
+INPUTS = "inputs"               # every input written, by trial: input_KKK.csv
 LOGS = "logs"                   # the raw logs, copied in with their hashes
 
 STATUS_EXIT = {"completed": 0, "diverged": 1, "failed": 1, "killed": 1} | EXIT_CODES

@@ -43,6 +43,7 @@ class Experiment:
     tracked: list[int]
     warnings: list[str] = field(default_factory=list)
     exogenous: np.ndarray | None = None   # (N, nx) known input added every step
+    machine: object = None    # an external plant this experiment models (plants/external.py)
     _no_dist: np.ndarray | None = None
 
     @property
@@ -141,6 +142,10 @@ def build(spec: Spec, source: Source) -> Experiment:  # noqa: C901
     warnings: list[str] = []
     plant = problems.collect("plant", lambda: SECTIONS["plant"].get(spec.plant.kind)(spec.plant))
     problems.raise_if_any()
+    machine = None
+    if plant.runs_outside:      # a machine: the experiment stands on its model, if it has one
+        machine = plant
+        plant = machine.model or machine
 
     steps = spec.grid.n * spec.integrator.substeps
     if steps > MAX_STEPS:   # before anything allocates per step
@@ -220,7 +225,7 @@ def build(spec: Spec, source: Source) -> Experiment:  # noqa: C901
     pd, vd, ad = _sampled(reference, t, N, h, problems)
 
     resolved = spec.model_copy(update={
-        "plant": plant.resolved_spec(), "reference": reference.resolved_spec(),
+        "plant": (machine or plant).resolved_spec(), "reference": reference.resolved_spec(),
         "law": law.resolved_spec(),
         "integrator": type(spec.integrator)(method=method, substeps=substeps)})
     yd = plant.assemble(pd, vd)
@@ -236,7 +241,7 @@ def build(spec: Spec, source: Source) -> Experiment:  # noqa: C901
     exp = Experiment(spec=resolved, plant=plant, reference=reference, feedback=feedback,
                      law=law, engine=engine, noise=noise, measure=measure, t=t, yd=yd,
                      yd_dot=yd_dot, pd=(pd, vd, ad), x0=x0, tracked=tracked,
-                     warnings=warnings, exogenous=exogenous)
+                     warnings=warnings, exogenous=exogenous, machine=machine)
     law.bind(exp)
     return exp
 

@@ -211,6 +211,28 @@ class SweepSection(StrictModel):
     zip: bool = Field(False, description="pair the keys' values instead of a full grid")
 
 
+Limit = Annotated[float, Field(gt=0)]
+Limits = Limit | list[Limit] | dict[str, Limit]
+
+
+class Safety(StrictModel):
+    """Gates every next input passes before it reaches a machine (``ilcbench session``): a
+    limit per input channel (a number for all, a list in channel order, or channel -> value).
+    A gate named in ``clip`` clips the input to its limit (recorded); the others refuse it
+    (exit 1, the previous next_input left as it was, the trial still recorded)."""
+
+    amplitude: Limits | None = Field(None, description="|u| <= limit")
+    rate: Limits | None = Field(None, description="|du/dt| <= limit [input unit / s]")
+    change: Limits | None = Field(None, description="max over t of |u_{k+1} - u_k| <= limit")
+    output: Limits | None = Field(None, description="the model's predicted |y| of the next "
+                                  "trial <= limit (needs plant.model)")
+    growth: float | None = Field(None, gt=1, description="refuse the next input if e^max grew "
+                                 "by more than this factor over the last accepted trial")
+    clip: list[Literal["amplitude", "rate", "change"]] = Field(
+        default_factory=lambda: ["amplitude", "rate"],
+        description="the gates that clip; the others refuse")
+
+
 class Spec(StrictModel):
     name: Annotated[str, AfterValidator(safe_name)] = Field(
         description="letters, digits, _ . - (at most 100; names the results directory)")
@@ -229,6 +251,7 @@ class Spec(StrictModel):
     metrics: Metrics = Field(default_factory=Metrics)
     storage: Storage = Field(default_factory=Storage)
     sweep: SweepSection | None = None
+    safety: Safety | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """The fully resolved spec as plain data (what ``spec.yaml`` of a run holds)."""

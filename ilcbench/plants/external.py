@@ -1,0 +1,139 @@
+"""Plants that run outside ilcbench: a machine (``external``) and a program run per trial
+(``command``).
+
+ilcbench does not simulate these; it learns from what they log. Their channels are declared
+(``inputs``, ``outputs``, ``units``); ``model`` is optional and is any plant spec ilcbench can
+simulate: the model-based laws, ``ilcbench check``, the safety gates' output prediction and
+a rehearsal use it. With a model the experiment is built on the model (its channels must be
+the declared ones: a linear, transfer-function or state-space model takes the declared names;
+another must already have them); without one, on a stand-in that only names the channels
+(no dynamics: a law that needs a model says so).
+
+    plant:
+      kind: external
+      inputs: [u]
+      outputs: [y]
+      units: {u: V, y: mm}
+      model: {kind: transfer_function, num: [25], den: [1, 7, 25], h: 0.01}
+
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import Field
+
+from ..errors import Invalid
+from ..jit import inlined
+from ..spec.model import PlantSpec, StrictModel
+from .base import PLANTS, Plant
+
+
+@inlined
+def hold_rhs(t, x, u, p, inertia, bias, A, h, out):
+    """The stand-in's map x_{k+1} = 0: it has no dynamics (its outputs come from logs)."""
+    for i in range(out.shape[0]):
+        out[i] = 0.0
+
+
+class Rehearsal(StrictModel):
+    """How ``ilcbench session rehearse`` fakes the machine: the plant simulated as the
+    machine and how its logs look (their own clock, rate, delay and noise)."""
+
+    plant: dict[str, Any] | None = Field(None, description="the plant simulated as the "
+                                         "machine (default: the model)")
+    rate: float = Field(1000.0, gt=0, description="the log's sample rate [Hz]")
+    delay: float = Field(0.0, ge=0, description="transport delay of the output [s]")
+    clock_offset: float = Field(0.25, description="the log clock's time at the trial's start "
+                                                  "[s]")
+    jitter: float = Field(0.0, ge=0, description="time-stamp jitter, uniform +- [s]")
+    noise: float = Field(0.0, ge=0, description="output noise, uniform +- bound")
+    lead: float = Field(0.05, ge=0, description="seconds logged before the trial starts")
+    tail: float = Field(0.05, ge=0, description="seconds logged after it ends")
+    format: Literal["csv", "parquet", "hdf5"] = "csv"
+
+
+class ExternalSpec(PlantSpec):
+    inputs: list[str] = Field(min_length=1, description="input channel names, in order")
+    outputs: list[str] = Field(min_length=1, description="output channel names, in order")
+    units: dict[str, str] = Field(default_factory=dict, description="channel -> unit")
+    model: dict[str, Any] | None = Field(  # type: ignore[assignment]
+        None, description="a plant spec ilcbench can simulate: the model of the machine")
+    rehearsal: Rehearsal = Field(default_factory=Rehearsal)
+
+
+_EXAMPLE = {
+    "plant": {"kind": "external", "inputs": ["u"], "outputs": ["y"],
+              "model": {"kind": "linear", "time": "discrete", "A": [[0.6, 0.1], [-0.1, 0.6]],
+                        "B": [[0.2], [0.1]], "C": [[1.0, 0.0]]}},
+    "reference": {"kind": "expression", "position": ["sin(pi*t)**2"]},
+    "grid": {"T": 1.0, "h": 0.05}}
+
+
+@PLANTS.register("external", example=_EXAMPLE)
+class External(Plant):
+    title = "a machine outside ilcbench: trials are run there and logged (ilcbench session)"
+    source = "ILC on a real machine: the rig, an FMU, a lab script"
+    Spec = ExternalSpec
+    DEFAULT_MODEL_SET = None
+    time = "discrete"
+    runs_outside = True
+    rhs = staticmethod(hold_rhs)
+
+    def __init__(self, spec: ExternalSpec):
+        self.spec = spec
+        problems = []
+        for field in ("inputs", "outputs"):
+            names = getattr(spec, field)
+            if len(set(names)) != len(names):
+                problems.append(((field,), f"a name is given twice: {names}"))
+        unknown = sorted(set(spec.units) - set(spec.inputs) - set(spec.outputs))
+        if unknown:
+            problems.append((("units", unknown[0]), f"not a declared channel (channels: "
+                             f"{', '.join(spec.inputs + spec.outputs)})"))
+        if problems:
+            raise Invalid(*problems)
+        self.input_names = tuple(spec.inputs)
+        self.position_names = tuple(spec.outputs)
+        self.state_names = tuple(f"{name}_state" for name in spec.outputs)
+        self.layout = tuple((name, i, 0) for i, name in enumerate(spec.outputs))
+        self.units = dict(spec.units)
+        self.PARAMETER_SETS = {"standard": {}}
+        self.model_set_name = "standard"
+        self.true_values = self.model_values = {}
+        self.p_true = self.p_model = np.zeros(1)
+        self.model = None if spec.model is None else self.model_plant(spec.model)
+        self._check_section()
+
+    def model_plant(self, data: dict):
+        """The model as a plant, its channels the declared ones (Invalid at ``model``)."""
+        from pydantic import ValidationError
+
+        if not isinstance(data, dict) or "kind" not in data:
+            raise Invalid.at("model", "a plant spec with 'kind:' (e.g. {kind: linear, ...})")
+        try:
+            cls = PLANTS.get(str(data["kind"]))
+        except KeyError as exc:
+            raise Invalid.at(("model", "kind"), exc.args[0]) from None
+        if getattr(cls, "runs_outside", False):
+            raise Invalid.at(("model", "kind"), "a model must be a plant ilcbench simulates")
+        data = dict(data)
+        if "inputs" in cls.Spec.model_fields:
+            data.setdefault("inputs", list(self.spec.inputs))
+            data.setdefault("outputs", list(self.spec.outputs))
+            data.setdefault("units", dict(self.spec.units))
+        try:
+            plant = cls(cls.Spec.model_validate(data))
+        except ValidationError as exc:
+            raise Invalid(*[(("model", *err["loc"]), err["msg"]) for err in exc.errors()]) \
+                from None
+        except Invalid as exc:
+            raise Invalid(*exc.within("model")) from None
+        for field, names in (("inputs", plant.input_names), ("outputs", plant.output_names)):
+            declared = tuple(getattr(self.spec, field))
+            if tuple(names) != declared:
+                raise Invalid.at(field, f"the model's {field} are {list(names)}, the declared "
+                                        f"{list(declared)}: declare the model's names")
+        return plant
