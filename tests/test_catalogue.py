@@ -9,13 +9,27 @@ import numpy as np
 import pytest
 from conftest import CONFIGS, ROOT, cli, config
 
+import ilcbench
 from ilcbench import api
+from ilcbench.errors import SpecError
 from ilcbench.rundir.reader import read_trials
 
 ALL_CONFIGS = sorted(p.stem for p in CONFIGS.glob("*.yaml"))
+# a machine's configs run as sessions (tests/test_machine.py), not as simulations
+MACHINE_CONFIGS = [n for n in ALL_CONFIGS if "kind: external" in (CONFIGS / f"{n}.yaml")
+                   .read_text()]
+SIMULATED = [n for n in ALL_CONFIGS if n not in MACHINE_CONFIGS]
 
 
-@pytest.mark.parametrize("name", ALL_CONFIGS)
+def test_machine_configs_validate_and_are_not_simulated():
+    assert MACHINE_CONFIGS == ["machine_rehearsal"]
+    for name in MACHINE_CONFIGS:
+        assert api.validate(config(name)).machine is not None
+        with pytest.raises(SpecError, match="ilcbench session start"):
+            ilcbench.simulate(config(name))
+
+
+@pytest.mark.parametrize("name", SIMULATED)
 def test_every_config_runs_and_writes_a_run_directory(run, name):
     r = run(name, "iterations=2")
     assert r.status == "completed", r.message

@@ -79,8 +79,15 @@ def error_figure(result):
     tracked = [names.index(c) for c in info.get("tracked_channels", names)]
     t, e = trials.time, trials["e"]
     last = e.shape[0] - 1
-    picks = [(0, COLORS["first"]), (last // 2, "#2ca02c"), (last, COLORS["last"])]
-    shown = [(it, c) for it, c in picks if not (it == last // 2 and it in (0, last))]
+    picks = [(0, COLORS["first"]), (last, COLORS["last"]), (last // 2, "#2ca02c")]
+    shown = list({it: (it, c) for it, c in reversed(picks)}.values())[::-1]   # each once
+    if last < 0:
+        shown = []
+    if not shown:                 # nothing stored: an empty figure that says so
+        fig, ax = plt.subplots(figsize=(5.5, 3.4))
+        ax.text(0.5, 0.5, "no trajectory stored", ha="center", va="center",
+                transform=ax.transAxes)
+        return fig
     norms = {it: np.sqrt(np.sum(e[it][:, tracked] ** 2, axis=1)) for it, _ in shown}
     floor = error_floor(np.concatenate(list(norms.values())))
     fig, ax = plt.subplots(figsize=(5.5, 3.4))

@@ -349,6 +349,7 @@ class Session:
     def _commit(self, ledger: dict) -> None:
         from ..rundir.writer import write_json
 
+        ledger["updated"] = _now()
         write_json(self.path / layout.SESSION, ledger)
 
     def _sync(self, ledger: dict) -> None:
@@ -397,7 +398,8 @@ class Session:
 
         meta = read_json(self.path / layout.META)
         meta |= {"status": _status(ledger), "iterations_completed": len(trials),
-                 "end": _now(), "message": (ledger.get("refused") or {}).get("why", "")}
+                 "end": ledger.get("updated"),
+                 "message": (ledger.get("refused") or {}).get("why", "")}
         write_json(self.path / layout.META, meta, durable=False)
         pending = ledger["pending"]
         target = self.path / layout.NEXT_INPUT

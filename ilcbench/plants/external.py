@@ -107,6 +107,10 @@ class External(Plant):
         self.model = None if spec.model is None else self.model_plant(spec.model)
         self._check_section()
 
+    def resolved_spec(self):
+        """The section as given: its ``model`` is a plant spec, not a parameter set."""
+        return self.spec
+
     def model_plant(self, data: dict):
         """The model as a plant, its channels the declared ones (Invalid at ``model``)."""
         from pydantic import ValidationError

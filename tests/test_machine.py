@@ -1,0 +1,262 @@
+"""ILC on a machine: sessions, logged data, safety gates, rehearsals (issue 20)."""
+
+from __future__ import annotations
+
+import fcntl
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+from conftest import cli, config
+
+import ilcbench
+from ilcbench.errors import SpecError, UsageError
+from ilcbench.machine import Session
+from ilcbench.machine.gates import GateRefused
+from ilcbench.machine.ingest import LogError
+from ilcbench.machine.rehearse import Machine, rehearse
+
+SPEC = config("machine_rehearsal")
+ACTUAL = ("plant={kind: transfer_function, num: [27.5], den: [1, 7, 25], model_num: [25.0], "
+          "model_den: [1, 7, 25], h: 0.01}")
+
+
+def test_a_rehearsed_session_converges_as_the_simulated_experiment(tmp_path):
+    """The machine is 10 % off the model, logged at 1 kHz on its own clock (offset, jitter)
+    against a 100 Hz grid, with a 3 ms transport delay, noise, and one outlier that is
+    rejected: it converges as the simulated experiment does, and the outlier changes
+    nothing that follows."""
+    session = rehearse(SPEC, out=tmp_path / "s", outliers=(4,))
+    trials = session.ledger()["trials"]
+    assert [t["accepted"] for t in trials] == [True] * 4 + [False] + [True] * 8
+    accepted = [t["metrics"]["max_error"] for t in trials if t["accepted"]]
+    sim = ilcbench.simulate(SPEC, [ACTUAL, "safety=null"]).max_errors
+    assert len(accepted) == len(sim) - 1 == 12
+    assert accepted[-1] < 5 * sim[-1] and accepted[-1] < 3e-3 * accepted[0]
+    # trial by trial as the simulation, until the noise floor of the log
+    assert np.allclose(accepted[:6], sim[:6], rtol=0.05)
+    for t in trials[1:]:
+        a = t["alignment"]
+        assert a["t0"] == pytest.approx(12.5, abs=5e-4)      # the log's clock, found
+        if t["accepted"]:
+            assert a["delay"] == pytest.approx(3e-3, abs=7e-4)   # the transport delay
+        assert "anti-aliased decimation" in a["resampling"]
+    assert trials[5]["basis"] == 3                # learned from the last accepted trial
+    clean = rehearse(SPEC, out=tmp_path / "clean", trials=5)
+    assert (session.path / trials[5]["input"]).read_bytes() == \
+        (clean.path / "inputs" / "input_004.csv").read_bytes()
+    res = ilcbench.load_result(session.path)
+    assert res.status == "completed" and list(res.metrics["accepted"]) == \
+        [1.0] * 4 + [0.0] + [1.0] * 8
+    assert res.summary["rejected"] == [4] and res.summary["e_final"] == accepted[-1]
+    assert res.trials["y"].shape == (13, 201, 1)
+    notebook = pd.read_csv(session.path / "notebook.csv")
+    assert notebook.loc[4, "rejected_why"].startswith("rehearsal: an outlier")
+    assert "growth guard" in notebook.loc[4, "gates"]
+
+
+def _log(session, tmp_path, name="trial.csv", seed=0, **change):
+    """The next trial's log from the rehearsal machine, changed as asked."""
+    _, u = session.next_input()
+    path = Machine(session.experiment, seed).log(u, tmp_path / name)
+    if change:
+        frame = pd.read_csv(path)
+        for fn in change.values():
+            frame = fn(frame)
+        frame.to_csv(path, index=False)
+    return path
+
+
+@pytest.mark.parametrize("change, words", [
+    ({"drop": lambda f: f.drop(columns=["y [mm]"])}, "no column 'y'"),
+    ({"rename": lambda f: f.rename(columns={"y [mm]": "yy"})}, "(did you mean 'yy'"),
+    ({"nan": lambda f: f.assign(**{"y [mm]": f["y [mm]"].where(f.index != 40)})},
+     "'y' is not finite at row 41"),
+    ({"back": lambda f: f.assign(time=f["time"].where(f.index != 30, 0.0))},
+     "time is not strictly increasing at row 31"),
+    ({"short": lambda f: f.iloc[: len(f) // 2]}, "too short: it spans 1.049 s, the trial 2 s"),
+    ({"units": lambda f: f.rename(columns={"y [mm]": "y [m]"})}, "is in m, the spec says mm"),
+    ({"notime": lambda f: f.rename(columns={"time": "clock"})}, "no time column"),
+])
+def test_a_bad_log_is_a_clear_error_and_changes_nothing(tmp_path, change, words):
+    session = rehearse(SPEC, out=tmp_path / "s", trials=2)
+    before = {p.name: p.read_bytes() for p in session.path.iterdir() if p.is_file()}
+    bad = _log(session, tmp_path, **change)
+    with pytest.raises(LogError) as info:
+        session.record(bad)
+    assert str(bad) in str(info.value) and words in str(info.value), str(info.value)
+    after = {p.name: p.read_bytes() for p in session.path.iterdir() if p.is_file()}
+    assert after == before
+    r = cli("session", "record", session.path, bad)
+    assert r.returncode == 2 and words in r.stderr and "Traceback" not in r.stderr
+
+
+def test_the_same_log_twice_and_two_records_at_once_are_refused(tmp_path):
+    session = rehearse(SPEC, out=tmp_path / "s", trials=1)
+    log = _log(session, tmp_path)
+    session.record(log)
+    with pytest.raises(LogError, match="already recorded as trial 1"):
+        session.record(log)
+    other = _log(session, tmp_path, "other.csv")
+    with open(session.path / ".lock", "w") as held:      # a record in progress elsewhere
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(UsageError, match="another session command is running"):
+            session.record(other)
+        r = cli("session", "record", session.path, other)
+        assert r.returncode == 2 and "another session command" in r.stderr
+    assert len(session.ledger()["trials"]) == 2
+
+
+@pytest.mark.parametrize("where", ["after the log is copied", "before the commit"])
+def test_a_record_killed_midway_leaves_the_session_as_before(tmp_path, monkeypatch, where):
+    session = rehearse(SPEC, out=tmp_path / "s", trials=2)
+    files = ("session.json", "metrics.csv", "notebook.csv", "next_input.csv", "summary.json")
+    before = {name: (session.path / name).read_bytes() for name in files}
+    log = _log(session, tmp_path)
+    target = "_append_trajectory" if where == "after the log is copied" else "_commit"
+    real = getattr(Session, target)
+
+    def killed(self, *args, **kw):
+        if target == "_append_trajectory":
+            real(self, *args, **kw)         # the row is written, not counted
+        raise KeyboardInterrupt               # the process dies here
+
+    monkeypatch.setattr(Session, target, killed)
+    with pytest.raises(KeyboardInterrupt):
+        session.record(log)
+    monkeypatch.setattr(Session, target, real)
+    fresh = Session(session.path)
+    assert fresh.status()["trials"] == 2
+    assert {name: (session.path / name).read_bytes() for name in files} == before
+    assert ilcbench.load_result(session.path).trials["y"].shape[0] == 2
+    fresh.record(log)                      # and the same log records cleanly now
+    assert fresh.status()["trials"] == 3
+
+
+def test_the_growth_guard_stops_a_diverging_law_before_its_input_is_written(tmp_path):
+    """The model's sign is wrong: every update makes things worse; the guard refuses the
+    input that would have gone to the machine."""
+    spec = ["plant.model.num=[-25.0]", "safety.change=null", "safety.output=null",
+            "safety.amplitude=null", "safety.rate=null", "safety.growth=1.5"]
+    session = rehearse(SPEC, spec, out=tmp_path / "s", trials=6)
+    trials = session.ledger()["trials"]
+    refused = session.ledger()["refused"]
+    assert refused is not None and "growth guard" in refused["why"]
+    k = refused["trial"]
+    assert trials[k]["metrics"]["max_error"] > 1.5 * trials[k - 1]["metrics"]["max_error"]
+    assert len(trials) == k + 1 < 6                      # the rehearsal stopped there
+    pending = session.ledger()["pending"]
+    assert pending["input"] == trials[k]["input"]        # the previous input, kept
+    assert (session.path / "next_input.csv").read_bytes() == \
+        (session.path / trials[k]["input"]).read_bytes()
+    assert not (session.path / "inputs" / f"input_{k + 1:03d}.csv").exists()
+    # the same through the command: the trial that grows is recorded, its input refused
+    again = rehearse(SPEC, spec, out=tmp_path / "t", trials=k)
+    r = cli("session", "record", again.path, _log(again, tmp_path))
+    assert r.returncode == 1 and "refused: growth guard" in r.stderr, r.stdout + r.stderr
+    assert "next_input.csv is left as it was" in r.stderr
+    assert len(again.ledger()["trials"]) == k + 1
+    r = cli("session", "record", again.path, _log(again, tmp_path, "b.csv", seed=1), "--force")
+    assert r.returncode == 0, r.stderr
+
+
+def test_a_rate_limited_input_is_clipped_and_says_so(tmp_path):
+    session = rehearse(SPEC, ["safety.rate=0.5", "safety.change=null"], out=tmp_path / "s",
+                       trials=2)
+    gates = session.ledger()["trials"][0]["gates"]
+    assert gates and gates[0]["gate"] == "rate" and gates[0]["action"] == "clipped"
+    _, u = session.next_input()
+    assert np.max(np.abs(np.diff(u[:, 0]))) / 0.01 <= 0.5 * (1 + 1e-9)
+    r = cli("session", "status", session.path)
+    assert r.returncode == 0
+    notebook = pd.read_csv(session.path / "notebook.csv")
+    assert "rate: u exceeds 0.5/s" in notebook.loc[0, "gates"] and "clipped" in \
+        notebook.loc[0, "gates"]
+
+
+def test_the_change_gate_refuses_and_the_output_gate_predicts(tmp_path):
+    session = rehearse(SPEC, ["safety.change=0.01"], out=tmp_path / "s", trials=3)
+    refused = session.ledger()["refused"]
+    assert refused["trial"] == 0 and refused["why"].startswith("change: u exceeds 0.01")
+    session = rehearse(SPEC, ["safety.output=0.5", "safety.change=null"], out=tmp_path / "o",
+                       trials=3)
+    assert "output: the model predicts |y|" in session.ledger()["refused"]["why"]
+
+
+@pytest.mark.parametrize("suffix", [".parquet", ".h5"])
+def test_parquet_and_hdf5_logs(tmp_path, suffix):
+    session = rehearse(SPEC, out=tmp_path / "s", trials=2)
+    _, u = session.next_input()
+    log = Machine(session.experiment).log(u, tmp_path / f"trial{suffix}")
+    entry = session.record(log)
+    assert entry["log"].endswith(suffix) and entry["alignment"]["delay"] > 0
+
+
+def test_the_python_api_and_a_trigger_column(tmp_path):
+    """Lab code drives the rig from Python: the log is arrays, the trial starts at a
+    trigger edge on a clock of its own."""
+    session = Session.start(SPEC, out=tmp_path / "s")
+    machine = Machine(session.experiment)
+    for k in range(3):
+        t, u = session.next_input()
+        assert t.shape == (201,) and u.shape == (201, 1)
+        path = machine.log(u, tmp_path / f"m{k}.csv")
+        frame = pd.read_csv(path)
+        frame["trig"] = (frame["time"] >= 12.5).astype(float)      # the trigger line
+        frame.to_csv(path, index=False)
+        entry = session.record(path, align="trigger", trigger="trig", note=f"run {k}")
+        assert entry["alignment"]["t0"] == pytest.approx(12.5, abs=1.5e-3)
+    t, y = np.linspace(3.0, 5.2, 2201), np.zeros((2201, 1))
+    with pytest.raises(GateRefused, match="growth guard"):         # e^max grew: refused
+        session.record_arrays(t, y, note="from memory", align="none")
+    entry = session.ledger()["trials"][-1]
+    assert entry["trial"] == 3 and entry["metrics"]["max_error"] == pytest.approx(1.0)
+    res = session.result
+    assert list(res.metrics["iteration"]) == [0, 1, 2, 3] and res.status.startswith("waiting")
+    assert session.status()["refused"]["trial"] == 3
+    assert json.loads((session.path / "meta.json").read_text())["status"] == \
+        "waiting for trial 4"
+
+
+def test_the_commands_end_to_end(tmp_path):
+    out = tmp_path / "rig"
+    r = cli("session", "start", SPEC, "--out", out)
+    assert r.returncode == 0 and "waiting for trial 0" in r.stdout, r.stderr
+    session = Session(out)
+    log = _log(session, tmp_path)
+    r = cli("session", "record", out, log, "--note", "cold start")
+    assert r.returncode == 0 and "trial 0: max error" in r.stdout and \
+        "waiting for trial 1" in r.stdout, r.stderr
+    r = cli("session", "reject", out, "0", "--why", "the door was open")
+    assert r.returncode == 0 and "trial 0 rejected" in r.stdout
+    r = cli("session", "status", out, "--json")
+    status = json.loads(r.stdout)
+    assert status["trials"] == 1 and status["accepted"] == 0
+    r = cli("session", "reject", out, "7", "--why", "x")
+    assert r.returncode == 2 and "no trial 7" in r.stderr
+    r = cli("report", out, "--out", tmp_path / "rep")
+    assert r.returncode == 0, r.stderr
+    r = cli("run", SPEC, "--out", tmp_path / "r")
+    assert r.returncode == 2 and "ilcbench session start" in r.stderr
+    r = cli("check", SPEC, "--plot-dir", tmp_path)
+    assert r.returncode in (0, 1) and "condition" in r.stdout
+
+
+def test_an_external_plant_without_a_model(tmp_path):
+    """Model-free learning on a machine: the stand-in names the channels; a law that needs
+    a model says so."""
+    data = {"name": "nomodel", "plant": {"kind": "external", "inputs": ["u"],
+                                         "outputs": ["y"]},
+            "reference": {"kind": "expression", "position": ["sin(pi*t)"]},
+            "grid": {"T": 1.0, "h": 0.01}, "iterations": 3,
+            "law": {"kind": "one_step", "gains": {"L": 0.5}}}
+    session = Session.start(data, out=tmp_path / "s")
+    t, u = session.next_input()
+    session.record_arrays(t, 0.5 * np.sin(np.pi * t), align="none")   # logged on the grid
+    _, u1 = session.next_input()
+    e0 = np.sin(np.pi * t) - 0.5 * np.sin(np.pi * t)
+    assert np.allclose(u1[:-1, 0], 0.5 * e0[1:], atol=1e-9)      # u_1(k) = L e_0(k+1)
+    with pytest.raises(SpecError, match="needs a model"):
+        Session.start(data | {"law": {"kind": "norm_optimal", "weights": {"change": 0.1}}},
+                      out=tmp_path / "n")
