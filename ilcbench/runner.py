@@ -40,7 +40,7 @@ def prepare(spec, overrides: list[str] | None = None):
 
 def _simulable(exp):
     """A machine's trials run on the machine: ``simulate`` and ``run`` refuse it."""
-    if exp.machine is not None:
+    if exp.machine is not None and not exp.machine.runs_program:
         raise SpecError([f"{exp.spec.name}: plant.kind: '{exp.machine.kind}' is a machine "
                          f"ilcbench does not simulate: run its trials with `ilcbench session "
                          f"start SPEC --out DIR`, or rehearse them on its model with "

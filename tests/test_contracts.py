@@ -61,8 +61,10 @@ def test_law_on_plant_runs_or_is_refused_at_build_time(law, plant):
     assert isinstance(res.condition, Condition) and res.condition.verdict in VERDICTS
     assert res.condition.verdict != "not applicable" or res.condition.reason
     assert res.summary["condition_verdict"] == res.condition.verdict
-    assert _digest(ilcbench.simulate(spec)) == _digest(res)         # same seed, same bits
-    assert _digest(ilcbench.simulate(spec | {"seed": 8})) != _digest(res)   # noise matters
+    program = res.experiment.machine is not None       # trials run by a program: its own noise
+    if not program:
+        assert _digest(ilcbench.simulate(spec)) == _digest(res)     # same seed, same bits
+        assert _digest(ilcbench.simulate(spec | {"seed": 8})) != _digest(res)  # noise matters
     m = res.max_errors
     assert np.all(np.isfinite(m)) and res.summary["e0"] == m[0]
     e = res.trials["e"]
@@ -71,7 +73,7 @@ def test_law_on_plant_runs_or_is_refused_at_build_time(law, plant):
     exp = res.experiment
     if exp.plant.linear and (exp.plant.time == "discrete" or exp.law.interpolation == "hold") \
             and not exp.plant.spec.model_dump().get("controller"):
-        clean = ilcbench.simulate(example(law, plant))              # noise-free
+        clean = res if program else ilcbench.simulate(example(law, plant))   # noise-free
         N = exp.engine.N
         P = exp.plant.lifted(N, exp.engine.h)
         u, e = clean.trials["u"], clean.trials["e"]

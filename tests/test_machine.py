@@ -11,6 +11,7 @@ import pytest
 from conftest import cli, config
 
 import ilcbench
+from ilcbench import api
 from ilcbench.errors import SpecError, UsageError
 from ilcbench.machine import Session
 from ilcbench.machine.gates import GateRefused
@@ -260,3 +261,71 @@ def test_an_external_plant_without_a_model(tmp_path):
     with pytest.raises(SpecError, match="needs a model"):
         Session.start(data | {"law": {"kind": "norm_optimal", "weights": {"change": 0.1}}},
                       out=tmp_path / "n")
+
+
+RIG = """
+import csv, sys
+rows = list(csv.DictReader(open(sys.argv[1])))
+gain = float(sys.argv[3])
+if gain < 0:
+    sys.stderr.write("rig: the drive faulted\\n")
+    sys.exit(3)
+x1 = x2 = 0.0
+with open(sys.argv[2], "w") as f:
+    f.write("time,u,y\\n")
+    for r in rows:
+        u = float(r["u"])
+        f.write(f"{float(r['t']) + 7.0!r},{u!r},{x1!r}\\n")     # its own clock
+        x1, x2 = 0.6 * x1 + 0.1 * x2 + gain * 0.2 * u, -0.1 * x1 + 0.6 * x2 + gain * 0.1 * u
+"""
+
+
+def _command_spec(tmp_path, gain="1.0", timeout=60):
+    (tmp_path / "rig.py").write_text(RIG)
+    spec = tmp_path / "rig.yaml"
+    spec.write_text(f"""
+name: rig
+plant:
+  kind: command
+  inputs: [u]
+  outputs: [y]
+  run: ["{{python}}", rig.py, "{{input}}", "{{output}}", "{gain}"]
+  timeout: {timeout}
+  model: {{kind: linear, time: discrete, A: [[0.6, 0.1], [-0.1, 0.6]], B: [[0.2], [0.1]],
+           C: [[1.0, 0.0]], outputs: [y], inputs: [u]}}
+reference: {{kind: expression, position: ["sin(pi*t)**2"]}}
+grid: {{T: 1.0, h: 0.05}}
+law: {{kind: one_step, gains: {{L: 3.0}}}}
+iterations: 4
+""")
+    return spec
+
+
+def test_a_program_per_trial_runs_sweeps_like_a_simulated_plant(tmp_path):
+    """The rig script is the linear plant, on its own clock: the command plant's run equals
+    the native simulation, and a sweep over the script works."""
+    spec = _command_spec(tmp_path)
+    res = api.run(spec, out=tmp_path / "r", plots=False)
+    native = ilcbench.simulate(spec, ["plant={kind: linear, time: discrete, "
+                                      "A: [[0.6, 0.1], [-0.1, 0.6]], B: [[0.2], [0.1]], "
+                                      "C: [[1.0, 0.0]], outputs: [y], inputs: [u]}"])
+    assert res.status == "completed"
+    np.testing.assert_allclose(res.max_errors, native.max_errors, rtol=1e-12)
+    r = cli("sweep", spec, "law.gains.L=1,3", "--out", tmp_path / "s", "--no-plots",
+            cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    table = pd.read_csv(tmp_path / "s" / "results.csv")
+    assert list(table["status"]) == ["completed", "completed"]
+
+
+def test_a_failing_or_hanging_program_ends_the_run_failed(tmp_path):
+    res = api.run(_command_spec(tmp_path, gain="-1"), out=tmp_path / "f",
+                           plots=False)
+    assert res.status == "failed" and "exited with status 3" in res.message
+    assert "rig: the drive faulted" in res.message
+    (tmp_path / "slow").mkdir()
+    spec = _command_spec(tmp_path / "slow", timeout=0.5)
+    (tmp_path / "slow" / "rig.py").write_text("import time\ntime.sleep(30)\n")
+    r = cli("run", spec, "--out", tmp_path / "t", "--no-plots")
+    assert r.returncode == 1 and "did not finish within 0.5 s" in r.stderr, r.stderr
+    assert ilcbench.load_result(tmp_path / "t").status == "failed"

@@ -64,6 +64,16 @@ class ExternalSpec(PlantSpec):
     rehearsal: Rehearsal = Field(default_factory=Rehearsal)
 
 
+class CommandSpec(ExternalSpec):
+    run: list[str] = Field(min_length=1, description="the program per trial and its "
+                           "arguments; {input}, {output} and {trial} are replaced")
+    timeout: float = Field(600.0, gt=0, description="seconds a trial may take")
+    log_format: Literal["csv", "parquet", "hdf5"] = Field(
+        "csv", description="what the program writes at {output}")
+    cwd: str | None = Field(None, description="where the program runs (default: the spec "
+                                              "file's directory)")
+
+
 _EXAMPLE = {
     "plant": {"kind": "external", "inputs": ["u"], "outputs": ["y"],
               "model": {"kind": "linear", "time": "discrete", "A": [[0.6, 0.1], [-0.1, 0.6]],
@@ -80,6 +90,7 @@ class External(Plant):
     DEFAULT_MODEL_SET = None
     time = "discrete"
     runs_outside = True
+    runs_program = False            # a Command: ilcbench runs each trial itself
     rhs = staticmethod(hold_rhs)
 
     def __init__(self, spec: ExternalSpec):
@@ -141,3 +152,42 @@ class External(Plant):
                 raise Invalid.at(field, f"the model's {field} are {list(names)}, the declared "
                                         f"{list(declared)}: declare the model's names")
         return plant
+
+
+# the example's "rig": the linear example plant x+ = A x + B u, y = x1, in plain Python
+_SCRIPT = ("import csv, sys\n"
+           "rows = list(csv.DictReader(open(sys.argv[1])))\n"
+           "x1 = x2 = 0.0\n"
+           "with open(sys.argv[2], 'w') as f:\n"
+           "    f.write('time,u,y\\n')\n"
+           "    for r in rows:\n"
+           "        u = float(r['u'])\n"
+           "        f.write(f\"{r['t']},{u!r},{x1!r}\\n\")\n"
+           "        x1, x2 = 0.6 * x1 + 0.1 * x2 + 0.2 * u, -0.1 * x1 + 0.6 * x2 + 0.1 * u\n")
+
+
+@PLANTS.register("command", example={
+    "plant": {"kind": "command", "inputs": ["u"], "outputs": ["y"],
+              "run": ["{python}", "-c", _SCRIPT, "{input}", "{output}"],
+              "model": _EXAMPLE["plant"]["model"]},
+    "reference": _EXAMPLE["reference"], "grid": _EXAMPLE["grid"]})
+class Command(External):
+    """A program run per trial: ilcbench writes the input file, runs the program, reads its
+    log through the machine's ingest path (:mod:`ilcbench.machine.command`). ``{python}``
+    in ``run`` is the interpreter running ilcbench."""
+
+    title = "a program run per trial (a rig script, an external simulator)"
+    source = "ILC on a real machine: trials run by a program ilcbench starts"
+    Spec = CommandSpec
+    runs_program = True
+
+    def resolved_spec(self):
+        """The section with the directory the program runs in, absolute (a sweep's workers
+        get the spec as data)."""
+        return self.spec.model_copy(update={"cwd": str(self.cwd)})
+
+    @property
+    def cwd(self):
+        from pathlib import Path
+
+        return Path(self.spec.cwd or getattr(self, "base_dir", ".")).resolve()
