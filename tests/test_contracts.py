@@ -20,13 +20,15 @@ def example(law: str, plant: str, **extra) -> dict:
             "law": {"kind": law, **LAWS.get(law).example}, **extra}
 
 
-PAIRS = [(law, plant) for law in LAWS for plant in PLANTS]
+# plants whose example needs a file built at test time (tests/test_machine.py builds an FMU)
+BUILT = {"fmu"}
+PAIRS = [(law, plant) for law in LAWS for plant in PLANTS if plant not in BUILT]
 
 
 def test_every_registered_law_and_plant_declares_an_example():
     assert [k for k in LAWS if not isinstance(LAWS.get(k).example, dict)] == []
-    assert [k for k in PLANTS if not isinstance(PLANTS.get(k).example, dict)] == []
-    assert len(PAIRS) == len(list(LAWS)) * len(list(PLANTS)) >= 13 * 6
+    assert [k for k in PLANTS if not isinstance(PLANTS.get(k).example, dict)] == sorted(BUILT)
+    assert len(PAIRS) == len(list(LAWS)) * (len(list(PLANTS)) - len(BUILT)) >= 13 * 8
 
 
 def _digest(res) -> str:

@@ -329,3 +329,85 @@ def test_a_failing_or_hanging_program_ends_the_run_failed(tmp_path):
     r = cli("run", spec, "--out", tmp_path / "t", "--no-plots")
     assert r.returncode == 1 and "did not finish within 0.5 s" in r.stderr, r.stderr
     assert ilcbench.load_result(tmp_path / "t").status == "failed"
+
+
+SERVO_FMU = '''
+from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability, Real
+
+
+class servo(Fmi2Slave):
+    """y'' = -7 y' - 25 y + K u, RK4 with 20 substeps per communication step."""
+
+    author = "ilcbench tests"
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self.force, self.pos, self.vel, self.K = 0.0, 0.0, 0.0, 25.0
+        self.register_variable(Real("force", causality=Fmi2Causality.input))
+        self.register_variable(Real("pos", causality=Fmi2Causality.output))
+        self.register_variable(Real("K", causality=Fmi2Causality.parameter,
+                                    variability=Fmi2Variability.tunable))
+
+    def do_step(self, current_time, step_size):
+        n = 20
+        dt = step_size / n
+        f = lambda y, v: (v, -7.0 * v - 25.0 * y + self.K * self.force)
+        for _ in range(n):
+            y, v = self.pos, self.vel
+            k1 = f(y, v)
+            k2 = f(y + dt / 2 * k1[0], v + dt / 2 * k1[1])
+            k3 = f(y + dt / 2 * k2[0], v + dt / 2 * k2[1])
+            k4 = f(y + dt * k3[0], v + dt * k3[1])
+            self.pos = y + dt / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+            self.vel = v + dt / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+        return True
+'''
+
+
+def test_an_fmu_of_a_native_plant_matches_the_native_run(tmp_path):
+    """An FMU built offline with PythonFMU (the servo 25 K/25 / (s^2 + 7 s + 25)), run by
+    FMPy, instantiated once and reset per trial, with a start value for K: its run equals
+    ilcbench's own transfer-function plant (exactly sampled) to integration accuracy."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    pytest.importorskip("fmpy")
+    pytest.importorskip("pythonfmu")
+    (tmp_path / "servo.py").write_text(SERVO_FMU)
+    build = subprocess.run([str(Path(sys.executable).parent / "pythonfmu"), "build", "-f",
+                            "servo.py"], cwd=tmp_path, capture_output=True, text=True)
+    if build.returncode != 0 or not (tmp_path / "servo.fmu").exists():
+        pytest.skip(f"PythonFMU could not build an FMU here: {build.stderr[-300:]}")
+    common = """
+reference: {kind: expression, position: ["0.5*(1 - cos(pi*t))"]}
+grid: {T: 2.0, h: 0.01}
+law: {kind: inverse_model, alpha: 0.5, filter: {cutoff: 5.0}}
+iterations: 5
+"""
+    (tmp_path / "fmu.yaml").write_text("""name: servo_fmu
+plant:
+  kind: fmu
+  path: servo.fmu
+  inputs: [u]
+  outputs: [y]
+  variables: {u: force, y: pos}
+  start: {K: 27.5}
+  model: {kind: transfer_function, num: [25.0], den: [1.0, 7.0, 25.0], h: 0.01}
+""" + common)
+    (tmp_path / "native.yaml").write_text("""name: servo_native
+plant: {kind: transfer_function, num: [27.5], den: [1.0, 7.0, 25.0], model_num: [25.0],
+        model_den: [1.0, 7.0, 25.0], h: 0.01, inputs: [u], outputs: [y]}
+""" + common)
+    fmu = api.run(tmp_path / "fmu.yaml", out=tmp_path / "f", plots=False)
+    native = ilcbench.simulate(tmp_path / "native.yaml")
+    assert fmu.status == "completed", fmu.message
+    np.testing.assert_allclose(fmu.max_errors, native.max_errors, rtol=1e-6)
+    y, yn = fmu.trials["y"], native.trials["y"]
+    assert np.abs(yn[1]).max() > 0.5                     # trial 1: a real input, K = 27.5
+    np.testing.assert_allclose(y[1], yn[1], atol=1e-9 * np.abs(yn[1]).max())
+    assert fmu.max_errors[-1] < 0.05 * fmu.max_errors[0]          # it learns
+    (tmp_path / "bad.yaml").write_text((tmp_path / "fmu.yaml").read_text()
+                                       .replace("path: servo.fmu", "path: nope.fmu"))
+    r = cli("validate", tmp_path / "bad.yaml")
+    assert r.returncode == 2 and "plant.path: no FMU at" in r.stderr

@@ -122,6 +122,10 @@ class External(Plant):
         """The section as given: its ``model`` is a plant spec, not a parameter set."""
         return self.spec
 
+    def bind_files(self, base_dir) -> None:
+        """Where the spec file is (relative paths of the section resolve there)."""
+        self.base_dir = base_dir
+
     def model_plant(self, data: dict):
         """The model as a plant, its channels the declared ones (Invalid at ``model``)."""
         from pydantic import ValidationError
@@ -191,3 +195,49 @@ class Command(External):
         from pathlib import Path
 
         return Path(self.spec.cwd or getattr(self, "base_dir", ".")).resolve()
+
+    def trial(self, exp, i, drive):
+        from ..machine.command import program_trial
+
+        return program_trial(exp, i, drive)
+
+
+class FmuSpec(ExternalSpec):
+    path: str = Field(description="the FMU file (relative to the spec file)")
+    variables: dict[str, str] = Field(default_factory=dict, description="channel -> the FMU "
+                                      "variable's name, where they differ")
+    start: dict[str, float] = Field(default_factory=dict, description="start values of the "
+                                    "FMU's parameters (the machine's parameter set)")
+
+
+@PLANTS.register("fmu", example=None)
+class Fmu(External):
+    """An FMI 2 co-simulation FMU (Modelica, Simulink, 20-sim, PythonFMU ...) through FMPy:
+    instantiated once, reset before each trial; each input held over a sample
+    (:mod:`ilcbench.machine.fmu`)."""
+
+    title = "an FMU (FMI 2 co-simulation) run by FMPy, reset per trial"
+    source = "plants exported from Modelica, Simulink, 20-sim, PythonFMU"
+    Spec = FmuSpec
+    runs_program = True
+
+    def resolved_spec(self):
+        return self.spec.model_copy(update={"path": str(self.file)})
+
+    def bind_files(self, base_dir) -> None:
+        super().bind_files(base_dir)
+        if not self.file.is_file():
+            raise Invalid.at("path", f"no FMU at {self.file}")
+
+    @property
+    def file(self):
+        from pathlib import Path
+
+        path = Path(self.spec.path)
+        return (path if path.is_absolute() else Path(getattr(self, "base_dir", ".")) / path) \
+            .resolve()
+
+    def trial(self, exp, i, drive):
+        from ..machine.fmu import fmu_trial
+
+        return fmu_trial(exp, i, drive)

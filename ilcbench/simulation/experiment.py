@@ -54,9 +54,7 @@ class Experiment:
         """Run trial i with the law's drive; return (TrialData, Measured, measured y), the
         last two None if the state blew up."""
         if self.machine is not None and self.machine.runs_program:
-            from ..machine.command import program_trial
-
-            return program_trial(self, i, drive)
+            return self.machine.trial(self, i, drive)     # a program, an FMU
         plant, N = self.plant, self.engine.N
         x0 = self.x0 + self.noise.draw("reset", "reset", i, (plant.nx,))
         dist = self.noise.draw("disturbance", "disturbance", i, (N, plant.nx))
@@ -149,7 +147,8 @@ def build(spec: Spec, source: Source) -> Experiment:  # noqa: C901
     machine = None
     if plant.runs_outside:      # a machine: the experiment stands on its model, if it has one
         machine = plant
-        machine.base_dir = source.base_dir
+        problems.collect("plant", lambda: machine.bind_files(source.base_dir))
+        problems.raise_if_any()
         plant = machine.model or machine
 
     steps = spec.grid.n * spec.integrator.substeps
