@@ -767,6 +767,31 @@ def session_status(directory: SessionDir,
     typer.echo(_waiting(s))
 
 
+@session_app.command("analyse")
+def session_analyse(directory: SessionDir,
+                    as_json: Annotated[bool, typer.Option("--json", help="print as JSON")]
+                    = False):
+    """From the recorded trials: the error's trial-invariant and trial-varying parts (what
+    ILC can and cannot remove, per frequency) and the law's frequency test on the plant's
+    response measured from the logs.
+
+    Example: ilcbench session analyse results/rig
+    """
+    from .machine import Session
+    from .machine.measured import from_session
+
+    try:
+        found = from_session(Session(directory))
+    except BaseException as exc:  # noqa: BLE001
+        _fail(exc)
+    if as_json:
+        typer.echo(json.dumps({k: {kk: vv for kk, vv in v.items() if kk != "curve"}
+                               for k, v in found.items()}, indent=2))
+        return
+    typer.echo(f"potential: {found['potential']['summary']}")
+    typer.echo(f"frequency: {found['frequency']['summary']}")
+
+
 @session_app.command("rehearse")
 def session_rehearse(spec: SpecArg, overrides: OverridesArg = None,
                      out: Annotated[Path | None, typer.Option(

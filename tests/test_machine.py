@@ -411,3 +411,34 @@ plant: {kind: transfer_function, num: [27.5], den: [1.0, 7.0, 25.0], model_num: 
                                        .replace("path: servo.fmu", "path: nope.fmu"))
     r = cli("validate", tmp_path / "bad.yaml")
     assert r.returncode == 2 and "plant.path: no FMU at" in r.stderr
+
+
+def test_the_potential_splits_what_repeats_from_what_does_not():
+    from ilcbench.machine.measured import potential
+
+    rng = np.random.default_rng(3)
+    t = np.arange(201) * 0.01
+    repeat = 0.2 * np.sin(2 * np.pi * 0.5 * t)                  # what ILC can remove
+    errors = repeat[None, :, None] + rng.normal(0, 0.01, (8, 201, 1))
+    got = potential(errors, 0.01)
+    assert got["rms_invariant"] == pytest.approx(0.2 / np.sqrt(2), rel=0.02)
+    assert got["rms_varying"] == pytest.approx(0.01, rel=0.1)
+    assert got["band_hz"][0] <= 0.5 <= got["band_hz"][1] < 5
+    assert "trial-invariant" in got["summary"]
+    with pytest.raises(ValueError, match="at least two trials"):
+        potential(errors[:1], 0.01)
+
+
+def test_the_frequency_check_on_a_measured_response(tmp_path):
+    """The law's test evaluated on the response measured from the rehearsal's logs agrees
+    with the same test on the machine's true transfer function."""
+    from ilcbench.analysis import frequency_test
+    from ilcbench.machine.measured import from_session
+
+    session = rehearse(SPEC, ["plant.rehearsal.delay=0"], out=tmp_path / "s", trials=6)
+    found = from_session(session)["frequency"]
+    true = frequency_test(api.prepare(SPEC, [ACTUAL]))
+    assert found["holds"] and abs(found["sup"] - true["sup"]) < 0.1, found["summary"]
+    r = cli("session", "analyse", session.path)
+    assert r.returncode == 0 and "measured sup|Q(1 - LG)|" in r.stdout
+    assert "record two or more trials of the same input" in r.stdout
