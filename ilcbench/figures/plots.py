@@ -142,6 +142,13 @@ def convergence_figure(result):
                 label=r"max error $e_l^{\max}$")
     ax.semilogy(it, result.columns.get("rms_error", []), "s--", ms=3, color=COLORS["rms"],
                 label="RMS error")
+    accepted = result.columns.get("accepted")       # a machine session: rejected trials
+    if accepted is not None and len(accepted) and min(accepted) < 1:
+        import numpy as np
+
+        out = np.asarray(accepted) < 1
+        ax.semilogy(np.asarray(it)[out], np.asarray(result.columns["max_error"])[out], "x",
+                    ms=9, mew=2, color="#d62728", label="rejected (not learned from)")
     ax.set_xlabel("iteration $l$")
     ax.set_ylabel(f"tracking error of {', '.join(tracked)}{unit}")
     ax.set_title(_title(result), fontsize=8)

@@ -151,6 +151,19 @@ def _run_section(run_dir: Path, fig_dir: Path) -> Section:
     sec.tables.append(("metrics per iteration" + (" (first and last 8)" if len(m) > 16 else ""),
                        list(m.columns), [[_fmt(v) if not isinstance(v, int | bool) else v
                                           for v in row] for row in shown.itertuples(index=False)]))
+    if (run_dir / layout.NOTEBOOK).exists():          # a machine session: its lab notebook
+        import pandas as pd
+
+        nb = pd.read_csv(run_dir / layout.NOTEBOOK, keep_default_na=False)
+        sec.paragraphs.append(f"A session on a machine: {len(nb)} trial(s) recorded, "
+                              f"{int(nb['accepted'].sum())} accepted; status **{res.status}**.")
+        sec.tables.append(("the lab notebook (each trial: its log, alignment, the gates' "
+                           "decisions on the next input, the operator's note)",
+                           ["trial", "accepted", "recorded", "max error", "note", "log",
+                            "alignment", "gates", "rejected because"],
+                           [[r.trial, "yes" if r.accepted else "no", r.recorded_at,
+                             _fmt(float(r.max_error)), r.note, r.log, r.alignment, r.gates,
+                             r.rejected_why] for r in nb.itertuples(index=False)]))
     figs = draw_run_plots(res, fig_dir, error_over_time=True)
     captions = ["max and RMS tracking error per iteration", "reference and outputs",
                 "learned feed-forward (and feedback)", "tracking error over the trial"]
