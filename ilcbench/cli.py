@@ -24,6 +24,7 @@ app = typer.Typer(
          "  ilcbench run configs/delchev_pdp.yaml law.gains.lv=4 --out /tmp/lv4\n\n"
          "  ilcbench check configs/delchev_pdp.yaml\n\n"
          "  ilcbench sweep configs/delchev_pdp_matched.yaml law.gains.lv=1,2,4,8\n\n"
+         "  ilcbench session rehearse configs/machine_rehearsal.yaml --outlier 4\n\n"
          "  ilcbench list\n\n"
          "Installed without a clone? `ilcbench examples .` copies the configs here.",
     no_args_is_help=True, add_completion=False, rich_markup_mode=None,

@@ -368,8 +368,10 @@ def campaign_directory(out: Path | None, name: str, kind: str, resume: Path | No
             return new_directory(Path(root) / name, f"{kind}-{stamp}")
         out = Path(out)
         if out.exists() and (not out.is_dir() or any(out.iterdir())):
-            raise UsageError(f"--out {out}: exists and is not an empty directory; use "
-                             f"--resume {out} to finish an interrupted {kind}")
+            hint = (f"record into it with `ilcbench session record {out} LOG`"
+                    if kind == "session" else f"use --resume {out} to finish an "
+                    f"interrupted {kind}")
+            raise UsageError(f"--out {out}: exists and is not an empty directory; {hint}")
         out.mkdir(parents=True, exist_ok=True)
         return out
     except OSError as exc:
