@@ -16,7 +16,11 @@ def __getattr__(name):  # lazy: `import ilcbench` stays instant
         from . import api
 
         return getattr(api, name)
+    if name == "Session":                 # a learning session on a machine
+        from .machine import Session
+
+        return Session
     raise AttributeError(f"module 'ilcbench' has no attribute {name!r}")
 
 
-__all__ = ["__version__", "simulate", "load_result"]
+__all__ = ["__version__", "simulate", "load_result", "Session"]

@@ -81,6 +81,7 @@ def sweep(spec=None, grid=None, *, fixed=(), zipped: bool = False, replicates: i
     completed run is in ``results.csv`` (its ``result`` is the partial SweepResult).
     """
     from .campaign import sweep as sw
+    from .rundir.writer import campaign_directory
 
     resume = None if resume is None else Path(resume)
     p = sw.plan_for(spec, grid, fixed, zipped, replicates, resume)
@@ -88,7 +89,7 @@ def sweep(spec=None, grid=None, *, fixed=(), zipped: bool = False, replicates: i
         on_plan(p)
     ex, own = _executor(executor, workers, scheduler, len(p.combos))
     try:
-        where = sw.campaign_directory(None if out is None else Path(out), p.name, "sweep",
+        where = campaign_directory(None if out is None else Path(out), p.name, "sweep",
                                       resume, results_root)
         result = sw.run_sweep(p, where, resume=resume is not None, progress=progress,
                               plots=run_plots, executor=ex)

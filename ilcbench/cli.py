@@ -663,7 +663,7 @@ def session_start(spec: SpecArg, overrides: OverridesArg = None,
     from .machine import Session
 
     try:
-        s = Session.start(spec, overrides or [], out=out, argv=sys.argv)
+        s = Session.start(spec, out=out, overrides=overrides or [], argv=sys.argv)
         _warn(s.experiment.warnings)
         typer.echo(f"session directory: {s.path}")
         typer.echo(_waiting(s))

@@ -210,7 +210,7 @@ def test_the_python_api_and_a_trigger_column(tmp_path):
         assert entry["alignment"]["t0"] == pytest.approx(12.5, abs=1.5e-3)
     t, y = np.linspace(3.0, 5.2, 2201), np.zeros((2201, 1))
     with pytest.raises(GateRefused, match="growth guard"):         # e^max grew: refused
-        session.record_arrays(t, y, note="from memory", align="none")
+        ilcbench.Session(session.path).record(t, y, note="from memory", align="none")
     entry = session.ledger()["trials"][-1]
     assert entry["trial"] == 3 and entry["metrics"]["max_error"] == pytest.approx(1.0)
     res = session.result

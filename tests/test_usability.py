@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import re
 import shlex
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -179,6 +180,15 @@ def readme_commands() -> list[str]:
 EXPECTED = {"law.gains.L=abc": 2, "lawx.gains=4": 2, "stop.divergence=10": 1}
 
 
+def _machine_log(session_dir: Path, path: Path) -> None:
+    """The log a rig would write for the session's next input (its rehearsal machine)."""
+    from ilcbench.machine import Session
+    from ilcbench.machine.rehearse import Machine
+
+    session = Session(session_dir)
+    Machine(session.experiment).log(session.next_input()[1], path)
+
+
 def test_readme_commands_run_as_printed(tmp_path):
     """Every ilcbench command the README prints, from the repository root: runs into a
     temporary --out, long studies shortened, sweeps as --dry-run (every combination is
@@ -202,6 +212,11 @@ def test_readme_commands_run_as_printed(tmp_path):
             words = [w if w != "200" else "3" for w in words] + ["--out", str(tmp_path / f"t{n}")]
         if words[1] == "check":
             words += ["--plot-dir", str(tmp_path)]
+        if words[1] == "session":                     # its directories, in the temporary one
+            words = [str(tmp_path / w) if w.startswith("results/") else w for w in words]
+            if words[2] == "record" and not (tmp_path / words[4]).exists():
+                _machine_log(Path(words[3]), tmp_path / words[4])   # the rig's log
+            words = [str(tmp_path / w) if w.endswith(".csv") else w for w in words]
         proc = cli(*words[1:], timeout=300)
         want = next((code for key, code in EXPECTED.items() if key in command), None)
         if words[1] == "check":

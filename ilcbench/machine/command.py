@@ -31,7 +31,7 @@ def _tail(text: str, lines: int = 8) -> str:
 def program_trial(exp, i, drive: np.ndarray):
     """Trial i on the program: (trial data, what the law sees, the measured outputs)."""
     from .ingest import LogError, ingest, read_log
-    from .session import _TrialData, measured, write_input
+    from .trial import LoggedTrial, measured, write_input
 
     machine, plant = exp.machine, exp.plant
     spec = machine.spec
@@ -63,7 +63,7 @@ def program_trial(exp, i, drive: np.ndarray):
         except LogError as exc:
             raise ProgramFailed(f"trial {label}: its log: {exc}" + _tail(done.stderr)) \
                 from None
-    data = _TrialData(u, exp)
+    data = LoggedTrial(u, exp)
     data.completed, data.ok = len(exp.t), True
     return data, measured(exp, got.y), got.y
 

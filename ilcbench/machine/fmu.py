@@ -102,7 +102,7 @@ def _free(slave, directory) -> None:
 
 def fmu_trial(exp, i, drive):
     """Trial i on the FMU: (trial data, what the law sees, the measured outputs)."""
-    from .session import _TrialData, measured
+    from .trial import LoggedTrial, measured
 
     machine, plant = exp.machine, exp.plant
     instance = getattr(machine, "_instance", None)
@@ -116,7 +116,7 @@ def fmu_trial(exp, i, drive):
         if isinstance(exc, FmuError):
             raise
         raise FmuError(f"trial {i}: the FMU failed: {type(exc).__name__}: {exc}") from None
-    data = _TrialData(u, exp)
+    data = LoggedTrial(u, exp)
     data.completed, data.ok = len(exp.t), bool(np.all(np.isfinite(y)))
     if not data.ok:
         return data, None, None

@@ -80,7 +80,7 @@ class Machine:
             y[mid] += spike
         stamps = s.clock_offset + t + (self.rng.uniform(-s.jitter, s.jitter, len(t))
                                        if s.jitter else 0.0)
-        from .session import write_log
+        from .trial import write_log
 
         columns = {"time": stamps}
         columns |= {n: ua[:, j] for j, n in enumerate(exp.plant.input_names)}
@@ -108,7 +108,8 @@ def rehearse(spec, overrides=(), out=None, trials: int | None = None, outliers=(
     from .gates import GateRefused
     from .session import Session
 
-    session = Session.start(spec, overrides, out=out, results_root=results_root, argv=argv)
+    session = Session.start(spec, out=out, overrides=overrides, results_root=results_root,
+                            argv=argv)
     machine = Machine(session.experiment, seed)
     suffix = {"csv": ".csv", "parquet": ".parquet", "hdf5": ".h5"}[machine.settings.format]
     folder = session.path / "rehearsal"

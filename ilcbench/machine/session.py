@@ -46,6 +46,7 @@ from ..errors import EnvironmentFailure, UsageError
 from ..rundir import layout
 from .gates import GateRefused, apply
 from .ingest import LogError, ingest, read_log
+from .trial import LoggedTrial, measured, write_input, write_log  # noqa: F401
 
 NOTEBOOK_COLUMNS = ("trial", "accepted", "recorded_at", "note", "max_error", "rms_error",
                     "log", "log_sha256", "input", "input_sha256", "basis", "t0", "alignment",
@@ -74,12 +75,11 @@ class Session:
 
     # --- starting ---------------------------------------------------------------------------
     @classmethod
-    def start(cls, spec, overrides=(), out: str | Path | None = None,
+    def start(cls, spec, out: str | Path | None = None, overrides=(),
               results_root: str | Path = "results", argv=None) -> Session:
         """A new session of ``spec`` in ``out`` (must not exist or be empty; default
         ``results_root/<name>/session-<UTC time>``): the first input is written."""
-        from ..campaign.sweep import campaign_directory
-        from ..rundir.writer import TrialWriter, write_atomic, write_json
+        from ..rundir.writer import TrialWriter, campaign_directory, write_atomic, write_json
         from ..runner import _spec_header, prepare, run_metadata
 
         exp = prepare(spec, list(overrides))
@@ -168,11 +168,16 @@ class Session:
                 if ledger["pending"] else None}
 
     # --- recording --------------------------------------------------------------------------
-    def record(self, log, note: str = "", align: str = "xcorr", trigger: str | None = None,
-               time_column: str | None = None, force: bool = False) -> dict:
-        """Ingest one logged trial (a file), learn, gate and write the next input; the new
-        trial's ledger entry. A gate that refuses raises
+    def record(self, log, y=None, u=None, *, note: str = "", align: str = "xcorr",
+               trigger: str | None = None, time_column: str | None = None,
+               force: bool = False) -> dict:
+        """Ingest one logged trial, learn, gate and write the next input; the new trial's
+        ledger entry. ``log`` is a file, or the log's times with ``y`` (and ``u``) as
+        arrays (:meth:`record_arrays`). A gate that refuses raises
         :class:`~ilcbench.machine.gates.GateRefused` once the trial is recorded."""
+        if y is not None:
+            return self.record_arrays(log, y, u, note=note, align=align, trigger=trigger,
+                                      force=force)
         with self._locked():
             ledger = self.ledger()
             self._sync(ledger)
@@ -200,7 +205,7 @@ class Session:
                 f"{log.path.suffix.lower()}"
             _copy_atomic(log.path, copy)
             m = measured(exp, got.y)
-            row = exp.record(k, _TrialData(sent, exp), m, got.y).row
+            row = exp.record(k, LoggedTrial(sent, exp), m, got.y).row
             entry = {"trial": k, "accepted": True, "note": note, "recorded_at": _now(),
                      "log": str(copy.relative_to(self.path)), "log_sha256": log.sha256,
                      "source": str(log.path), "input": pending["input"],
@@ -417,15 +422,6 @@ class Session:
         return _Lock(self.path / layout.LOCK)
 
 
-class _TrialData:
-    """What Experiment.record needs of a trial that ran on a machine."""
-
-    def __init__(self, u, exp):
-        self.u = u
-        self.u_fb = np.zeros_like(u)
-        self.x = np.full((len(exp.t), exp.plant.nx), np.nan)
-
-
 class _Lock:
     def __init__(self, path: Path):
         self.path = path
@@ -469,36 +465,6 @@ def _drive(exp, u):
     return np.asarray(u, float).reshape(len(exp.t), exp.plant.nu)
 
 
-def measured(exp, y: np.ndarray):
-    """A logged trial as the learning law sees it: e = y_d - y, rates by differences, and
-    for a mechanical model its state and position-signal errors from the logged positions."""
-    from ..simulation.measurement import Measured
-
-    h = exp.engine.h
-    e = exp.yd - y
-    ydot = np.gradient(y, h, axis=0)
-    edot = exp.yd_dot - ydot
-    plant = exp.plant
-    x = np.full((len(exp.t), plant.nx), np.nan)
-    ep = ep_dot = ep_ddot = None
-    if plant.mechanical:
-        pd, vd, ad = exp.pd
-        p = np.zeros_like(pd)
-        v = None
-        for c, (_, idx, order) in enumerate(plant.layout):
-            if order == 0:
-                p[:, idx] = y[:, c]
-        rates = {idx: c for c, (_, idx, order) in enumerate(plant.layout) if order == 1}
-        v = np.gradient(p, h, axis=0)
-        for idx, c in rates.items():
-            v[:, idx] = y[:, c]
-        a = np.gradient(v, h, axis=0)
-        gear = plant.gear(plant.p_true)
-        x = np.hstack([p * gear, v * gear])
-        ep, ep_dot, ep_ddot = pd - p, vd - v, ad - a
-    return Measured(t=exp.t, h=h, e=e, edot=edot, x=x, ep=ep, ep_dot=ep_dot, ep_ddot=ep_ddot)
-
-
 def simulate_model(exp, u: np.ndarray) -> np.ndarray:
     """The model's outputs for the input u (noise-free, from the nominal initial state)."""
     plant = exp.plant
@@ -508,40 +474,6 @@ def simulate_model(exp, u: np.ndarray) -> np.ndarray:
         return np.full((len(exp.t), plant.ny), np.inf)
     return plant.outputs(plant.positions(data.x, data.xdot, data.u + data.u_fb,
                                          plant.p_true))[0]
-
-
-def write_input(path: Path, t: np.ndarray, u: np.ndarray, names: list[str]) -> None:
-    """An input file: a ``t`` column and one column per input channel (floats exact)."""
-    from ..rundir.writer import csv_line, write_atomic
-
-    lines = [",".join(["t", *names]) + "\n"]
-    lines += [csv_line([float(t[k]), *map(float, u[k])]) for k in range(len(t))]
-    write_atomic(path, "".join(lines))
-
-
-def write_log(path: Path, columns: dict[str, np.ndarray], units: dict | None = None) -> None:
-    """A log as a lab would write it: CSV, Parquet or HDF5 by the file's suffix."""
-    units = units or {}
-    header = {name: f"{name} [{units[name]}]" if units.get(name) else name for name in columns}
-    suffix = Path(path).suffix.lower()
-    tmp = Path(path).with_name(f".{Path(path).name}.{os.getpid()}.tmp{suffix}")
-    if suffix in (".h5", ".hdf5"):
-        import h5py
-
-        with h5py.File(tmp, "w") as f:
-            for name, values in columns.items():
-                ds = f.create_dataset(name, data=np.asarray(values, float))
-                if units.get(name):
-                    ds.attrs["units"] = units[name]
-    else:
-        import pandas as pd
-
-        frame = pd.DataFrame({header[k]: np.asarray(v, float) for k, v in columns.items()})
-        if suffix in (".parquet", ".pq"):
-            frame.to_parquet(tmp, index=False)
-        else:
-            frame.to_csv(tmp, index=False, float_format="%.17g")
-    os.replace(tmp, path)
 
 
 def write_notebook(path: Path, trials: list[dict]) -> None:

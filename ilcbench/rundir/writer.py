@@ -136,6 +136,30 @@ def make_run_dir(out: str | Path | None, spec_name: str, spec_yaml: str,
         raise _os_failure(where, exc) from None
 
 
+def campaign_directory(out: Path | None, name: str, kind: str, resume: Path | None = None,
+                       root: Path | str = "results") -> Path:
+    """Where a campaign goes: ``resume`` itself; ``out`` as given (it must not exist or be
+    empty); else a new ``root/<name>/<kind>-<UTC time>`` claimed atomically."""
+    import datetime as dt
+
+    if resume is not None:
+        return Path(resume)
+    try:
+        if out is None:
+            stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%d-%H%M%S")
+            return new_directory(Path(root) / name, f"{kind}-{stamp}")
+        out = Path(out)
+        if out.exists() and (not out.is_dir() or any(out.iterdir())):
+            hint = (f"record into it with `ilcbench session record {out} LOG`"
+                    if kind == "session" else f"use --resume {out} to finish an "
+                    f"interrupted {kind}")
+            raise UsageError(f"--out {out}: exists and is not an empty directory; {hint}")
+        out.mkdir(parents=True, exist_ok=True)
+        return out
+    except OSError as exc:
+        raise _os_failure(out or root, exc) from None
+
+
 # --- the writer -----------------------------------------------------------------------------
 
 

@@ -83,8 +83,8 @@ def prepare(spec=None, space=(), *, objectives=None, constraints=(),
     ``out`` as given, or a new ``root/<spec name>/tune-<UTC time>``; an ``out`` that holds
     a study of exactly this command continues it (the number of trials may grow), any other
     non-empty ``out`` is refused."""
+    from ...rundir.writer import campaign_directory
     from ...spec.load import read_spec_file
-    from ..sweep import campaign_directory
 
     if resume is not None:
         if space or fixed or stages or constraints or objectives:
