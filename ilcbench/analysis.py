@@ -73,6 +73,19 @@ _MEMO = Memo(64)
 CONDITION_SECTIONS = ("plant", "reference", "grid", "integrator", "law")
 
 
+def _evaluate(exp, options) -> Condition:
+    result = exp.plant.condition(exp, **options)
+    if result is None or result.verdict == "not applicable":
+        law_result = exp.law.condition(exp, **options)
+        if result is None or law_result.verdict != "not applicable":
+            result = law_result
+    if not exp.plant.linear and exp.plant.mechanical and exp.law.lifted:
+        linear = linearised_numbers(exp)     # the same numbers as a linear plant's, along
+        if linear is not None:               # the reference trajectory
+            result.details["linearised"] = linear
+    return result
+
+
 def condition_of(exp, **options) -> Condition:
     """The experiment's condition: the plant's own if it has one, else the law's. Memoised
     on the spec sections it depends on (not feedback, noise, seed or iterations, and of the
@@ -86,15 +99,18 @@ def condition_of(exp, **options) -> Condition:
         key = None                      # a plugin's code may change between calls
     if key is not None and key in _MEMO:
         return _MEMO[key]
-    result = exp.plant.condition(exp, **options)
-    if result is None or result.verdict == "not applicable":
-        law_result = exp.law.condition(exp, **options)
-        if result is None or law_result.verdict != "not applicable":
-            result = law_result
-    if not exp.plant.linear and exp.plant.mechanical and exp.law.lifted:
-        linear = linearised_numbers(exp)     # the same numbers as a linear plant's, along
-        if linear is not None:               # the reference trajectory
-            result.details["linearised"] = linear
+    try:
+        with np.errstate(all="ignore"):     # an overflow is judged below, not printed
+            result = _evaluate(exp, options)
+    except (np.linalg.LinAlgError, ValueError, FloatingPointError, OverflowError) as exc:
+        result = Condition.not_applicable(f"not established: the analysis failed numerically "
+                                          f"({type(exc).__name__}: {exc}); the plant or the "
+                                          f"lifted matrix overflows or is singular")
+    if result.value is not None and not np.isfinite(result.value):
+        result = Condition.not_applicable(
+            f"not established: the condition's value is {result.value} (the plant or the "
+            f"gains overflow it); no verdict is drawn from a non-finite number",
+            result.name, result.equation)
     if key is not None:
         _MEMO[key] = result
     return result

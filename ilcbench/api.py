@@ -26,11 +26,15 @@ def check(spec, overrides: list[str] | None = None, plot_dir: Path | None = None
     """The convergence condition for this law and plant, an
     :class:`~ilcbench.analysis.Condition`; with ``plot_dir``, its curve (if it has one) is
     saved there and named in ``details['plot']``."""
+    import math
+
+    for name, value in options.items():
+        if isinstance(value, float) and not (math.isfinite(value) and value >= 0):
+            raise UsageError(f"--{name.replace('_', '-')} {value}: give a finite number >= 0")
     exp = prepare(spec, overrides)
     condition = exp.condition(**options)
     if plot_dir is None:
         return condition
-    from .errors import UsageError
     from .figures import plots
 
     for key, draw, label in (("curve", plots.condition_curve, "plot"),

@@ -20,14 +20,30 @@ from .version import __version__
 
 
 def _load(spec, overrides):
+    """A spec (a path, a dict, a Spec) with its overrides; anything else a caller can pass
+    is a UsageError or a SpecError with the message the command line prints."""
+    from .errors import UsageError
     from .spec.load import load, load_data
     from .spec.model import Spec
 
+    if isinstance(overrides, str):           # one override, not a list of its characters
+        overrides = [overrides]
+    if not isinstance(overrides, list | tuple) or \
+            not all(isinstance(o, str) for o in overrides):
+        raise UsageError(f"overrides: a list of KEY=VALUE strings, got {overrides!r:.80}")
+    overrides = list(overrides)
     if isinstance(spec, Spec):
         spec = spec.to_dict()
-    if isinstance(spec, dict):
-        return load_data(spec, name=str(spec.get("name", "spec")), overrides=overrides)
-    return load(spec, overrides)
+    try:
+        if isinstance(spec, dict):
+            return load_data(spec, name=str(spec.get("name", "spec")), overrides=overrides)
+        if isinstance(spec, str | Path):
+            return load(spec, overrides)
+    except RecursionError:
+        raise SpecError(["spec: nested too deeply to validate (a spec has at most 50 levels)"]) \
+            from None
+    raise UsageError(f"a spec is a path to a YAML file, a dict of its content or a Spec; got "
+                     f"{type(spec).__name__} {spec!r:.60}")
 
 
 def prepare(spec, overrides: list[str] | None = None):

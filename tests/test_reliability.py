@@ -191,3 +191,72 @@ print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
     assert peaks[1] - peaks[0] < 0.25 * peaks[0], peaks
     with h5py.File(tmp_path / "m1" / "trials.h5") as f:
         assert f["iterations"]["e"].shape == (7, 1000001, 1)
+
+
+@pytest.mark.parametrize("gain", ["1e300", "1e308"])
+def test_no_file_holds_a_non_finite_number(tmp_path, gain):
+    """An overflowing plant diverges; summary.json and meta.json are strict JSON and
+    metrics.csv holds finite numbers only."""
+    from ilcbench import api
+
+    r = api.run(config("linear_discrete"), [f"plant.B=[[{gain}],[0.1]]",
+                                             "stop.divergence=null"], out=tmp_path / "r",
+                plots=False)
+    assert r.status == "diverged"
+
+    def refuse(constant):
+        raise ValueError(constant)
+
+    for name in ("summary.json", "meta.json"):
+        json.loads((tmp_path / "r" / name).read_text(), parse_constant=refuse)
+    text = (tmp_path / "r" / "metrics.csv").read_text().lower()
+    assert "inf" not in text and "nan" not in text
+
+
+def test_an_overflowing_norm_is_computed_or_stops_the_run():
+    import numpy as np
+
+    from ilcbench.simulation.metrics import iteration_metrics
+
+    e = np.full((3, 2), 1e200)
+    row = iteration_metrics(e, ["a", "b"], [0, 1])
+    assert row["max_error"] == pytest.approx(np.sqrt(2) * 1e200, rel=1e-12)
+    assert row["rms_error"] == pytest.approx(np.sqrt(2) * 1e200, rel=1e-12)
+
+
+def test_check_never_draws_a_verdict_from_a_non_finite_number(tmp_path):
+    from conftest import cli
+
+    r = cli("check", config("linear_discrete"), "plant.B=[[1e308],[0.1]]",
+            "plant.A=[[1e308,0],[0,1]]", "--plot-dir", tmp_path)
+    assert r.returncode == 1 and "not established" in r.stdout and "Traceback" not in r.stderr
+    r = cli("check", config("delchev_pdp"), "--box-position", "nan", "--plot-dir", tmp_path)
+    assert r.returncode == 2 and "give a finite number" in r.stderr
+
+
+@pytest.mark.parametrize("spec", [42, [1, 2], None, 3.5, object()])
+def test_the_python_api_raises_ilcbenchs_own_errors(spec):
+    import ilcbench
+    from ilcbench import api
+    from ilcbench.errors import UsageError
+
+    with pytest.raises(UsageError, match="a spec is a path"):
+        ilcbench.simulate(spec)
+    with pytest.raises(UsageError, match="a spec is a path"):
+        api.check(spec)
+
+
+def test_a_deep_dict_and_a_string_as_overrides():
+    import ilcbench
+    from ilcbench.errors import SpecError, UsageError
+
+    deep = node = {}
+    for _ in range(5000):
+        node["a"] = {}
+        node = node["a"]
+    with pytest.raises(SpecError, match="nested too deeply"):
+        ilcbench.simulate(deep)
+    res = ilcbench.simulate(config("linear_discrete"), "iterations=2")   # one override
+    assert len(res.max_errors) == 3
+    with pytest.raises(UsageError, match="a list of KEY=VALUE strings"):
+        ilcbench.simulate(config("linear_discrete"), [3])

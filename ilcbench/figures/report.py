@@ -342,16 +342,23 @@ def _bold(text: str) -> str:
     return re.sub(r"\*\*(.+?)\*\*", r"<b>\1</b>", text)
 
 
+def _md(text) -> str:
+    """User text for Markdown: no inline HTML (a renderer would run it), no table breaks."""
+    import html
+
+    return html.escape(str(text), quote=False).replace("|", "\\|").replace("\n", " ")
+
+
 def _markdown(title: str, sections: list[Section], out: Path) -> str:
-    lines = [f"# {title}", ""]
+    lines = [f"# {_md(title)}", ""]
     for sec in sections:
-        lines += [f"## {sec.title}", ""]
-        lines += [p + "\n" for p in sec.paragraphs]
+        lines += [f"## {_md(sec.title)}", ""]
+        lines += [_md(p) + "\n" for p in sec.paragraphs]
         for caption, header, rows in sec.tables:
-            lines += [f"**{caption}**", "", "| " + " | ".join(map(str, header)) + " |",
+            lines += [f"**{_md(caption)}**", "", "| " + " | ".join(map(_md, header)) + " |",
                       "|" + "---|" * len(header)]
-            lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+            lines += ["| " + " | ".join(_md(c) for c in row) + " |" for row in rows]
             lines.append("")
         for caption, path in sec.figures:
-            lines += [f"![{caption}]({Path(path).relative_to(out)})", ""]
+            lines += [f"![{_md(caption)}]({Path(path).relative_to(out)})", ""]
     return "\n".join(lines)

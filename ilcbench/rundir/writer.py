@@ -60,7 +60,21 @@ def write_atomic(path: Path, text: str, durable: bool = True) -> None:
 
 
 def write_json(path: Path, data: dict, durable: bool = True) -> None:
-    write_atomic(path, json.dumps(data, indent=2, default=_jsonable) + "\n", durable)
+    """Strict JSON: a non-finite number is written as null, never as NaN or Infinity."""
+    write_atomic(path, json.dumps(_finite(data), indent=2, default=_jsonable,
+                                  allow_nan=False) + "\n", durable)
+
+
+def _finite(obj):
+    if isinstance(obj, float | np.floating):
+        return float(obj) if np.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _finite(obj.tolist())
+    return obj
 
 
 def _jsonable(obj):

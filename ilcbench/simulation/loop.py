@@ -131,6 +131,10 @@ def iterate(problem, law, iterations: int, stop: StopRules | None = None,
             return "diverged", (f"iteration {i}: the state became non-finite or exceeded "
                                 f"{1e100:g} at t = {at:.4g} s; iterations 0..{i - 1} are kept")
         record = problem.record(i, data, m, y)
+        bad = [k for k, v in record.row.items() if not np.isfinite(v)]
+        if bad:          # an error too large to represent: never written as inf or NaN
+            return "diverged", (f"iteration {i}: its {bad[0]} is not a finite number (the "
+                                f"error overflowed); iterations 0..{i - 1} are kept")
         yield record
         verdict = stop.verdict(i, record.row["max_error"])
         if verdict is not None:

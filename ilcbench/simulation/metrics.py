@@ -20,9 +20,19 @@ def iteration_metrics(e: np.ndarray, channels: list[str], tracked: list[int]) ->
     from ..jit import call
     from .engine import error_stats  # compiled: importing metrics stays numba-free
 
+    e = np.ascontiguousarray(e, dtype=np.float64)
     stats = np.empty(2 + 2 * len(tracked))
-    call(error_stats, np.ascontiguousarray(e, dtype=np.float64),
-         np.asarray(tracked, dtype=np.int64), stats)
+    call(error_stats, e, np.asarray(tracked, dtype=np.int64), stats)
+    if not np.all(np.isfinite(stats)):
+        sub = e[:, tracked]
+        scale = float(np.max(np.abs(sub))) if sub.size else 0.0
+        if np.isfinite(scale) and scale > 0:
+            # the squares overflowed, not the error: the same metrics of e / scale, scaled
+            # back (only here: the compiled pass above is bit for bit what it always was)
+            call(error_stats, np.ascontiguousarray(e / scale), np.asarray(tracked,
+                 dtype=np.int64), stats)
+            with np.errstate(over="ignore"):
+                stats = stats * scale
     row = {"max_error": float(stats[0]), "rms_error": float(stats[1])}
     for n, j in enumerate(tracked):
         row[f"max_{channels[j]}"] = float(stats[2 + n])
