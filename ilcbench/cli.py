@@ -830,8 +830,16 @@ def session_rehearse(spec: SpecArg, overrides: OverridesArg = None,
 def main() -> None:
     """The console entry point: SIGTERM raises like Ctrl-C does, and an interrupt at any
     moment (even while loading) exits 130 without a traceback."""
+    import warnings
+
     from . import interrupts as signals
 
+    # numpy's floating-point warnings name a site-packages file:line and look like spec
+    # errors; every result they concern is judged (divergence, non-finite metrics, a
+    # condition "not established"), and the command says so in its own words
+    warnings.filterwarnings("ignore", category=RuntimeWarning,
+                            message=r"(overflow|invalid value|divide by zero|underflow) "
+                                    r"encountered")
     signals.install()
     try:
         app()

@@ -260,3 +260,34 @@ def test_a_deep_dict_and_a_string_as_overrides():
     assert len(res.max_errors) == 3
     with pytest.raises(UsageError, match="a list of KEY=VALUE strings"):
         ilcbench.simulate(config("linear_discrete"), [3])
+
+
+@pytest.mark.parametrize("args, words", [
+    (["plant={kind: transfer_function, num: [[[1], [1]], [[1]]], den: [[[1, 1], [1, 1]], "
+      "[[1, 1]]], h: 0.05}"], "the same number of entries"),
+    (["plant={kind: state_space, A: [], B: [], C: [], h: 0.05}"], "A must be a non-empty"),
+])
+def test_shapes_a_user_can_type_are_exit_2(args, words):
+    r = cli("validate", config("linear_discrete"), *args)
+    assert r.returncode == 2 and words in r.stderr and "internal error" not in r.stderr
+
+
+def test_a_list_as_a_key_and_a_garbage_study_table(tmp_path):
+    spec = write_spec(tmp_path, "name: k\n? [a, b]\n: 1\n")
+    r = cli("validate", spec)
+    assert r.returncode == 2 and ":2: (top level): a key must be a name, not a list" in r.stderr
+    from ilcbench import api
+    from ilcbench.campaign import executors
+
+    api.tune(config("linear_discrete"), ["law.gains.L=0.5:4"], fixed=["iterations=1"],
+             trials=1, out=tmp_path / "t", executor=executors.Inline())
+    (tmp_path / "t" / "trials.csv").write_bytes(b"\xff\xfe\x00garbage\x00\n")
+    r = cli("report", tmp_path / "t", "--out", tmp_path / "rep")
+    assert r.returncode == 1 and "trials.csv: damaged" in r.stderr
+
+
+def test_an_overflow_prints_no_raw_numpy_warning(tmp_path):
+    r = cli("run", config("linear_discrete"), "plant.B=[[1e300],[0.1]]", "--out",
+            tmp_path / "r", "--no-plots", "-q")
+    assert r.returncode == 1 and "RuntimeWarning" not in r.stderr and "site-packages" not in \
+        r.stderr, r.stderr

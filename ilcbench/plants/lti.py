@@ -71,6 +71,23 @@ class StateSpaceSpec(ChannelNames):
     h: Positive = Field(description="sample interval [s] (must equal grid.h)")
     discretisation: Literal["zoh", "tustin", "foh"] = "zoh"
 
+    @model_validator(mode="after")
+    def _shapes(self):
+        for prefix in ("", "model_"):
+            A = getattr(self, f"{prefix}A") or self.A
+            B = getattr(self, f"{prefix}B") or self.B
+            C = getattr(self, f"{prefix}C") or self.C
+            nx = len(A)
+            if nx == 0 or any(len(row) != nx for row in A):
+                raise ValueError(f"{prefix}A must be a non-empty square matrix (got "
+                                 f"{[len(r) for r in A] or 'no rows'})")
+            if len(B) != nx or not B[0] or len({len(r) for r in B}) != 1:
+                raise ValueError(f"{prefix}B must have {nx} rows like A, each with one column "
+                                 f"per input")
+            if not C or any(len(row) != nx for row in C):
+                raise ValueError(f"{prefix}C must have {nx} columns like A")
+        return self
+
 
 def _elements(num, den) -> list[list[tuple[Poly, Poly]]]:
     """The (num, den) pairs as an ny x nu matrix; a SISO pair as 1 x 1."""
@@ -82,6 +99,10 @@ def _elements(num, den) -> list[list[tuple[Poly, Poly]]]:
     else:
         if len(num) != len(den) or any(len(a) != len(b) for a, b in zip(num, den, strict=False)):
             raise ValueError("num and den must be matrices of the same shape")
+        if len({len(row) for row in num}) != 1 or not num[0]:
+            raise ValueError(f"every row of num and den needs the same number of entries (an "
+                             f"outputs x inputs matrix); the rows have "
+                             f"{[len(row) for row in num]}")
         grid = [[(list(n), list(d)) for n, d in zip(rn, rd, strict=True)]
                 for rn, rd in zip(num, den, strict=True)]
     for row in grid:

@@ -95,6 +95,11 @@ def _walk(node, path: tuple, lines: dict, problems: list, budget: _Budget,
         if isinstance(node, yaml.MappingNode):
             seen = set()
             for key_node, value_node in node.value:
+                if not isinstance(key_node, yaml.ScalarNode):
+                    what = "list" if isinstance(key_node, yaml.SequenceNode) else "mapping"
+                    problems.append(f"{budget.name}:{key_node.start_mark.line + 1}: "
+                                    f"{_dotted(path)}: a key must be a name, not a {what}")
+                    continue
                 key = key_node.value
                 if key in seen:
                     problems.append(f"{budget.name}:{key_node.start_mark.line + 1}: "
