@@ -55,9 +55,12 @@ def repair_journal(path: Path) -> None:
     if tail.strip():
         try:
             json.loads(tail)
-            return                                # complete, only its newline missing
         except ValueError:
             pass
+        else:                                     # complete, only its newline missing
+            with open(path, "ab") as fh:
+                fh.write(b"\n")
+            return
         with open(path, "r+b") as fh:             # torn by a kill mid-append
             fh.truncate(len(data) - len(tail))
 
