@@ -645,7 +645,7 @@ def _said(entry: dict) -> str:
 
 
 def _waiting(session) -> str:
-    s = session.status()
+    s = session.status(repair=False)         # the command just wrote it
     if s["next_input"] is None:
         return f"session complete: {s['accepted']} of {s['trials']} trial(s) accepted"
     return f"{s['status']}: send {s['next_input']}"
@@ -698,16 +698,15 @@ def session_record(directory: SessionDir,
     from .machine import Session
     from .machine.gates import GateRefused
 
+    s = None
     try:
         s = Session(directory)
         entry = s.record(log, note=note, align="trigger" if trigger else align,
                          trigger=trigger, time_column=time_column, force=force)
     except GateRefused as exc:
-        entry = Session(directory).ledger()["trials"][-1]
-        typer.echo(_said(entry))
+        typer.echo(_said(s.ledger()["trials"][-1]))
         typer.echo(f"refused: {exc}", err=True)
-        typer.echo(f"next_input.csv is left as it was: {_waiting(Session(directory))}",
-                   err=True)
+        typer.echo(f"next_input.csv is left as it was: {_waiting(s)}", err=True)
         raise typer.Exit(1) from None
     except BaseException as exc:  # noqa: BLE001
         _fail(exc)

@@ -442,3 +442,20 @@ def test_the_frequency_check_on_a_measured_response(tmp_path):
     r = cli("session", "analyse", session.path)
     assert r.returncode == 0 and "measured sup|Q(1 - LG)|" in r.stdout
     assert "record two or more trials of the same input" in r.stdout
+
+
+@pytest.mark.parametrize("override, words", [
+    ("safety.amplitude={v: 1}", "safety.amplitude: 'v' is not a channel"),
+    ("safety.rate=[1, 2]", "safety.rate: expected one value or 1"),
+])
+def test_a_bad_safety_section_is_refused_before_the_first_trial(tmp_path, override, words):
+    with pytest.raises(UsageError, match=words.replace("[", r"\[")):
+        Session.start(SPEC, out=tmp_path / "s", overrides=[override])
+    assert not (tmp_path / "s" / "next_input.csv").exists()
+    data = {"name": "nomodel", "plant": {"kind": "external", "inputs": ["u"],
+                                         "outputs": ["y"]},
+            "reference": {"kind": "expression", "position": ["sin(pi*t)"]},
+            "grid": {"T": 1.0, "h": 0.01}, "iterations": 3,
+            "law": {"kind": "one_step", "gains": {"L": 0.5}}, "safety": {"output": 1.0}}
+    with pytest.raises(UsageError, match="safety.output needs a model"):
+        Session.start(data, out=tmp_path / "n")

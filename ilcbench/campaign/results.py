@@ -21,7 +21,7 @@ from ..rundir import layout
 from ..rundir.reader import read_metrics
 
 
-def _read_yaml(path: Path, need: str | None = None) -> dict:
+def read_yaml(path: Path, need: str | None = None) -> dict:
     import yaml
 
     try:
@@ -35,7 +35,7 @@ def _read_yaml(path: Path, need: str | None = None) -> dict:
     return info
 
 
-def _read_table(path: Path):
+def read_table(path: Path):
     import pandas as pd
 
     try:
@@ -173,7 +173,7 @@ class TuneResult(RunCollection):
         super().__init__(path, table, status)
         self.setup = setup
         self.best_numbers = list(best_numbers or [])
-        self.path_table = _read_table(self.path / layout.PATH) \
+        self.path_table = read_table(self.path / layout.PATH) \
             if (self.path / layout.PATH).exists() else None
         # set by a study run in this process (None when read back from disk)
         self.evaluations = self.reference = self.steps = self.best_evaluations = None
@@ -202,10 +202,6 @@ class TuneResult(RunCollection):
         return path if path.exists() else None
 
     @property
-    def failed(self) -> int:
-        return int((self.table["status"] == "failed").sum()) if len(self.table) else 0
-
-    @property
     def exit_code(self) -> int:
         return 0 if self.best_numbers else 1
 
@@ -224,5 +220,5 @@ class TuneResult(RunCollection):
 def load_sweep(sweep_dir: str | Path) -> SweepResult:
     """A sweep directory read back as a :class:`SweepResult`."""
     sweep_dir = Path(sweep_dir)
-    info = _read_yaml(sweep_dir / layout.SWEEP, need="grid")
-    return SweepResult(sweep_dir, info, _read_table(sweep_dir / layout.RESULTS))
+    info = read_yaml(sweep_dir / layout.SWEEP, need="grid")
+    return SweepResult(sweep_dir, info, read_table(sweep_dir / layout.RESULTS))

@@ -229,11 +229,11 @@ def _tune_section(tune_dir: Path, fig_dir: Path) -> Section:
     stepwise path or the best trials, and the figures the study drew."""
     import shutil
 
-    from ..campaign.results import _read_table, _read_yaml
+    from ..campaign.results import read_table, read_yaml
     from ..rundir.reader import read_json
 
-    info = _read_yaml(tune_dir / layout.TUNE)           # damaged: named, exit 1
-    trials = _read_table(tune_dir / layout.CANDIDATES)
+    info = read_yaml(tune_dir / layout.TUNE)           # damaged: named, exit 1
+    trials = read_table(tune_dir / layout.CANDIDATES)
     keys = [p.partition("=")[0] for p in info.get("space", [])]
     sec = Section(f"Tuning study {tune_dir.name} ({info.get('method')}): " + ", ".join(keys))
     sec.paragraphs.append(
@@ -256,7 +256,7 @@ def _tune_section(tune_dir: Path, fig_dir: Path) -> Section:
     else:
         sec.paragraphs.append("No feasible design was found.")
     if (tune_dir / layout.PATH).exists():
-        path = _read_table(tune_dir / layout.PATH)
+        path = read_table(tune_dir / layout.PATH)
         cols = [c for c in ["step", "stage", *keys, "e0", "e_final", "peak_ratio", "monotone",
                             "decision"] if c in path.columns]
         sec.tables.append(("the stepwise path", cols,

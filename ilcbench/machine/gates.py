@@ -59,6 +59,22 @@ def per_channel(limit, names: list[str], what: str) -> np.ndarray:
     return values.astype(float)
 
 
+def check(safety, inputs: list[str], outputs: list[str], has_model: bool) -> None:
+    """The safety section against the plant, before the first trial: every limit names real
+    channels in the right number, and the output gate has a model to predict with."""
+    from ..errors import UsageError
+
+    if safety is None:
+        return
+    for name in ("amplitude", "rate", "change"):
+        per_channel(getattr(safety, name), inputs, name)
+    if safety.output is not None:
+        per_channel(safety.output, outputs, "output")
+        if not has_model:
+            raise UsageError("safety.output needs a model of the machine (plant.model) to "
+                             "predict the next trial's output")
+
+
 def rate_limited(u: np.ndarray, limit: np.ndarray, h: float) -> np.ndarray:
     """u with each step |u_{k+1} - u_k| <= limit h, following u as closely as the limit
     lets it (forward from the first sample)."""

@@ -34,18 +34,17 @@ on a machine and are refused at ``start``.
 from __future__ import annotations
 
 import datetime as dt
-import fcntl
 import json
 import os
-import shutil
 from pathlib import Path
 
 import numpy as np
 
-from ..errors import EnvironmentFailure, UsageError
+from ..errors import UsageError
 from ..rundir import layout
+from ..rundir.writer import copy_atomic
 from .gates import GateRefused, apply
-from .ingest import LogError, ingest, read_log
+from .ingest import LogError, ingest, read_log, sha256
 from .trial import LoggedTrial, measured, write_input, write_log  # noqa: F401
 
 NOTEBOOK_COLUMNS = ("trial", "accepted", "recorded_at", "note", "max_error", "rms_error",
@@ -55,12 +54,6 @@ NOTEBOOK_COLUMNS = ("trial", "accepted", "recorded_at", "note", "max_error", "rm
 
 def _now() -> str:
     return dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
-
-
-def _file_sha(path: Path) -> str:
-    from .ingest import sha256
-
-    return sha256(path)
 
 
 class Session:
@@ -84,6 +77,10 @@ class Session:
 
         exp = prepare(spec, list(overrides))
         _check_law(exp)
+        from .gates import check
+
+        check(exp.spec.safety, list(exp.plant.input_names), list(exp.plant.output_names),
+              exp.machine is not None and exp.machine.model is not None)
         out = campaign_directory(None if out is None else Path(out), exp.spec.name, "session",
                                  root=results_root)
         (out / layout.INPUTS).mkdir(exist_ok=True)
@@ -152,11 +149,15 @@ class Session:
 
         return Result.from_dir(self.path)
 
-    def status(self) -> dict:
-        """Trials recorded and accepted, the last error, what the session waits for."""
-        with self._locked():
+    def status(self, repair: bool = True) -> dict:
+        """Trials recorded and accepted, the last error, what the session waits for;
+        ``repair``: first undo what a killed command left (under the lock)."""
+        if repair:
+            with self._locked():
+                ledger = self.ledger()
+                self._sync(ledger)
+        else:
             ledger = self.ledger()
-            self._sync(ledger)
         trials = ledger["trials"]
         accepted = [t for t in trials if t["accepted"]]
         return {"path": str(self.path), "status": _status(ledger), "trials": len(trials),
@@ -196,14 +197,14 @@ class Session:
             previous = self._last_accepted(ledger)
             prev_y = self._stored(previous, ledger)["y"] if previous is not None else None
             model = exp.machine is not None and exp.machine.model is not None
+            predicted = simulate_model(exp, sent) if model else None
             got = ingest(log, exp.t, list(exp.plant.output_names),
                          list(exp.plant.input_names), exp.plant.units, sent=sent,
-                         previous=prev_y, align=align, trigger=trigger,
-                         predicted=simulate_model(exp, sent) if model else None,
+                         previous=prev_y, align=align, trigger=trigger, predicted=predicted,
                          hold=exp.law.interpolation == "hold")
             copy = self.path / layout.LOGS / f"trial_{k:03d}-{log.sha256[:12]}" \
                 f"{log.path.suffix.lower()}"
-            _copy_atomic(log.path, copy)
+            copy_atomic(log.path, copy)
             m = measured(exp, got.y)
             row = exp.record(k, LoggedTrial(sent, exp), m, got.y).row
             entry = {"trial": k, "accepted": True, "note": note, "recorded_at": _now(),
@@ -222,7 +223,8 @@ class Session:
                 before = previous["metrics"]["max_error"] if previous is not None else None
                 try:
                     ledger["pending"], entry["gates"] = self._next(
-                        ledger, entry, sent, (row["max_error"], before), force)
+                        ledger, entry, sent, (row["max_error"], before), force,
+                        model_sent=predicted)
                 except GateRefused as exc:
                     entry["gates"] = exc.decisions
                     ledger["pending"] = dict(pending, trial=k + 1)
@@ -291,8 +293,9 @@ class Session:
 
     # --- the learning step --------------------------------------------------------------------
     def _next(self, ledger, basis: dict, sent: np.ndarray, errors, force: bool,
-              number: int | None = None):
-        """(the pending input learned from trial ``basis``, the gates' decisions)."""
+              number: int | None = None, model_sent: np.ndarray | None = None):
+        """(the pending input learned from trial ``basis``, the gates' decisions);
+        ``model_sent``: the model's response to ``sent``, if already simulated."""
         exp = self.experiment
         stored = self._stored(basis, ledger)
         m = measured(exp, stored["y"])
@@ -300,7 +303,8 @@ class Session:
         predict = None
         if exp.machine is not None and exp.machine.model is not None:
             def predict(u):        # the measured output plus the model's response to the change
-                return stored["y"] + simulate_model(exp, u) - simulate_model(exp, sent)
+                base = model_sent if model_sent is not None else simulate_model(exp, sent)
+                return stored["y"] + simulate_model(exp, u) - base
         gated = apply(exp.spec.safety, drive, sent, exp.engine.h, list(exp.plant.input_names),
                       list(exp.plant.output_names), errors, predict, force)
         k = basis["trial"] + 1 if number is None else number
@@ -311,7 +315,7 @@ class Session:
         path = self.path / layout.INPUTS / f"input_{k:03d}.csv"
         write_input(path, self.experiment.t, u, list(self.experiment.plant.input_names))
         return {"trial": k, "input": str(path.relative_to(self.path)),
-                "sha256": _file_sha(path)}
+                "sha256": sha256(path)}
 
     def _read_input(self, rel: str) -> np.ndarray:
         import pandas as pd
@@ -337,7 +341,6 @@ class Session:
         the ledger is committed)."""
         import h5py
 
-        exp = self.experiment
         with h5py.File(self.path / layout.TRIALS, "a", locking=False) as f:
             count = int(f.attrs.get("iterations_completed", 0))
             rows = {"u": u, "u_fb": np.zeros_like(u), "y": y, "e": m.e, "x": m.x}
@@ -349,7 +352,6 @@ class Session:
             index.resize(count + 1, axis=0)
             index[count] = k
             f.flush()
-        del exp
 
     def _commit(self, ledger: dict) -> None:
         from ..rundir.writer import write_json
@@ -365,9 +367,7 @@ class Session:
         with h5py.File(self.path / layout.TRIALS, "a", locking=False) as f:
             for ds in [*f[layout.ITERATIONS].values(), f[layout.STORED]]:
                 if ds.shape[0] > count:
-                    ds.resize(count, axis=0)
-            if int(f.attrs.get("iterations_completed", 0)) != count:
-                f.attrs["iterations_completed"] = count
+                    ds.resize(count, axis=0)      # its count is set again in _derive
         keep = {t["log"] for t in ledger["trials"]}
         for stale in (self.path / layout.LOGS).iterdir():
             rel = str(stale.relative_to(self.path))
@@ -410,34 +410,19 @@ class Session:
         target = self.path / layout.NEXT_INPUT
         if pending is None:
             target.unlink(missing_ok=True)
-            (self.path / "next_input.npy").unlink(missing_ok=True)
-        elif not target.exists() or _file_sha(target) != pending["sha256"]:
-            _copy_atomic(self.path / pending["input"], target)
+            (self.path / layout.NEXT_INPUT_NPY).unlink(missing_ok=True)
+        elif not target.exists() or sha256(target) != pending["sha256"]:
+            copy_atomic(self.path / pending["input"], target)
             u = self._read_input(pending["input"])
             tmp = self.path / f".next_input.{os.getpid()}.npy"
             np.save(tmp, np.column_stack([exp.t, u]))
-            os.replace(tmp, self.path / "next_input.npy")
+            os.replace(tmp, self.path / layout.NEXT_INPUT_NPY)
 
     def _locked(self):
-        return _Lock(self.path / layout.LOCK)
+        from ..rundir.writer import DirectoryLock
 
-
-class _Lock:
-    def __init__(self, path: Path):
-        self.path = path
-
-    def __enter__(self):
-        self.fh = open(self.path, "w")
-        try:
-            fcntl.flock(self.fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            self.fh.close()
-            raise UsageError(f"{self.path.parent}: another session command is running on it; "
-                             f"wait for it to finish") from None
-        return self
-
-    def __exit__(self, *exc):
-        self.fh.close()
+        return DirectoryLock(self.path, "another session command is running on it; wait for "
+                                        "it to finish")
 
 
 def _status(ledger: dict) -> str:
@@ -494,14 +479,3 @@ def write_notebook(path: Path, trials: list[dict]) -> None:
                          a["alignment"], a["resampling"],
                          "; ".join(g["text"] for g in t["gates"]), t["rejected_why"]])
     write_atomic(path, buffer.getvalue(), durable=False)
-
-
-def _copy_atomic(src: Path, dst: Path) -> None:
-    tmp = dst.with_name(f".{dst.name}.{os.getpid()}.tmp")
-    try:
-        shutil.copyfile(src, tmp)
-        os.replace(tmp, dst)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise EnvironmentFailure(f"cannot copy {src} into {dst.parent}: "
-                                 f"{exc.strerror or exc}") from None

@@ -37,7 +37,6 @@ def measured(exp, y: np.ndarray):
     if plant.mechanical:
         pd, vd, ad = exp.pd
         p = np.zeros_like(pd)
-        v = None
         for c, (_, idx, order) in enumerate(plant.layout):
             if order == 0:
                 p[:, idx] = y[:, c]

@@ -63,7 +63,8 @@ BEST_JSON = "best.json"
 # --- a machine session -----------------------------------------------------------------------
 SESSION = "session.json"        # what the session is: spec, next trial, pending input, gates
 NOTEBOOK = "notebook.csv"       # the lab notebook, one row per recorded trial
-NEXT_INPUT = "next_input.csv"   # what to send to the machine next (also next_input.npy)
+NEXT_INPUT = "next_input.csv"   # what to send to the machine next ...
+NEXT_INPUT_NPY = "next_input.npy"   # ... as one array: t and the inputs, for lab code
 INPUTS = "inputs"               # every input written, by trial: input_KKK.csv
 LOGS = "logs"                   # the raw logs, copied in with their hashes
 

@@ -174,6 +174,41 @@ def campaign_directory(out: Path | None, name: str, kind: str, resume: Path | No
         raise _os_failure(out or root, exc) from None
 
 
+class DirectoryLock:
+    """An exclusive ``flock`` on a directory's ``.lock`` while the block runs: a campaign or
+    a session command refuses a directory another process is working in (exit 2, ``what``
+    says how to go on) instead of interleaving its files."""
+
+    def __init__(self, directory: Path, what: str):
+        self.path, self.what = Path(directory) / LOCK, what
+
+    def __enter__(self):
+        self.fh = open(self.path, "w")
+        try:
+            fcntl.flock(self.fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            self.fh.close()
+            raise UsageError(f"{self.path.parent}: {self.what}") from None
+        return self
+
+    def __exit__(self, *exc):
+        self.fh.close()
+
+
+def copy_atomic(src: Path, dst: Path) -> None:
+    """Copy a file beside its destination and rename it into place (never half a file)."""
+    import shutil
+
+    dst = Path(dst)
+    tmp = dst.with_name(f".{dst.name}.{os.getpid()}.tmp")
+    try:
+        shutil.copyfile(src, tmp)
+        os.replace(tmp, dst)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise _os_failure(dst.parent, exc) from None
+
+
 # --- the writer -----------------------------------------------------------------------------
 
 

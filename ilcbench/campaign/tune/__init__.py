@@ -17,7 +17,6 @@ a second study into it is refused.
 
 from __future__ import annotations
 
-import fcntl
 from pathlib import Path
 
 from ...errors import SpecError, UsageError
@@ -35,19 +34,6 @@ class TuneInterrupted(Exception):
     def __init__(self, status: str, out: Path, done: int):
         super().__init__(status)
         self.status, self.out, self.done = status, out, done
-
-
-def claim(out: Path):
-    """An exclusive lock on the campaign directory for as long as the returned file is open:
-    two studies (or two resumes) into one directory would interleave their journals."""
-    fh = open(Path(out) / layout.LOCK, "w")
-    try:
-        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        fh.close()
-        raise UsageError(f"{out}: another ilcbench process is running a campaign in this "
-                         f"directory; wait for it (or stop it) and resume then") from None
-    return fh
 
 
 def check_space(setup: Setup) -> None:
@@ -121,12 +107,13 @@ def tune(setup: Setup, out: Path, executor, progress=None, resume: bool = False,
     figures; a :class:`~ilcbench.campaign.results.TuneResult`. ``spec_values``:
     :func:`spec_design` if the caller has it already. Ctrl-C / SIGTERM raise
     :class:`TuneInterrupted` after the table is written."""
-    from ..results import TuneResult, _read_table
+    from ...rundir.writer import DirectoryLock
+    from ..results import TuneResult, read_table
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    lock = claim(out)
-    try:
+    with DirectoryLock(out, "another ilcbench process is running a campaign in this "
+                            "directory; wait for it (or stop it) and resume then"):
         if not resume or setup.trials != _saved_trials(out):
             setup.save(out)
         steps = study = design = None
@@ -148,7 +135,7 @@ def tune(setup: Setup, out: Path, executor, progress=None, resume: bool = False,
             write_best(out, setup, best[0], reference,
                        {"method": setup.method} | ({"pareto": [e.number for e in best]}
                                                    if len(setup.objective_list) > 1 else {}))
-        result = TuneResult(out, setup, _read_table(out / layout.CANDIDATES),
+        result = TuneResult(out, setup, read_table(out / layout.CANDIDATES),
                             best_numbers=[e.number for e in best])
         result.evaluations, result.reference, result.steps = evaluations, reference, steps
         result.best_evaluations, result.design = best, design
@@ -159,14 +146,12 @@ def tune(setup: Setup, out: Path, executor, progress=None, resume: bool = False,
         except Exception as exc:  # noqa: BLE001 - a figure never costs the study
             result.plot_error = f"{type(exc).__name__}: {exc}"
         return result
-    finally:
-        lock.close()
 
 
 def load_tune(tune_dir: str | Path):
     """A tuning directory read back as a :class:`~ilcbench.campaign.results.TuneResult`."""
     from ...rundir.reader import read_json
-    from ..results import TuneResult, _read_table
+    from ..results import TuneResult, read_table
 
     tune_dir = Path(tune_dir)
     setup = Setup.load(tune_dir)
@@ -174,7 +159,7 @@ def load_tune(tune_dir: str | Path):
     if (tune_dir / layout.BEST_JSON).exists():
         info = read_json(tune_dir / layout.BEST_JSON)
         best = list(info.get("pareto") or [info.get("trial")])
-    return TuneResult(tune_dir, setup, _read_table(tune_dir / layout.CANDIDATES),
+    return TuneResult(tune_dir, setup, read_table(tune_dir / layout.CANDIDATES),
                       best_numbers=[n for n in best if n is not None])
 
 
