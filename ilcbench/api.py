@@ -54,8 +54,6 @@ def _executor(executor, workers, scheduler, jobs):
     from .campaign import executors
 
     if isinstance(executor, str):
-        if executor not in ("local", "dask"):
-            raise UsageError(f"--executor {executor}: choose local or dask")
         return executors.make(executor, workers, scheduler, jobs=jobs), True
     if not isinstance(executor, executors.Executor) and callable(executor):
         return executor(), True

@@ -275,10 +275,7 @@ def sweep(spec: ResumableSpecArg = None,
     figures = None
     planned = []
     try:
-        if executor_kind not in ("local", "dask"):
-            from .errors import UsageError
-
-            raise UsageError(f"--executor {executor_kind}: choose local or dask")
+        executors.check_kind(executor_kind)       # before anything is planned
         if dry_run:
             p = sw.plan_for(spec, assignments, override or [], zipped, replicates, resume)
             _warn(p.warnings)
@@ -316,7 +313,7 @@ def sweep(spec: ResumableSpecArg = None,
         if figures is not None:
             figures.close()
     _warn(result.warnings)
-    rows = result.table.to_dict("records")
+    rows = result.rows
     typer.echo(_sweep_table(rows, result.keys))
     typer.echo(f"sweep directory: {result.path} ({len(result)} runs, {result.failed} failed)")
     raise typer.Exit(result.exit_code)
@@ -393,10 +390,7 @@ def tune(spec: ResumableSpecArg = None,
         space = [str(spec), *(space or [])]       # SPEC is optional with --resume
         spec = None
     try:
-        if executor_kind not in ("local", "dask"):
-            from .errors import UsageError
-
-            raise UsageError(f"--executor {executor_kind}: choose local or dask")
+        executors.check_kind(executor_kind)       # before anything is planned
 
         def on_plan(setup, design, resumed):
             on_plan.setup = setup

@@ -251,9 +251,20 @@ class DaskExecutor(Executor):
                 self.cluster.close()
 
 
+KINDS = ("local", "dask")
+
+
+def check_kind(kind: str) -> None:
+    if kind not in KINDS:
+        from ..errors import UsageError
+
+        raise UsageError(f"--executor {kind}: choose {' or '.join(KINDS)}")
+
+
 def make(kind: str = "local", workers: int | None = None, scheduler: str | None = None,
          jobs: int | None = None, start: str = "spawn") -> Executor:
     """The executor a sweep asked for; ``jobs`` caps local workers at the work there is."""
+    check_kind(kind)
     if kind == "dask":
         return DaskExecutor(workers, scheduler)
     n = max(1, workers or os.cpu_count() or 1)
@@ -268,6 +279,7 @@ def start_local(kind: str, workers: int | None, scheduler: str | None) -> Execut
     started no thread yet."""
     import multiprocessing
 
+    check_kind(kind)
     if kind != "dask" and "fork" in multiprocessing.get_all_start_methods():
         _warm(worker=False)      # once, here: every worker inherits it
         return make(kind, workers, scheduler, start="fork")
