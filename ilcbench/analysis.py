@@ -347,7 +347,7 @@ def lifted_iteration(law, plant, N: int, h: float, t,
 
     def response(u, e):
         m = Measured(t=t, h=h, e=e, edot=np.zeros_like(e), x=np.zeros((N + 1, plant.nx)))
-        return law._update_impl(u, m)[:, :nu].ravel()
+        return law.learn(u, m)[:, :nu].ravel()
 
     zu, ze = np.zeros((N + 1, nu)), np.zeros((N + 1, ny))
     offset = response(zu, ze)
@@ -380,6 +380,7 @@ def frequency_test(exp, points: int = 1024) -> dict | None:
     if terms is None:
         return None
     Q, L = terms
+    Q = Q * law.Q.response(w)           # the spec's learning filter, on any law
     value = np.abs(Q * (1.0 - L * G))
     f = w / (2 * np.pi)
     sup, i = float(value.max()), int(value.argmax())

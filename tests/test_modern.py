@@ -190,7 +190,7 @@ def test_each_update_by_hand(tmp_path):
              "ends: even}}")
     b_, a_ = signal.butter(3, 5, fs=100)
     shifted = e[np.minimum(np.arange(N + 1) + 2, N)]
-    np.testing.assert_allclose(qf._update_impl(u, m), signal.filtfilt(
+    np.testing.assert_allclose(qf.learn(u, m), signal.filtfilt(
         b_, a_, u + 0.7 * shifted, axis=0, padtype="even"), rtol=1e-12)
     # inverse model, alpha = 1, no filter: the next input removes the error on y_d..y_N
     # (a first-order plant: the sampled third-order one has a zero outside the unit circle,

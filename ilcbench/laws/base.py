@@ -47,7 +47,8 @@ class Law:
        for the law's own fields (gains, filters, ...);
     2. ``_update_impl(u, m)``: the drive of the next trial, a float array (N+1,
        drive_width), from the applied input u and the measured trial m (``m.e``, ``m.edot``,
-       ...). The public ``update`` checks its shape and finiteness and saturates it.
+       ...). The public ``update`` checks its shape and finiteness, applies the spec's
+       learning filter Q (``law.filter``, on every law) and saturates it.
 
     and **may** define (each declared here, so nothing is probed with ``hasattr``):
 
@@ -91,6 +92,9 @@ class Law:
         self.u0 = np.broadcast_to(_per_input(spec.u0, plant.nu, 0.0, "u0"),
                                   (self.N + 1, plant.nu)).copy()
         self.warnings: list[str] = []
+        from .filters import LearningFilter
+
+        self.Q = LearningFilter(spec.filter, self.h, self.N + 1)
         if self.uses_rate and plant.time == "discrete" and self.derivative == "exact":
             raise Invalid.at("derivative", "a discrete-time plant has no output rate; use "
                                            "derivative: difference")
@@ -116,9 +120,9 @@ class Law:
         drive[:, :self.plant.nu] = np.clip(self.u0, -self.saturation, self.saturation)
         return drive
 
-    def update(self, u: np.ndarray, m) -> np.ndarray:
-        """The drive of the next trial from the applied input u and the measured trial m.
-        Saturation sat() of Wang (10)/(42) clips the input columns."""
+    def learn(self, u: np.ndarray, m) -> np.ndarray:
+        """The unsaturated drive of the next trial: Q[_update_impl(u, m)], checked (the
+        analysis probes this linear map)."""
         v = self._update_impl(u, m)
         want = (self.N + 1, self.drive_width)
         if not isinstance(v, np.ndarray) or v.shape != want or v.dtype.kind != "f":
@@ -128,6 +132,12 @@ class Law:
                 f"learning law '{self.kind}' ({type(self).__module__}.{type(self).__qualname__})"
                 f" broke the contract: _update_impl returned {got}; expected a float array of "
                 f"shape {want} (samples, drive columns)")
+        return self.Q(v) if self.Q.active else v
+
+    def update(self, u: np.ndarray, m) -> np.ndarray:
+        """The drive of the next trial from the applied input u and the measured trial m.
+        Saturation sat() of Wang (10)/(42) clips the input columns."""
+        v = self.learn(u, m)
         if not np.all(np.isfinite(v)):
             raise NonFiniteUpdate(f"the learning law '{self.kind}' produced a non-finite input "
                                   f"(overflow)")

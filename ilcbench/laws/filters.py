@@ -1,47 +1,123 @@
-"""The learning filter Q of Q-filtered and inverse-model ILC: a Butterworth low-pass applied
-along the trial, causal or zero-phase.
+"""The learning filter Q: any linear filter, applied along the trial, causal or zero-phase.
 
-* ``phase: zero`` (default): ``scipy.signal.filtfilt(b, a, x, axis=0)``, forward then
-  backward, so the phase is zero and the magnitude is |Q|^2. ``ends`` chooses the end
-  handling: ``odd`` (scipy's default: odd extension by ``padlen = 3 max(len(a), len(b))``
-  samples at both ends; the trial must be longer), ``even``, ``constant`` (the end samples
-  repeated), or ``gust`` (Gustafsson's initial conditions, no padding). Results depend on
-  this choice near the ends of the trial (measured in the README's learning transient).
-* ``phase: causal``: ``scipy.signal.lfilter`` forward only, its initial condition the filter's
-  steady state for the first sample (``lfilter_zi`` scaled by x[0]), so a constant input
-  passes unchanged; magnitude |Q|, with the filter's phase lag.
+Any law takes one (``law.filter``): the next drive is u_{k+1} = Q[ update(u_k, e_k) ], the
+Q-filtered form of Bristow, Tharayil & Alleyne 2006, eq. (9), so Q-filtered and inverse-model
+ILC are the P-type step and the inverse step with a filter, and a filter can be put on any
+other law as well. The design is one of:
 
-The cut-off is in Hz; the filter is designed for the trial's sample rate 1/h.
+* ``cutoff`` (and ``order``): a Butterworth low-pass, cut-off in Hz (today's default);
+* ``s: {num, den}``: a continuous transfer function in s, sampled at the trial's h by
+  ``sampling: zoh`` (the zero-order hold, as ``c2d`` does by default) or ``tustin``;
+* ``b`` and ``a``: a discrete transfer function in z^-1 (scipy's convention, b0 + b1 z^-1 + ...);
+* ``sos``: second-order sections, rows [b0, b1, b2, a0, a1, a2] (scipy's);
+* ``fir``: the taps of an FIR filter.
+
+A discrete design (``b``/``a``, ``sos``, ``fir``) may name the sample interval it was made for,
+``h``; it must then be the trial's. Every design is converted to second-order sections and
+applied as such: a high-order filter at a low cut-off in (b, a) form turns round-off into
+visible error (order 8 at 0.04 of Nyquist: a 1e-15 change of the plant became a 1.2e-6
+change of the error; in sections 4e-13). Gustafsson's method alone works on (b, a).
+
+How it is applied along the trial (the conventions of the tools people compare with):
+
+* ``phase: causal``: one forward pass, magnitude |Q|, with Q's phase lag. Its initial state is
+  Q's steady state for the first sample (a constant passes unchanged), or zero with
+  ``ends: none``.
+* ``phase: zero`` (default): two passes, magnitude |Q|^2 and no phase. ``convention``:
+  ``forward_backward`` (scipy's ``filtfilt``, the default) or ``backward_forward`` (the
+  backward pass first, as IterativeLearningControl2.jl's ``lsim_zerophase``). ``ends``:
+
+  - ``odd`` (scipy's default), ``even``, ``constant``: the trial extended at both ends by
+    3 max(len a, len b) samples (odd reflection, even reflection, the end sample repeated),
+    each pass started at its first sample's steady state; the trial must be longer;
+  - ``none``: no extension, each pass started from zero (IterativeLearningControl2.jl's
+    convention): the ends are pulled towards zero;
+  - ``gust``: Gustafsson's initial conditions (the two passes' states chosen so that
+    forward-backward and backward-forward agree), no extension.
+
+Which suits what: a signal that is not zero at the trial's ends (a learned input holding a
+load, a ramp) wants ``even`` or ``constant``, or ``gust``; ``odd`` continues the slope and
+can extrapolate wildly for a low cut-off (on ``configs/learning_transient_q.yaml`` the
+floor is 0.16 with ``odd`` and 0.034 with ``even``); ``none`` suits signals that start and
+end at zero, and reproduces IterativeLearningControl2.jl; for a first-order design on a
+learned input that does not end at zero it can diverge where ``none``'s zero start is
+wrong (the measured example is in docs/laws.md).
 """
 
 from __future__ import annotations
 
-from typing import Literal
-
 import numpy as np
-from pydantic import Field, model_validator
 
 from ..errors import Invalid
-from ..spec.model import StrictModel
+from ..spec.model import FilterSpec
 
+def _sections(spec: FilterSpec, h: float, where) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(sos, b, a) of the design at the trial's sample interval h, checked."""
+    from scipy import signal
 
-class FilterSpec(StrictModel):
-    cutoff: float = Field(gt=0, description="cut-off frequency [Hz]")
-    order: int = Field(2, ge=1, le=12, description="Butterworth order")
-    phase: Literal["zero", "causal"] = Field(
-        "zero", description="zero-phase (forward-backward) or causal (forward only)")
-    ends: Literal["odd", "even", "constant", "gust"] = Field(
-        "odd", description="zero-phase end handling: filtfilt's padding, or Gustafsson's")
+    def bad(field, msg):
+        return Invalid.at((*where, field), msg)
 
-    @model_validator(mode="after")
-    def _finite(self):
-        if not np.isfinite(self.cutoff):
-            raise ValueError("cutoff must be finite")
-        return self
+    design = spec.design
+    if spec.h is not None and not np.isclose(spec.h, h, rtol=1e-9, atol=0):
+        raise bad("h", f"the filter was designed for h = {spec.h:g} s; the trial's sample "
+                       f"interval is {h:g} s (a discrete filter's frequencies scale with h)")
+    if design == "cutoff":
+        nyquist = 0.5 / h
+        if not spec.cutoff < nyquist:
+            raise bad("cutoff", f"cutoff {spec.cutoff:g} Hz must be below the Nyquist "
+                                f"frequency {nyquist:g} Hz (h = {h:g} s)")
+        sos = signal.butter(spec.order, spec.cutoff, fs=1.0 / h, output="sos")
+        b, a = signal.butter(spec.order, spec.cutoff, fs=1.0 / h)
+        return sos, b, a
+    if design == "s":
+        num, den = np.trim_zeros(np.asarray(spec.s.num, float), "f"), \
+            np.trim_zeros(np.asarray(spec.s.den, float), "f")
+        if den.size == 0:
+            raise bad("s", "the denominator is zero")
+        if num.size == 0:
+            raise bad("s", "the numerator is zero: Q = 0 learns nothing")
+        if num.size > den.size:
+            raise bad("s", f"Q(s) is improper (numerator degree {num.size - 1} > denominator "
+                           f"degree {den.size - 1}): it cannot be sampled")
+        if np.any(np.roots(den).real >= 0) and den.size > 1:
+            raise bad("s", "Q(s) has a pole with Re(s) >= 0: a learning filter must be stable")
+        method = {"zoh": "zoh", "tustin": "bilinear"}[spec.sampling]
+        bd, a, _ = signal.cont2discrete((num, den), h, method=method)
+        b = np.atleast_1d(np.squeeze(bd))
+        b = np.concatenate([np.zeros(len(a) - len(b)), b]) if len(b) < len(a) else b
+    elif design == "sos":
+        sos = np.asarray(spec.sos, float)
+        if sos.ndim != 2 or sos.shape[1] != 6 or len(sos) == 0:
+            raise bad("sos", f"second-order sections are rows of 6 numbers [b0, b1, b2, a0, a1, "
+                             f"a2]; got shape {sos.shape}")
+        if np.any(sos[:, 3] == 0):
+            raise bad("sos", "a section's a0 must be non-zero")
+        b, a = signal.sos2tf(sos)
+    else:
+        b = np.asarray(spec.fir if design == "fir" else spec.b, float)
+        a = np.asarray([1.0] if design == "fir" or spec.a is None else spec.a, float)
+        field = "fir" if design == "fir" else "b"
+        if b.size == 0 or not np.any(b):
+            raise bad(field, "the numerator is empty or zero: Q = 0 learns nothing")
+        if a.size == 0 or a[0] == 0:
+            raise bad("a", "a[0] must be non-zero")
+    if design != "sos":
+        sos = signal.tf2sos(b, a) if len(a) > 1 or len(b) > 1 else \
+            np.array([[b[0] / a[0], 0, 0, 1.0, 0, 0]])
+    poles = np.concatenate([np.roots(s[3:]) for s in sos]) if len(sos) else np.zeros(0)
+    if poles.size and np.max(np.abs(poles)) >= 1:
+        field = {"s": "s", "sos": "sos", "fir": "fir"}.get(design, "a")
+        raise bad(field, f"the filter is unstable at h = {h:g} s: a pole at |z| = "
+                         f"{np.max(np.abs(poles)):.6g} >= 1")
+    if not np.all(np.isfinite(sos)):
+        raise bad(design, "the filter's coefficients are not finite")
+    return sos, np.atleast_1d(b), np.atleast_1d(a)
 
 
 class LearningFilter:
-    """Q as an operator on trial signals (N+1, n) and as a frequency response."""
+    """Q as an operator on trial signals (N+1, n) and as a frequency response; the identity
+    when no filter is given."""
 
     def __init__(self, spec: FilterSpec | None, h: float, samples: int, where=("filter",)):
         self.spec, self.h = spec, h
@@ -49,36 +125,60 @@ class LearningFilter:
             return
         from scipy import signal
 
-        nyquist = 0.5 / h
-        if not spec.cutoff < nyquist:
-            raise Invalid.at((*where, "cutoff"), f"cutoff {spec.cutoff:g} Hz must be below the "
-                             f"Nyquist frequency {nyquist:g} Hz (h = {h:g} s)")
-        self.b, self.a = signal.butter(spec.order, spec.cutoff, fs=1.0 / h)
+        self.sos, self.b, self.a = _sections(spec, h, where)
         self.padlen = 3 * max(len(self.a), len(self.b))
-        if spec.phase == "zero" and samples <= self.padlen:
-            raise Invalid.at((*where, "phase"), f"a zero-phase filter of order {spec.order} "
-                             f"needs more than {self.padlen} samples; the trial has {samples}")
-        self.zi = signal.lfilter_zi(self.b, self.a)
+        padded = spec.ends in ("odd", "even", "constant")
+        if padded and spec.phase == "zero" and samples <= self.padlen:
+            raise Invalid.at((*where, "ends"), f"zero-phase filtering with ends: {spec.ends} "
+                             f"extends the trial by {self.padlen} samples and needs more than "
+                             f"that; the trial has {samples} (use ends: none or gust)")
+        self.zi = signal.sosfilt_zi(self.sos)           # (sections, 2), for a unit step
+
+    @property
+    def active(self) -> bool:
+        return self.spec is not None
+
+    def _pass(self, x: np.ndarray) -> np.ndarray:
+        """One causal pass along axis 0, from the steady state of x[0] or from zero."""
+        from scipy import signal
+
+        if self.spec.ends == "none":
+            return signal.sosfilt(self.sos, x, axis=0)
+        zi = self.zi[:, :, None] * x[:1][None]          # (sections, 2, columns)
+        return signal.sosfilt(self.sos, x, axis=0, zi=zi)[0]
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         if self.spec is None:
             return x
         from scipy import signal
 
-        if self.spec.phase == "zero":
-            if self.spec.ends == "gust":
-                return signal.filtfilt(self.b, self.a, x, axis=0, method="gust")
-            return signal.filtfilt(self.b, self.a, x, axis=0, padtype=self.spec.ends)
-        zi = self.zi[:, None] * x[:1]
-        return signal.lfilter(self.b, self.a, x, axis=0, zi=zi)[0]
+        spec = self.spec
+        if spec.phase == "causal":
+            return self._pass(x)
+        backward_first = spec.convention == "backward_forward"
+        if spec.ends == "gust":
+            if backward_first:      # the same method on the reversed trial
+                return signal.filtfilt(self.b, self.a, x[::-1], axis=0, method="gust")[::-1]
+            return signal.filtfilt(self.b, self.a, x, axis=0, method="gust")
+        n = 0
+        if spec.ends != "none":
+            n = self.padlen
+            width = [(n, n)] + [(0, 0)] * (x.ndim - 1)
+            x = np.pad(x, width, mode="edge") if spec.ends == "constant" else \
+                np.pad(x, width, mode="reflect", reflect_type=spec.ends)
+        if backward_first:
+            y = self._pass(self._pass(x[::-1])[::-1])
+        else:
+            y = self._pass(self._pass(x)[::-1])[::-1]
+        return np.ascontiguousarray(y[n:len(y) - n] if n else y)
 
     def response(self, w: np.ndarray) -> np.ndarray:
-        """Q(e^{j w h}) at angular frequencies w [rad/s]: B/A (causal) or |B/A|^2 (zero)."""
+        """Q(e^{j w h}) at angular frequencies w [rad/s]: Q (causal) or |Q|^2 (zero)."""
         if self.spec is None:
             return np.ones_like(w, dtype=complex)
         from scipy import signal
 
-        _, H = signal.freqz(self.b, self.a, worN=w * self.h)
+        _, H = signal.sosfreqz(self.sos, worN=np.asarray(w) * self.h)
         return np.abs(H) ** 2 + 0j if self.spec.phase == "zero" else H
 
 

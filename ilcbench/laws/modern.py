@@ -27,7 +27,6 @@ from pydantic import Field
 from ..errors import Invalid
 from ..spec.model import LawSpec, Matrix, StrictModel
 from .base import LAWS, Law, apply_gain, as_gain
-from .filters import FilterSpec, LearningFilter
 
 
 class ModelLaw(Law):
@@ -95,7 +94,6 @@ class QFilteredSpec(LawSpec):
     gains: dict[str, float | list[float] | Matrix] = Field(
         default_factory=lambda: {"L": 1.0}, description="L: the learning gain")
     lookahead: int = Field(1, ge=0, description="l: samples of lookahead on the error")
-    filter: FilterSpec | None = Field(None, description="Q, a Butterworth low-pass")
 
 
 @LAWS.register("q_filtered", example={"gains": {"L": 0.5}, "filter": {"cutoff": 3.0}})
@@ -104,9 +102,9 @@ class QFiltered(ModelLaw):
 
         u_{k+1}(t) = Q[ u_k(t) + L e_k(t + l) ]
 
-    with a gain L, a lookahead of l samples (past the end the last sample is used) and Q a
-    Butterworth low-pass, zero-phase or causal (:mod:`ilcbench.laws.filters`). Without a
-    filter it is the P-type law with lookahead. Frequency test: sup |Q (1 - L z^l G)| < 1.
+    with a gain L, a lookahead of l samples (past the end the last sample is used) and Q the
+    law's ``filter``, any design, zero-phase or causal (:mod:`ilcbench.laws.filters`). Without
+    a filter it is the P-type law with lookahead. Frequency test: sup |Q (1 - L z^l G)| < 1.
     """
 
     Spec = QFilteredSpec
@@ -120,16 +118,15 @@ class QFiltered(ModelLaw):
         if extra:
             raise Invalid.at(("gains", sorted(extra)[0]), "q_filtered has one gain, L")
         self.L = as_gain(spec.gains.get("L", 1.0), plant.nu, plant.ny, self.N + 1, "L")
-        self.Q = LearningFilter(spec.filter, self.h, self.N + 1)
         self.l = spec.lookahead
 
     def _update_impl(self, u, m):
         idx = np.minimum(np.arange(self.N + 1) + self.l, self.N)
-        return np.ascontiguousarray(self.Q(u + apply_gain(self.L, m.e[idx])))
+        return u + apply_gain(self.L, m.e[idx])
 
     def frequency(self, G, w):
         z = np.exp(1j * w * self.h)
-        return self.Q.response(w), float(self.L[0, 0, 0]) * z ** self.l
+        return np.ones_like(G), float(self.L[0, 0, 0]) * z ** self.l
 
 
 # --- norm-optimal ------------------------------------------------------------------------------
@@ -338,8 +335,6 @@ class InverseSpec(LawSpec):
     regularisation: float = Field(
         0.0, ge=0, description="eps: a Tikhonov inverse (P'P + eps I)^-1 P' for models whose "
                                "exact inverse is unstable (sampling zeros outside |z| = 1)")
-    filter: FilterSpec | None = Field(None, description="Q: stop learning where the model "
-                                                        "cannot be trusted")
 
 
 @LAWS.register("inverse_model", example={"alpha": 0.5, "filter": {"cutoff": 3.0}})
@@ -363,7 +358,6 @@ class InverseModel(ModelLaw):
         super().__init__(spec, plant, grid)
         if plant.nu != plant.ny:
             raise Invalid.at("kind", "inverse_model needs as many inputs as outputs")
-        self.Q = LearningFilter(spec.filter, self.h, self.N + 1)
         self._d = None
         self._factor = None
 
@@ -397,11 +391,11 @@ class InverseModel(ModelLaw):
         step = np.zeros((N + 1, nu))
         step[:N - d + 1] = self.spec.alpha * du
         step[N - d + 1:] = step[N - d]
-        return np.ascontiguousarray(self.Q(u + step))
+        return u + step
 
     def frequency(self, G, w):
         eps = self.spec.regularisation          # G^-1 (with its lookahead), or Tikhonov's
-        return self.Q.response(w), self.spec.alpha * np.conj(G) / (np.abs(G) ** 2 + eps)
+        return np.ones_like(G), self.spec.alpha * np.conj(G) / (np.abs(G) ** 2 + eps)
 
 
 __all__ = ["Gradient", "InverseModel", "ModelFreeGradient", "NormOptimal", "QFiltered"]

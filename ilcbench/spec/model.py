@@ -66,12 +66,67 @@ class FeedbackSpec(KindedSpec):
     pass
 
 
+DESIGNS = ("cutoff", "s", "b", "sos", "fir")
+
+
+class ContinuousTF(StrictModel):
+    num: list[float] = Field(description="numerator in s, highest power first")
+    den: list[float] = Field(description="denominator in s, highest power first")
+
+
+class FilterSpec(StrictModel):
+    """The learning filter Q (:mod:`ilcbench.laws.filters` applies it): one design, and how
+    it is applied along the trial."""
+
+    cutoff: float | None = Field(None, gt=0, description="Butterworth cut-off frequency [Hz]")
+    order: int = Field(2, ge=1, le=12, description="Butterworth order")
+    s: ContinuousTF | None = Field(None, description="a continuous transfer function in s")
+    sampling: Literal["zoh", "tustin"] = Field(
+        "zoh", description="how an s-domain design is sampled at the trial's h")
+    b: list[float] | None = Field(None, description="discrete numerator in z^-1")
+    a: list[float] | None = Field(None, description="discrete denominator in z^-1 (default "
+                                                    "[1]: an FIR)")
+    sos: list[list[float]] | None = Field(None, description="second-order sections, rows "
+                                                            "[b0, b1, b2, a0, a1, a2]")
+    fir: list[float] | None = Field(None, description="FIR taps")
+    h: float | None = Field(None, gt=0, description="the sample interval a discrete design "
+                                                    "was made for [s] (checked)")
+    phase: Literal["zero", "causal"] = Field(
+        "zero", description="zero-phase (two passes) or causal (one forward pass)")
+    convention: Literal["forward_backward", "backward_forward"] = Field(
+        "forward_backward", description="zero-phase: which pass comes first")
+    ends: Literal["odd", "even", "constant", "none", "gust"] = Field(
+        "odd", description="end handling: an extension, none (zero initial state) or "
+                           "Gustafsson's")
+
+    @model_validator(mode="after")
+    def _one_design(self):
+        given = [d for d in DESIGNS if getattr(self, d) is not None]
+        if self.a is not None and self.b is None:
+            raise ValueError("'a' needs 'b' (a discrete design is b/a)")
+        if len(given) != 1:
+            raise ValueError(f"give exactly one design: {', '.join(DESIGNS)} (got "
+                             f"{', '.join(given) or 'none'})")
+        if self.h is not None and given[0] not in ("b", "sos", "fir"):
+            raise ValueError("'h' belongs to a discrete design (b/a, sos, fir)")
+        if self.phase == "causal" and self.ends == "gust":
+            raise ValueError("ends: gust is a zero-phase method (use phase: zero)")
+        return self
+
+    @property
+    def design(self) -> str:
+        return next(d for d in DESIGNS if getattr(self, d) is not None)
+
+
+
 class LawSpec(KindedSpec):
     saturation: Positive | list[Positive] | None = Field(
         None, description="sigma: the learned input is clipped to [-sigma, sigma]")
     interpolation: Literal["hold", "linear"] | None = Field(
         None, description="how the feed-forward is applied between grid samples")
     u0: float | list[float] = Field(0.0, description="initial feed-forward input u_0")
+    filter: FilterSpec | None = Field(
+        None, description="Q: the next drive is Q[update] (any law; Bristow et al. 2006 (9))")
 
 
 class Grid(StrictModel):
