@@ -110,11 +110,13 @@ class Result:
         spec = read_spec_yaml(path / layout.SPEC)
         columns = read_metrics(path / layout.METRICS)
         if status in ("killed", "running"):     # metrics.csv is ahead of the last summary
-            from .simulation.metrics import summarize
+            from .simulation.metrics import judged_column, summarize
 
+            on = summary.get("monotone_on", "max")
             fresh = summarize(columns["max_error"], status,
                               tolerance=summary.get("monotone_tolerance", 1e-6),
-                              stop_tolerance=(spec.get("stop") or {}).get("tolerance"))
+                              stop_tolerance=(spec.get("stop") or {}).get("tolerance"),
+                              judged=columns.get(judged_column(on)), on=on)
             summary = summary | {k: v for k, v in fresh.items() if not k.startswith("cond")}
         res = cls(spec=spec, status=status,
                   message=meta.get("message", ""), columns=columns,

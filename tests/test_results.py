@@ -23,7 +23,7 @@ def test_simulate_returns_a_result_in_memory():
     assert res.path is None and res.status == "completed"
     m = res.metrics
     assert list(m.columns) == ["iteration", "max_error", "rms_error", "max_theta_l",
-                               "rms_theta_l"]
+                               "rms_theta_l", "norm_error", "norm_theta_l"]
     assert list(m["iteration"]) == list(range(6)) and m["iteration"].dtype.kind == "i"
     assert res.summary["e0"] == m["max_error"][0] and res.summary["trials"] == 6
     assert res.condition.verdict == "satisfied" and res.summary["condition_verdict"] == \
@@ -109,7 +109,7 @@ def test_shipped_readme_quickstart_in_python():
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
                          text=True, timeout=300)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split() == ["completed", "(6,", "7)", "['e',", "'u',", "'u_fb',", "'x',",
+    assert out.stdout.split() == ["completed", "(6,", "10)", "['e',", "'u',", "'u_fb',", "'x',",
                                   "'y']"]
 
 

@@ -39,7 +39,7 @@ def test_complete_run_directory(run):
     assert summary["monotone_tolerance"] == 1e-6
     m = pd.read_csv(p / "metrics.csv")
     assert list(m.columns) == ["iteration", "max_error", "rms_error", "max_theta_l",
-                               "rms_theta_l"]
+                               "rms_theta_l", "norm_error", "norm_theta_l"]
     assert list(m["iteration"]) == list(range(6))
     assert summary["e0"] == m["max_error"][0] and summary["e_final"] == m["max_error"].iloc[-1]
     with h5py.File(p / "trials.h5") as f:

@@ -381,7 +381,7 @@ class Session:
         import h5py
 
         from ..rundir.writer import csv_line, write_atomic, write_json
-        from ..simulation.metrics import metric_names, summarize
+        from ..simulation.metrics import judged_column, metric_names, summarize
 
         exp = self.experiment
         trials = ledger["trials"]
@@ -389,13 +389,17 @@ class Session:
             f.attrs["iterations_completed"] = len(trials)
         names = metric_names(exp.channels, exp.tracked)
         lines = [",".join([*names, "accepted"]) + "\n"]
-        lines += [csv_line([*(t["metrics"][n] for n in names), int(t["accepted"])])
+        lines += [csv_line([*(t["metrics"].get(n, float("nan")) for n in names),
+                            int(t["accepted"])])
                   for t in trials]
         write_atomic(self.path / layout.METRICS, "".join(lines), durable=False)
         write_notebook(self.path / layout.NOTEBOOK, trials)
-        accepted = [t["metrics"]["max_error"] for t in trials if t["accepted"]]
-        summary = summarize(np.asarray(accepted), _status(ledger), None,
-                            exp.spec.metrics.monotone_tolerance, exp.spec.stop.tolerance)
+        accepted = [t["metrics"] for t in trials if t["accepted"]]
+        on = exp.spec.metrics.monotone_on
+        judged = judged_column(on)
+        summary = summarize(np.asarray([m["max_error"] for m in accepted]), _status(ledger),
+                            None, exp.spec.metrics.monotone_tolerance, exp.spec.stop.tolerance,
+                            [m.get(judged, m["max_error"]) for m in accepted], on)
         summary |= {"trials_recorded": len(trials), "trials_accepted": len(accepted),
                     "rejected": [t["trial"] for t in trials if not t["accepted"]]}
         write_json(self.path / layout.SUMMARY, summary, durable=False)

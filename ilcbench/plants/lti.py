@@ -16,6 +16,13 @@ with ``inject: input``, or u_plant = C(r + u_ilc - y) with ``inject: reference``
 reference r is the desired output y_d, fed to the loop through the plant's known
 ``exogenous`` input, and the learning law sees the closed loop from u_ilc to y.
 
+``loop: digital`` (the default) samples plant and controller apart and closes the loop at the
+samples, as a digital controller does; ``loop: continuous`` closes the continuous loop and
+samples it as one system (both u_ilc and r held over each sample; what
+IterativeLearningControl2.jl's ``c2d(feedback(P*C), h)`` does, for an analogue controller).
+A ``state_space`` plant may carry its own loop: ``Br`` is the reference's path into the
+state, x' = A x + B u + Br r (r = y_d), sampled with the rest.
+
 ``model_num``/``model_den`` (or ``model_A``... for ``state_space``) give the model the
 model-based laws believe (e.g. another load inertia); the simulated plant is ``num``/``den``.
 """
@@ -46,6 +53,9 @@ class TransferSpec(ChannelNames):
         None, description="a continuous feedback controller C(s) closing the loop")
     inject: Literal["input", "reference"] = Field(
         "input", description="where the learning signal enters the closed loop")
+    loop: Literal["digital", "continuous"] = Field(
+        "digital", description="digital: plant and controller sampled apart, the loop closed "
+        "at the samples; continuous: the continuous closed loop sampled as one system")
 
     @model_validator(mode="after")
     def _proper(self):
@@ -68,6 +78,9 @@ class StateSpaceSpec(ChannelNames):
     model_A: list[list[float]] | None = None
     model_B: list[list[float]] | None = None
     model_C: list[list[float]] | None = None
+    Br: list[list[float]] | None = Field(
+        None, description="the reference's path into the state: x' = A x + B u + Br r, with "
+        "r the desired output y_d (a loop closed inside A; nx x ny)")
     h: Positive = Field(description="sample interval [s] (must equal grid.h)")
     discretisation: Literal["zoh", "tustin", "foh"] = "zoh"
 
@@ -86,6 +99,10 @@ class StateSpaceSpec(ChannelNames):
                                  f"per input")
             if not C or any(len(row) != nx for row in C):
                 raise ValueError(f"{prefix}C must have {nx} columns like A")
+        if self.Br is not None and (len(self.Br) != len(self.A) or
+                                    any(len(row) != len(self.C) for row in self.Br)):
+            raise ValueError(f"Br must be {len(self.A)} x {len(self.C)} (states x outputs: the "
+                             f"reference is the desired output)")
         return self
 
 
@@ -136,8 +153,8 @@ def _guarded(where, build):
         raise Invalid.at(where, f"cannot be sampled and realised: {exc}") from None
 
 
-def realise(num, den, h: float, method: str) -> tuple[np.ndarray, ...]:
-    """Discrete (A, B, C, D) of a transfer matrix sampled at h."""
+def realise(num, den, h: float | None, method: str) -> tuple[np.ndarray, ...]:
+    """(A, B, C, D) of a transfer matrix sampled at h (continuous for h = None)."""
     import control
     from scipy.linalg import block_diag
 
@@ -147,7 +164,8 @@ def realise(num, den, h: float, method: str) -> tuple[np.ndarray, ...]:
     for i in range(ny):
         for j in range(nu):
             n, d = grid[i][j]
-            sys = control.ss(_sampled(control.tf(n, d), h, method))
+            tf = control.tf(n, d)
+            sys = control.ss(tf if h is None else _sampled(tf, h, method))
             blocks.append((i, j, sys.A, sys.B, sys.C, sys.D))
     A = block_diag(*[b[2] for b in blocks]) if any(b[2].size for b in blocks) else \
         np.zeros((0, 0))
@@ -164,10 +182,13 @@ def realise(num, den, h: float, method: str) -> tuple[np.ndarray, ...]:
 
 
 def close_loop(A, B, C, D, controller, h, method, inject):
-    """The sampled loop from (u_ilc, r) to y: (A, B_u, C, D_u), B_r, D_r."""
+    """The loop from (u_ilc, r) to y: (A, B_u, C, D_u), B_r, D_r. With h the controller is
+    sampled and the loop closed at the samples (A, B, C, D discrete); with h = None the
+    continuous loop (A, B, C, D continuous) is closed."""
     import control
 
-    K = control.ss(_sampled(control.tf(controller["num"], controller["den"]), h, method))
+    K = control.tf(controller["num"], controller["den"])
+    K = control.ss(K if h is None else _sampled(K, h, method))
     if B.shape[1] != 1 or C.shape[0] != 1:
         raise Invalid.at("controller", "a feedback controller closes SISO loops only")
     if np.any(D != 0):
@@ -187,11 +208,31 @@ def close_loop(A, B, C, D, controller, h, method, inject):
     return Acl, Bw, Ccl, zero, Bw, zero
 
 
+def sample_loop(A, Bu, C, D, Br, h, method):
+    """A continuous system with inputs (u, r), sampled as one: (A, B_u, C, D), B_r."""
+    import control
+
+    d = _sampled(control.ss(A, np.hstack([Bu, Br]), C, np.hstack([D, np.zeros_like(D)])),
+                 h, method)
+    nu = Bu.shape[1]
+    return (d.A, d.B[:, :nu], d.C, d.D[:, :nu]), d.B[:, nu:]
+
+
 class Sampled(Linear):
-    """A continuous description sampled at the plant's h: a discrete linear plant."""
+    """A continuous description sampled at the plant's h: a discrete linear plant, with the
+    reference's path B_r into it where there is one (a closed loop, or ``Br``)."""
+
+    Br = None
 
     def time_domain(self, spec) -> str:
         return "discrete"
+
+    def exogenous(self, yd: np.ndarray) -> np.ndarray | None:
+        """The reference's path into the plant, B_r r_k per step (r = y_d, held over each
+        sample; with a strictly proper plant it has no direct part in the output)."""
+        if self.Br is None:
+            return None
+        return np.ascontiguousarray(yd[:-1] @ self.Br.T)
 
 
 @PLANTS.register("transfer_function", example={
@@ -209,29 +250,29 @@ class TransferFunction(Sampled):
     Spec = TransferSpec
 
     def matrices(self, spec):
-        true = _guarded("num", lambda: realise(spec.num, spec.den, spec.h,
-                                               spec.discretisation))
+        # the continuous loop is closed before sampling, so the plant stays continuous here
+        whole = spec.controller is not None and spec.loop == "continuous"
+        h = None if whole else spec.h
+        if spec.loop == "continuous" and spec.controller is None:
+            raise Invalid.at("loop", "loop: continuous samples a closed loop: give a controller")
+        true = _guarded("num", lambda: realise(spec.num, spec.den, h, spec.discretisation))
         model = true if spec.model_num is None else _guarded("model_num", lambda: realise(
-            spec.model_num, spec.model_den, spec.h, spec.discretisation))
-        self.Br = None
+            spec.model_num, spec.model_den, h, spec.discretisation))
         if spec.controller is not None:
-            *true, self.Br, _ = _guarded("controller", lambda: close_loop(
-                *true, spec.controller, spec.h, spec.discretisation, spec.inject))
-            *model, _, _ = _guarded("controller", lambda: close_loop(
-                *model, spec.controller, spec.h, spec.discretisation, spec.inject))
+            def closed(system):
+                *loop, Br, _ = close_loop(*system, spec.controller, h, spec.discretisation,
+                                          spec.inject)
+                return sample_loop(*loop, Br, spec.h, spec.discretisation) if whole else \
+                    (tuple(loop), Br)
+
+            true, self.Br = _guarded("controller", lambda: closed(true))
+            model, _ = _guarded("controller", lambda: closed(model))
         if not np.all(np.isfinite(true[0])) or not np.all(np.isfinite(model[0])):
             raise Invalid.at("den", "the sampled plant is not finite")
         return tuple(true), tuple(model)
 
     def model_name(self, spec) -> str:
         return "model_num/model_den" if spec.model_num is not None else "standard"
-
-    def exogenous(self, yd: np.ndarray) -> np.ndarray | None:
-        """The reference's path into the closed loop, B_r r_k per step (r = y_d; with a
-        strictly proper plant it has no direct part in the output)."""
-        if self.Br is None:
-            return None
-        return np.ascontiguousarray(yd[:-1] @ self.Br.T)
 
 
 @PLANTS.register("state_space", example={
@@ -253,12 +294,16 @@ class StateSpace(Sampled):
 
         def sample(A, B, C, D):
             D = np.zeros((np.shape(C)[0], np.shape(B)[1])) + np.asarray(D, float)
-            d = _sampled(control.ss(A, B, C, D), spec.h, spec.discretisation)
-            return d.A, d.B, d.C, d.D
+            if spec.Br is None:
+                d = _sampled(control.ss(A, B, C, D), spec.h, spec.discretisation)
+                return (d.A, d.B, d.C, d.D), None
+            return sample_loop(np.asarray(A, float), np.asarray(B, float),
+                               np.asarray(C, float), D, np.asarray(spec.Br, float), spec.h,
+                               spec.discretisation)
 
-        true = _guarded("A", lambda: sample(spec.A, spec.B, spec.C, spec.D))
-        model = _guarded("model_A", lambda: sample(spec.model_A or spec.A, spec.model_B or
-                                                   spec.B, spec.model_C or spec.C, spec.D))
+        true, self.Br = _guarded("A", lambda: sample(spec.A, spec.B, spec.C, spec.D))
+        model, _ = _guarded("model_A", lambda: sample(spec.model_A or spec.A, spec.model_B or
+                                                      spec.B, spec.model_C or spec.C, spec.D))
         return true, model
 
     def model_name(self, spec) -> str:

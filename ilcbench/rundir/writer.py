@@ -231,7 +231,7 @@ class RunWriter(Observer):
         self.count = 0
 
     def start(self, exp):
-        from ..simulation.metrics import summarize
+        from ..simulation.metrics import judged_column, summarize
         from .reader import channel_info
 
         self.lock = open(self.dir / LOCK, "w")
@@ -240,10 +240,13 @@ class RunWriter(Observer):
         self.meta.update(status="running", start=_now(), pid=os.getpid(),
                          host=os.uname().nodename, iterations_completed=0,
                          channels=channel_info(exp), warnings=exp.warnings)
+        on = exp.spec.metrics.monotone_on
+        self.judged = judged_column(on)
         self.summarize = lambda errors: summarize(
-            errors, "running", self.condition, exp.spec.metrics.monotone_tolerance,
-            exp.spec.stop.tolerance)
-        self.errors = []
+            [e[0] for e in errors], "running", self.condition,
+            exp.spec.metrics.monotone_tolerance, exp.spec.stop.tolerance,
+            [e[1] for e in errors], on)
+        self.errors = []                # (max_error, the judged measure) per iteration
         self.last_progress = time.perf_counter()   # a short run writes progress only at its end
         write_json(self.dir / layout.SUMMARY, self.summarize(self.errors), durable=False)
         write_json(self.dir / layout.META, self.meta, durable=False)
@@ -260,7 +263,7 @@ class RunWriter(Observer):
         self.metrics.write(csv_line(record.row.values()))
         self.metrics.flush()
         self.count += 1
-        self.errors.append(record.row["max_error"])
+        self.errors.append((record.row["max_error"], record.row[self.judged]))
         self.meta["iterations_completed"] = self.count
         now = time.perf_counter()
         if now - self.last_progress > 0.5:     # progress on disk at most twice a second

@@ -18,7 +18,7 @@ import numpy as np
 from ..interrupts import Terminated, deferred_signals
 from ..laws.base import LawContractError, NonFiniteUpdate
 from ..result import Result
-from .metrics import summarize
+from .metrics import judged_column, summarize
 
 
 @dataclass
@@ -210,9 +210,10 @@ def run_loop(exp, observers=(), progress=None, condition=None, timings=None) -> 
     finally:
         result.columns = columns
         result.status, result.message = status, message
+        on = spec.metrics.monotone_on
         result.summary = summarize(np.asarray(columns.get("max_error", [])), status,
                                    condition, spec.metrics.monotone_tolerance,
-                                   spec.stop.tolerance)
+                                   spec.stop.tolerance, columns.get(judged_column(on)), on)
         if probes:          # extra experiments are trials too
             result.summary["probe_trials"] = probes
             result.summary["trials"] += probes

@@ -210,6 +210,9 @@ class Metrics(StrictModel):
     monotone_tolerance: float = Field(
         1e-6, ge=0, description="a rise of e_l^max smaller than this times e_0^max does not "
         "count against monotone convergence (round-off at the floor of the integrator)")
+    monotone_on: Literal["max", "rms", "norm"] = Field(
+        "max", description="the error measure monotone convergence is judged on: e^max "
+        "(Delchev), the RMS, or the trial's 2-norm (what the lifted theory bounds)")
 
 
 class Storage(StrictModel):
