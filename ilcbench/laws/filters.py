@@ -103,8 +103,7 @@ def _sections(spec: FilterSpec, h: float, where) -> tuple[np.ndarray, np.ndarray
         if a.size == 0 or a[0] == 0:
             raise bad("a", "a[0] must be non-zero")
     if design != "sos":
-        sos = signal.tf2sos(b, a) if len(a) > 1 or len(b) > 1 else \
-            np.array([[b[0] / a[0], 0, 0, 1.0, 0, 0]])
+        sos = _tf2sos(b, a)
     poles = np.concatenate([np.roots(s[3:]) for s in sos]) if len(sos) else np.zeros(0)
     if poles.size and np.max(np.abs(poles)) >= 1:
         field = {"s": "s", "sos": "sos", "fir": "fir"}.get(design, "a")
@@ -113,6 +112,30 @@ def _sections(spec: FilterSpec, h: float, where) -> tuple[np.ndarray, np.ndarray
     if not np.all(np.isfinite(sos)):
         raise bad(design, "the filter's coefficients are not finite")
     return sos, np.atleast_1d(b), np.atleast_1d(a)
+
+
+def _tf2sos(b: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """Second-order sections of b/a in z^-1, delays kept: scipy's ``tf2sos`` drops the
+    leading zeros of b (a ZOH-sampled filter's one-sample delay, b = [0, 1 - p]), so they are
+    taken off first and put back as delay sections (IterativeLearningControl2.jl's Q keeps
+    its delay; the backward pass undoes it)."""
+    import warnings
+
+    from scipy import signal
+
+    scale = np.max(np.abs(b))
+    lead = int(np.argmax(np.abs(b) > 1e-13 * scale))          # leading (near-)zeros: delays
+    core = b[lead:]
+    n = max(len(core), len(a))
+    core, den = np.pad(core, (0, n - len(core))), np.pad(a, (0, n - len(a)))
+    if n == 1:
+        sos = np.array([[core[0] / den[0], 0, 0, 1.0, 0, 0]])
+    else:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", signal.BadCoefficients)
+            sos = signal.tf2sos(core, den)
+    delays = [[0, 0, 1, 1, 0, 0]] * (lead // 2) + [[0, 1, 0, 1, 0, 0]] * (lead % 2)
+    return np.vstack([sos, *delays]) if delays else sos
 
 
 class LearningFilter:
