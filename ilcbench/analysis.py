@@ -347,7 +347,7 @@ def lifted_iteration(law, plant, N: int, h: float, t,
 
     def response(u, e):
         m = Measured(t=t, h=h, e=e, edot=np.zeros_like(e), x=np.zeros((N + 1, plant.nx)))
-        return law.learn(u, m)[:, :nu].ravel()
+        return law.linear_update(u, m)[:, :nu].ravel()
 
     zu, ze = np.zeros((N + 1, nu)), np.zeros((N + 1, ny))
     offset = response(zu, ze)

@@ -31,6 +31,7 @@ FUNNYSIN = "sign(sin(t))*((abs(sin(t)) + 0.01)**0.2 - 0.01**0.2)"
 
 
 def _spec(law, inject="input", reference=FUNNYSIN, actual=1.5, iterations=4):
+    """IL2's problem: the actual plant has load inertia ``actual``, the model 1."""
     (n, d), (nm, dm) = _double_mass(actual), _double_mass(1.0)
     return {"name": "il2", "plant": {
         "kind": "transfer_function", "num": n, "den": d, "model_num": nm, "model_den": dm,
@@ -69,6 +70,20 @@ CASES = {
     "HeuristicILC input": ({"kind": "inverse_model", "alpha": 0.5, "filter": _q(0.1)}, {},
                            1.416392979780404, 5e-4),
 }
+
+
+IL2_CONSTRAINED = {"kind": "constrained", "formulation": "il2", "step": 1.0,
+                   "weights": {"error": 1000.0, "input": 0.001, "change": 0.0},
+                   "bounds": {"input": 25.0, "output": 1.1}}
+
+
+def test_published_constrained_value():
+    """ConstrainedILC(Q = 1000, R = 0.001, |a| <= 25, |yh| <= 1.1, alpha = 1) on the hard
+    step reference sign(sin t), model = plant: 4.4544077312015835 (IL2's test, solved there by
+    Ipopt when it was written and by OSQP today)."""
+    norms = _norms(IL2_CONSTRAINED, reference="sign(sin(t))", actual=1.0)
+    assert np.all(np.diff(norms) < 0)
+    assert norms[-1] == pytest.approx(4.4544077312015835, rel=1e-6)
 
 
 @pytest.mark.parametrize("case", list(CASES))

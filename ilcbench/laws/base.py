@@ -134,6 +134,11 @@ class Law:
                 f"shape {want} (samples, drive columns)")
         return self.Q(v) if self.Q.active else v
 
+    def linear_update(self, u: np.ndarray, m) -> np.ndarray:
+        """The linear map the analysis probes: ``learn``, or for a law that is linear only
+        without its constraints (constrained ILC) that law without them."""
+        return self.learn(u, m)
+
     def update(self, u: np.ndarray, m) -> np.ndarray:
         """The drive of the next trial from the applied input u and the measured trial m.
         Saturation sat() of Wang (10)/(42) clips the input columns."""
