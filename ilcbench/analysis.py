@@ -229,8 +229,7 @@ def lifted_condition(exp, max_size: int = 3000) -> Condition:
         return Condition.not_applicable("the lifted check covers laws linear in the error "
                                         "samples (not rate-based laws)", name, equation)
     if N * max(plant.ny, plant.nu) > max_size:
-        return Condition.not_applicable(f"lifted system too large ({N * plant.ny} > "
-                                        f"{max_size})", name, equation)
+        return structured_condition(exp, max_size)
     P = plant.lifted(N, h)
     M, K = lifted_iteration(law, plant, N, h, exp.t)
     nu = plant.nu
@@ -276,6 +275,110 @@ def lifted_condition(exp, max_size: int = 3000) -> Condition:
         reason += "; " + text
     return Condition(name=name, equation=equation, verdict=verdict, value=norm, reason=reason,
                      details=details)
+
+
+def structured_condition(exp, max_size: int) -> Condition:
+    """The lifted check past the dense limit, without N x N matrices: the iteration as an
+    operator (the law's ``lifted_operators``, the real plant's P and P' by recursion,
+    :mod:`ilcbench.lifted`), its largest singular value by Lanczos on E'E (ARPACK's
+    eigsh) and its spectral radius by Arnoldi (eigs). A law without operators is judged by the
+    frequency test alone, which bounds the lifted norm of a causal LTI law (a truncated
+    Toeplitz operator's norm is at most its symbol's supremum) and approximates it for one
+    with a zero-phase filter (the trial's ends)."""
+    from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs, eigsh
+
+    from .lifted import Model, adjoint, apply
+
+    plant, law = exp.plant, exp.law
+    N, h = exp.engine.N, exp.engine.h
+    size = N * max(plant.ny, plant.nu)
+    ops = law.lifted_operators()
+    freq = frequency_test(exp)
+    too_large = f"the lifted matrix ({size} x {size}) is past the dense limit {max_size}"
+    if ops is None:
+        name, equation = "sup |Q (1 - L G)|", "frequency test (Bristow et al. 2006 sec. 3)"
+        if freq is None:
+            return Condition.not_applicable(f"{too_large}, and this law has no operator form "
+                                            f"for the structured check", name, equation)
+        verdict = "satisfied" if freq["holds"] else "not applicable"
+        reason = (f"{too_large}: {freq['summary']}; for a causal LTI law the lifted norm is at "
+                  f"most this supremum" + ("" if freq["holds"] else ", so it fails to bound "
+                                           "it: no verdict without the lifted norm"))
+        return Condition(name=name, equation=equation, verdict=verdict, value=freq["sup"],
+                         reason=reason, details={"frequency": {
+                             k: v for k, v in freq.items() if k != "curve"},
+                             "frequency_curve": freq["curve"]})
+    A, B, C, _ = plant.discrete(h, "true")
+    P = Model(A, B, C, N)
+    nu, ny = plant.nu, plant.ny
+    gamma = float(getattr(law.spec, "forgetting", 0.0) or 0.0)
+    K, Kt, M, Mt = ops["K"], ops["Kt"], ops.get("M"), ops.get("Mt")
+    if M is None:               # e+ = ((1 - gamma) I - P K) e
+        n, space = N * ny, "error"
+        mv = lambda v: (1 - gamma) * v - apply(P, K(v).reshape(N, nu)).ravel()    # noqa: E731
+        rmv = lambda v: (1 - gamma) * v - Kt(adjoint(P, v.reshape(N, ny)).ravel())  # noqa: E731
+        name, equation = "lifted ||(1 - gamma) I - P Q||", "e_{i+1} = (I - PQ) e_i"
+    else:                       # u+ = (M - K P) u
+        n, space = N * nu, "input"
+        mv = lambda u: M(u) - K(apply(P, u.reshape(N, nu)).ravel())               # noqa: E731
+        rmv = lambda u: Mt(u) - adjoint(P, Kt(u).reshape(N, ny)).ravel()         # noqa: E731
+        name, equation = "lifted ||M - K P|| (input iteration)", "u_{i+1} = (M - K P) u_i + K y_d"
+    op = LinearOperator((n, n), matvec=lambda v: mv(np.ravel(v)),
+                        rmatvec=lambda v: rmv(np.ravel(v)), dtype=float)
+    normal = LinearOperator((n, n), matvec=lambda v: rmv(mv(np.ravel(v))), dtype=float)
+    try:                            # sigma_max^2: the largest eigenvalue of E'E (Lanczos)
+        top = eigsh(normal, k=1, which="LA", return_eigenvectors=False, tol=1e-10,
+                    v0=np.ones(n), ncv=40, maxiter=100)
+        top, resolved = float(top[0]), True
+    except ArpackNoConvergence:     # a cluster at the top: a lower bound by power iteration
+        top, resolved = _power_iteration(normal.matvec, n), False
+    norm = float(np.sqrt(max(top, 0.0)))
+    rho = None                      # needed only where the norm does not settle it
+    if not (norm < 1 and resolved):
+        try:
+            rho = float(np.abs(eigs(op, k=1, which="LM", return_eigenvectors=False,
+                                    tol=1e-10, v0=np.ones(n), ncv=40, maxiter=100)[0]))
+        except ArpackNoConvergence:
+            rho = None
+    monotone = norm < 1 and resolved
+    verdict = "satisfied" if monotone else ("asymptotic only" if rho is not None and rho < 1
+                                            else "violated" if rho is not None
+                                            else "not applicable")
+    what = "the error" if space == "error" else "the input"
+    reason = (f"largest singular value < 1: {what} converges monotonically in the 2-norm"
+              if monotone else "largest singular value >= 1: transient growth is possible"
+              if resolved else f"the largest singular values cluster at the top (Lanczos did "
+              f"not separate them): at least {norm:.12g}, so monotone convergence is not "
+              f"established")
+    reason += (f"; {too_large}, so the iteration was evaluated as an operator (Lanczos for "
+               f"the singular value, Arnoldi for the spectral radius)")
+    details = {"norm": norm, "spectral_radius": rho, "exact": resolved, "space": space,
+               "structured": True}
+    if freq is not None:
+        details["frequency"] = {k: v for k, v in freq.items() if k != "curve"}
+        details["frequency_curve"] = freq["curve"]
+        reason += "; " + freq["summary"]
+    return Condition(name=name, equation=equation, verdict=verdict, value=norm, reason=reason,
+                     details=details)
+
+
+def _power_iteration(matvec, n: int, iterations: int = 500, rtol: float = 1e-13) -> float:
+    """The largest eigenvalue of a symmetric positive semi-definite operator: the Rayleigh
+    quotient of the power iteration (it settles on the top cluster's value even where the
+    vector does not converge)."""
+    x = np.ones(n) / np.sqrt(n)
+    value = 0.0
+    for _ in range(iterations):
+        y = matvec(x)
+        new = float(x @ y)
+        size = float(np.linalg.norm(y))
+        if size == 0:
+            return 0.0
+        x = y / size
+        if abs(new - value) <= rtol * abs(new):
+            return new
+        value = new
+    return value
 
 
 def linearised_lifted(exp, rel_step: float = 1e-6, which: str = "true") -> np.ndarray:

@@ -100,9 +100,14 @@ def test_a_lifted_model_too_large_is_refused_before_it_is_built(tmp_path):
     from ilcbench.errors import SpecError
 
     long = TF.replace("grid: {T: 0.5, h: 0.01}", "grid: {T: 100.0, h: 0.01}")
-    with pytest.raises(SpecError, match="10000 x 10000 matrix"):
+    with pytest.raises(SpecError, match="10000 x 10000 matrix.*method: recursive"):
         api.validate(write_spec(tmp_path, long.replace(
-            "law: {kind: one_step, gains: {L: 1.0}}", "law: {kind: norm_optimal}")))
+            "law: {kind: one_step, gains: {L: 1.0}}", "law: {kind: norm_optimal, method: "
+                                                      "lifted}")))
+    # the recursive forms have no such limit (auto picks them past it)
+    for law in ("{kind: norm_optimal}", "{kind: inverse_model, regularisation: 1e-4}"):
+        api.validate(write_spec(tmp_path, long.replace(
+            "law: {kind: one_step, gains: {L: 1.0}}", f"law: {law}"), "r.yaml"))
     # the gradient law needs no lifted matrix on a linear plant (its adjoint is O(N))
     api.validate(write_spec(tmp_path, long.replace(
         "law: {kind: one_step, gains: {L: 1.0}}", "law: {kind: gradient, beta: 1.0}"), "g.yaml"))

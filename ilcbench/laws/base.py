@@ -171,6 +171,13 @@ class Law:
         sup |Q (1 - L G)| < 1; None where the law has no such form (the default)."""
         return None
 
+    def lifted_operators(self):
+        """The lifted iteration as operators, for trials too long for its matrix: a dict of
+        callables on flat vectors, ``K``/``Kt`` (e(1..N) -> du(0..N-1) and its transpose) and
+        optionally ``M``/``Mt`` (u -> the next u without error; default the identity); or
+        None (the default: only the dense check, and the frequency test)."""
+        return None
+
     def lifted_note(self) -> tuple[dict, str] | None:
         """A bound of the law's own beside the lifted norm (details, text); None: none."""
         return None

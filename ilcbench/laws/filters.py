@@ -51,10 +51,9 @@ import numpy as np
 from ..errors import Invalid
 from ..spec.model import FilterSpec
 
+
 def _sections(spec: FilterSpec, h: float, where) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(sos, b, a) of the design at the trial's sample interval h, checked."""
-    from scipy import signal
-
     def bad(field, msg):
         return Invalid.at((*where, field), msg)
 
@@ -62,49 +61,8 @@ def _sections(spec: FilterSpec, h: float, where) -> tuple[np.ndarray, np.ndarray
     if spec.h is not None and not np.isclose(spec.h, h, rtol=1e-9, atol=0):
         raise bad("h", f"the filter was designed for h = {spec.h:g} s; the trial's sample "
                        f"interval is {h:g} s (a discrete filter's frequencies scale with h)")
-    if design == "cutoff":
-        nyquist = 0.5 / h
-        if not spec.cutoff < nyquist:
-            raise bad("cutoff", f"cutoff {spec.cutoff:g} Hz must be below the Nyquist "
-                                f"frequency {nyquist:g} Hz (h = {h:g} s)")
-        sos = signal.butter(spec.order, spec.cutoff, fs=1.0 / h, output="sos")
-        b, a = signal.butter(spec.order, spec.cutoff, fs=1.0 / h)
-        return sos, b, a
-    if design == "s":
-        num, den = np.trim_zeros(np.asarray(spec.s.num, float), "f"), \
-            np.trim_zeros(np.asarray(spec.s.den, float), "f")
-        if den.size == 0:
-            raise bad("s", "the denominator is zero")
-        if num.size == 0:
-            raise bad("s", "the numerator is zero: Q = 0 learns nothing")
-        if num.size > den.size:
-            raise bad("s", f"Q(s) is improper (numerator degree {num.size - 1} > denominator "
-                           f"degree {den.size - 1}): it cannot be sampled")
-        if np.any(np.roots(den).real >= 0) and den.size > 1:
-            raise bad("s", "Q(s) has a pole with Re(s) >= 0: a learning filter must be stable")
-        method = {"zoh": "zoh", "tustin": "bilinear"}[spec.sampling]
-        bd, a, _ = signal.cont2discrete((num, den), h, method=method)
-        b = np.atleast_1d(np.squeeze(bd))
-        b = np.concatenate([np.zeros(len(a) - len(b)), b]) if len(b) < len(a) else b
-    elif design == "sos":
-        sos = np.asarray(spec.sos, float)
-        if sos.ndim != 2 or sos.shape[1] != 6 or len(sos) == 0:
-            raise bad("sos", f"second-order sections are rows of 6 numbers [b0, b1, b2, a0, a1, "
-                             f"a2]; got shape {sos.shape}")
-        if np.any(sos[:, 3] == 0):
-            raise bad("sos", "a section's a0 must be non-zero")
-        b, a = signal.sos2tf(sos)
-    else:
-        b = np.asarray(spec.fir if design == "fir" else spec.b, float)
-        a = np.asarray([1.0] if design == "fir" or spec.a is None else spec.a, float)
-        field = "fir" if design == "fir" else "b"
-        if b.size == 0 or not np.any(b):
-            raise bad(field, "the numerator is empty or zero: Q = 0 learns nothing")
-        if a.size == 0 or a[0] == 0:
-            raise bad("a", "a[0] must be non-zero")
-    if design != "sos":
-        sos = _tf2sos(b, a)
-    poles = np.concatenate([np.roots(s[3:]) for s in sos]) if len(sos) else np.zeros(0)
+    sos, b, a = _DESIGNS[design](spec, h, bad)
+    poles = np.concatenate([np.roots(row[3:]) for row in sos])
     if poles.size and np.max(np.abs(poles)) >= 1:
         field = {"s": "s", "sos": "sos", "fir": "fir"}.get(design, "a")
         raise bad(field, f"the filter is unstable at h = {h:g} s: a pole at |z| = "
@@ -112,6 +70,65 @@ def _sections(spec: FilterSpec, h: float, where) -> tuple[np.ndarray, np.ndarray
     if not np.all(np.isfinite(sos)):
         raise bad(design, "the filter's coefficients are not finite")
     return sos, np.atleast_1d(b), np.atleast_1d(a)
+
+
+def _butterworth(spec, h, bad):
+    from scipy import signal
+
+    nyquist = 0.5 / h
+    if not spec.cutoff < nyquist:
+        raise bad("cutoff", f"cutoff {spec.cutoff:g} Hz must be below the Nyquist frequency "
+                            f"{nyquist:g} Hz (h = {h:g} s)")
+    b, a = signal.butter(spec.order, spec.cutoff, fs=1.0 / h)
+    return signal.butter(spec.order, spec.cutoff, fs=1.0 / h, output="sos"), b, a
+
+
+def _continuous(spec, h, bad):
+    """Q(s) sampled by ZOH or Tustin (scipy's cont2discrete, as control's c2d)."""
+    from scipy import signal
+
+    num = np.trim_zeros(np.asarray(spec.s.num, float), "f")
+    den = np.trim_zeros(np.asarray(spec.s.den, float), "f")
+    if den.size == 0 or num.size == 0:
+        raise bad("s", "the numerator and the denominator must not be zero (Q = 0 learns "
+                       "nothing)")
+    if num.size > den.size:
+        raise bad("s", f"Q(s) is improper (numerator degree {num.size - 1} > denominator "
+                       f"degree {den.size - 1}): it cannot be sampled")
+    if den.size > 1 and np.any(np.roots(den).real >= 0):
+        raise bad("s", "Q(s) has a pole with Re(s) >= 0: a learning filter must be stable")
+    method = {"zoh": "zoh", "tustin": "bilinear"}[spec.sampling]
+    bd, a, _ = signal.cont2discrete((num, den), h, method=method)
+    b = np.atleast_1d(np.squeeze(bd))
+    b = np.concatenate([np.zeros(len(a) - len(b)), b]) if len(b) < len(a) else b
+    return _tf2sos(b, a), b, a
+
+
+def _sections_given(spec, h, bad):
+    from scipy import signal
+
+    sos = np.asarray(spec.sos, float)
+    if sos.ndim != 2 or sos.shape[1] != 6 or len(sos) == 0:
+        raise bad("sos", f"second-order sections are rows of 6 numbers [b0, b1, b2, a0, a1, a2];"
+                         f" got shape {sos.shape}")
+    if np.any(sos[:, 3] == 0):
+        raise bad("sos", "a section's a0 must be non-zero")
+    return (sos, *signal.sos2tf(sos))
+
+
+def _discrete(spec, h, bad):
+    fir = spec.design == "fir"
+    b = np.asarray(spec.fir if fir else spec.b, float)
+    a = np.asarray([1.0] if fir or spec.a is None else spec.a, float)
+    if b.size == 0 or not np.any(b):
+        raise bad("fir" if fir else "b", "the numerator is empty or zero: Q = 0 learns nothing")
+    if a.size == 0 or a[0] == 0:
+        raise bad("a", "a[0] must be non-zero")
+    return _tf2sos(b, a), b, a
+
+
+_DESIGNS = {"cutoff": _butterworth, "s": _continuous, "sos": _sections_given, "b": _discrete,
+            "fir": _discrete}
 
 
 def _tf2sos(b: np.ndarray, a: np.ndarray) -> np.ndarray:

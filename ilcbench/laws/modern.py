@@ -47,15 +47,36 @@ class ModelLaw(Law):
                              f"transfer_function, state_space) or a mechanical one to "
                              f"linearise; '{plant.kind}' is neither")
         size = self.N * max(plant.ny, plant.nu)
+        method = getattr(spec, "method", "lifted")
+        if method == "recursive" and not self.linear:
+            raise Invalid.at("method", "the recursive form needs a linear plant (the papers' "
+                             "robots are linearised into a lifted matrix)")
+        # the structured (recursive) forms serve any trial length on a linear plant
+        self.recursive = self.linear and (method == "recursive" or
+                                          (method == "auto" and size > self.MAX_LIFTED))
         if self.needs_model and (self.uses_lifted or not self.linear) and \
-                size > self.MAX_LIFTED:
+                not self.recursive and size > self.MAX_LIFTED:
             what = "its lifted model" if self.linear else \
                 "the plant linearised along the reference"
-            raise Invalid.at("kind", f"'{self.kind}' uses {what}, a {size} x {size} matrix "
-                             f"here (at most {self.MAX_LIFTED}): use a coarser grid or a "
-                             f"shorter trial")
+            hint = " (method: recursive has no such limit)" if self.linear and \
+                hasattr(spec, "method") else ""
+            raise Invalid.at("method" if hasattr(spec, "method") else "kind",
+                             f"'{self.kind}' uses {what}, a {size} x {size} matrix here (at "
+                             f"most {self.MAX_LIFTED}){hint}: use a coarser grid or a shorter "
+                             f"trial")
         self._P = None
         self._exp = None
+        self._model = None
+
+    @property
+    def model(self):
+        """The sampled model as a :class:`ilcbench.lifted.Model` (recursions, no matrix)."""
+        if self._model is None:
+            from ..lifted import Model
+
+            A, B, C, _ = self.plant.discrete(self.h, "model")
+            self._model = Model(A, B, C, self.N)
+        return self._model
 
     def bind(self, exp) -> None:
         self._exp = exp
@@ -143,6 +164,10 @@ class NormOptimalSpec(LawSpec):
     form: Literal["direct", "ql"] = Field(
         "direct", description="solve the optimum each update (direct), or apply its (Q, L) "
                               "form (Norrlof & Gunnarsson 2002): the same input")
+    method: Literal["auto", "lifted", "recursive"] = Field(
+        "auto", description="lifted: the N x N lifted model (at most 3000 samples x "
+        "channels); recursive: the Riccati recursion on the sampled model, any trial length "
+        "(linear plants); auto: lifted up to that size")
 
 
 @LAWS.register("norm_optimal", example={"weights": {"change": 0.1}})
@@ -158,6 +183,11 @@ class NormOptimal(ModelLaw):
     ``form: ql`` applies the same optimum as u_{k+1} = Q (u_k + L e_k) with
     Q = (P'WP + R + S)^{-1} (P'WP + R) and L = (P'WP + R)^{-1} P'W (Norrlof & Gunnarsson
     2002, their rho = s and lambda = r with w = 1).
+
+    ``method: recursive`` (and ``auto`` past 3000 samples x channels) computes the same
+    optimum without P: the backward Riccati recursion of the model (causal feedback gains,
+    once) and a costate sweep per update (:class:`ilcbench.lifted.NormOptimal`): O(N n^3)
+    time and O(N n^2) memory, so a 20,000-sample trial is a few milliseconds per update.
     """
 
     Spec = NormOptimalSpec
@@ -176,6 +206,12 @@ class NormOptimal(ModelLaw):
         from scipy.linalg import cho_factor, cho_solve
 
         w = self.spec.weights
+        if self.recursive:
+            if self._factor is None:
+                from ..lifted import NormOptimal as Riccati
+
+                self._factor = Riccati(self.model, w.error, w.change, w.input)
+            return self.finish(u, self._factor.solve(m.e[1:], u[:-1]).ravel())
         P = self.P
         if self._factor is None:         # P'WP (an N^3 product) once per experiment
             n = P.shape[1]
@@ -201,6 +237,25 @@ class NormOptimal(ModelLaw):
         return (W.error * g2 + W.change) / denom, W.error * np.conj(G) / \
             (W.error * g2 + W.change)
 
+    def lifted_operators(self):
+        """u+ = M u + K e with H = P'WP + (r + s) I: K = H^{-1} P'W, M = I - s H^{-1}, both
+        by the Riccati sweep (H^{-1} symmetric, so M' = M and K' = W P H^{-1})."""
+        if not self.recursive or self.Q.active:
+            return None
+        from ..lifted import NormOptimal as Riccati
+        from ..lifted import adjoint, apply
+
+        if self._factor is None:
+            w = self.spec.weights
+            self._factor = Riccati(self.model, w.error, w.change, w.input)
+        R, N, nu, ny = self._factor, self.N, self.plant.nu, self.plant.ny
+        w, s = self.spec.weights.error, self.spec.weights.input
+        ops = {"K": lambda e: R.inverse(w * adjoint(self.model, e.reshape(N, ny))).ravel(),
+               "Kt": lambda v: w * apply(self.model, R.inverse(v.reshape(N, nu))).ravel()}
+        if s > 0:
+            ops["M"] = ops["Mt"] = lambda u: u - s * R.inverse(u.reshape(N, nu)).ravel()
+        return ops
+
 
 # --- gradient ----------------------------------------------------------------------------------
 
@@ -222,19 +277,12 @@ class Gradient(ModelLaw):
     title = "gradient (adjoint) ILC"
     equation = "u+ = u + beta P' e"
     uses_lifted = False        # on a linear plant P'e is the adjoint recursion, O(N)
-    _model = None              # the sampled model (A, B, C, D), on the first update
 
     def adjoint(self, e: np.ndarray) -> np.ndarray:
         """P' e for e(1..N) (N, ny), by time reversal of the sampled model."""
-        if self._model is None:        # sampled once (a matrix exponential, if continuous)
-            self._model = self.plant.discrete(self.h, "model")
-        A, B, C, _ = self._model
-        out = np.empty((self.N, B.shape[1]))
-        mu = np.zeros(A.shape[0])
-        for j in range(self.N - 1, -1, -1):
-            mu = C.T @ e[j] + A.T @ mu
-            out[j] = B.T @ mu
-        return out
+        from ..lifted import adjoint
+
+        return adjoint(self.model, e)
 
     def _update_impl(self, u, m):
         if not self.linear:         # a linearised (time-varying) model: its transpose
@@ -243,6 +291,15 @@ class Gradient(ModelLaw):
 
     def frequency(self, G, w):
         return np.ones_like(G), self.spec.beta * np.conj(G)
+
+    def lifted_operators(self):
+        if not self.linear or self.Q.active:
+            return None
+        from ..lifted import apply
+
+        N, nu, ny, b = self.N, self.plant.nu, self.plant.ny, self.spec.beta
+        return {"K": lambda e: b * self.adjoint(e.reshape(N, ny)).ravel(),
+                "Kt": lambda v: b * apply(self.model, v.reshape(N, nu)).ravel()}
 
     def lifted_note(self) -> tuple[dict, str]:
         """The monotone bound on beta, added to the lifted check's result."""
@@ -335,6 +392,9 @@ class InverseSpec(LawSpec):
     regularisation: float = Field(
         0.0, ge=0, description="eps: a Tikhonov inverse (P'P + eps I)^-1 P' for models whose "
                                "exact inverse is unstable (sampling zeros outside |z| = 1)")
+    method: Literal["auto", "lifted", "recursive"] = Field(
+        "auto", description="lifted: the N x N lifted model; recursive: the model's inverse "
+        "(or Riccati) recursion, any trial length (linear plants); auto: lifted up to 3000")
 
 
 @LAWS.register("inverse_model", example={"alpha": 0.5, "filter": {"cutoff": 3.0}})
@@ -363,6 +423,14 @@ class InverseModel(ModelLaw):
 
     @property
     def d(self) -> int:
+        if self._d is None and self.recursive:
+            from ..lifted import relative_degree
+
+            try:
+                self._d = relative_degree(self.model)
+            except ValueError:
+                raise Invalid.at("kind", "the model's Markov parameters are all singular") \
+                    from None
         if self._d is None:
             ny, nu = self.plant.ny, self.plant.nu
             first = self.P[:, :nu]
@@ -376,22 +444,38 @@ class InverseModel(ModelLaw):
         return self._d
 
     def _update_impl(self, u, m):
-        from scipy.linalg import cho_factor, cho_solve, solve_triangular
-
-        d, N, ny, nu = self.d, self.N, self.plant.ny, self.plant.nu
-        rows = self.P[(d - 1) * ny:, :(N - d + 1) * nu]          # y_d..y_N from u_0..u_{N-d}
+        d, N, nu = self.d, self.N, self.plant.nu
         eps = self.spec.regularisation
-        if eps > 0:
-            if self._factor is None:
-                self._factor = cho_factor(rows.T @ rows + eps * np.eye(rows.shape[1]))
-            du = cho_solve(self._factor, rows.T @ m.e[d:].ravel())
+        if self.recursive:
+            du = self._recursive_step(m.e[1:], d, eps)
         else:
-            du = solve_triangular(rows, m.e[d:].ravel(), lower=True)
-        du = du.reshape(-1, nu)
+            du = self._lifted_step(m.e, d, eps)
+        du = du.reshape(-1, nu)[:N - d + 1]
         step = np.zeros((N + 1, nu))
         step[:N - d + 1] = self.spec.alpha * du
         step[N - d + 1:] = step[N - d]
         return u + step
+
+    def _recursive_step(self, e, d, eps):
+        from ..lifted import NormOptimal as Riccati
+        from ..lifted import invert
+
+        if eps == 0:
+            return invert(self.model, e, d)
+        if self._factor is None:           # Tikhonov: norm-optimal with W = 1, R = eps
+            self._factor = Riccati(self.model, 1.0, eps, 0.0)
+        return self._factor.solve(e, np.zeros((self.N, self.plant.nu)))
+
+    def _lifted_step(self, e, d, eps):
+        from scipy.linalg import cho_factor, cho_solve, solve_triangular
+
+        N, ny, nu = self.N, self.plant.ny, self.plant.nu
+        rows = self.P[(d - 1) * ny:, :(N - d + 1) * nu]          # y_d..y_N from u_0..u_{N-d}
+        if eps > 0:
+            if self._factor is None:
+                self._factor = cho_factor(rows.T @ rows + eps * np.eye(rows.shape[1]))
+            return cho_solve(self._factor, rows.T @ e[d:].ravel())
+        return solve_triangular(rows, e[d:].ravel(), lower=True)
 
     def frequency(self, G, w):
         eps = self.spec.regularisation          # G^-1 (with its lookahead), or Tikhonov's
