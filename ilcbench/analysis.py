@@ -63,6 +63,18 @@ class Condition:
                             if not k.endswith("curve")}}
 
 
+def against_one(value: float | None) -> str:
+    """A value judged against 1, with the digits that decide it and the margin: 0.9999999976
+    prints as "0.99999999763 (margin 2.4e-09)", never as "1"."""
+    if value is None or not np.isfinite(value):
+        return str(value)
+    margin = 1.0 - value
+    if margin == 0:
+        return f"{value:.17g} (exactly 1)"
+    digits = min(17, max(6, int(np.ceil(-np.log10(abs(margin)))) + 2))
+    return f"{value:.{digits}g} (margin {margin:.2g})"
+
+
 def below_one(value: float) -> str:
     return "satisfied" if value < 1 else "violated"
 
@@ -250,6 +262,8 @@ def lifted_condition(exp, max_size: int = 3000) -> Condition:
             E = M - K @ np.hstack([P, np.zeros((P.shape[0], nu))])   # u_N reaches no output
         name, equation = "lifted ||M - K P|| (input iteration)", "u_{i+1} = (M - K P) u_i + K y_d"
         space = "input"
+    d = lifted_relative_degree(P, plant.ny, plant.nu)
+    E, unreachable = reachable(E, d, space, N, plant.ny, plant.nu)
     rho = float(np.max(np.abs(np.linalg.eigvals(E))))
     norm = float(np.linalg.norm(E, 2))
     verdict = "satisfied" if norm < 1 else ("asymptotic only" if rho < 1 else "violated")
@@ -262,7 +276,10 @@ def lifted_condition(exp, max_size: int = 3000) -> Condition:
     if not exact:
         reason += ("; P uses a zero-order hold, the law interpolates linearly, so this is an "
                    "approximation")
-    details = {"norm": norm, "spectral_radius": rho, "exact": exact, "space": space}
+    details = {"norm": norm, "spectral_radius": rho, "exact": exact, "space": space,
+               "relative_degree": d}
+    if unreachable:
+        reason += "; " + unreachable
     freq = frequency_test(exp)
     if freq is not None:
         details["frequency"] = {k: v for k, v in freq.items() if k != "curve"}
@@ -275,6 +292,33 @@ def lifted_condition(exp, max_size: int = 3000) -> Condition:
         reason += "; " + text
     return Condition(name=name, equation=equation, verdict=verdict, value=norm, reason=reason,
                      details=details)
+
+
+def lifted_relative_degree(P: np.ndarray, ny: int, nu: int) -> int:
+    """d: the first output sample y_d that u_0 reaches (P's first non-zero block row)."""
+    first = np.abs(P[:, :nu]).reshape(-1, ny, nu).max(axis=(1, 2))
+    scale = first.max()
+    hit = np.nonzero(first > 1e-12 * scale)[0] if scale > 0 else []
+    return int(hit[0]) + 1 if len(hit) else 1
+
+
+def reachable(E: np.ndarray, d: int, space: str, N: int, ny: int, nu: int):
+    """E on the samples the input can reach: a plant of relative degree d > 1 leaves the
+    errors y_1..y_{d-1} (error iteration), or the inputs u_{N-d+1}..u_{N-1} (input
+    iteration), outside every learning law's reach; their eigenvalue 1 says nothing about
+    convergence. Returns (E restricted, a note for the reason, or '')."""
+    skip = d - 1
+    if skip <= 0:
+        return E, ""
+    if space == "error":
+        n = skip * ny
+        gone = "y_1" if d == 2 else f"y_1..y_{d - 1}"
+        return E[n:, n:], (f"relative degree {d}: no input reaches {gone}, so E is "
+                           f"evaluated on the reachable samples y_{d}..y_N")
+    n = (N - skip) * nu
+    gone = f"u_{N - 1}" if d == 2 else f"u_{N - skip}..u_{N - 1}"
+    return E[:n, :n], (f"relative degree {d}: {gone} reach(es) no output in the trial, so the "
+                       f"iteration is evaluated on u_0..u_{N - skip - 1}")
 
 
 def structured_condition(exp, max_size: int) -> Condition:
@@ -323,9 +367,24 @@ def structured_condition(exp, max_size: int) -> Condition:
         mv = lambda u: M(u) - K(apply(P, u.reshape(N, nu)).ravel())               # noqa: E731
         rmv = lambda u: Mt(u) - adjoint(P, Kt(u).reshape(N, ny)).ravel()         # noqa: E731
         name, equation = "lifted ||M - K P|| (input iteration)", "u_{i+1} = (M - K P) u_i + K y_d"
-    op = LinearOperator((n, n), matvec=lambda v: mv(np.ravel(v)),
-                        rmatvec=lambda v: rmv(np.ravel(v)), dtype=float)
-    normal = LinearOperator((n, n), matvec=lambda v: rmv(mv(np.ravel(v))), dtype=float)
+    from .lifted import relative_degree
+
+    d = relative_degree(P)
+    lead = (d - 1) * ny if space == "error" else 0          # the unreachable samples
+    tail = (d - 1) * nu if space == "input" else 0
+    full = n
+    n = full - lead - tail
+
+    def restrict(f):
+        def g(v):
+            x = np.zeros(full)
+            x[lead:full - tail] = np.ravel(v)
+            return f(x)[lead:full - tail]
+        return g
+
+    mv, rmv = restrict(mv), restrict(rmv)
+    op = LinearOperator((n, n), matvec=mv, rmatvec=rmv, dtype=float)
+    normal = LinearOperator((n, n), matvec=lambda v: rmv(mv(v)), dtype=float)
     try:                            # sigma_max^2: the largest eigenvalue of E'E (Lanczos)
         top = eigsh(normal, k=1, which="LA", return_eigenvectors=False, tol=1e-10,
                     v0=np.ones(n), ncv=40, maxiter=100)
@@ -353,7 +412,9 @@ def structured_condition(exp, max_size: int) -> Condition:
     reason += (f"; {too_large}, so the iteration was evaluated as an operator (Lanczos for "
                f"the singular value, Arnoldi for the spectral radius)")
     details = {"norm": norm, "spectral_radius": rho, "exact": resolved, "space": space,
-               "structured": True}
+               "structured": True, "relative_degree": d}
+    if d > 1:
+        reason += (f"; relative degree {d}: evaluated on the samples the input reaches")
     if freq is not None:
         details["frequency"] = {k: v for k, v in freq.items() if k != "curve"}
         details["frequency_curve"] = freq["curve"]
@@ -489,7 +550,7 @@ def frequency_test(exp, points: int = 1024) -> dict | None:
     sup, i = float(value.max()), int(value.argmax())
     fails = value >= 1.0
     band = [float(f[fails].min()), float(f[fails].max())] if fails.any() else None
-    summary = (f"frequency test sup|Q(1 - LG)| = {sup:.4g} at {f[i]:.4g} Hz: "
+    summary = (f"frequency test sup|Q(1 - LG)| = {against_one(sup)} at {f[i]:.4g} Hz: "
                + (f"fails on {band[0]:.4g}..{band[1]:.4g} Hz" if band else "< 1 everywhere "
                   "(monotone in the frequency domain)"))
     return {"sup": sup, "at_hz": float(f[i]), "band_hz": band, "holds": band is None,

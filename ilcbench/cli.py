@@ -523,11 +523,14 @@ def check(spec: SpecArg, overrides: OverridesArg = None,
     d = c.details
     typer.echo(f"condition: {c.name}  ({c.equation})" if c.equation else
                f"condition: {c.name}")
+    from .analysis import against_one
+
     if c.value is not None:
-        typer.echo(f"value:     {c.value:.6g}"
-                   + (f"  (model set: {d['model_value']:.6g})" if "model_value" in d else ""))
-    if "spectral_radius" in d:
-        typer.echo(f"spectral radius: {d['spectral_radius']:.6g}")
+        typer.echo(f"value:     {against_one(c.value)}"
+                   + (f"  (model set: {against_one(d['model_value'])})" if "model_value" in d
+                      else ""))
+    if d.get("spectral_radius") is not None:
+        typer.echo(f"spectral radius: {against_one(d['spectral_radius'])}")
     if c.worst:
         typer.echo(f"worst at:  {c.worst}")
     typer.echo(f"verdict:   {c.verdict}")
@@ -535,7 +538,7 @@ def check(spec: SpecArg, overrides: OverridesArg = None,
         typer.echo(f"reason:    {c.reason}")
     if "frequency" in d:
         f = d["frequency"]
-        typer.echo(f"frequency: sup|Q(1 - LG)| = {f['sup']:.6g} at {f['at_hz']:.4g} Hz; "
+        typer.echo(f"frequency: sup|Q(1 - LG)| = {against_one(f['sup'])} at {f['at_hz']:.4g} Hz; "
                    + (f"fails on {f['band_hz'][0]:.4g}..{f['band_hz'][1]:.4g} Hz"
                       if f["band_hz"] else "< 1 at every frequency"))
     for key in ("plot", "frequency_plot"):

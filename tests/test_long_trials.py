@@ -1,0 +1,152 @@
+"""Model-based laws and their check at any trial length: the recursive forms against the
+dense lifted ones (the reference) to round-off, and the structured check against the dense
+check; relative degree and the printed digits of a verdict."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import cli, write_spec
+
+from ilcbench import api
+from ilcbench.analysis import against_one, lifted_condition, structured_condition
+from ilcbench.lifted import Model, NormOptimal, adjoint, apply, invert
+
+TF = """
+name: long
+plant: {kind: transfer_function, num: [12047.2], den: [1.0, 45.8, 1694.6, 12047.2], h: 0.01,
+        model_num: [11000.0], model_den: [1.0, 45.8, 1694.6, 11000.0]}
+reference: {kind: expression, position: ["sin(pi*t)**2"]}
+grid: {T: 1.5, h: 0.01}
+law: LAW
+iterations: 4
+stop: {divergence: null}
+"""
+
+
+def _dense(N, nx=3, nu=2, ny=2, varying=False, seed=0):
+    rng = np.random.default_rng(seed)
+    shape = (N,) if varying else ()
+    A = 0.3 * rng.normal(size=shape + (nx, nx))
+    B, C = rng.normal(size=shape + (nx, nu)), rng.normal(size=shape + (ny, nx))
+    model = Model(A, B, C, N)
+    P = np.zeros((N * ny, N * nu))           # y_{i+1} = C_{i+1} x_{i+1}, x_{j+1} = A_j x_j + B_j u_j
+    for j in range(N):
+        x = model.B[j if varying else 0]
+        for i in range(j, N):
+            P[i * ny:(i + 1) * ny, j * nu:(j + 1) * nu] = model.C[i if varying else 0] @ x
+            if i + 1 < N:
+                x = model.A[i + 1 if varying else 0] @ x
+    return model, P
+
+
+@pytest.mark.parametrize("varying", [False, True])
+def test_recursions_are_the_lifted_matrix(varying):
+    model, P = _dense(40, varying=varying)
+    rng = np.random.default_rng(1)
+    u, e = rng.normal(size=(40, 2)), rng.normal(size=(40, 2))
+    np.testing.assert_allclose(apply(model, u).ravel(), P @ u.ravel(), atol=1e-10)
+    np.testing.assert_allclose(adjoint(model, e).ravel(), P.T @ e.ravel(), atol=1e-10)
+    w, r, s = 2.0, 0.05, 0.01
+    want = np.linalg.solve(w * P.T @ P + (r + s) * np.eye(80), w * P.T @ e.ravel() - s * u.ravel())
+    np.testing.assert_allclose(NormOptimal(model, w, r, s).solve(e, u).ravel(), want, atol=1e-9)
+    y = rng.normal(size=(40, 2))
+    np.testing.assert_allclose(NormOptimal(model, w, r, s).inverse(y).ravel(), np.linalg.solve(
+        w * P.T @ P + (r + s) * np.eye(80), y.ravel()), atol=1e-9)
+
+
+def test_inverse_recursion_solves_the_triangular_system():
+    model, P = _dense(30, nu=1, ny=1)
+    e = np.random.default_rng(2).normal(size=(30, 1))
+    du = invert(model, e, 1)
+    np.testing.assert_allclose(P @ du.ravel(), e.ravel(), atol=1e-8)
+
+
+@pytest.mark.parametrize("law", [
+    "{kind: norm_optimal, weights: {change: 0.01, input: 0.001}, method: M}",
+    "{kind: norm_optimal, form: ql, weights: {change: 0.01}, method: M}",
+    "{kind: inverse_model, alpha: 0.7, regularisation: 1e-3, filter: {cutoff: 5, ends: even}, "
+    "method: M}",
+])
+def test_recursive_laws_equal_the_lifted_ones(tmp_path, law):
+    runs = [api.simulate(write_spec(tmp_path, TF.replace("LAW", law.replace("M", m)), f"{m}.yaml"))
+            for m in ("lifted", "recursive")]
+    np.testing.assert_allclose(runs[1].columns["norm_error"], runs[0].columns["norm_error"],
+                               rtol=1e-9)
+
+
+def test_exact_inverse_recursion_on_a_minimum_phase_plant(tmp_path):
+    spec = TF.replace("[12047.2], den: [1.0, 45.8, 1694.6, 12047.2]", "[5.0], den: [1.0, 5.0]")
+    spec = spec.replace("model_num: [11000.0], model_den: [1.0, 45.8, 1694.6, 11000.0]",
+                        "model_num: [4.5], model_den: [1.0, 5.0]")
+    runs = [api.simulate(write_spec(tmp_path, spec.replace(
+        "LAW", f"{{kind: inverse_model, alpha: 0.8, method: {m}}}"), f"{m}.yaml"))
+        for m in ("lifted", "recursive")]
+    np.testing.assert_allclose(runs[1].columns["norm_error"], runs[0].columns["norm_error"],
+                               rtol=1e-9)
+
+
+@pytest.mark.parametrize("law", [
+    "{kind: norm_optimal, weights: {change: 0.01, input: 0.001}, method: recursive}",
+    "{kind: norm_optimal, weights: {change: 1.0}, method: recursive}",
+    "{kind: gradient, beta: 0.5}",
+])
+def test_structured_check_equals_the_dense_check(tmp_path, law):
+    exp = api.validate(write_spec(tmp_path, TF.replace("LAW", law)))
+    dense, structured = lifted_condition(exp), structured_condition(exp, 3000)
+    assert structured.details["structured"]
+    if structured.details["exact"]:
+        assert structured.value == pytest.approx(dense.value, rel=1e-7)
+        assert structured.verdict == dense.verdict
+    else:                       # a cluster at the top: a lower bound, never a false verdict
+        assert structured.value <= dense.value * (1 + 1e-9)
+        assert structured.verdict != "satisfied"
+
+
+def test_twenty_thousand_samples_run_and_check(tmp_path):
+    """Norm-optimal on a 20,000-sample trial (a 20000 x 20000 lifted matrix would be 3.2 GB):
+    the recursive form runs, learns, and its check is a verdict, not 'too large'."""
+    import tracemalloc
+
+    spec = TF.replace("LAW", "{kind: norm_optimal, weights: {change: 0.01, input: 1e-4}}")
+    spec = spec.replace("T: 1.5", "T: 200.0").replace("iterations: 4", "iterations: 2")
+    tracemalloc.start()
+    res = api.simulate(write_spec(tmp_path, spec))
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert res.status == "completed" and peak < 500 * 2**20
+    assert res.columns["norm_error"][-1] < 0.5 * res.columns["norm_error"][0]
+    assert res.condition.verdict == "satisfied" and res.condition.details["structured"]
+
+
+REL2 = """
+name: rd2
+plant: {kind: linear, time: discrete, A: [[0.5, 1.0], [0.0, 0.6]], B: [[0.0], [1.0]],
+        C: [[1.0, 0.0]]}
+reference: {kind: expression, position: ["sin(pi*t)**2"]}
+grid: {T: 1.0, h: 0.02}
+law: {kind: q_filtered, gains: {L: 0.5}, lookahead: 2}
+iterations: 40
+"""
+
+
+def test_relative_degree_two_is_evaluated_on_the_reachable_samples(tmp_path):
+    """CB = 0: y_1 is out of every input's reach; the law converges on y_2..y_N (rho = 0.5,
+    not the 1 of the unreachable sample), and the run agrees."""
+    path = write_spec(tmp_path, REL2)
+    c = api.check(path)
+    assert c.details["relative_degree"] == 2
+    assert c.details["spectral_radius"] == pytest.approx(0.5, abs=1e-9)
+    assert c.verdict == "asymptotic only" and "no input reaches y_1" in c.reason
+    res = api.simulate(path, ["iterations=120", "storage.trajectories=first_last"])
+    e = res.trials["e"]
+    assert np.abs(e[-1, 2:]).max() < 1e-6 * np.abs(e[0, 2:]).max()
+    assert e[-1, 1, 0] == pytest.approx(e[0, 1, 0])      # y_1 is what x0 makes it
+
+
+def test_values_print_with_the_digits_that_decide_them(tmp_path):
+    assert against_one(0.9999999976316) == "0.99999999763 (margin 2.4e-09)"
+    assert against_one(1.5) == "1.5 (margin -0.5)"
+    assert against_one(1.0) == "1 (exactly 1)"
+    out = cli("check", str(write_spec(tmp_path, REL2)))
+    assert "spectral radius: 0.5" in out.stdout and "margin" in out.stdout
