@@ -557,6 +557,45 @@ def frequency_test(exp, points: int = 1024) -> dict | None:
             "summary": summary, "curve": {"hz": f.tolist(), "value": value.tolist()}}
 
 
+def robust_frequency(exp, variants: dict, points: int = 1024) -> dict | None:
+    """The frequency test over a set of plausible plants: the law's Q and L as designed (on
+    exp's model), G each variant's simulated plant, together with the model and the
+    nominal plant: sup_w |Q (1 - L G_i)| < 1 for every i (IterativeLearningControl2.jl's
+    ``ilc_theorem``: |1 - L G_i| below |Q^-1|). ``variants``: label -> experiment. None where
+    the frequency test does not apply (MIMO or nonlinear plants, laws without (Q, L))."""
+    plant, law, h = exp.plant, exp.law, exp.engine.h
+    if not plant.linear or plant.ny != 1 or plant.nu != 1:
+        return None
+    w = np.linspace(0.0, np.pi / h, points + 1)[1:]
+    Gm = plant.frequency_response(w, h, "model")[:, 0, 0]
+    terms = law.frequency(Gm, w)
+    if terms is None:
+        return None
+    Q, L = terms
+    Q = Q * law.Q.response(w)
+    plants = {"model": Gm, "actual": plant.frequency_response(w, h, "true")[:, 0, 0]}
+    for label, v in variants.items():
+        if not v.plant.linear or v.plant.ny != 1 or v.plant.nu != 1 or v.engine.h != h:
+            raise ValueError(f"variant {label}: a SISO linear plant at h = {h:g} is needed")
+        plants[label] = v.plant.frequency_response(w, h, "true")[:, 0, 0]
+    f = w / (2 * np.pi)
+    out = {"hz": f.tolist(), "inverse_q": (1 / np.maximum(np.abs(Q), 1e-300)).tolist(),
+           "plants": {}}
+    for label, G in plants.items():
+        value = np.abs(Q * (1.0 - L * G))
+        i = int(value.argmax())
+        out["plants"][label] = {"sup": float(value[i]), "at_hz": float(f[i]),
+                                "holds": bool(value[i] < 1), "value": value.tolist(),
+                                "one_minus_lg": np.abs(1.0 - L * G).tolist()}
+    worst = max(out["plants"], key=lambda k: out["plants"][k]["sup"])
+    out["worst"], out["holds"] = worst, all(p["holds"] for p in out["plants"].values())
+    out["summary"] = (f"robust frequency test over {len(plants)} plants: "
+                      + ("holds for every one" if out["holds"] else "fails for "
+                         + ", ".join(k for k, p in out["plants"].items() if not p["holds"]))
+                      + f" (worst {worst}: sup {against_one(out['plants'][worst]['sup'])})")
+    return out
+
+
 def lifted_law(law, plant, N: int, h: float, t) -> np.ndarray:
     """Q with du(0..N-1) = Q e(1..N) (the K of :func:`lifted_iteration` on samples 0..N-1)."""
     return lifted_iteration(law, plant, N, h, t, with_input=False)[1][:N * plant.nu]

@@ -22,10 +22,12 @@ def validate(spec, overrides: list[str] | None = None):
 
 
 def check(spec, overrides: list[str] | None = None, plot_dir: Path | None = None,
-          **options):
+          vary: list[str] | None = None, **options):
     """The convergence condition for this law and plant, an
     :class:`~ilcbench.analysis.Condition`; with ``plot_dir``, its curve (if it has one) is
-    saved there and named in ``details['plot']``."""
+    saved there and named in ``details['plot']``. ``vary``: KEY=VALUES (the sweep's value
+    syntax), each combination a plausible real plant: the frequency test of the law as
+    designed is evaluated on all of them (``details['robust']``)."""
     import math
 
     for name, value in options.items():
@@ -33,12 +35,15 @@ def check(spec, overrides: list[str] | None = None, plot_dir: Path | None = None
             raise UsageError(f"--{name.replace('_', '-')} {value}: give a finite number >= 0")
     exp = prepare(spec, overrides)
     condition = exp.condition(**options)
+    if vary:
+        condition = _robust(condition, exp, spec, overrides or [], vary)
     if plot_dir is None:
         return condition
     from .figures import plots
 
     for key, draw, label in (("curve", plots.condition_curve, "plot"),
-                             ("frequency_curve", plots.frequency_curve, "frequency_plot")):
+                             ("frequency_curve", plots.frequency_curve, "frequency_plot"),
+                             ("robust", plots.robust_curves, "robust_plot")):
         if key in condition.details:
             try:
                 condition.details[label] = str(draw(condition, Path(plot_dir), exp.spec.name))
@@ -46,6 +51,45 @@ def check(spec, overrides: list[str] | None = None, plot_dir: Path | None = None
                 raise UsageError(f"--plot-dir {plot_dir}: cannot write the figure there "
                                  f"({exc.strerror or exc})") from None
     return condition
+
+
+def _robust(condition, exp, spec, overrides, vary):
+    """The condition with the robust frequency test over the --vary combinations added."""
+    import copy
+    import itertools
+
+    from .analysis import robust_frequency
+    from .campaign.sweep import parse_values
+
+    axes = []
+    for item in vary:
+        key, sep, values = item.partition("=")
+        if not sep or not key.strip():
+            raise UsageError(f"--vary {item!r}: give KEY=VALUES, e.g. plant.num=[20],[25],[30]")
+        axes.append([(key.strip(), v) for v in parse_values(values)])
+    variants = {}
+    for combo in itertools.product(*axes):
+        label = ", ".join(f"{k.split('.')[-1]}={v}" for k, v in combo)
+        extra = [f"{k}={_yaml_value(v)}" for k, v in combo]
+        variants[label] = prepare(spec, [*overrides, *extra])
+    try:
+        robust = robust_frequency(exp, variants)
+    except ValueError as exc:
+        raise UsageError(f"--vary: {exc}") from None
+    if robust is None:
+        raise UsageError("--vary: the robust frequency test needs a SISO linear plant and a "
+                         "law with a frequency form")
+    condition = copy.copy(condition)
+    condition.details = {**condition.details, "robust": robust}
+    condition.reason = (condition.reason + "; " if condition.reason else "") + \
+        robust["summary"]
+    return condition
+
+
+def _yaml_value(value) -> str:
+    import json
+
+    return json.dumps(value)
 
 
 def _executor(executor, workers, scheduler, jobs):

@@ -498,6 +498,10 @@ def check(spec: SpecArg, overrides: OverridesArg = None,
           plot_dir: Annotated[Path, typer.Option(
               "--plot-dir", help="where a condition curve (Delchev Fig. 4) is saved")]
           = Path("results/check"),
+          vary: Annotated[list[str] | None, typer.Option(
+              "--vary", help="KEY=VALUES: plausible real plants for a robust frequency test "
+              "of the law as designed (repeat for a grid), e.g. --vary "
+              "'plant.den=[1.3e-6,3.1e-4,0.155,0,0],[1.6e-6,3.7e-4,0.185,0,0]'")] = None,
           box_position: Annotated[float, typer.Option(
               help="half-width of the state box around the reference, positions [rad]")] = 0.2,
           box_rate: Annotated[float, typer.Option(
@@ -506,14 +510,16 @@ def check(spec: SpecArg, overrides: OverridesArg = None,
     verdict (Wang 1998 (4), Wang 2000 (13)/(43), Delchev (11), lifted systems).
 
     Exit 0 when the condition is satisfied, 1 when it is violated or not established
-    ('asymptotic only', 'not applicable'), 2 on a bad spec.
+    ('asymptotic only', 'not applicable') or the robust test (--vary) fails, 2 on a bad
+    spec.
 
     Example: ilcbench check configs/delchev_pdp.yaml --json
     """
     from . import api
 
     try:
-        c = api.check(spec, overrides or [], plot_dir=plot_dir, box_position=box_position,
+        c = api.check(spec, overrides or [], plot_dir=plot_dir, vary=vary,
+                      box_position=box_position,
                       box_rate=box_rate)
     except BaseException as exc:  # noqa: BLE001
         _fail(exc)
@@ -541,10 +547,15 @@ def check(spec: SpecArg, overrides: OverridesArg = None,
         typer.echo(f"frequency: sup|Q(1 - LG)| = {against_one(f['sup'])} at {f['at_hz']:.4g} Hz; "
                    + (f"fails on {f['band_hz'][0]:.4g}..{f['band_hz'][1]:.4g} Hz"
                       if f["band_hz"] else "< 1 at every frequency"))
-    for key in ("plot", "frequency_plot"):
+    if "robust" in d:
+        typer.echo(f"robust:    {d['robust']['summary']}")
+        for label, p in d["robust"]["plants"].items():
+            typer.echo(f"  {label:<28} sup {against_one(p['sup'])} at {p['at_hz']:.4g} Hz")
+    for key in ("plot", "frequency_plot", "robust_plot"):
         if d.get(key):
             typer.echo(f"{'plot:':<10} {d[key]}")
-    raise typer.Exit(0 if c.holds else 1)
+    robust_ok = d["robust"]["holds"] if "robust" in d else True
+    raise typer.Exit(0 if c.holds and robust_ok else 1)
 
 
 @app.command()

@@ -150,3 +150,28 @@ def test_values_print_with_the_digits_that_decide_them(tmp_path):
     assert against_one(1.0) == "1 (exactly 1)"
     out = cli("check", str(write_spec(tmp_path, REL2)))
     assert "spectral radius: 0.5" in out.stdout and "margin" in out.stdout
+
+
+SERVO = """
+name: servo
+plant: {kind: transfer_function, num: [25.0], den: [1.0, 7.0, 25.0], h: 0.02}
+reference: {kind: expression, position: ["sin(pi*t)**2"]}
+grid: {T: 1.0, h: 0.02}
+law: {kind: norm_optimal, weights: {change: 0.1}}
+iterations: 2
+"""
+
+
+def test_robust_frequency_test_over_plausible_plants(tmp_path):
+    """--vary: the law as designed on each plant; the nominal one reproduces the frequency
+    test, a far-off gain fails it, and the command says so (exit 1) and draws them."""
+    path = write_spec(tmp_path, SERVO)
+    c = api.check(path, vary=["plant.num=[25.0],[60.0]"], plot_dir=tmp_path / "plots")
+    robust = c.details["robust"]
+    assert robust["plants"]["num=[25.0]"]["sup"] == pytest.approx(c.details["frequency"]["sup"])
+    assert robust["plants"]["num=[60.0]"]["sup"] > 1 and not robust["holds"]
+    assert (tmp_path / "plots" / "servo_robust.png").stat().st_size > 0
+    out = cli("check", str(path), "--vary", "plant.num=[25.0],[60.0]", "--plot-dir",
+              str(tmp_path / "plots"))
+    assert out.returncode == 1 and "fails for num=[60.0]" in out.stdout
+    assert cli("check", str(path), "--vary", "plant.num").returncode == 2

@@ -286,6 +286,38 @@ def frequency_curve(condition, out_dir: Path, name: str) -> Path:
     return _save(fig, path)
 
 
+def robust_curves(condition, out_dir: Path, name: str) -> Path:
+    """The robust frequency test drawn as IterativeLearningControl2.jl's ``ilc_theorem``:
+    |1 - L G_i| of every plausible plant under the boundary |Q^-1| (left), and
+    |Q (1 - L G_i)| against 1 (right)."""
+    import numpy as np
+
+    plt = _plt()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / f"{name}_robust.png"
+    robust = condition.details["robust"]
+    hz = robust["hz"]
+    fig, (left, right) = plt.subplots(1, 2, figsize=(9.0, 3.4), layout="constrained")
+    left.loglog(hz, robust["inverse_q"], "k--", lw=1.0, label=r"boundary $|Q^{-1}|$")
+    for label, p in robust["plants"].items():
+        style = {"model": "-", "actual": "-"}.get(label, ":")
+        left.loglog(hz, p["one_minus_lg"], style, lw=1.0, label=label)
+        right.semilogy(hz, p["value"], style, lw=1.0,
+                       label=f"{label}: sup {p['sup']:.3g}")
+    right.axhline(1.0, color="gray", ls="--", lw=0.8)
+    lg = np.concatenate([p["one_minus_lg"] for p in robust["plants"].values()])
+    lg = lg[np.isfinite(lg) & (lg > 0)]
+    if lg.size:                     # the boundary runs off to infinity where Q vanishes
+        left.set_ylim(0.5 * lg.min(), 10 * lg.max())
+    right.set_ylim(bottom=1e-3)
+    for ax, ylabel in ((left, r"$|1 - L G|$"), (right, r"$|Q (1 - L G)|$")):
+        ax.set_xlabel("frequency [Hz]")
+        ax.set_ylabel(ylabel)
+        ax.legend(fontsize=6)
+    fig.suptitle(robust["summary"], fontsize=8)
+    return _save(fig, path, margins="keep")
+
+
 def sweep_plots(sweep, plot_dir: Path, parallel: bool = False) -> list[Path]:
     """Curve families (Delchev Figs. 6-7) and, for two swept keys, heat maps, from a
     :class:`~ilcbench.campaign.results.SweepResult`; ``parallel``: side by side (see
