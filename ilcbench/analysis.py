@@ -474,6 +474,57 @@ def linearised_lifted(exp, rel_step: float = 1e-6, which: str = "true") -> np.nd
     return P
 
 
+def linearised_model(exp, which: str = "model", states=None, drive=None,
+                     rel_step: float = 1e-6):
+    """The nonlinear closed loop linearised sample by sample: A_t = dx_{t+1}/dx_t,
+    B_t = dx_{t+1}/du_t (the feed-forward held over the sample), C_t = dy_t/dx_t, by forward
+    differences of the compiled one-sample map (:meth:`Engine.step`), as a time-varying
+    :class:`ilcbench.lifted.Model`: (nx + nu + 1) N one-sample runs instead of the N nu + 1
+    whole trials of :func:`linearised_lifted`, and O(N n^2) memory. Along the reference
+    (inverse dynamics, the default) or along given ``states`` (N+1, nx) under ``drive`` (a
+    measured trial: the relinearisation of IterativeLearningControl2.jl)."""
+    from .lifted import Model
+
+    plant, eng = exp.plant, exp.engine
+    N, nx, nu = eng.N, plant.nx, plant.nu
+    p = plant.p_true if which == "true" else plant.p_model
+    if states is None:
+        xd = reference_states(exp, p)
+        drive = np.zeros((N + 1, exp.law.drive_width))
+        drive[:, :nu] = plant.inverse_dynamics(xd, exp.pd[2] * plant.gear(p), p)
+        data = eng.run(drive, xd[0], np.zeros((N, nx)), p)
+        if not data.ok:
+            raise FloatingPointError("the linearisation's nominal trial diverged")
+        states = data.x
+    A, B = np.empty((N, nx, nx)), np.empty((N, nx, nu))
+    dx = rel_step * np.maximum(1.0, np.abs(states).max(axis=0))
+    du = rel_step * max(1.0, float(np.abs(drive[:, :nu]).max()))
+    d = np.array(drive, dtype=float)              # perturbed in place, one sample at a time
+    for t in range(N):
+        base = eng.step(t, states[t], d, p)
+        for i in range(nx):
+            x = states[t].copy()
+            x[i] += dx[i]
+            A[t, :, i] = (eng.step(t, x, d, p) - base) / dx[i]
+        for j in range(nu):
+            d[t, j] += du
+            B[t, :, j] = (eng.step(t, states[t], d, p) - base) / du
+            d[t, j] = drive[t, j]
+    zeros = np.zeros((N + 1, nx))
+
+    def out(x):
+        signals = plant.positions(x, zeros, np.zeros((N + 1, nu)), p)
+        return plant.outputs(signals)[0][1:]
+
+    y0 = out(states)
+    C = np.empty((N, y0.shape[1], nx))
+    for i in range(nx):
+        x = states.copy()
+        x[:, i] += dx[i]
+        C[:, :, i] = (out(x) - y0) / dx[i]
+    return Model(A, B, C, N)
+
+
 def linearised_numbers(exp, max_size: int = 1000) -> dict | None:
     """The lifted check's numbers for a law linear in e on a nonlinear plant, with the plant
     linearised along the reference (:func:`linearised_lifted`): the predicted asymptotic rate

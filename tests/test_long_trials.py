@@ -30,7 +30,7 @@ def _dense(N, nx=3, nu=2, ny=2, varying=False, seed=0):
     A = 0.3 * rng.normal(size=shape + (nx, nx))
     B, C = rng.normal(size=shape + (nx, nu)), rng.normal(size=shape + (ny, nx))
     model = Model(A, B, C, N)
-    P = np.zeros((N * ny, N * nu))           # y_{i+1} = C_{i+1} x_{i+1}, x_{j+1} = A_j x_j + B_j u_j
+    P = np.zeros((N * ny, N * nu))       # y_{i+1} = C_{i+1} x_{i+1}, x_{j+1} = A_j x_j + B_j u_j
     for j in range(N):
         x = model.B[j if varying else 0]
         for i in range(j, N):
@@ -175,3 +175,37 @@ def test_robust_frequency_test_over_plausible_plants(tmp_path):
               str(tmp_path / "plots"))
     assert out.returncode == 1 and "fails for num=[60.0]" in out.stdout
     assert cli("check", str(path), "--vary", "plant.num").returncode == 2
+
+
+def test_robot_linearised_sample_by_sample_equals_the_whole_trial_linearisation():
+    """The time-varying linearisation (one-sample maps) has the lifted matrix that forward
+    differences of whole trials give, at a fraction of the trials."""
+    from ilcbench.analysis import linearised_lifted, linearised_model
+
+    exp = api.prepare("configs/delchev_pdp.yaml", ["grid.h=null", "grid.N=120", "law={kind: "
+                      "norm_optimal, weights: {change: 1e-6}}"])
+    P = linearised_lifted(exp, which="model")
+    model = linearised_model(exp, "model")
+    N, nu = exp.engine.N, exp.plant.nu
+    cols = [apply(model, np.eye(N * nu)[:, c].reshape(N, nu)).ravel() for c in range(N * nu)]
+    assert np.max(np.abs(np.column_stack(cols) - P)) < 1e-6 * np.max(np.abs(P))
+
+
+def test_norm_optimal_on_delchevs_own_grid():
+    """6283 samples, two joints: the lifted form would be a 12566 x 12566 matrix. The
+    recursive form on the reference linearisation equals the lifted one on a short grid, and
+    relinearising along every trial learns faster on the arm."""
+    short = ["grid.h=null", "grid.N=150", "iterations=3"]
+    law = "law={kind: norm_optimal, weights: {change: 1e-6}, method: %s}"
+    lifted = api.simulate("configs/delchev_pdp.yaml", [*short, law % "lifted"])
+    recursive = api.simulate("configs/delchev_pdp.yaml", [*short, law % "recursive"])
+    np.testing.assert_allclose(recursive.columns["max_error"], lifted.columns["max_error"],
+                               rtol=1e-5)
+    full = [law % "recursive", "iterations=4"]
+    once = api.simulate("configs/delchev_pdp.yaml", full)
+    every = api.simulate("configs/delchev_pdp.yaml", [
+        "law={kind: norm_optimal, weights: {change: 1e-6}, method: recursive, linearise: "
+        "trial}", full[1]])
+    assert once.experiment.engine.N == 6283 and once.status == every.status == "completed"
+    assert every.columns["max_error"][-1] < once.columns["max_error"][-1] < \
+        0.25 * once.columns["max_error"][0]

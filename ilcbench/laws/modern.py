@@ -48,14 +48,12 @@ class ModelLaw(Law):
                              f"linearise; '{plant.kind}' is neither")
         size = self.N * max(plant.ny, plant.nu)
         method = getattr(spec, "method", "lifted")
-        if method == "recursive" and not self.linear:
-            raise Invalid.at("method", "the recursive form needs a linear plant (the papers' "
-                             "robots are linearised into a lifted matrix)")
-        # the structured (recursive) forms serve any trial length on a linear plant
-        self.recursive = self.linear and (method == "recursive" or
-                                          (method == "auto" and size > self.MAX_LIFTED))
-        if self.needs_model and (self.uses_lifted or not self.linear) and \
-                not self.recursive and size > self.MAX_LIFTED:
+        # the recursive forms serve any trial length: on a linear plant its sampled model, on
+        # a robot its time-varying linearisation (analysis.linearised_model)
+        self.recursive = method == "recursive" or (method == "auto" and
+                                                   size > self.MAX_LIFTED)
+        if self.needs_model and self.uses_lifted and not self.recursive and \
+                size > self.MAX_LIFTED:
             what = "its lifted model" if self.linear else \
                 "the plant linearised along the reference"
             hint = " (method: recursive has no such limit)" if self.linear and \
@@ -70,12 +68,18 @@ class ModelLaw(Law):
 
     @property
     def model(self):
-        """The sampled model as a :class:`ilcbench.lifted.Model` (recursions, no matrix)."""
+        """The sampled model as a :class:`ilcbench.lifted.Model` (recursions, no matrix): a
+        linear plant's, or a robot's linearised sample by sample along the reference."""
         if self._model is None:
             from ..lifted import Model
 
-            A, B, C, _ = self.plant.discrete(self.h, "model")
-            self._model = Model(A, B, C, self.N)
+            if self.linear:
+                A, B, C, _ = self.plant.discrete(self.h, "model")
+                self._model = Model(A, B, C, self.N)
+            else:
+                from ..analysis import linearised_model
+
+                self._model = linearised_model(self._exp, "model")
         return self._model
 
     def bind(self, exp) -> None:
@@ -167,7 +171,10 @@ class NormOptimalSpec(LawSpec):
     method: Literal["auto", "lifted", "recursive"] = Field(
         "auto", description="lifted: the N x N lifted model (at most 3000 samples x "
         "channels); recursive: the Riccati recursion on the sampled model, any trial length "
-        "(linear plants); auto: lifted up to that size")
+        "(a robot: its time-varying linearisation); auto: lifted up to that size")
+    linearise: Literal["reference", "trial"] = Field(
+        "reference", description="a robot's model: linearised once along the reference, or "
+        "again along every measured trial (recursive method)")
 
 
 @LAWS.register("norm_optimal", example={"weights": {"change": 0.1}})
@@ -207,9 +214,14 @@ class NormOptimal(ModelLaw):
 
         w = self.spec.weights
         if self.recursive:
-            if self._factor is None:
-                from ..lifted import NormOptimal as Riccati
+            from ..lifted import NormOptimal as Riccati
 
+            if not self.linear and self.spec.linearise == "trial":
+                from ..analysis import linearised_model    # along the trial just measured
+
+                self._model = linearised_model(self._exp, "model", states=m.x, drive=u)
+                self._factor = None
+            if self._factor is None:
                 self._factor = Riccati(self.model, w.error, w.change, w.input)
             return self.finish(u, self._factor.solve(m.e[1:], u[:-1]).ravel())
         P = self.P
@@ -284,9 +296,7 @@ class Gradient(ModelLaw):
 
         return adjoint(self.model, e)
 
-    def _update_impl(self, u, m):
-        if not self.linear:         # a linearised (time-varying) model: its transpose
-            return self.finish(u, self.spec.beta * (self.P.T @ m.e[1:].ravel()))
+    def _update_impl(self, u, m):       # on a robot: the adjoint of its linearisation
         return self.finish(u, self.spec.beta * self.adjoint(m.e[1:]))
 
     def frequency(self, G, w):
@@ -418,6 +428,9 @@ class InverseModel(ModelLaw):
         super().__init__(spec, plant, grid)
         if plant.nu != plant.ny:
             raise Invalid.at("kind", "inverse_model needs as many inputs as outputs")
+        if self.recursive and not self.linear and spec.regularisation == 0:
+            raise Invalid.at("regularisation", "the exact inverse recursion needs a linear "
+                             "plant; on a robot give regularisation > 0 (the Riccati form)")
         self._d = None
         self._factor = None
 

@@ -309,5 +309,19 @@ class Engine:
             samples[done:] = np.nan
         return TrialData(xs, xdots, ufs, ufbs, int(done))
 
+    def step(self, t: int, x: np.ndarray, drive: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """x_{t+1} from the state x at sample t, noise-free: sample t of the trial alone (the
+        reference and drive at t; the plant's own time argument starts at 0, so this is for
+        time-invariant dynamics, as every shipped plant's). The linearisation's one-step map."""
+        nx, nu, s = self.plant.nx, self.plant.nu, self.substeps
+        xs, xdots = np.empty((2, nx)), np.empty((2, nx))
+        ufs, ufbs = np.empty((2, nu)), np.empty((2, nu))
+        call(self.kernel, self.method, self.interpolation == "linear",
+             np.ascontiguousarray(x, dtype=np.float64), self.h, s,
+             np.ascontiguousarray(drive[t:t + 2], dtype=np.float64), self.sat,
+             np.ascontiguousarray(self.ref[t * s:(t + 1) * s]), np.zeros((1, nx)), p,
+             self.plant.p_model, self.gains, self.gear, xs, xdots, ufs, ufbs)
+        return xs[1]
+
 
 __all__ = ["Engine", "TrialData", "simulate", "stage_times"]
