@@ -217,7 +217,7 @@ class NormOptimal(ModelLaw):
             from ..lifted import NormOptimal as Riccati
 
             if not self.linear and self.spec.linearise == "trial":
-                from ..analysis import linearised_model    # along the trial just measured
+                from ..analysis import linearised_model  # along the trial just measured
 
                 self._model = linearised_model(self._exp, "model", states=m.x, drive=u)
                 self._factor = None
