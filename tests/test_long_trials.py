@@ -209,3 +209,31 @@ def test_norm_optimal_on_delchevs_own_grid():
     assert once.experiment.engine.N == 6283 and once.status == every.status == "completed"
     assert every.columns["max_error"][-1] < once.columns["max_error"][-1] < \
         0.25 * once.columns["max_error"][0]
+
+
+def test_state_space_reference_input_and_monotone_on(tmp_path):
+    """Br: a loop closed inside A (x' = A x + B u + Br r) is driven by the reference; e0 is
+    the reference minus python-control's response of (A, Br, C) to r held over each sample.
+    metrics.monotone_on: norm judges monotonicity on the trial's 2-norm."""
+    import control
+
+    spec = """
+name: ssr
+plant: {kind: state_space, A: [[0.0, 1.0], [-4.0, -1.0]], B: [[0.0], [1.0]], C: [[1.0, 0.0]],
+        Br: [[0.0], [4.0]], h: 0.05}
+reference: {kind: expression, position: ["sin(pi*t)**2"]}
+grid: {T: 1.0, h: 0.05}
+law: {kind: one_step, gains: {L: 2.0}}
+iterations: 3
+metrics: {monotone_on: norm}
+"""
+    res = api.simulate(write_spec(tmp_path, spec))
+    t = np.arange(21) * 0.05
+    r = np.sin(np.pi * t) ** 2
+    d = control.sample_system(control.ss([[0, 1], [-4, -1]], [[0], [4]], [[1, 0]], 0), 0.05)
+    y = control.forced_response(d, T=t, U=r).outputs
+    np.testing.assert_allclose(res.trials["e"][0][:, 0], r - y, atol=1e-12)
+    assert res.summary["monotone_on"] == "norm"
+    norms = np.asarray(res.columns["norm_error"])
+    assert res.summary["monotone"] == bool(np.all(np.diff(norms) <= 1e-6 * norms[0]))
+    np.testing.assert_allclose(norms, np.asarray(res.columns["rms_error"]) * np.sqrt(21))
