@@ -52,6 +52,21 @@ class Condition:
     def not_applicable(cls, reason: str, name: str = "none", equation: str = "") -> Condition:
         return cls(name=name, equation=equation, verdict="not applicable", reason=reason)
 
+    def __repr__(self) -> str:
+        value = "" if self.value is None else f", value {against_one(self.value)}"
+        return f"<Condition {self.name}: {self.verdict}{value}>"
+
+    def _repr_html_(self) -> str:
+        import html
+
+        rows = [("condition", self.name), ("equation", self.equation),
+                ("verdict", self.verdict), ("value", against_one(self.value)
+                                            if self.value is not None else "-"),
+                ("reason", self.reason)]
+        return "<table>" + "".join(f"<tr><th style='text-align:left'>{html.escape(k)}</th>"
+                                   f"<td>{html.escape(str(v))}</td></tr>"
+                                   for k, v in rows) + "</table>"
+
     def to_dict(self) -> dict:
         return asdict(self)
 

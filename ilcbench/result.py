@@ -90,6 +90,37 @@ class Result:
     def spec_dict(self) -> dict:
         return self.spec if isinstance(self.spec, dict) else self.spec.to_dict()
 
+    # --- in a notebook: a line and a small table, never the spec or the curves ----------------
+    def _facts(self) -> list[tuple[str, str]]:
+        spec = self.spec_dict if self.spec is not None else {}
+        law, plant = (spec.get("law") or {}).get("kind"), (spec.get("plant") or {}).get("kind")
+        s = self.summary or {}
+        cond = self.condition
+        verdict = getattr(cond, "verdict", None) or (cond or {}).get("verdict") \
+            if cond is not None else None
+
+        def num(x):
+            return "-" if x is None else f"{x:.4g}"
+
+        return [("name", str(spec.get("name", "?"))), ("plant", str(plant)), ("law", str(law)),
+                ("status", self.status), ("iterations", str(s.get("iterations", "-"))),
+                ("e0", num(s.get("e0"))), ("e_final", num(s.get("e_final"))),
+                ("monotone", str(s.get("monotone"))), ("condition", str(verdict)),
+                ("path", str(self.path) if self.path else "(in memory)")]
+
+    def __repr__(self) -> str:
+        f = dict(self._facts())
+        return (f"<Result {f['name']}: {f['law']} on {f['plant']}, {f['status']}, "
+                f"{f['iterations']} iterations, e_max {f['e0']} -> {f['e_final']}, condition "
+                f"{f['condition']}>")
+
+    def _repr_html_(self) -> str:
+        import html
+
+        rows = "".join(f"<tr><th style='text-align:left'>{html.escape(k)}</th>"
+                       f"<td>{html.escape(v)}</td></tr>" for k, v in self._facts())
+        return f"<table>{rows}</table>"
+
     def plot(self, kind: str = "convergence"):
         """A figure of this result: ``convergence`` (default), ``tracking``, ``input`` or
         ``error`` (error over time); a matplotlib Figure."""

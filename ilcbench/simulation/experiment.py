@@ -138,6 +138,22 @@ def _sampled(reference, t, N: int, h: float, problems):
     return values
 
 
+def _open_loop_warnings(plant, feedback, h: float) -> list[str]:
+    """An open-loop-unstable linear plant with no feedback: each trial's error grows."""
+    if not plant.linear or getattr(feedback, "kind", "none") != "none":
+        return []
+    try:
+        A = plant.discrete(h, "true")[0]
+        radius = float(np.max(np.abs(np.linalg.eigvals(A)))) if A.size else 0.0
+    except (np.linalg.LinAlgError, ValueError):
+        return []
+    if radius <= 1 + 1e-9:
+        return []
+    return [f"the plant is open-loop unstable (a pole at |z| = {radius:.6g} at h = {h:g} s) "
+            f"and has no feedback: its error grows within every trial, and learning alone "
+            f"can hold it only over a short trial (close a loop: feedback or a controller)"]
+
+
 def build(spec: Spec, source: Source) -> Experiment:  # noqa: C901
     """Bind ``spec`` to objects; raise SpecError with every semantic problem found."""
     problems = _Problems(source)
@@ -242,6 +258,7 @@ def build(spec: Spec, source: Source) -> Experiment:  # noqa: C901
     measure = MeasurementModel(plant, noise, t, h, yd, yd_dot, (pd, vd, ad),
                                difference=law.derivative == "difference")
     exogenous = plant.exogenous(yd)       # e.g. the reference into a closed loop
+    warnings += _open_loop_warnings(plant, feedback, h)
     exp = Experiment(spec=resolved, plant=plant, reference=reference, feedback=feedback,
                      law=law, engine=engine, noise=noise, measure=measure, t=t, yd=yd,
                      yd_dot=yd_dot, pd=(pd, vd, ad), x0=x0, tracked=tracked,

@@ -217,6 +217,13 @@ def run_loop(exp, observers=(), progress=None, condition=None, timings=None) -> 
         if probes:          # extra experiments are trials too
             result.summary["probe_trials"] = probes
             result.summary["trials"] += probes
+        e0, e_final = result.summary.get("e0"), result.summary.get("e_final")
+        result.summary["ended_worse"] = bool(e0 is not None and e_final > e0)
+        if result.summary["ended_worse"] and status != "diverged" and \
+                len(columns.get("max_error", [])) > 1:
+            result.warnings.append(f"the run ended worse than it started: e_max "
+                                   f"{e_final:.4g} at the last iteration > {e0:.4g} at "
+                                   f"iteration 0")
         _finish(observers, result)
     return result
 

@@ -39,7 +39,20 @@ SECTIONS = {"plant": PLANTS, "reference": REFERENCES, "law": LAWS, "feedback": F
 MAX_BYTES = 1 << 20      # a spec file or override value (1 MiB parses in about 2 s)
 MAX_NODES = 250_000      # YAML nodes after expanding aliases
 MAX_DEPTH = 50           # nesting of mappings and lists
-_Loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)   # libyaml when present: 2x faster
+
+
+class _Loader(getattr(yaml, "CSafeLoader", yaml.SafeLoader)):   # libyaml when present: 2x
+    """YAML 1.1 (PyYAML's) reads 5e-4 as a string, since its float needs a dot (5.0e-4);
+    specs, overrides and sweep values read it as the number every other tool means: the
+    YAML 1.2 float resolver, on this loader only."""
+
+
+_Loader.add_implicit_resolver("tag:yaml.org,2002:float", __import__("re").compile(
+    r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+    |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
+    |\.[0-9_]+(?:[eE][-+]?[0-9]+)?
+    |[-+]?\.(?:inf|Inf|INF)
+    |\.(?:nan|NaN|NAN))$""", __import__("re").X), list("-+0123456789."))
 
 
 @dataclass

@@ -1,0 +1,42 @@
+"""What a newcomer and a notebook user trip on (issue 23, in part): short reprs, YAML 1.1's
+5e-4, and the warnings a run owes its user."""
+
+from __future__ import annotations
+
+from conftest import write_spec
+
+from ilcbench import api
+from ilcbench.campaign.sweep import parse_values
+from ilcbench.spec.load import parse_yaml
+
+UNSTABLE = """
+name: unstable
+plant: {kind: linear, time: discrete, A: 1.05, B: 1.0, C: 1.0}
+reference: {kind: expression, position: ["sin(pi*t)**2"]}
+grid: {T: 1.0, h: 0.05}
+law: {kind: one_step, gains: {L: 0.2}}
+iterations: 3
+stop: {divergence: null}
+"""
+
+
+def test_reprs_are_short(tmp_path):
+    res = api.simulate(write_spec(tmp_path, UNSTABLE))
+    for text in (repr(res), str(res.condition), res._repr_html_(),
+                 res.condition._repr_html_()):
+        assert len(text) < 2000
+    assert repr(res).startswith("<Result unstable: one_step on linear")
+    assert "<table>" in res._repr_html_() and "verdict" in res.condition._repr_html_()
+
+
+def test_yaml_floats_without_a_dot_are_numbers():
+    assert parse_yaml("b: 5e-4", "x")[0] == {"b": 0.0005}
+    assert parse_values("5e-4,5e-3") == [0.0005, 0.005]
+    assert parse_values("1,2") == [1, 2] and parse_values("x,y") == ["x", "y"]
+
+
+def test_an_unstable_open_loop_and_a_run_that_ends_worse_are_said(tmp_path):
+    res = api.simulate(write_spec(tmp_path, UNSTABLE))
+    assert any("open-loop unstable" in w for w in res.warnings)
+    assert res.summary["ended_worse"]
+    assert any("ended worse than it started" in w for w in res.warnings)
