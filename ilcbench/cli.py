@@ -586,13 +586,22 @@ def report(dirs: Annotated[list[Path], typer.Argument(help="run, sweep or tuning
 
 
 @app.command("list")
-def list_(as_json: Annotated[bool, typer.Option("--json", help="print as JSON")] = False):
-    """List registered plants (with parameter sets), references, feedback controllers, laws.
+def list_(section: Annotated[str | None, typer.Argument(
+              help="plant | reference | law | feedback: with KIND, that kind's fields",
+              show_default=False)] = None,
+          kind: Annotated[str | None, typer.Argument(help="a registered kind, e.g. "
+                                                     "q_filtered", show_default=False)] = None,
+          as_json: Annotated[bool, typer.Option("--json", help="print as JSON")] = False):
+    """List registered plants (with parameter sets), references, feedback controllers, laws;
+    or every field of one kind: type, default and what it means.
 
-    Example: ilcbench list
+    Example: ilcbench list law q_filtered
     """
     from . import api
 
+    if section is not None:
+        _list_fields(section, kind, as_json)
+        return
     cat = api.catalogue()
     if as_json:
         typer.echo(json.dumps(cat, indent=2))
@@ -607,6 +616,66 @@ def list_(as_json: Annotated[bool, typer.Option("--json", help="print as JSON")]
             if entry.get("parameter_sets"):
                 extra = f"  [sets: {', '.join(entry['parameter_sets'])}]"
             typer.echo(f"  {name:<26} {entry.get('title') or entry.get('description')}{extra}")
+
+
+def _list_fields(section: str, kind: str | None, as_json: bool) -> None:
+    from .errors import UsageError
+    from .spec.load import SECTIONS
+    from .spec.schema import fields
+
+    if section not in SECTIONS:
+        _fail(UsageError(f"'{section}' is not a section with kinds; give one of "
+                         f"{', '.join(SECTIONS)}"))
+    registry = SECTIONS[section]
+    if kind is None:
+        for name, cls in registry.items():
+            typer.echo(f"{name:<26} {getattr(cls, 'title', '')}")
+        return
+    if kind not in registry:
+        import difflib
+
+        near = difflib.get_close_matches(kind, list(registry), n=1)
+        _fail(UsageError(f"no {section} kind '{kind}'" + (f" (did you mean '{near[0]}'?)"
+                                                          if near else "")
+                         + f"; allowed: {', '.join(registry)}"))
+    cls = registry.get(kind)
+    rows = fields(cls.Spec)
+    if as_json:
+        typer.echo(json.dumps(rows, indent=2, default=str))
+        return
+    typer.echo(f"{section} {kind}: {getattr(cls, 'title', '')}")
+    if getattr(cls, "equation", ""):
+        typer.echo(f"  {cls.equation}")
+    width = max(len(r["field"]) for r in rows) if rows else 10
+    for r in rows:
+        default = "" if r["default"] in (None, "(computed)") else f" = {r['default']}"
+        typer.echo(f"  {r['field']:<{width}}  {r['type']}{default}")
+        if r["description"]:
+            typer.echo(f"  {'':<{width}}    {r['description']}")
+
+
+@app.command()
+def schema(out: Annotated[Path | None, typer.Option(
+               "--out", help="write the schema to this file (default: print it)")] = None):
+    """The JSON Schema of a spec (every registered kind), for editors that complete and
+    check YAML: put `# yaml-language-server: $schema=ilcbench.schema.json` at the top of a
+    spec.
+
+    Example: ilcbench schema --out ilcbench.schema.json
+    """
+    from .spec.schema import json_schema
+
+    text = json.dumps(json_schema(), indent=1)
+    if out is None:
+        typer.echo(text)
+        return
+    try:
+        out.write_text(text + "\n", encoding="utf-8")
+    except OSError as exc:
+        from .errors import UsageError
+
+        _fail(UsageError(f"--out {out}: {exc.strerror or exc}"))
+    typer.echo(f"schema: {out}")
 
 
 @app.command()

@@ -40,3 +40,37 @@ def test_an_unstable_open_loop_and_a_run_that_ends_worse_are_said(tmp_path):
     assert any("open-loop unstable" in w for w in res.warnings)
     assert res.summary["ended_worse"]
     assert any("ended worse than it started" in w for w in res.warnings)
+
+
+def test_json_schema_validates_every_shipped_config_and_rejects_misspellings(tmp_path):
+    import json
+
+    import jsonschema
+    import yaml
+    from conftest import cli, config
+
+    out = cli("schema", "--out", str(tmp_path / "s.json"))
+    assert out.returncode == 0
+    schema = json.loads((tmp_path / "s.json").read_text())
+    validator = jsonschema.Draft202012Validator(schema)
+    for path in sorted(config("x").parent.glob("*.yaml")):
+        spec = yaml.safe_load(path.read_text())
+        assert not list(validator.iter_errors(spec)), path
+    bad = yaml.safe_load(config("servo_two_mass").read_text())
+    bad["law"]["lookahaed"] = 3
+    assert not validator.is_valid(bad)
+    bad = yaml.safe_load(config("servo_two_mass").read_text())
+    bad["law"]["kind"] = "no_such_law"
+    assert not validator.is_valid(bad)
+
+
+def test_list_a_kind_shows_its_fields():
+    from conftest import cli
+
+    out = cli("list", "law", "q_filtered")
+    assert out.returncode == 0
+    for field in ("lookahead", "filter.ends", "filter.s.num", "saturation"):
+        assert field in out.stdout
+    assert "Butterworth cut-off frequency [Hz]" in out.stdout
+    wrong = cli("list", "law", "q_filterd")
+    assert wrong.returncode == 2 and "did you mean 'q_filtered'" in wrong.stderr
