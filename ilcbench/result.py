@@ -126,7 +126,9 @@ class Result:
         ``error`` (error over time); a matplotlib Figure."""
         from .figures import plots
 
-        return plots.FIGURES[kind](self)
+        fig = plots.FIGURES[kind](self)
+        fig.set_layout_engine("constrained")     # every label kept, at any saved size
+        return fig
 
     # --- from disk ---------------------------------------------------------------------------
     @classmethod

@@ -16,6 +16,19 @@ SINGLE = {"left": 0.14, "right": 0.97, "bottom": 0.14, "top": 0.91}
 PANELS = {"left": 0.15, "right": 0.97, "bottom": 0.09, "top": 0.93, "hspace": 0.12}
 COLORS = {"reference": "black", "first": "#1f77b4", "last": "#d62728", "max": "#d62728",
           "rms": "#1f77b4"}
+# a curve family: the colour-blind-safe cycle of matplotlib's tableau-colorblind10 style (up
+# to ten curves), else viridis cut before its yellow end (unreadable on white)
+COLORBLIND = ("#006BA4", "#FF800E", "#ABABAB", "#595959", "#5F9ED1", "#C85200", "#898989",
+              "#A2C8EC", "#FFBC79", "#CFCFCF")
+
+
+def family_color(i: int, n: int):
+    """The colour of curve i of n in a family (sweeps, replicates)."""
+    if n <= len(COLORBLIND):
+        return COLORBLIND[i % len(COLORBLIND)]
+    import matplotlib
+
+    return matplotlib.colormaps["viridis"](0.85 * i / max(1, n - 1))
 
 
 def _plt():
@@ -108,9 +121,8 @@ def overlay(runs: list[tuple[str, dict]], path: Path) -> Path:
     """Convergence curves of several runs (label, metrics columns) on one axis."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 3.8))
-    cmap = plt.get_cmap("tab10")
     for i, (label, m) in enumerate(runs):
-        ax.semilogy(m["iteration"], m["max_error"], "o-", ms=2.5, lw=1.2, color=cmap(i % 10),
+        ax.semilogy(m["iteration"], m["max_error"], "o-", ms=2.5, lw=1.2, color=COLORBLIND[i % 10],
                     label=label)
     ax.set_xlabel("iteration $l$")
     ax.set_ylabel(r"max tracking error $e_l^{\max}$")
@@ -164,12 +176,14 @@ def _save(fig, path: Path | None, margins: dict | None = None):
 
     import matplotlib.pyplot as plt
 
+    if path is None:                 # a notebook's figure: a layout engine keeps every label
+        if margins != "keep":        # on it, whatever size it is saved at
+            fig.set_layout_engine("constrained")
+        return fig
     if margins is None:
         fig.tight_layout()
     elif margins != "keep":          # "keep": the figure set its own margins
         fig.subplots_adjust(**margins)
-    if path is None:
-        return fig
     path = Path(path)
     tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
     try:            # renamed into place: an interrupted figure leaves no half a PNG
@@ -385,7 +399,6 @@ def replicate_curves(sweep, keys, path: Path, title: str, axis: str) -> Path:
 
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 3.8))
-    cmap = plt.get_cmap("viridis")
     results = sweep.results
     groups = results.groupby(keys, sort=False) if keys else [((), results)]
     groups = list(groups)
@@ -394,7 +407,7 @@ def replicate_curves(sweep, keys, path: Path, title: str, axis: str) -> Path:
         if not curves:
             continue
         b = bands(curves)
-        color = cmap(i / max(1, len(groups) - 1))
+        color = family_color(i, len(groups))
         label = ", ".join(f"{k.split('.')[-1]}={v}" for k, v in zip(
             keys, value if isinstance(value, tuple) else (value,), strict=False)) or "all"
         ax.fill_between(b["iteration"], b["q05"], b["q95"], color=color, alpha=0.25, lw=0)
@@ -415,7 +428,6 @@ def _label(row, keys) -> str:
 def sweep_curves(sweep, keys, path: Path, title: str = "") -> Path:
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 3.8))
-    cmap = plt.get_cmap("viridis")
     results = sweep.results
     n = max(1, len(results) - 1)
     for i, row in results.iterrows():
@@ -423,7 +435,7 @@ def sweep_curves(sweep, keys, path: Path, title: str = "") -> Path:
         if m is None:
             continue
         style = "-" if row.get("monotone") in (True, "True") else "--"
-        ax.semilogy(m["iteration"], m["max_error"], style, lw=1.2, color=cmap(i / n),
+        ax.semilogy(m["iteration"], m["max_error"], style, lw=1.2, color=family_color(i, n + 1),
                     label=_label(row, keys),
                     **({"marker": "o", "ms": 2.5} if len(results) <= LEGEND_LIMIT else {}))
     ax.set_xlabel("iteration $l$")
@@ -433,10 +445,13 @@ def sweep_curves(sweep, keys, path: Path, title: str = "") -> Path:
         ax.legend(fontsize=7, ncol=2 if len(results) > 6 else 1)
         return _save(fig, path)
     # many curves: a legend would cover the axes (and take most of the drawing time)
+    import matplotlib
+    import numpy as np
     from matplotlib.cm import ScalarMappable
-    from matplotlib.colors import Normalize
+    from matplotlib.colors import ListedColormap, Normalize
 
-    bar = fig.colorbar(ScalarMappable(Normalize(0, n), cmap), ax=ax)
+    cut = ListedColormap(matplotlib.colormaps["viridis"](np.linspace(0, 0.85, 256)))
+    bar = fig.colorbar(ScalarMappable(Normalize(0, n), cut), ax=ax)
     bar.set_label("combination (index in results.csv)")
     return _save(fig, path, {"left": 0.12, "right": 0.98, "bottom": 0.13, "top": 0.91})
 
