@@ -231,6 +231,21 @@ def _sweep_table(rows: list[dict], keys: list[str]) -> str:
     return "\n".join(lines)
 
 
+def _replicates_table(rows: list[dict], keys: list[str]) -> str:
+    """Per combination: its runs, e_final's median and 5-95 % range, the monotone share."""
+    keys = [k for k in keys if k != "replicate"]
+    labels = [", ".join(f"{k.split('.')[-1]}={r[k]}" for k in keys) or "all" for r in rows]
+    width = min(max([30, *map(len, labels)]), 60)
+    lines = [f"{'combination':<{width}} {'runs':>4} {'e_final median':>15} "
+             f"{'5 %':>10} {'95 %':>10} monotone"]
+    for r, label in zip(rows, labels, strict=True):
+        label = label if len(label) <= width else label[:width - 1] + "…"
+        lines.append(f"{label:<{width}} {int(r['runs']):>4} {r['e_final_median']:>15.3e} "
+                     f"{r['e_final_q05']:>10.3e} {r['e_final_q95']:>10.3e} "
+                     f"{r['monotone_fraction']:.0%}")
+    return "\n".join(lines)
+
+
 @app.command()
 def sweep(spec: ResumableSpecArg = None,
           assignments: Annotated[list[str] | None, typer.Argument(
@@ -313,8 +328,13 @@ def sweep(spec: ResumableSpecArg = None,
         if figures is not None:
             figures.close()
     _warn(result.warnings)
-    rows = result.rows
-    typer.echo(_sweep_table(rows, result.keys))
+    spread = Path(result.path) / "replicates.csv"
+    if spread.exists():            # one row per combination: the spread of its replicates
+        from .campaign.results import read_table
+
+        typer.echo(_replicates_table(read_table(spread).to_dict("records"), result.keys))
+    else:
+        typer.echo(_sweep_table(result.rows, result.keys))
     typer.echo(f"sweep directory: {result.path} ({len(result)} runs, {result.failed} failed)")
     raise typer.Exit(result.exit_code)
 

@@ -74,3 +74,16 @@ def test_list_a_kind_shows_its_fields():
     assert "Butterworth cut-off frequency [Hz]" in out.stdout
     wrong = cli("list", "law", "q_filterd")
     assert wrong.returncode == 2 and "did you mean 'q_filtered'" in wrong.stderr
+
+
+def test_a_replicated_sweep_prints_one_row_per_combination(tmp_path):
+    from conftest import cli, config
+
+    out = cli("sweep", str(config("wang_anticipatory_noisy")),
+              "noise.output.bound=[5e-4,5e-3],[1e-3,1e-2]", "--replicates", "3", "--set",
+              "iterations=2", "--workers", "1", "--out", str(tmp_path / "rep"))
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    assert "e_final median" in lines[0]
+    assert [ln.split()[0] for ln in lines[1:3]] == ["bound=[0.0005,", "bound=[0.001,"]
+    assert "'5e-4'" not in out.stdout and lines[3].startswith("sweep directory")
