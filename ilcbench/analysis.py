@@ -239,6 +239,17 @@ def inertia_condition(exp, **_) -> Condition:
                             "section 4)", details=details)
 
 
+ERROR_ITERATION = ("lifted ||(1 - gamma) I - P Q||", "e_{i+1} = (I - PQ) e_i")
+INPUT_ITERATION = ("lifted ||M - K P|| (input iteration)", "u_{i+1} = (M - K P) u_i + K y_d")
+
+
+def frequency_details(freq: dict) -> dict:
+    """The frequency test as a condition's details: its numbers, and its curve apart (what
+    meta.json leaves out)."""
+    return {"frequency": {k: v for k, v in freq.items() if k != "curve"},
+            "frequency_curve": freq["curve"]}
+
+
 def lifted_condition(exp, max_size: int = 3000) -> Condition:
     """The lifted iteration of a linear plant and a law linear in (u, e), evaluated exactly.
 
@@ -251,7 +262,7 @@ def lifted_condition(exp, max_size: int = 3000) -> Condition:
     sup |Q (1 - L G)| < 1 is added (:func:`frequency_test`)."""
     plant, law = exp.plant, exp.law
     N, h = exp.engine.N, exp.engine.h
-    name, equation = "lifted ||(1 - gamma) I - P Q||", "e_{i+1} = (I - PQ) e_i"
+    name, equation = ERROR_ITERATION
     if not law.lifted:
         return Condition.not_applicable("the lifted check covers laws linear in the error "
                                         "samples (not rate-based laws)", name, equation)
@@ -275,9 +286,9 @@ def lifted_condition(exp, max_size: int = 3000) -> Condition:
             E = (M @ R - K @ P)[:n]
         else:
             E = M - K @ np.hstack([P, np.zeros((P.shape[0], nu))])   # u_N reaches no output
-        name, equation = "lifted ||M - K P|| (input iteration)", "u_{i+1} = (M - K P) u_i + K y_d"
+        name, equation = INPUT_ITERATION
         space = "input"
-    d = lifted_relative_degree(P, plant.ny, plant.nu)
+    d = lifted_relative_degree(P, plant.ny, plant.nu) or 1
     E, unreachable = reachable(E, d, space, N, plant.ny, plant.nu)
     rho = float(np.max(np.abs(np.linalg.eigvals(E))))
     norm = float(np.linalg.norm(E, 2))
@@ -297,8 +308,7 @@ def lifted_condition(exp, max_size: int = 3000) -> Condition:
         reason += "; " + unreachable
     freq = frequency_test(exp)
     if freq is not None:
-        details["frequency"] = {k: v for k, v in freq.items() if k != "curve"}
-        details["frequency_curve"] = freq["curve"]
+        details |= frequency_details(freq)
         reason += "; " + freq["summary"]
     note = law.lifted_note()            # a law's own bound (the gradient law's beta)
     if note is not None:
@@ -309,12 +319,14 @@ def lifted_condition(exp, max_size: int = 3000) -> Condition:
                      details=details)
 
 
-def lifted_relative_degree(P: np.ndarray, ny: int, nu: int) -> int:
-    """d: the first output sample y_d that u_0 reaches (P's first non-zero block row)."""
-    first = np.abs(P[:, :nu]).reshape(-1, ny, nu).max(axis=(1, 2))
-    scale = first.max()
-    hit = np.nonzero(first > 1e-12 * scale)[0] if scale > 0 else []
-    return int(hit[0]) + 1 if len(hit) else 1
+def lifted_relative_degree(P: np.ndarray, ny: int, nu: int) -> int | None:
+    """d: the first output sample y_d whose block of P's first block column has full column
+    rank (the first Markov parameter that is not singular); None if there is none."""
+    scale = np.abs(P).max() or 1.0
+    for k in range(P.shape[0] // ny):
+        if np.linalg.matrix_rank(P[k * ny:(k + 1) * ny, :nu], 1e-12 * scale) == nu:
+            return k + 1
+    return None
 
 
 def reachable(E: np.ndarray, d: int, space: str, N: int, ny: int, nu: int):
@@ -364,9 +376,7 @@ def structured_condition(exp, max_size: int) -> Condition:
                   f"most this supremum" + ("" if freq["holds"] else ", so it fails to bound "
                                            "it: no verdict without the lifted norm"))
         return Condition(name=name, equation=equation, verdict=verdict, value=freq["sup"],
-                         reason=reason, details={"frequency": {
-                             k: v for k, v in freq.items() if k != "curve"},
-                             "frequency_curve": freq["curve"]})
+                         reason=reason, details=frequency_details(freq))
     A, B, C, _ = plant.discrete(h, "true")
     P = Model(A, B, C, N)
     nu, ny = plant.nu, plant.ny
@@ -376,12 +386,12 @@ def structured_condition(exp, max_size: int) -> Condition:
         n, space = N * ny, "error"
         mv = lambda v: (1 - gamma) * v - apply(P, K(v).reshape(N, nu)).ravel()    # noqa: E731
         rmv = lambda v: (1 - gamma) * v - Kt(adjoint(P, v.reshape(N, ny)).ravel())  # noqa: E731
-        name, equation = "lifted ||(1 - gamma) I - P Q||", "e_{i+1} = (I - PQ) e_i"
+        name, equation = ERROR_ITERATION
     else:                       # u+ = (M - K P) u
         n, space = N * nu, "input"
         mv = lambda u: M(u) - K(apply(P, u.reshape(N, nu)).ravel())               # noqa: E731
         rmv = lambda u: Mt(u) - adjoint(P, Kt(u).reshape(N, ny)).ravel()         # noqa: E731
-        name, equation = "lifted ||M - K P|| (input iteration)", "u_{i+1} = (M - K P) u_i + K y_d"
+        name, equation = INPUT_ITERATION
     from .lifted import relative_degree
 
     d = relative_degree(P)
@@ -431,8 +441,7 @@ def structured_condition(exp, max_size: int) -> Condition:
     if d > 1:
         reason += (f"; relative degree {d}: evaluated on the samples the input reaches")
     if freq is not None:
-        details["frequency"] = {k: v for k, v in freq.items() if k != "curve"}
-        details["frequency_curve"] = freq["curve"]
+        details |= frequency_details(freq)
         reason += "; " + freq["summary"]
     return Condition(name=name, equation=equation, verdict=verdict, value=norm, reason=reason,
                      details=details)
@@ -594,23 +603,31 @@ def lifted_iteration(law, plant, N: int, h: float, t,
     return M, K
 
 
+def law_frequency_terms(exp, points: int = 1024):
+    """(w, Q, L) of the law as designed on exp's model, at ``points`` frequencies up to
+    Nyquist, the spec's learning filter included; None where there is no such form (MIMO or
+    nonlinear plants, laws without ``frequency``)."""
+    plant, law, h = exp.plant, exp.law, exp.engine.h
+    if not plant.linear or plant.ny != 1 or plant.nu != 1:
+        return None
+    w = np.linspace(0.0, np.pi / h, points + 1)[1:]
+    terms = law.frequency(plant.frequency_response(w, h, "model")[:, 0, 0], w)
+    if terms is None:
+        return None
+    Q, L = terms
+    return w, Q * law.Q.response(w), L       # the spec's learning filter, on any law
+
+
 def frequency_test(exp, points: int = 1024) -> dict | None:
     """sup_w |Q(e^{jwh}) (1 - L(e^{jwh}) G(e^{jwh}))| < 1 on a SISO linear plant, with the
     band where it fails: the learning transient's cause (Bristow et al. 2006, sec. 3). L and Q
     come from the law (``law.frequency`` evaluated on the model's response), G is the plant
     simulated. None where it does not apply."""
-    plant, law = exp.plant, exp.law
-    if not plant.linear or plant.ny != 1 or plant.nu != 1:
-        return None
-    h = exp.engine.h
-    w = np.linspace(0.0, np.pi / h, points + 1)[1:]
-    G = plant.frequency_response(w, h, "true")[:, 0, 0]
-    Gm = plant.frequency_response(w, h, "model")[:, 0, 0]
-    terms = law.frequency(Gm, w)
+    terms = law_frequency_terms(exp, points)
     if terms is None:
         return None
-    Q, L = terms
-    Q = Q * law.Q.response(w)           # the spec's learning filter, on any law
+    w, Q, L = terms
+    G = exp.plant.frequency_response(w, exp.engine.h, "true")[:, 0, 0]
     value = np.abs(Q * (1.0 - L * G))
     f = w / (2 * np.pi)
     sup, i = float(value.max()), int(value.argmax())
@@ -629,17 +646,13 @@ def robust_frequency(exp, variants: dict, points: int = 1024) -> dict | None:
     nominal plant: sup_w |Q (1 - L G_i)| < 1 for every i (IterativeLearningControl2.jl's
     ``ilc_theorem``: |1 - L G_i| below |Q^-1|). ``variants``: label -> experiment. None where
     the frequency test does not apply (MIMO or nonlinear plants, laws without (Q, L))."""
-    plant, law, h = exp.plant, exp.law, exp.engine.h
-    if not plant.linear or plant.ny != 1 or plant.nu != 1:
-        return None
-    w = np.linspace(0.0, np.pi / h, points + 1)[1:]
-    Gm = plant.frequency_response(w, h, "model")[:, 0, 0]
-    terms = law.frequency(Gm, w)
+    plant, h = exp.plant, exp.engine.h
+    terms = law_frequency_terms(exp, points)
     if terms is None:
         return None
-    Q, L = terms
-    Q = Q * law.Q.response(w)
-    plants = {"model": Gm, "actual": plant.frequency_response(w, h, "true")[:, 0, 0]}
+    w, Q, L = terms
+    plants = {"model": plant.frequency_response(w, h, "model")[:, 0, 0],
+              "actual": plant.frequency_response(w, h, "true")[:, 0, 0]}
     for label, v in variants.items():
         if not v.plant.linear or v.plant.ny != 1 or v.plant.nu != 1 or v.engine.h != h:
             raise ValueError(f"variant {label}: a SISO linear plant at h = {h:g} is needed")

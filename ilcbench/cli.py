@@ -210,21 +210,28 @@ def run(spec: SpecArg, overrides: OverridesArg = None,
     raise typer.Exit(result.exit_code)
 
 
+def _combination_labels(rows: list[dict], keys: list[str]) -> tuple[list[str], int]:
+    """Each row's "key=value, ..." label (a float to 6 digits) cut to a column of 30-60
+    characters with an ellipsis, and the column's width."""
+    def value(v):
+        return format(v, ".6g") if isinstance(v, float) else str(v)
+
+    labels = [", ".join(f"{k.split('.')[-1]}={value(r[k])}" for k in keys) or "all"
+              for r in rows]
+    width = min(max([30, *map(len, labels)]), 60)
+    return [t if len(t) <= width else t[:width - 1] + "…" for t in labels], width
+
+
 def _sweep_table(rows: list[dict], keys: list[str]) -> str:
     """The combinations with their results; a swept float to 6 digits (results.csv has it
     exactly), a label too long for the column cut with an ellipsis, never mid-number."""
     def num(v, fmt="10.3e"):
         return format(v, fmt) if isinstance(v, float) and v == v else "-".rjust(10)
 
-    def value(v):
-        return format(v, ".6g") if isinstance(v, float) else str(v)
-
-    labels = [", ".join(f"{k.split('.')[-1]}={value(r[k])}" for k in keys) for r in rows]
-    width = min(max([30, *map(len, labels)]), 60)
+    labels, width = _combination_labels(rows, keys)
     lines = [f"{'combination':<{width}} {'status':<10} {'e0':>10} {'e_final':>10} "
              f"{'peak/e0':>10} monotone"]
     for r, label in zip(rows, labels, strict=True):
-        label = label if len(label) <= width else label[:width - 1] + "…"
         lines.append(f"{label:<{width}} {r['status']:<10} {num(r.get('e0'))} "
                      f"{num(r.get('e_final'))} {num(r.get('peak_ratio'), '10.3f')} "
                      f"{r.get('monotone')}")
@@ -233,13 +240,10 @@ def _sweep_table(rows: list[dict], keys: list[str]) -> str:
 
 def _replicates_table(rows: list[dict], keys: list[str]) -> str:
     """Per combination: its runs, e_final's median and 5-95 % range, the monotone share."""
-    keys = [k for k in keys if k != "replicate"]
-    labels = [", ".join(f"{k.split('.')[-1]}={r[k]}" for k in keys) or "all" for r in rows]
-    width = min(max([30, *map(len, labels)]), 60)
+    labels, width = _combination_labels(rows, [k for k in keys if k != "replicate"])
     lines = [f"{'combination':<{width}} {'runs':>4} {'e_final median':>15} "
              f"{'5 %':>10} {'95 %':>10} monotone"]
     for r, label in zip(rows, labels, strict=True):
-        label = label if len(label) <= width else label[:width - 1] + "…"
         lines.append(f"{label:<{width}} {int(r['runs']):>4} {r['e_final_median']:>15.3e} "
                      f"{r['e_final_q05']:>10.3e} {r['e_final_q95']:>10.3e} "
                      f"{r['monotone_fraction']:.0%}")

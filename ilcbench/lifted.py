@@ -107,7 +107,7 @@ class NormOptimal:
     v_t = C'W e_t + A'(v_{t+1} - S_{t+1} B f_t); forwards from z_0 = 0: du_t = K_t z_t + f_t."""
 
     def __init__(self, model: Model, w: float, r: float, s: float):
-        self.model, self.w, self.r, self.s = model, w, r, s
+        self.model, self.w, self.s = model, w, s
         self.K, self.SB, self.G = _riccati(*model.arrays, model.N, w, r + s)
 
     def solve(self, e: np.ndarray, u: np.ndarray) -> np.ndarray:

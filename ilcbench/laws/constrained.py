@@ -33,7 +33,7 @@ from pydantic import Field, model_validator
 from ..errors import Invalid
 from ..spec.model import LawSpec, StrictModel
 from .base import LAWS
-from .modern import ModelLaw, Weights
+from .modern import ModelLaw, NormOptimal, Weights
 
 Bound = float | list[float]
 
@@ -117,12 +117,19 @@ class Constrained(ModelLaw):
         self._qp = None
         self._relaxed = False
         self._free = None               # the unconstrained update's factor, for the analysis
+        self._cost = None
         self.bounded = any(x is not None for x in (self.input_bounds, self.rate_bounds,
                                                    self.output_bounds))
 
     # --- the QP ---------------------------------------------------------------------------
     def _terms(self):
-        """(H, G) with cost v' H v / 2 + v' q, q = G_u u + G_e e (per formulation)."""
+        """(H, G_u, G_e) with cost v' H v / 2 + v' q, q = G_u u + G_e e (per formulation);
+        made once (P'P is an N^3 product) for the QP and the unconstrained update alike."""
+        if self._cost is None:
+            self._cost = self._make_terms()
+        return self._cost
+
+    def _make_terms(self):
         w, P = self.spec.weights, self.P
         n = P.shape[1]
         eye = np.eye(n)
@@ -249,14 +256,11 @@ class Constrained(ModelLaw):
 
     def frequency(self, G, w):
         W = self.spec.weights
-        g2 = np.abs(G) ** 2
         if self.spec.formulation == "il2":     # u+ = M u + K e, M = 1 - (a/2) R / Wg
-            a, Wg = self.spec.step, W.error * g2 + W.input
+            a, Wg = self.spec.step, W.error * np.abs(G) ** 2 + W.input
             M = 1 - 0.5 * a * W.input / Wg
             return M, 0.5 * a * W.error * np.conj(G) / Wg / M
-        denom = W.error * g2 + W.change + W.input
-        return (W.error * g2 + W.change) / denom, W.error * np.conj(G) / \
-            (W.error * g2 + W.change)
+        return NormOptimal.frequency(self, G, w)      # the same optimum, unconstrained
 
     def lifted_note(self):
         if not self.bounded:

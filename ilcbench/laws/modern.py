@@ -445,14 +445,10 @@ class InverseModel(ModelLaw):
                 raise Invalid.at("kind", "the model's Markov parameters are all singular") \
                     from None
         if self._d is None:
-            ny, nu = self.plant.ny, self.plant.nu
-            first = self.P[:, :nu]
-            scale = np.abs(self.P).max() or 1.0
-            for k in range(self.N):
-                if np.linalg.matrix_rank(first[k * ny:(k + 1) * ny], 1e-12 * scale) == nu:
-                    self._d = k + 1
-                    break
-            else:
+            from ..analysis import lifted_relative_degree
+
+            self._d = lifted_relative_degree(self.P, self.plant.ny, self.plant.nu)
+            if self._d is None:
                 raise Invalid.at("kind", "the model's Markov parameters are all singular")
         return self._d
 
