@@ -213,6 +213,8 @@ class Constrained(ModelLaw):
         self._qp.update(q=q, l=lo, u=hi)
         res = self._qp.solve(raise_error=False)
         status = osqp.SolverStatus(res.info.status_val)
+        if status == osqp.SolverStatus.OSQP_SIGINT:    # OSQP caught Ctrl-C: the run's own
+            raise KeyboardInterrupt                     # interrupt, not a failed QP
         if status in (osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE,
                       osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE):
             raise Infeasible("the constraints admit no next input (OSQP: primal infeasible); "
