@@ -130,6 +130,29 @@ class Result:
         fig.set_layout_engine("constrained")     # every label kept, at any saved size
         return fig
 
+    def to_xarray(self):
+        """The stored trajectories as an ``xarray.Dataset`` (dimensions ``iteration``,
+        ``time``, ``output_channel``/``input_channel``/``state_channel``, see
+        :meth:`Trajectories.to_xarray`) with each stored iteration's metrics (``max_error``,
+        ``rms_error``, ...) beside them and the run's status and summary as attributes. Needs
+        xarray (``pip install xarray``); the full metrics table is :attr:`metrics`."""
+        trials = self.trials
+        if trials is None:
+            raise ValueError("this result has no trajectories (no trials.h5)")
+        ds = trials.to_xarray()
+        rows = {int(i): k for k, i in enumerate(self.columns.get("iteration", []))}
+        at = [rows.get(i) for i in trials.iterations]
+        for name, values in self.columns.items():
+            if name != "iteration":
+                values = np.asarray(values, float)
+                ds[name] = "iteration", np.array([values[k] if k is not None else np.nan
+                                                  for k in at])
+        spec = self.spec_dict if self.spec is not None else {}
+        ds.attrs.update({"name": str(spec.get("name", "")), "status": self.status} | {
+            k: v for k, v in (self.summary or {}).items()
+            if isinstance(v, (int, float, str)) and not isinstance(v, bool)})
+        return ds
+
     # --- from disk ---------------------------------------------------------------------------
     @classmethod
     def from_dir(cls, path: str | Path) -> Result:

@@ -191,6 +191,13 @@ def test_kill_9_leaves_files_every_reader_opens(tmp_path):
     assert res.status == "killed"
     assert res.trials["e"].shape[0] >= len(res.max_errors) >= 4  # ilcbench repairs if needed
     assert_nothing_lost(out, 4)                                   # and then plain h5py opens
+    xr = pytest.importorskip("xarray")
+    pytest.importorskip("h5netcdf")
+    with xr.open_datatree(out / "trials.h5", engine="h5netcdf") as tree:   # and xarray
+        e = tree["iterations"].to_dataset(inherit=True)["e"]
+        assert e.dims == ("iteration", "time", "output_channel")
+        assert list(e["iteration"].values) == res.trials.iterations
+        np.testing.assert_array_equal(e.values, res.trials["e"])
     report = cli("report", out, "--out", tmp_path / "rep")
     assert report.returncode == 0, report.stderr
     assert "Status <b>killed</b>" in (tmp_path / "rep" / "report.html").read_text()

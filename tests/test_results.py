@@ -113,9 +113,10 @@ def test_shipped_readme_quickstart_in_python():
                                   "'y']"]
 
 
-@pytest.mark.parametrize("version", [1, 2])
+@pytest.mark.parametrize("version", [1, 2, 3])
 def test_run_directories_of_every_older_schema_are_read(version, tmp_path):
-    """tests/data/schemaN was written by the code of schema N (commits aed4216 and f9fff4f):
+    """tests/data/schemaN was written by the code of schema N (commits aed4216, f9fff4f and
+    5be40d0):
     read back, reported, its trajectories and metrics consistent."""
     import numpy as np
 
@@ -153,3 +154,53 @@ def test_a_newer_schema_is_refused_with_a_clear_message(tmp_path):
         f.attrs["schema_version"] = 7
     with pytest.raises(EnvironmentFailure, match="trials.h5: written with run-directory schema 7"):
         _ = api.load_result(run).trials
+
+
+def _check_named(ds, iterations, channels):
+    """A trajectories dataset with every axis named and labelled."""
+    assert ds["y"].dims == ("iteration", "time", "output_channel")
+    assert ds["u"].dims == ds["u_fb"].dims == ("iteration", "time", "input_channel")
+    assert ds["x"].dims[:2] == ("iteration", "time") and ds["x"].dims[2] == "state_channel"
+    assert list(ds["iteration"].values) == iterations
+    assert list(ds["output_channel"].values) == channels
+
+
+def test_trials_h5_opens_in_xarray_with_named_dimensions(tmp_path):
+    """trials.h5's dimension scales: xarray (h5netcdf) reads iteration, time and channel
+    names with no ilcbench code, and Result.to_xarray() gives the same arrays."""
+    xr = pytest.importorskip("xarray")
+    pytest.importorskip("h5netcdf")
+    out = tmp_path / "r"
+    proc = cli("run", config("servo_two_mass"), "iterations=7", "storage.trajectories=every",
+               "storage.every=3", "--out", out, "--no-plots", "-q")
+    assert proc.returncode == 0, proc.stderr
+    tree = xr.open_datatree(out / "trials.h5", engine="h5netcdf")
+    plain = tree["iterations"].to_dataset(inherit=True)
+    _check_named(plain, [0, 3, 6, 7], ["load angle"])
+    assert plain["time"].attrs["units"] == "s" and plain.sizes["time"] == 501
+    assert plain["time"].dtype == np.float64                 # seconds, not decoded as dates
+    assert tree["reference"].dims == ("time", "output_channel")
+    mine = api.load_result(out).to_xarray()
+    _check_named(mine, [0, 3, 6, 7], ["load angle"])
+    for name in ("u", "u_fb", "y", "e", "x"):
+        np.testing.assert_array_equal(plain[name].values, mine[name].values)
+    assert list(mine["input_unit"].values) == ["N m"]
+    assert list(mine["output_unit"].values) == ["rad"]
+    metrics = api.load_result(out).metrics.set_index("iteration")
+    np.testing.assert_array_equal(mine["max_error"].values,
+                                  metrics.loc[[0, 3, 6, 7], "max_error"].values)
+    assert mine.attrs["status"] == "completed"
+    tree.close()
+
+
+def test_a_result_in_memory_converts_to_xarray():
+    pytest.importorskip("xarray")
+    res = ilcbench.simulate(config("wang_discrete"), ["iterations=3"])
+    ds = res.to_xarray()
+    _check_named(ds, [0, 1, 2, 3], list(res.trials.info["output_channels"]))
+    np.testing.assert_array_equal(ds["e"].values, res.trials["e"])
+    assert ds["max_error"].values[-1] == res.summary["e_final"]
+    none = ilcbench.simulate(config("wang_discrete"), ["iterations=1",
+                                                       "storage.trajectories=none"])
+    empty = none.to_xarray()          # no trajectories kept: the grid and the reference
+    assert empty.sizes["iteration"] == 0 and empty["reference"].shape == res.trials.reference.shape

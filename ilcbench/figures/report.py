@@ -70,18 +70,30 @@ def _brief(spec: dict) -> list[list]:
     noise = spec.get("noise") or {}
     noisy = [f"{k} {v['bound']}" for k, v in noise.items()
              if v and any(b > 0 for b in np.atleast_1d(v.get("bound") or 0))]
-    plant = spec["plant"]
+    grid = spec["grid"]
+    h, N = grid.get("h"), grid.get("N")
+    h, N = (h, N or round(grid["T"] / h)) if h else (grid["T"] / N if N else None, N)
     return [
-        ["plant", f"{plant['kind']} (actual: {plant.get('actual')}, model: {plant.get('model')})"],
+        ["plant", _plant(spec["plant"])],
         ["reference", spec["reference"]["kind"]],
-        ["grid", f"T = {spec['grid']['T']:g} s, h = {spec['grid'].get('h') or '-'}, "
-                 f"N = {spec['grid'].get('N') or '-'}"],
+        ["grid", f"T = {grid['T']:g} s, h = {_fmt(h)} s, N = {_fmt(N)} samples"],
         ["law", f"{law['kind']}: " + ", ".join(f"{k} = {v}" for k, v in gains.items())
          + (f", delta = {law['delta']}" if law.get("delta") else "")
          + (f", saturation = {law['saturation']}" if law.get("saturation") else "")],
         ["feedback", fb["kind"] + "".join(f", {k} = {v}" for k, v in fb.items() if k != "kind")],
         ["noise", ", ".join(noisy) or "none"],
         ["iterations", spec["iterations"]], ["seed", spec.get("seed", 0)]]
+
+
+def _plant(plant: dict) -> str:
+    """Which parameters are the plant and which the laws believe: a named set for the
+    papers' plants, model_* matrices or the plant itself for linear ones."""
+    own = [k for k, v in plant.items() if k.startswith("model_") and v is not None]
+    if own:
+        return f"{plant['kind']} (model: {'/'.join(own)})"
+    if plant.get("model"):
+        return f"{plant['kind']} (actual: {plant.get('actual')}, model: {plant['model']})"
+    return f"{plant['kind']} (model: the plant itself)"
 
 
 def _fmt(v) -> str:

@@ -348,9 +348,9 @@ class Session:
                 ds = f[layout.ITERATIONS][name]
                 ds.resize(count + 1, axis=0)
                 ds[count] = np.asarray(value, float).reshape(ds.shape[1:])
-            index = f[layout.STORED]
-            index.resize(count + 1, axis=0)
-            index[count] = k
+            for index in layout.index_datasets(f):
+                index.resize(count + 1, axis=0)
+                index[count] = k
             f.flush()
 
     def _commit(self, ledger: dict) -> None:
@@ -365,7 +365,7 @@ class Session:
 
         count = len(ledger["trials"])
         with h5py.File(self.path / layout.TRIALS, "a", locking=False) as f:
-            for ds in [*f[layout.ITERATIONS].values(), f[layout.STORED]]:
+            for ds in layout.row_datasets(f):
                 if ds.shape[0] > count:
                     ds.resize(count, axis=0)      # its count is set again in _derive
         keep = {t["log"] for t in ledger["trials"]}

@@ -14,6 +14,10 @@ Schema versions (``schema_version`` in ``meta.json`` and in ``trials.h5``'s root
    run), the datasets' axes and units, raw or gzip-1 chunks, ``probes.csv`` / ``probes.h5``.
 3. ``metrics.csv`` may carry an ``accepted`` column (a machine session: 0 for a trial
    rejected as an outlier), and a session's ``session.json`` and ``notebook.csv``.
+4. ``trials.h5`` carries HDF5 dimension scales: ``/time``, ``/iteration`` (a copy of
+   ``/stored_iterations``) and the channel names ``/input_channel``, ``/output_channel``,
+   ``/state_channel``, attached to every trajectory's axes, so that
+   ``xarray.open_datatree(path, engine="h5netcdf")`` names each dimension.
 
 A reader reads every version up to :data:`SCHEMA_VERSION` (``tests/data/schema1`` and
 ``schema2`` are directories written by those versions' code) and refuses a newer one with a
@@ -25,7 +29,7 @@ from __future__ import annotations
 from ..errors import EnvironmentFailure
 from ..interrupts import EXIT_CODES
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 
 # --- a run directory ------------------------------------------------------------------------
 SPEC = "spec.yaml"              # the resolved spec: `ilcbench run DIR/spec.yaml` reruns it
@@ -45,6 +49,21 @@ ITERATIONS = "iterations"               # the group of trajectories, each (K, N+
 STORED = "stored_iterations"            # (K,) the iteration number of each stored row
 TRAJECTORIES = ("u", "u_fb", "y", "e", "x")
 AXES = ("iteration", "sample", "channel")
+# HDF5 dimension scales (schema 4), so that netCDF readers (xarray with h5netcdf) name every
+# axis: a dimension takes its scale's dataset name, hence a scale per channel set.
+ITERATION = "iteration"                 # (K,) = STORED, the scale of the trajectories' axis 0
+CHANNELS = {"u": "input_channel", "u_fb": "input_channel", "y": "output_channel",
+            "e": "output_channel", "x": "state_channel", REFERENCE: "output_channel"}
+
+
+def index_datasets(f) -> list:
+    """The datasets of an open trials.h5 holding the stored iterations' numbers."""
+    return [f[name] for name in (STORED, ITERATION) if name in f]
+
+
+def row_datasets(f) -> list:
+    """The datasets of an open trials.h5 that grow by one row per stored iteration."""
+    return [*f[ITERATIONS].values(), *index_datasets(f)]
 
 # --- collections of runs ---------------------------------------------------------------------
 SWEEP = "sweep.yaml"            # a sweep's grid, fixed overrides and how they combine

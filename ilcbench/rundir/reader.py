@@ -37,6 +37,29 @@ class Trajectories:
     def __contains__(self, name: str) -> bool:
         return name in self.data
 
+    def to_xarray(self):
+        """An ``xarray.Dataset`` with named dimensions: ``iteration`` (the stored ones), ``time``
+        [s] and a channel dimension per signal family (``output_channel`` for y, e and the
+        reference, ``input_channel`` for u and u_fb, ``state_channel`` for x), each channel's
+        unit a coordinate beside its name: the names ``trials.h5`` gives its dimension
+        scales, so ``xarray.open_datatree(path, engine="h5netcdf")`` reads the same."""
+        import xarray as xr
+
+        units = self.info.get("units", {})
+        channels = {"output_channel": self.info.get("output_channels", []),
+                    "input_channel": self.info.get("input_channels", []),
+                    "state_channel": self.info.get("state_channels", [])}
+        coords = {"iteration": np.asarray(self.iterations, dtype=np.int64),
+                  "time": ("time", self.time, {"units": "s", "long_name": "time"})}
+        for dim, names in channels.items():
+            names = [str(c) for c in names]
+            coords[dim] = names
+            coords[dim.replace("channel", "unit")] = (dim, [units.get(c, "") for c in names])
+        variables = {layout.REFERENCE: (("time", "output_channel"), self.reference)}
+        for name, values in self.data.items():
+            variables[name] = (("iteration", "time", layout.CHANNELS[name]), values)
+        return xr.Dataset(variables, coords=coords)
+
     @classmethod
     def from_experiment(cls, exp, iterations, data) -> Trajectories:
         return cls(exp.t, exp.yd, list(iterations), data, channel_info(exp))
@@ -150,8 +173,7 @@ def read_trials(path: Path) -> Trajectories:
             REPAIRS.append(f"{path}: left open for writing by a process that is gone; "
                            f"repaired (its write flags cleared)")
     try:
-        f = h5py.File(path, "r", libver="latest", swmr=True) if swmr else \
-            h5py.File(path, "r", locking=False)
+        f = h5py.File(path, "r", libver="latest", swmr=True) if swmr else _open_read(path)
     except OSError as exc:
         raise EnvironmentFailure(f"{path}: damaged ({exc})") from None
     try:
@@ -174,6 +196,20 @@ def read_trials(path: Path) -> Trajectories:
                   info | {"attrs": attrs})
 
 
+def _open_read(path: Path):
+    """The file for reading, without HDF5's file lock (a read-only or network filesystem may
+    refuse it); where this process already holds it open with the lock (xarray's file
+    cache, in a notebook), HDF5 wants the same setting, so it is opened that way."""
+    import h5py
+
+    try:
+        return h5py.File(path, "r", locking=False)
+    except OSError as exc:
+        if "locking flag" not in str(exc):
+            raise
+        return h5py.File(path, "r")
+
+
 def _trim(path: Path) -> None:
     """Datasets extended for an iteration that was not written whole go back to the count
     of whole ones, so that any reader sees exactly the completed iterations."""
@@ -182,8 +218,8 @@ def _trim(path: Path) -> None:
     try:
         with h5py.File(path, "a", libver="latest", locking=False) as f:
             done = int(f.attrs.get("iterations_completed", 0))
-            for ds in [*f[layout.ITERATIONS].values(), f.get(layout.STORED)]:
-                if ds is not None and ds.shape[0] > done:
+            for ds in layout.row_datasets(f):
+                if ds.shape[0] > done:
                     ds.resize(done, axis=0)
     except OSError:
         pass        # the plain reader below says what is wrong

@@ -406,8 +406,14 @@ _IMAGES = Memo(4)            # new trials.h5 files by content (see TrialWriter._
 IMAGE_CACHE_BYTES = 4_000_000        # larger grids build their file each time (cheap beside)
 
 
+def _attach(ds, *scales) -> None:
+    for axis, scale in enumerate(scales):
+        ds.dims[axis].attach_scale(scale)
+
+
 class TrialWriter:
-    """/time, /reference and /iterations/{u,u_fb,y,e,x}, one chunk per iteration.
+    """/time, /reference and /iterations/{u,u_fb,y,e,x}, one chunk per iteration, with
+    dimension scales on every axis (:data:`~ilcbench.rundir.layout.CHANNELS`).
 
     The file is created whole under a temporary name and renamed into place, so it is never
     seen half made. Each iteration's chunks are encoded here (raw doubles, or byte shuffle +
@@ -480,12 +486,12 @@ class TrialWriter:
         n = len(time)
         with h5py.File(f"trials-{id(self)}", "w", driver="core", backing_store=False,
                        libver="latest") as f:
-            ds = f.create_dataset("time", data=time)
-            ds.attrs["units"] = "s"
-            ds = f.create_dataset("reference", data=reference)
+            scales = self._scales(f, time, names)
+            ds = f.create_dataset(layout.REFERENCE, data=reference)
             ds.attrs.update(axes=["sample", "channel"], channels=names["y"],
                             units=[units.get(c, "") for c in names["y"]])
-            grp = f.create_group("iterations")
+            _attach(ds, scales[layout.TIME], scales[layout.CHANNELS[layout.REFERENCE]])
+            grp = f.create_group(layout.ITERATIONS)
             for name in self.FIELDS:
                 width = dims[name]
                 filters = {"compression": "gzip", "compression_opts": self.LEVEL,
@@ -495,9 +501,12 @@ class TrialWriter:
                     chunks=(1, n, width), **filters)
                 ds.attrs.update(axes=list(self.AXES), channels=names[name],
                                 units=[units.get(c, "") for c in names[name]])
+                _attach(ds, scales[layout.ITERATION], scales[layout.TIME],
+                        scales[layout.CHANNELS[name]])
             ds = f.create_dataset(layout.STORED, shape=(0,), maxshape=(None,),
                                   dtype="i8", chunks=(1024,))
             ds.attrs["meaning"] = "the iteration number of each stored trajectory"
+            _attach(ds, scales[layout.ITERATION])
             for key, value in attrs.items():
                 f.attrs[key] = value
             f.attrs["schema_version"] = SCHEMA_VERSION
@@ -505,6 +514,26 @@ class TrialWriter:
             f.attrs["storage"] = self.storage.trajectories
             f.flush()
             return f.id.get_file_image()
+
+    @staticmethod
+    def _scales(f, time, names) -> dict:
+        """The dimension scales: time, the stored iterations' numbers, each channel set."""
+        import h5py
+
+        ds = f.create_dataset(layout.TIME, data=time)
+        ds.attrs.update(units="s", long_name="time")
+        scales = {layout.TIME: ds}
+        ds = f.create_dataset(layout.ITERATION, shape=(0,), maxshape=(None,), dtype="i8",
+                              chunks=(1024,))
+        ds.attrs["long_name"] = "iteration (trial) number"
+        scales[layout.ITERATION] = ds
+        for field, scale in layout.CHANNELS.items():
+            if scale not in scales:
+                scales[scale] = f.create_dataset(scale, data=np.array(
+                    names.get(field, names["y"]), dtype=h5py.string_dtype()))
+        for name, ds in scales.items():
+            ds.make_scale(name)
+        return scales
 
     LEVEL = 1        # gzip level: higher levels measured no smaller here, only slower
 
@@ -534,8 +563,9 @@ class TrialWriter:
             ds = datasets[name]
             ds.id.set_extent((k + 1, *ds.shape[1:]))
             ds.id.write_direct_chunk((k, 0, 0), chunks[name])
-        index.id.set_extent((k + 1,))
-        index[k] = i
+        for ds in index:
+            ds.id.set_extent((k + 1,))
+            ds[k] = i
         f.flush()                      # the data whole on disk before it is counted
         f.attrs["iterations_completed"] = k + 1
         f.flush()
@@ -548,7 +578,7 @@ class TrialWriter:
             f = h5py.File(self.path, "a", libver="latest", locking=False)
             f.swmr_mode = True
             self.file = (f, {name: f[layout.ITERATIONS][name] for name in self.FIELDS},
-                         f[layout.STORED])
+                         layout.index_datasets(f))
         return self.file
 
     def close(self) -> None:

@@ -20,6 +20,9 @@ plant:
   h: 0.002
   controller: {num: [0.081, 1.003, 3.0], den: [0.001, 1.0, 0.0]}
   inject: input
+  inputs: [torque]
+  outputs: [load angle]
+  units: {torque: N m, load angle: rad}
 reference:
   kind: expression
   position: ["0.5*(1 - cos(pi*t))"]                # 0 -> 1 rad, at rest at both ends
