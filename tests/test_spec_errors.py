@@ -70,6 +70,34 @@ def test_all_problems_at_once(tmp_path):
     assert fields == ["feedback.kind", "grid.T", "iterations"]
 
 
+@pytest.mark.parametrize("schema_error", [
+    ("iterations: 30", "iterations: x", "iterations"),             # a top-level field
+    ("  saturation: 5.0", "  saturaton: 5.0", "law.saturaton"),    # a section
+    ("kind: none", "kind: nothing", "feedback.kind")])             # a section's kind
+def test_schema_and_plant_problems_come_in_one_pass(tmp_path, schema_error):
+    """A schema error does not hide what the plant says about the other sections: an
+    unknown tracked channel and a wrongly sized noise bound are named in the same pass,
+    every line in the file's order."""
+    old, new, field = schema_error
+    text = GOOD.replace(old, new).replace("iterations: ", "metrics: {channels: [q9]}\n"
+                                          "iterations: ")
+    text = text.replace("noise:", "noise:\n  output: {bound: [0.1, 0.1, 0.1]}", 1) \
+        if "noise:" in text else text + "noise: {output: {bound: [0.1, 0.1, 0.1]}}\n"
+    msgs, _ = problems(tmp_path, text)
+    fields = [m.split(": ")[1] for m in msgs]
+    assert field in fields and "metrics.channels[0]" in fields
+    assert "noise.output.bound" in fields
+    lines = [int(m.split(":")[1]) for m in msgs]
+    assert lines == sorted(lines)
+
+
+def test_a_failed_plant_section_reports_no_guessed_plant_problems(tmp_path):
+    text = GOOD.replace("  actual: standard", "  actual: standard\n  gravty: 1").replace(
+        "iterations: ", "metrics: {channels: [q9]}\niterations: ")
+    msgs, _ = problems(tmp_path, text)
+    assert [m.split(": ")[1] for m in msgs] == ["plant.gravty"]
+
+
 def test_semantic_problems_have_lines(tmp_path):
     text = GOOD.replace("L: [[2.0, 2.0]]", "L: [[2.0, 2.0, 1.0]]").replace(
         "  actual: standard", "  actual: standrd")

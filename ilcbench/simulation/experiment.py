@@ -154,10 +154,26 @@ def _open_loop_warnings(plant, feedback, h: float) -> list[str]:
             f"can hold it only over a short trial (close a loop: feedback or a controller)"]
 
 
-def build(spec: Spec, source: Source) -> Experiment:  # noqa: C901
-    """Bind ``spec`` to objects; raise SpecError with every semantic problem found."""
+def semantic_problems(spec: Spec, source: Source, skip: set[str]) -> list[str]:
+    """The problems :func:`build` finds in a spec whose sections ``skip`` failed to
+    validate (they stand in unvalidated): the checks that do not depend on them, so that
+    one pass names everything wrong."""
+    try:
+        build(spec, source, skip)
+    except SpecError as exc:
+        return exc.problems
+    except Exception:     # noqa: BLE001 - a check that needed a failed section: say nothing
+        pass
+    return []
+
+
+def build(spec: Spec, source: Source, skip: frozenset | set = frozenset()) -> Experiment:  # noqa: C901
+    """Bind ``spec`` to objects; raise SpecError with every semantic problem found. With
+    ``skip`` (sections that failed validation) it only checks, and returns None."""
     problems = _Problems(source)
     warnings: list[str] = []
+    if "plant" in skip:
+        return None
     plant = problems.collect("plant", lambda: SECTIONS["plant"].get(spec.plant.kind)(spec.plant))
     problems.raise_if_any()
     machine = None
@@ -174,14 +190,17 @@ def build(spec: Spec, source: Source) -> Experiment:  # noqa: C901
                      f"limit is {MAX_STEPS}")
         problems.raise_if_any()
 
-    reference = problems.collect("reference", lambda: SECTIONS["reference"].get(
-        spec.reference.kind)(spec.reference, source.base_dir, spec.grid.dt))
+    reference = None if "reference" in skip else problems.collect(
+        "reference", lambda: SECTIONS["reference"].get(spec.reference.kind)(
+            spec.reference, source.base_dir, spec.grid.dt))
     if reference is not None and reference.npos != plant.npos:
         problems.add(("reference", "kind"), f"'{spec.reference.kind}' prescribes "
                      f"{reference.npos} position signal(s) but plant '{plant.kind}' has "
                      f"{plant.npos} ({', '.join(plant.position_names)})")
 
     def fits_plant(section: str, what: str):
+        if section in skip:
+            return None
         cls = SECTIONS[section].get(getattr(spec, section).kind)
         if cls.needs_mechanical and not plant.mechanical:
             problems.add((section, "kind"), f"'{getattr(spec, section).kind}' {what} needs a "
@@ -239,6 +258,8 @@ def build(spec: Spec, source: Source) -> Experiment:  # noqa: C901
             warnings.append(f"reference file covers [{lo:g}, {hi:g}] s, the trial [0, "
                             f"{grid.T:g}] s: outside it the spline extrapolates")
     problems.raise_if_any()
+    if skip:
+        return None
 
     N, h = grid.n, grid.dt
     t = np.arange(N + 1) * h

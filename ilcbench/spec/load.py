@@ -18,9 +18,10 @@ Hostile input is refused before it costs anything: a spec (or an override value)
 from __future__ import annotations
 
 import copy
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import yaml
 from pydantic import BaseModel, ValidationError
@@ -364,13 +365,43 @@ def validate(data: dict, source: Source) -> Spec:
         spec = Spec.model_validate(resolved)
     except ValidationError as exc:
         problems += _messages(exc, Spec, (), source, kinds)
-        spec = None
+        spec = _partial(resolved, exc)
     except RecursionError:
         problems.append(f"{source.name}:1: nested too deeply to validate")
-        spec = None
+        raise SpecError(problems) from None
     if problems:
-        raise SpecError(problems)
+        if spec is not None:     # what the plant, grid and sections that did validate say
+            from ..simulation.experiment import semantic_problems
+
+            problems += [p for p in semantic_problems(spec, source, failed)
+                         if p not in problems]
+        raise SpecError(sorted(problems, key=_line_of))
     return spec
+
+
+def _line_of(problem: str) -> int:
+    """A problem's line number in its file (the list reads top to bottom)."""
+    match = re.match(r"[^\n]*?:(\d+): ", problem)
+    return int(match.group(1)) if match else 0
+
+
+def _partial(resolved: dict, exc: ValidationError) -> Spec | None:
+    """The spec without its failed top-level fields, for the checks that do not depend on
+    them: each other field validated on its own, a failed one left at its default (or unset:
+    a check that reads it fails and says nothing); None if nothing stands."""
+    from pydantic import TypeAdapter
+
+    bad = {str(err["loc"][0]) for err in exc.errors() if err["loc"]}
+    good = {}
+    try:
+        for name, info in Spec.model_fields.items():
+            if name in resolved and name not in bad:
+                adapter = TypeAdapter(Annotated[info.annotation, *info.metadata]) \
+                    if info.metadata else TypeAdapter(info.annotation)
+                good[name] = adapter.validate_python(resolved[name])
+    except (ValidationError, RecursionError):
+        return None
+    return Spec.model_construct(**good)
 
 
 def load(path: str | Path, overrides: list[str] | None = None) -> tuple[Spec, Source]:
