@@ -477,14 +477,18 @@ def _tune_summary(setup, result) -> str:
         if failed is not None:
             lines.append(f"first failure (candidate {failed.number}): "
                          f"{failed.summary.get('error') or 'see its run directory'}")
+    # the stepwise procedure ends at the first design that passes every stage, which need
+    # not be the best one it met: it is called what it is
+    label = "chosen" if setup.method == "stepwise" else "best"
     for ev in best[:5]:
-        lines.append(f"best: candidate {ev.number}: {design(ev)}: {scores(ev)}")
+        why = " (the first to pass every stage)" if label == "chosen" else ""
+        lines.append(f"{label}: candidate {ev.number}{why}: {design(ev)}: {scores(ev)}")
     if ref is not None and best:
         gain = ", ".join(f"{q.text} {r:.4g} -> {b:.4g}" for q, r, b in zip(
             setup.objective_list, ref.values, best[0].values, strict=True))
         lines.append(f"the spec's design (candidate {ref.number}): {design(ref)}: "
                      f"{scores(ref)}"
-                     f"{'' if ref.feasible else ' (infeasible)'}; best vs it: {gain}")
+                     f"{'' if ref.feasible else ' (infeasible)'}; {label} vs it: {gain}")
     lines.append(f"tuning directory: {result.path}" + (
         f" (best.yaml: ilcbench run {result.path}/best.yaml)" if best else ""))
     return "\n".join(lines)

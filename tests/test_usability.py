@@ -63,6 +63,8 @@ def test_warnings_are_printed_by_run_validate_and_sweep(tmp_path):
         proc = cli(*args)
         assert proc.returncode == 0, proc.stderr
         assert warning in proc.stderr, (args[0], proc.stderr)
+    quiet = cli("validate", config("delchev_pdp"))     # T = 2 pi, h = 1 ms: h moves 0.003 %
+    assert quiet.returncode == 0 and "warning" not in quiet.stderr, quiet.stderr
 
 
 def test_resume_needs_only_the_sweep_directory(tmp_path):

@@ -109,6 +109,7 @@ class _Problems:
                              for p in self.items])
 
 
+GRID_ROUNDING = 1e-4     # relative change of h (T/h not whole) that a run warns about
 _SAMPLED = Memo(8, 128 << 20)     # a reference at the samples, by (reference, grid)
 
 
@@ -249,7 +250,8 @@ def build(spec: Spec, source: Source, skip: frozenset | set = frozenset()) -> Ex
     if law is not None:
         warnings += law.warnings
     grid = spec.grid
-    if grid.h is not None and abs(grid.n * grid.h - grid.T) > 1e-9 * grid.T:
+    # a given h is rounded to T/N; Delchev's T = 2 pi at 1 ms moves h by 0.003 %: no word
+    if grid.h is not None and abs(grid.dt - grid.h) > GRID_ROUNDING * grid.h:
         warnings.append(f"grid: T/h = {grid.T / grid.h:.6g} is not whole; using N = {grid.n} "
                         f"intervals, h = {grid.dt:.9g} s")
     if reference is not None and reference.t_range is not None:

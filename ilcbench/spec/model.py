@@ -132,7 +132,9 @@ class LawSpec(KindedSpec):
 class Grid(StrictModel):
     """The trial grid: horizon T and either the sample interval h or the number of intervals N.
 
-    A given h is rounded so that N = T/h is a whole number (the actual h is T/N).
+    A given h is rounded so that N = T/h is a whole number (the actual h is T/N); a run warns
+    when that moves h by more than 0.01 % (Delchev's T = 2 pi at h = 1 ms: N = 6283, h moved by
+    0.003 %, no warning).
     """
 
     T: float = Field(gt=0, description="trial length [s]")

@@ -44,7 +44,9 @@ def write_best(out: Path, setup: Setup, best: Evaluation, reference: Evaluation 
     exp = build(validate(apply_overrides(data, texts, source), source), source)
     scores = ", ".join(f"{q.text} = {v:.6g}"
                        for q, v in zip(setup.objective_list, best.values, strict=True))
-    header = (f"# ilcbench tune: the best design of {out} (trial {best.number}, {scores})\n"
+    which = "the design the stepwise procedure chose" if setup.method == "stepwise" else \
+        "the best design"
+    header = (f"# ilcbench tune: {which} of {out} (trial {best.number}, {scores})\n"
               f"# ilcbench run {out / 'best.yaml'}\n")
     write_atomic(out / layout.BEST_SPEC, header + exp.spec.to_yaml())
     info = {"trial": best.number, "params": best.params,

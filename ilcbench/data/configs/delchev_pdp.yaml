@@ -29,7 +29,7 @@ reference:
   kind: delchev
 grid:
   T: 6.283185307179586
-  h: 0.001
+  h: 0.001                 # T/h = 6283.19: N = 6283 samples, h = 1.00003 ms (T/N)
 integrator:
   method: rk4
   substeps: 1
