@@ -168,7 +168,9 @@ def run(spec: SpecArg, overrides: OverridesArg = None,
         no_plots: Annotated[bool, typer.Option("--no-plots", help="skip the figures")] = False):
     """Run one experiment and write its run directory.
 
-    Example: ilcbench run configs/delchev_pdp.yaml law.gains.lv=4 iterations=20
+    \b
+    Example:
+      ilcbench run configs/delchev_pdp.yaml law.gains.lv=4 iterations=20
     """
     from . import api
     from . import interrupts as signals
@@ -278,9 +280,14 @@ def sweep(spec: ResumableSpecArg = None,
           scheduler: SchedulerOpt = None):
     """Run a grid of experiments in parallel and tabulate them in results.csv.
 
-    Example: ilcbench sweep configs/delchev_pdp_matched.yaml law.gains.lp=1,2,4,8 law.gains.lv=0
+    \b
+    Example:
+      ilcbench sweep configs/delchev_pdp_matched.yaml law.gains.lp=1,2,4,8 \\
+          law.gains.lv=0
 
-    Resume an interrupted sweep: ilcbench sweep --resume results/NAME/sweep-TIME
+    \b
+    Resume an interrupted sweep:
+      ilcbench sweep --resume results/NAME/sweep-TIME
     """
     from .campaign import executors
 
@@ -393,16 +400,24 @@ def tune(spec: ResumableSpecArg = None,
          scheduler: SchedulerOpt = None):
     """Search gains by simulation: Optuna (default) or Delchev's stepwise procedure.
 
-    Example: ilcbench tune configs/delchev_pdp_matched.yaml feedback.kp=0:8 feedback.kv=0:8
-    law.gains.lp=0:8 law.gains.lv=0:8 --objective "iterations_to(1e-6)" --constraint monotone
-    --trials 200
+    \b
+    Example:
+      ilcbench tune configs/delchev_pdp_matched.yaml \\
+          feedback.kp=0:8 feedback.kv=0:8 law.gains.lp=0:8 law.gains.lv=0:8 \\
+          --objective "iterations_to(1e-6)" --constraint monotone --trials 200
 
-    Stepwise: ilcbench tune configs/delchev_pdp_matched.yaml feedback.kp=0,0.25,0.5,1,2,4,8
-    feedback.kv=0:8 law.gains.lp=0:8 law.gains.lv=0:8 --method stepwise
-    --stage "feedback.kp,feedback.kv: e0<=0.061" --stage "law.gains.lp,law.gains.lv: monotone"
-    --constraint "peak_ratio<=1"
+    \b
+    Stepwise:
+      ilcbench tune configs/delchev_pdp_matched.yaml --method stepwise \\
+          feedback.kp=0,0.25,0.5,1,2,4,8 feedback.kv=0:8 \\
+          law.gains.lp=0:8 law.gains.lv=0:8 \\
+          --stage "feedback.kp,feedback.kv: e0<=0.061" \\
+          --stage "law.gains.lp,law.gains.lv: monotone" \\
+          --constraint "peak_ratio<=1"
 
-    Resume a killed study: ilcbench tune --resume results/NAME/tune-TIME
+    \b
+    Resume a killed study:
+      ilcbench tune --resume results/NAME/tune-TIME
     """
     from .campaign import executors
 
@@ -506,7 +521,9 @@ def _short_value(v) -> str:
 def validate(spec: SpecArg, overrides: OverridesArg = None):
     """Load and validate a spec (no simulation). Exit 0 if valid, 2 with every problem if not.
 
-    Example: ilcbench validate configs/wang_discrete.yaml
+    \b
+    Example:
+      ilcbench validate configs/wang_discrete.yaml
     """
     from . import api
 
@@ -541,7 +558,9 @@ def check(spec: SpecArg, overrides: OverridesArg = None,
     ('asymptotic only', 'not applicable') or the robust test (--vary) fails, 2 on a bad
     spec.
 
-    Example: ilcbench check configs/delchev_pdp.yaml --json
+    \b
+    Example:
+      ilcbench check configs/delchev_pdp.yaml --json
     """
     from . import api
 
@@ -594,7 +613,9 @@ def report(dirs: Annotated[list[Path], typer.Argument(help="run, sweep or tuning
            = None):
     """Write report.html (self-contained) and report.md from stored results; no simulation.
 
-    Example: ilcbench report results/delchev_pdp/20261212-083000-1a2b3c4d
+    \b
+    Example:
+      ilcbench report results/delchev_pdp/20261212-083000-1a2b3c4d
     """
     import datetime as dt
 
@@ -623,7 +644,9 @@ def list_(section: Annotated[str | None, typer.Argument(
     """List registered plants (with parameter sets), references, feedback controllers, laws;
     or every field of one kind: type, default and what it means.
 
-    Example: ilcbench list law q_filtered
+    \b
+    Example:
+      ilcbench list law q_filtered
     """
     from . import api
 
@@ -689,7 +712,9 @@ def schema(out: Annotated[Path | None, typer.Option(
     check YAML: put `# yaml-language-server: $schema=ilcbench.schema.json` at the top of a
     spec.
 
-    Example: ilcbench schema --out ilcbench.schema.json
+    \b
+    Example:
+      ilcbench schema --out ilcbench.schema.json
     """
     from .spec.schema import json_schema
 
@@ -712,7 +737,9 @@ def examples(target: Annotated[Path, typer.Argument(help="directory to copy into
     """Copy the shipped configs and the example plugin into TARGET/configs and
     TARGET/examples (existing files are kept). Results of runs go to ./results/.
 
-    Example: ilcbench examples . && ilcbench run configs/wang_anticipatory.yaml
+    \b
+    Example:
+      ilcbench examples . && ilcbench run configs/wang_anticipatory.yaml
     """
     from .shipped import copy_examples
 
@@ -763,7 +790,9 @@ def session_start(spec: SpecArg, overrides: OverridesArg = None,
                       "default results/<name>/session-<UTC time>")] = None):
     """Start a session: validate the spec and write the first input (next_input.csv).
 
-    Example: ilcbench session start configs/machine_rehearsal.yaml --out results/rig
+    \b
+    Example:
+      ilcbench session start configs/machine_rehearsal.yaml --out results/rig
     """
     from .machine import Session
 
@@ -798,7 +827,9 @@ def session_record(directory: SessionDir,
     Exit 0 with the next input written, 1 if a safety gate refused it (the trial is kept,
     next_input.csv is left as it was), 2 for a log that cannot be used (nothing changes).
 
-    Example: ilcbench session record results/rig logs/run_07.csv --note "new belt"
+    \b
+    Example:
+      ilcbench session record results/rig logs/run_07.csv --note "new belt"
     """
     from .machine import Session
     from .machine.gates import GateRefused
@@ -828,7 +859,9 @@ def session_reject(directory: SessionDir,
     """Reject an outlier trial: kept on disk and in the report, excluded from learning; the
     next input is recomputed from the last accepted trial if it came from this one.
 
-    Example: ilcbench session reject results/rig 4 --why "a door was opened"
+    \b
+    Example:
+      ilcbench session reject results/rig 4 --why "a door was opened"
     """
     from .machine import Session
 
@@ -847,7 +880,9 @@ def session_status(directory: SessionDir,
                    = False):
     """What the session has recorded and what it waits for.
 
-    Example: ilcbench session status results/rig
+    \b
+    Example:
+      ilcbench session status results/rig
     """
     from .machine import Session
 
@@ -880,7 +915,9 @@ def session_analyse(directory: SessionDir,
     ILC can and cannot remove, per frequency) and the law's frequency test on the plant's
     response measured from the logs.
 
-    Example: ilcbench session analyse results/rig
+    \b
+    Example:
+      ilcbench session analyse results/rig
     """
     from .machine import Session
     from .machine.measured import from_session
@@ -911,7 +948,9 @@ def session_rehearse(spec: SpecArg, overrides: OverridesArg = None,
     """Rehearse a session against its simulated machine (plant.rehearsal): every trial's log
     is written and recorded through the same path a real log takes.
 
-    Example: ilcbench session rehearse configs/machine_rehearsal.yaml --outlier 4
+    \b
+    Example:
+      ilcbench session rehearse configs/machine_rehearsal.yaml --outlier 4
     """
     from .machine.rehearse import rehearse
 

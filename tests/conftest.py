@@ -33,9 +33,9 @@ def run(tmp_path):
     return _run
 
 
-def cli(*args, cwd=None, timeout=300) -> subprocess.CompletedProcess:
+def cli(*args, cwd=None, timeout=300, env=None) -> subprocess.CompletedProcess:
     """The real command in a subprocess (exit codes, stderr, no traceback)."""
-    env = dict(os.environ)
+    env = dict(env or os.environ)
     return subprocess.run([sys.executable, "-m", "ilcbench", *map(str, args)],
                           capture_output=True, text=True, cwd=cwd or ROOT, env=env,
                           timeout=timeout)

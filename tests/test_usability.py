@@ -4,6 +4,7 @@ each, and the README's commands as printed."""
 from __future__ import annotations
 
 import json
+import os
 import re
 import shlex
 from pathlib import Path
@@ -234,3 +235,20 @@ def test_list_json_names_every_section():
     data = json.loads(cli("list", "--json").stdout)
     assert set(data) == {"plant", "reference", "law", "feedback", "config"}
     assert ilcbench.__version__
+
+
+@pytest.mark.parametrize("command", ["run", "sweep", "tune", "validate", "check", "report",
+                                     "list", "schema", "examples", "session start",
+                                     "session record", "session rehearse"])
+def test_help_examples_are_whole_commands_a_user_can_paste(command):
+    """Help examples never wrap in the middle of a command: each is a block of lines
+    at most 80 wide, continued with a backslash, that reads back as one command."""
+    text = cli(*command.split(), "--help", env=os.environ | {"COLUMNS": "80"}).stdout
+    blocks = re.findall(r"\n  [A-Z][^\n]*:\n((?:    [^\n]*\n)+)", text)
+    assert blocks, text
+    for block in blocks:
+        lines = block.rstrip("\n").split("\n")
+        assert all(len(line) <= 80 for line in lines), block
+        assert all(line.endswith(" \\") for line in lines[:-1]), block
+        words = shlex.split(block.replace("\\\n", " "))
+        assert words[0] == "ilcbench" and words[1] == command.split()[0], block
