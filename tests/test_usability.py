@@ -158,14 +158,15 @@ def test_spec_yaml_of_a_run_with_a_newline_in_an_override_reruns(run):
     assert list(b.max_errors) == list(a.max_errors)
 
 
-README = (ROOT / "README.md").read_text()
+PAGES = "\n".join(p.read_text() for p in [ROOT / "README.md", *sorted(ROOT.glob("docs/*.md"))])
 
 
 def readme_commands() -> list[str]:
-    """Every command line of the README's console and sh blocks (``$ `` stripped, ``$C``
-    expanded), in order."""
+    """Every command line of the README's and the docs pages' sh blocks (``$C`` expanded),
+    in order: commands shown without their output (tests/test_docs.py runs the console
+    blocks and compares what they print)."""
     out, variables = [], {}
-    for block in re.findall(r"```(?:console|sh)\n(.*?)```", README, re.S):
+    for block in re.findall(r"```sh\n(.*?)```", PAGES, re.S):
         block = re.sub(r"\\\n\s*", " ", block)          # continuation lines
         for line in block.splitlines():
             line = line.strip().removeprefix("$ ")
@@ -197,7 +198,7 @@ def test_readme_commands_run_as_printed(tmp_path):
     temporary --out, long studies shortened, sweeps as --dry-run (every combination is
     validated exactly as the real sweep would), with the exit codes the README shows."""
     commands = readme_commands()
-    assert any(c.startswith("ilcbench run configs/wang_anticipatory.yaml") for c in commands)
+    assert any(c.startswith("ilcbench sweep configs/delchev_pdp.yaml") for c in commands)
     ran = 0
     for n, command in enumerate(commands):
         words = shlex.split(command)
@@ -228,7 +229,7 @@ def test_readme_commands_run_as_printed(tmp_path):
             assert proc.returncode == (want or 0), (command, proc.stdout, proc.stderr)
         assert "internal error" not in proc.stderr and "Traceback" not in proc.stderr, command
         ran += 1
-    assert ran >= 12, ran
+    assert ran >= 5, ran
 
 
 def test_list_json_names_every_section():
