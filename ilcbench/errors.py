@@ -19,6 +19,8 @@ class IlcbenchError(Exception):
 class SpecError(IlcbenchError):
     """One or more problems in a spec. Each problem is one line ``file:line: field: message``."""
 
+    partial = None      # (spec, source, failed sections): what validated, for later checks
+
     def __init__(self, problems: list[str]):
         self.problems = list(problems)
         super().__init__("\n".join(self.problems))

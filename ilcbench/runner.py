@@ -49,9 +49,9 @@ def _load(spec, overrides):
 def prepare(spec, overrides: list[str] | None = None):
     """Load, validate and build: the :class:`~ilcbench.simulation.experiment.Experiment`
     (its ``spec`` is the resolved one). SpecError lists every problem."""
-    from .simulation.experiment import build
+    from .simulation.experiment import build_valid
 
-    return build(*_load(spec, overrides or []))
+    return build_valid(lambda: _load(spec, overrides or []))
 
 
 def _simulable(exp):

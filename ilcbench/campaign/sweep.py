@@ -243,14 +243,14 @@ class BaseSpec:
 
     def resolve(self, values: dict, seed: int):
         """The built experiment of a design (SpecError with its problems)."""
-        from ..simulation.experiment import build
+        from ..simulation.experiment import build_valid
         from ..spec.load import apply_overrides, validate
 
         src = self.source
         src = type(src)(src.name, dict(src.lines), dict(src.overrides), src.base_dir)
         texts = [f"{k}={json.dumps(v)}" for k, v in values.items() if k not in NOT_SPEC]
         data = apply_overrides(self.data, texts + [f"seed={json.dumps(seed)}"], src)
-        return build(validate(data, src), src)
+        return build_valid(lambda: (validate(data, src), src))
 
 
 def plan(spec_path=None, assignments: list[str] | None = None,

@@ -18,7 +18,7 @@ import numpy as np
 from ..errors import Invalid, Problem, SpecError
 from ..memo import Memo
 from ..registry import suggest
-from ..spec.load import SECTIONS, Source, _dotted
+from ..spec.load import SECTIONS, Source, _dotted, line_order
 from ..spec.model import MAX_STEPS, Spec
 from .engine import Engine
 from .measurement import MeasurementModel
@@ -153,6 +153,21 @@ def _open_loop_warnings(plant, feedback, h: float) -> list[str]:
     return [f"the plant is open-loop unstable (a pole at |z| = {radius:.6g} at h = {h:g} s) "
             f"and has no feedback: its error grows within every trial, and learning alone "
             f"can hold it only over a short trial (close a loop: feedback or a controller)"]
+
+
+def build_valid(validated) -> Experiment:
+    """``validated()`` -> (spec, source), then :func:`build`. Where validation fails, what
+    did validate is checked by the build as well, so one SpecError names every problem."""
+    try:
+        spec, source = validated()
+    except SpecError as exc:
+        if exc.partial is None:
+            raise
+        more = [p for p in semantic_problems(*exc.partial) if p not in exc.problems]
+        if not more:
+            raise
+        raise SpecError(line_order(exc.problems + more)) from None
+    return build(spec, source)
 
 
 def semantic_problems(spec: Spec, source: Source, skip: set[str]) -> list[str]:

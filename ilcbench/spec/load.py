@@ -370,13 +370,17 @@ def validate(data: dict, source: Source) -> Spec:
         problems.append(f"{source.name}:1: nested too deeply to validate")
         raise SpecError(problems) from None
     if problems:
-        if spec is not None:     # what the plant, grid and sections that did validate say
-            from ..simulation.experiment import semantic_problems
-
-            problems += [p for p in semantic_problems(spec, source, failed)
-                         if p not in problems]
-        raise SpecError(sorted(problems, key=_line_of))
+        error = SpecError(sorted(problems, key=_line_of))
+        # what stands without the failed fields: the build's checks of the rest, for one
+        # pass that names every problem (ilcbench.simulation.experiment.build_valid)
+        error.partial = None if spec is None else (spec, source, failed)
+        raise error
     return spec
+
+
+def line_order(problems: list[str]) -> list[str]:
+    """Problems as a spec file lists them, top to bottom."""
+    return sorted(problems, key=_line_of)
 
 
 def _line_of(problem: str) -> int:

@@ -33,7 +33,7 @@ def write_best(out: Path, setup: Setup, best: Evaluation, reference: Evaluation 
     """best.yaml: the base spec with the best design's values (and its seed), resolved, with
     the base spec's own storage choice (a tune's trials keep first and last only)."""
     from ...rundir.writer import write_atomic, write_json
-    from ...simulation.experiment import build
+    from ...simulation.experiment import build_valid
     from ...spec.load import apply_overrides, parse_yaml, validate
 
     data, source = parse_yaml(setup.base_text, setup.base_name)
@@ -41,7 +41,8 @@ def write_best(out: Path, setup: Setup, best: Evaluation, reference: Evaluation 
     texts = setup.overrides + [f"{k}={json.dumps(v)}" for k, v in best.params.items()]
     if best.summary.get("seed") is not None:
         texts.append(f"seed={best.summary['seed']}")
-    exp = build(validate(apply_overrides(data, texts, source), source), source)
+    exp = build_valid(lambda: (validate(apply_overrides(data, texts, source), source),
+                               source))
     scores = ", ".join(f"{q.text} = {v:.6g}"
                        for q, v in zip(setup.objective_list, best.values, strict=True))
     which = "the design the stepwise procedure chose" if setup.method == "stepwise" else \

@@ -123,14 +123,14 @@ def same_study(setup: Setup, out: Path) -> bool:
 def spec_design(setup: Setup) -> dict | None:
     """The values the tuned keys have in the spec itself (the paper's design), if all of
     them lie in the search space."""
-    from ...simulation.experiment import build
+    from ...simulation.experiment import build_valid
     from ...spec.load import apply_overrides, parse_yaml, validate
 
     data, source = parse_yaml(setup.base_text, setup.base_name)
     source.base_dir = Path(setup.base_dir)
     try:
-        spec = build(validate(apply_overrides(data, setup.overrides, source), source),
-                     source).spec.to_dict()
+        spec = build_valid(lambda: (validate(apply_overrides(data, setup.overrides, source),
+                                             source), source)).spec.to_dict()
     except SpecError as exc:
         raise SpecError(exc.problems) from None
     design = {}
