@@ -155,6 +155,12 @@ class Law:
     def _update_impl(self, u, m) -> np.ndarray:
         raise NotImplementedError
 
+    def compiled_update(self):
+        """(kernel, args) when ``learn`` is the compiled ``kernel(u, e, edot, *args, out)``
+        (no Q filter, no probes), so that many iterations can run in one compiled call
+        (:mod:`ilcbench.simulation.blocks`); None (the default): the Python path."""
+        return None
+
     def bind(self, exp) -> None:
         """Called once the experiment is built (a law that needs more than its plant)."""
 

@@ -17,8 +17,39 @@ import numpy as np
 from pydantic import Field
 
 from ..errors import Invalid
+from ..jit import call, njit
 from ..spec.model import LawSpec, Matrix, StrictModel
-from .base import LAWS, Law, apply_gain, as_gain
+from .base import LAWS, Law, as_gain
+
+SIGNALS = {"e": 0, "edot": 1, "ediff": 2}     # the measured signal a term's gain multiplies
+
+
+@njit(cache=True, error_model="numpy")
+def shifted_update(u, e, edot, u0, gamma, G, codes, shifts, delta, h, out):
+    """out = (1 - gamma) u + gamma u0 + sum_t G_t(k) s_t(min(k + shift_t, N)), s_t being e,
+    e' or (e(k + delta) - e(k)) / h: the whole family in one pass. Both the per-iteration
+    path and the compiled blocks (ilcbench.simulation.blocks) call this, so they agree bit
+    for bit."""
+    n1, nu = out.shape
+    ny = e.shape[1]
+    for k in range(n1):
+        for i in range(nu):
+            out[k, i] = (1.0 - gamma) * u[k, i] + gamma * u0[k, i]
+    for t in range(codes.shape[0]):
+        for k in range(n1):
+            idx = min(k + shifts[t], n1 - 1)
+            ahead = min(idx + delta, n1 - 1)
+            for i in range(nu):
+                acc = 0.0
+                for j in range(ny):
+                    if codes[t] == 0:
+                        sig = e[idx, j]
+                    elif codes[t] == 1:
+                        sig = edot[idx, j]
+                    else:
+                        sig = (e[ahead, j] - e[idx, j]) / h
+                    acc += G[t, k, i, j] * sig
+                out[k, i] = out[k, i] + acc
 
 
 class ShiftedLaw(Law):
@@ -38,6 +69,14 @@ class ShiftedLaw(Law):
         n = self.N + 1
         self.terms = [(as_gain(getattr(spec.gains, name), plant.nu, plant.ny, n, name),
                        signal, shift) for name, signal, shift in self._terms()]
+        gamma = float(getattr(spec, "forgetting", 0.0) or 0.0)
+        # the update's arguments for shifted_update, laid out once
+        self._args = (np.ascontiguousarray(self.u0, dtype=np.float64), gamma,
+                      np.ascontiguousarray(np.stack([g for g, _, _ in self.terms]),
+                                           dtype=np.float64),
+                      np.array([SIGNALS[name] for _, name, _ in self.terms], dtype=np.int64),
+                      np.array([shift for _, _, shift in self.terms], dtype=np.int64),
+                      int(self.delta_steps), float(self.h))
 
     def _delta_steps(self, spec) -> int:
         delta = getattr(spec, "delta", None)
@@ -93,25 +132,15 @@ class ShiftedLaw(Law):
         L = sum(float(g[0, 0, 0]) * z ** shift for g, _, shift in self.terms)
         return np.full_like(z, 1.0 - gamma), L
 
-    def signal(self, m, name):
-        if name == "e":
-            return m.e
-        if name == "edot":
-            return m.edot
-        if name == "ediff":  # Wang 2000 eq. (35): (e(t + Delta) - e(t)) / h
-            s = self.delta_steps
-            idx = np.minimum(np.arange(self.N + 1) + s, self.N)
-            return (m.e[idx] - m.e) / self.h
-        raise KeyError(name)
-
     def _update_impl(self, u, m):
-        gamma = float(getattr(self.spec, "forgetting", 0.0) or 0.0)
-        v = (1.0 - gamma) * u + gamma * self.u0
-        idx0 = np.arange(self.N + 1)
-        for G, name, shift in self.terms:
-            idx = np.minimum(idx0 + shift, self.N)
-            v = v + apply_gain(G, self.signal(m, name)[idx])
-        return v
+        out = np.empty((self.N + 1, self.plant.nu))
+        call(shifted_update, np.ascontiguousarray(u, dtype=np.float64),
+             np.ascontiguousarray(m.e, dtype=np.float64),
+             np.ascontiguousarray(m.edot, dtype=np.float64), *self._args, out)
+        return out
+
+    def compiled_update(self):
+        return None if self.Q.active else (shifted_update, self._args)
 
 
 class _Derivative(LawSpec):

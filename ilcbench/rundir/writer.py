@@ -264,6 +264,23 @@ class RunWriter(Observer):
         self.metrics.flush()
         self.count += 1
         self.errors.append((record.row["max_error"], record.row[self.judged]))
+        self._progress()
+
+    def block(self, block):
+        """A compiled block: its stored trajectories, then its metrics rows in one write
+        (each line as ``csv_line`` writes it: the iteration, then floats as repr)."""
+        for i, arrays in block.offers():
+            self.trials.offer(i, arrays, f"iteration {i}")
+        rows = block.rows
+        self.metrics.write("".join(
+            f"{int(r[0])},{','.join(map(repr, r[1:]))}\n" for r in rows.tolist()))
+        self.metrics.flush()
+        self.count += len(rows)
+        judged = rows[:, block.names.index(self.judged)]
+        self.errors.extend(zip(rows[:, 1].tolist(), judged.tolist(), strict=True))
+        self._progress()
+
+    def _progress(self):
         self.meta["iterations_completed"] = self.count
         now = time.perf_counter()
         if now - self.last_progress > 0.5:     # progress on disk at most twice a second

@@ -225,6 +225,37 @@ def measure_exact(x, xdot, gear, index, order, yd, yd_dot, pd, vd, ad, y, e, edo
             edot[k, c] = yd_dot[k, c] - rate
 
 
+@njit(cache=True, error_model="numpy")
+def measure_linear(x, xdot, u, ufb, C, D, yd, yd_dot, h, exact_rate, y, e, edot):
+    """The noise-free measurement of a linear plant in one pass: y = C x + D (u + u_fb),
+    e = y_d - y, and e' = y_d' - y' with y' = C x' (``exact_rate``: a continuous plant) or
+    numpy.gradient's differences of y (second order inside, first order at the ends)."""
+    n1, ny = y.shape
+    for k in range(n1):
+        for c in range(ny):
+            acc = 0.0
+            for i in range(x.shape[1]):
+                acc += C[c, i] * x[k, i]
+            feed = 0.0
+            for j in range(u.shape[1]):
+                feed += D[c, j] * (u[k, j] + ufb[k, j])
+            y[k, c] = acc + feed
+            e[k, c] = yd[k, c] - y[k, c]
+    for k in range(n1):
+        for c in range(ny):
+            if exact_rate:
+                rate = 0.0
+                for i in range(x.shape[1]):
+                    rate += C[c, i] * xdot[k, i]
+            elif k == 0:
+                rate = (y[1, c] - y[0, c]) / h
+            elif k == n1 - 1:
+                rate = (y[k, c] - y[k - 1, c]) / h
+            else:
+                rate = (y[k + 1, c] - y[k - 1, c]) / (2.0 * h)
+            edot[k, c] = yd_dot[k, c] - rate
+
+
 _REF_TABLES = Memo(8, 256 << 20)    # reference tables by (reference, grid): Engine.ref
 REF_CHUNK = 1 << 13         # stage times tabulated at a time (Engine._tabulate)
 
@@ -251,11 +282,16 @@ class Engine:
         self._kernel = None
 
     @property
+    def cached(self) -> bool:
+        """Whether compiled code of this engine may be cached: a plugin's source is not
+        covered by the cache directory's hash, so never for a plugin plant or feedback."""
+        return ":" not in self.plant.kind and ":" not in getattr(self.feedback, "kind", "")
+
+    @property
     def kernel(self):
         """The compiled trial (loaded from numba's cache, or compiled, on first use)."""
         if self._kernel is None:
-            # a plugin's source is not covered by the cache directory's hash: never cache it
-            plugin = ":" in self.plant.kind or ":" in getattr(self.feedback, "kind", "")
+            plugin = not self.cached
             self._kernel = specialise(
                 simulate, cache=not plugin, rhs=self.plant.rhs, fb=self.feedback.kernel,
                 ff=self.input_stage, inertia=self.plant.inertia, bias=self.plant.bias,

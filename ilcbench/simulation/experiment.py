@@ -55,20 +55,23 @@ class Experiment:
         last two None if the state blew up."""
         if self.machine is not None and self.machine.runs_program:
             return self.machine.trial(self, i, drive)     # a program, an FMU
+        x0 = self.x0 + self.noise.draw("reset", "reset", i, (self.plant.nx,))
+        data = self.engine.run(drive, x0, self.disturbance(i))
+        if not data.ok:
+            return data, None, None
+        return data, *self.measure(i, data)
+
+    def disturbance(self, i: int) -> np.ndarray:
+        """What trial i adds to the state's derivative every step (N, nx): its disturbance
+        draw plus the known exogenous input (a closed loop's reference)."""
         plant, N = self.plant, self.engine.N
-        x0 = self.x0 + self.noise.draw("reset", "reset", i, (plant.nx,))
         dist = self.noise.draw("disturbance", "disturbance", i, (N, plant.nx))
         if np.ndim(dist) == 0:            # no disturbance: one array for every trial
             if self._no_dist is None:
                 self._no_dist = np.zeros((N, plant.nx)) if self.exogenous is None \
                     else self.exogenous
-            dist = self._no_dist
-        elif self.exogenous is not None:
-            dist = dist + self.exogenous
-        data = self.engine.run(drive, x0, dist)
-        if not data.ok:
-            return data, None, None
-        return data, *self.measure(i, data)
+            return self._no_dist
+        return dist if self.exogenous is None else dist + self.exogenous
 
     def record(self, i, data, m, y, **extra):
         """A trial's trajectories and its row of metrics (``extra`` after the iteration)."""

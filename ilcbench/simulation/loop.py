@@ -18,6 +18,7 @@ import numpy as np
 from ..interrupts import Terminated, deferred_signals
 from ..laws.base import LawContractError, NonFiniteUpdate
 from ..result import Result
+from .blocks import Block
 from .metrics import judged_column, summarize
 
 
@@ -36,6 +37,12 @@ class Observer:
     def start(self, exp) -> None: ...
 
     def iteration(self, record: IterationRecord) -> None: ...
+
+    def block(self, block) -> None:
+        """Iterations run in one compiled call (:class:`~ilcbench.simulation.blocks.Block`);
+        by default each as its record (trajectories for the stored ones and the last)."""
+        for record in block.records():
+            self.iteration(record)
 
     def probe(self, record: IterationRecord) -> None:
         """A law's extra experiment on the plant after iteration ``record.i`` (model-free
@@ -62,6 +69,10 @@ class TrajectoryKeeper(Observer):
 
     def iteration(self, record):
         self._keep(self.select.offer(record.i, record.arrays))
+
+    def block(self, block):
+        for i, arrays in block.offers():
+            self._keep(self.select.offer(i, arrays))
 
     def finish(self, result):
         from ..rundir.reader import Trajectories
@@ -98,7 +109,7 @@ class StopRules:
 
 
 def iterate(problem, law, iterations: int, stop: StopRules | None = None,
-            timings: dict | None = None):
+            timings: dict | None = None, blocks: bool = False):
     """The learning loop in its smallest form, as a generator:
 
         drive_0 = u_0;  for i = 0, 1, ..., iterations:
@@ -116,13 +127,38 @@ def iterate(problem, law, iterations: int, stop: StopRules | None = None,
     sample times): an :class:`~ilcbench.simulation.experiment.Experiment` built from a spec
     given as data (``ilcbench.api.prepare({...})``) is one. ``timings`` accumulates
     ``simulate_s`` and ``update_s``.
+
+    With ``blocks``, an experiment whose trial, measurement and update are all compiled
+    runs its iterations in compiled blocks (:mod:`~ilcbench.simulation.blocks`), and this
+    yields a :class:`~ilcbench.simulation.blocks.Block` for each: the same numbers, bit for
+    bit; from an iteration that is not plain on, the path below takes over.
     """
     stop = stop or StopRules()
     timings = timings if timings is not None else {}
     timings.setdefault("simulate_s", 0.0)
     timings.setdefault("update_s", 0.0)
     drive = law.initial_drive()
-    for i in range(iterations + 1):
+    start = 0
+    compiled = _plan(problem, law) if blocks else None
+    if compiled is not None:
+        from .blocks import DONE, STOPPED
+
+        selector, last_max = problem.spec.storage.selector(), None
+        runs = compiled.blocks(0, drive, iterations, stop, selector)
+        while True:
+            try:
+                block, seconds = next(runs)
+            except StopIteration as end:
+                outcome, start = end.value
+                break
+            timings["simulate_s"] += seconds
+            last_max = float(block.rows[-1, 1])
+            yield block
+        if outcome == STOPPED:
+            return stop.verdict(start - 1, last_max)
+        if outcome == DONE:
+            return "completed", ""
+    for i in range(start, iterations + 1):
         t1 = time.perf_counter()
         data, m, y = problem.trial(i, drive)
         timings["simulate_s"] += time.perf_counter() - t1
@@ -157,6 +193,12 @@ def iterate(problem, law, iterations: int, stop: StopRules | None = None,
     return "completed", ""
 
 
+def _plan(problem, law):
+    from .blocks import plan
+
+    return plan(problem, law) if hasattr(problem, "engine") else None
+
+
 def run_loop(exp, observers=(), progress=None, condition=None, timings=None) -> Result:
     """:func:`iterate` with observers (the run writer, a keeper, ...), progress, signals and
     timing: every iteration is stored whole (signals wait meanwhile), every observer's
@@ -176,7 +218,8 @@ def run_loop(exp, observers=(), progress=None, condition=None, timings=None) -> 
         t0 = time.perf_counter()
         exp.engine.ref  # noqa: B018 - the reference tabulated (once a run), timed apart
         timings["reference_s"] = time.perf_counter() - t0
-        loop = iterate(exp, exp.law, spec.iterations, StopRules.of(spec), timings)
+        loop = iterate(exp, exp.law, spec.iterations, StopRules.of(spec), timings,
+                       blocks=True)
         while True:
             try:
                 record = next(loop)
@@ -184,19 +227,16 @@ def run_loop(exp, observers=(), progress=None, condition=None, timings=None) -> 
                 status, message = end.value
                 break
             t2 = time.perf_counter()
-            with deferred_signals():      # an iteration is stored whole, or not at all
-                if "probe" in record.row:
-                    probes += 1
+            if not isinstance(record, Block) and "probe" in record.row:
+                probes += 1
+                with deferred_signals():
                     for obs in observers:
                         obs.probe(record)
-                    continue
-                for obs in observers:
-                    obs.iteration(record)
-                for key, value in record.row.items():
-                    columns.setdefault(key, array("d")).append(value)
+                continue
+            latest = _deliver(record, observers, columns)
             timings["write_s"] += time.perf_counter() - t2
             if progress is not None:
-                progress(record.i, record.row)
+                progress(*latest)
     except KeyboardInterrupt:
         status = "interrupted"
         message = f"interrupted after {_count(columns)} completed iteration(s); all are kept"
@@ -226,6 +266,25 @@ def run_loop(exp, observers=(), progress=None, condition=None, timings=None) -> 
                                    f"iteration 0")
         _finish(observers, result)
     return result
+
+
+def _deliver(record, observers, columns) -> tuple[int, dict]:
+    """An iteration's record, or a compiled block of them, to the observers and the metrics
+    columns, stored whole or not at all (signals wait meanwhile); (the latest iteration, its
+    row) for the progress display."""
+    with deferred_signals():
+        if isinstance(record, Block):
+            for obs in observers:
+                obs.block(record)
+            for key, values in zip(record.names, record.rows.T, strict=True):
+                columns.setdefault(key, array("d")).frombytes(
+                    np.ascontiguousarray(values).tobytes())
+            return record.first + len(record) - 1, record.row(len(record) - 1)
+        for obs in observers:
+            obs.iteration(record)
+        for key, value in record.row.items():
+            columns.setdefault(key, array("d")).append(value)
+        return record.i, record.row
 
 
 def _finish(observers, result) -> None:

@@ -58,11 +58,25 @@ class MeasurementModel:
             self.layout = (np.array([i for _, i, _ in plant.layout], dtype=np.int64),
                            np.array([o for _, _, o in plant.layout], dtype=np.int64))
             self.gear = np.ascontiguousarray(plant.gear(plant.p_true), dtype=np.float64)
+        # a linear plant's noise-free measurement, compiled as well (y = C x + D u)
+        from ..plants.linear import Linear
+
+        self.linear = (isinstance(plant, Linear) and not noise.spec.output.active
+                       and type(plant).positions is Linear.positions
+                       and type(plant).outputs is Linear.outputs)
+        if self.linear:
+            self.linear_args = (np.ascontiguousarray(plant.C, dtype=np.float64),
+                                np.ascontiguousarray(plant.D, dtype=np.float64),
+                                np.ascontiguousarray(yd, dtype=np.float64),
+                                np.ascontiguousarray(yd_dot, dtype=np.float64), float(h),
+                                plant.time == "continuous" and not difference)
 
     def __call__(self, i: int, data) -> tuple[Measured, np.ndarray]:
         """(what the law sees, the measured outputs y) of trial i."""
         if self.compiled:
             return self._compiled(data)
+        if self.linear:
+            return self._linear(data)
         plant, n1, noise = self.plant, len(self.t), self.noise
         u_total = data.u + data.u_fb
         signals = plant.positions(data.x, data.xdot, u_total, plant.p_true)
@@ -89,6 +103,16 @@ class MeasurementModel:
              pd, vd, ad, y, e, edot, ep, ep_dot, ep_ddot)
         return Measured(t=self.t, h=self.h, e=e, edot=edot, x=data.x, ep=ep, ep_dot=ep_dot,
                         ep_ddot=ep_ddot), y
+
+    def _linear(self, data):
+        from ..jit import call
+        from .engine import measure_linear
+
+        n1, ny = len(self.t), self.plant.ny
+        y, e, edot = (np.empty((n1, ny)) for _ in range(3))
+        call(measure_linear, data.x, data.xdot, data.u, data.u_fb, *self.linear_args, y, e,
+             edot)
+        return Measured(t=self.t, h=self.h, e=e, edot=edot, x=data.x), y
 
     def _position_errors(self, i, signals, y):
         plant, n1 = self.plant, len(self.t)

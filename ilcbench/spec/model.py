@@ -248,14 +248,24 @@ class Selector:
 
     def offer(self, i: int, item) -> list:
         s = self.storage
-        now = {"all": True, "every": i % s.every == 0, "first_last": i == 0,
-               "none": False}[s.trajectories]
-        if now:
+        if self.keeps(i):
             self.pending = None
             return [(i, item)]
         if s.trajectories in ("every", "first_last"):
             self.pending = (i, item)
         return []
+
+    def keeps(self, i: int) -> bool:
+        """Whether iteration i is stored when it completes (the last one may be as well)."""
+        s = self.storage
+        return {"all": True, "every": i % s.every == 0, "first_last": i == 0,
+                "none": False}[s.trajectories]
+
+    def keep_mask(self, first: int, count: int):
+        """``keeps`` for iterations first .. first+count-1, as a boolean array."""
+        import numpy as np
+
+        return np.fromiter((self.keeps(i) for i in range(first, first + count)), bool, count)
 
     def last(self) -> list:
         pending, self.pending = self.pending, None

@@ -1,0 +1,283 @@
+"""Iterations in compiled blocks: many trials of the learning loop in one compiled call.
+
+Where the trial, its measurement and the law's update are all compiled (a simulated plant
+without noise, a measurement in :mod:`.engine`, a law whose ``compiled_update`` gives its
+kernel: the error-shift family of the papers), one call of :func:`run_block` runs a block of
+iterations: trial, measurement, metrics (``error_stats``), the stop rules and the storage
+selection, then the update, exactly the kernels the per-iteration path of
+:func:`~ilcbench.simulation.loop.iterate` calls one by one, so both give the same bits.
+
+The kernel hands back to the per-iteration path at the first iteration that is not plain
+(the state blows up, a metric or the update is not finite): that path redoes the iteration
+from the same drive and says what happened, as it always did. Blocks are sized to take
+about :data:`BLOCK_SECONDS` each (their size never changes a result), so that a Ctrl-C or
+SIGTERM, which waits for the block in progress, ends the run within that time, every
+completed iteration kept.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..jit import call, kernel, njit, specialise
+from .engine import error_stats, measure_exact, measure_linear
+
+ENABLED = True           # False: every run on the per-iteration path (tests compare them)
+BLOCK_SECONDS = 0.02     # a block's wall time, the most a signal waits
+MAX_BLOCK = 1 << 16      # iterations in one block, at most
+MAX_BLOCK_BYTES = 32 << 20   # trajectories a block may hold for storage
+
+# run_block's outcomes
+DONE, STOPPED, HANDOVER = 0, 1, 2
+
+# Bound per (plant, feedback, input stage, measurement, law) by ilcbench.jit.specialise.
+trial = measure = update = None
+
+
+@kernel
+def _plain(stats, root, nt):
+    """Every metric finite, the norms sqrt(N+1) rms included."""
+    ok = np.isfinite(stats[1] * root)
+    for c in range(stats.shape[0]):
+        ok = ok and np.isfinite(stats[c]) and (c < 2 + nt or np.isfinite(stats[c] * root))
+    return ok
+
+
+@kernel
+def _store(stored, n, ufs, ufbs, y, e, xs):
+    for k in range(ufs.shape[0]):
+        for j in range(ufs.shape[1]):
+            stored[0][n, k, j] = ufs[k, j]
+            stored[1][n, k, j] = ufbs[k, j]
+        for j in range(y.shape[1]):
+            stored[2][n, k, j] = y[k, j]
+            stored[3][n, k, j] = e[k, j]
+        for j in range(xs.shape[1]):
+            stored[4][n, k, j] = xs[k, j]
+
+
+@kernel
+def _saturated(nxt, sat, drive):
+    """drive = sat(nxt), as Law.update clips; False (drive untouched) if nxt is not finite."""
+    for k in range(nxt.shape[0]):
+        for j in range(nxt.shape[1]):
+            if not np.isfinite(nxt[k, j]):
+                return False
+    for k in range(nxt.shape[0]):
+        for j in range(nxt.shape[1]):
+            drive[k, j] = min(max(nxt[k, j], -sat[j]), sat[j])
+    return True
+
+
+def run_block(first, count, last, drive, sim, meas, law, sat, tracked, bounds, keep,
+              rows, stored, work):
+    """Iterations first .. first+count-1 (at most up to ``last``); returns (outcome, done,
+    stored): DONE (all of them, or ``last`` reached), STOPPED (a stop rule after ``done``
+    iterations) or HANDOVER (iteration first+done is left to the per-iteration path).
+
+    ``drive`` is trial ``first``'s drive and becomes the next one's; ``sim`` and ``meas``
+    the trial's and the measurement's arguments; ``law`` the update's; ``bounds`` =
+    (divergence, tolerance, sqrt(N+1)); ``keep[b]``: store iteration first+b in
+    ``stored`` (u, u_fb, y, e, x; rows in order); ``work``: two sets of trial buffers used
+    in turn, so the last completed iteration's trajectories are intact when the block ends.
+    """
+    n1, nt = drive.shape[0], tracked.shape[0]
+    stats = np.empty(rows.shape[1] - 1)
+    nxt = np.empty(drive.shape)
+    n_stored = 0
+    for b in range(count):
+        i = first + b
+        xs, xdots, ufs, ufbs, y, e, edot = work[b % 2]
+        done = trial(sim[0], sim[1], sim[2], sim[3], sim[4], drive, *sim[5:], xs, xdots,
+                     ufs, ufbs)
+        if done < n1:
+            return HANDOVER, b, n_stored
+        measure(xs, xdots, ufs, ufbs, meas, y, e, edot)
+        error_stats(e, tracked, stats)
+        if not _plain(stats, bounds[2], nt):
+            return HANDOVER, b, n_stored
+        rows[b, 0] = i
+        rows[b, 1:] = stats
+        if keep[b]:
+            _store(stored, n_stored, ufs, ufbs, y, e, xs)
+            n_stored += 1
+        if stats[0] > bounds[0] or stats[0] <= bounds[1]:
+            return STOPPED, b + 1, n_stored
+        if i == last:
+            return DONE, b + 1, n_stored
+        update(ufs, e, edot, *law, nxt)
+        if not _saturated(nxt, sat, drive):
+            return HANDOVER, b, n_stored
+    return DONE, count, n_stored
+
+
+@dataclass
+class Block:
+    """Iterations ``first`` .. ``first + len(rows) - 1`` run in one compiled call: their
+    metrics rows (columns ``names``), the trajectories the storage choice keeps
+    (``stored``: (iteration, arrays)) and the last iteration's (``last``: its arrays)."""
+
+    first: int
+    names: list[str]
+    rows: np.ndarray
+    stored: list[tuple[int, dict]]
+    last: dict
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def row(self, b: int) -> dict:
+        """Row b as the per-iteration path writes it (``iteration`` an int)."""
+        values = self.rows[b]
+        return {"iteration": int(values[0]), **{k: float(v) for k, v in
+                                                 zip(self.names[1:], values[1:], strict=True)}}
+
+    def offers(self):
+        """(iteration, arrays) to offer a storage selector: the stored ones, then the last
+        iteration if it is not among them (held back, in case it ends the run)."""
+        last = self.first + len(self) - 1
+        yield from self.stored
+        if not self.stored or self.stored[-1][0] != last:
+            yield last, self.last
+
+    def records(self):
+        """The block as per-iteration records (an observer without a ``block`` method):
+        trajectories for the stored iterations and the last, None for the others."""
+        from .loop import IterationRecord
+
+        stored = dict(self.stored)
+        for b in range(len(self)):
+            i = self.first + b
+            arrays = stored.get(i, self.last if b == len(self) - 1 else None)
+            yield IterationRecord(i, arrays, self.row(b))
+
+
+class Plan:
+    """An experiment whose loop runs in compiled blocks (see :func:`plan`)."""
+
+    def __init__(self, exp, update_kernel, update_args):
+        engine, m, plant = exp.engine, exp.measure, exp.plant
+        n1, nx, nu, ny = len(exp.t), plant.nx, plant.nu, plant.ny
+        if m.linear:
+            self.meas, mkernel = m.linear_args, measure_linear_args
+        else:
+            self.meas = (m.gear, *m.layout, m.yd, m.yd_dot, *m.pd,
+                         *(np.empty((n1, plant.npos)) for _ in range(3)))
+            mkernel = measure_exact_args
+        self.kernel = specialise(run_block, cache=engine.cached, trial=engine.kernel,
+                                 measure=mkernel, update=update_kernel)
+        self.exp, self.law = exp, update_args
+        x0 = exp.x0 + exp.noise.draw("reset", "reset", 0, (nx,))     # 0.0: noise-free
+        self.sim = (engine.method, engine.interpolation == "linear",
+                    np.ascontiguousarray(x0, dtype=np.float64), engine.h, engine.substeps,
+                    engine.sat, engine.ref, np.ascontiguousarray(exp.disturbance(0)),
+                    plant.p_true, plant.p_model, engine.gains, engine.gear)
+        self.sat = np.ascontiguousarray(exp.law.saturation, dtype=np.float64)
+        self.tracked = np.asarray(exp.tracked, dtype=np.int64)
+        self.widths = {"u": nu, "u_fb": nu, "y": ny, "e": ny, "x": nx}
+        self.work = tuple(tuple(np.empty((n1, w)) for w in (nx, nx, nu, nu, ny, ny, ny))
+                          for _ in range(2))
+        self.per_iteration = n1 * sum(self.widths.values()) * 8     # bytes, if stored
+        from .metrics import metric_names
+
+        self.names = metric_names(exp.channels, exp.tracked)
+        self.root = np.sqrt(n1)
+
+    def blocks(self, first: int, drive: np.ndarray, iterations: int, stop, storage):
+        """Blocks from iteration ``first`` with its drive (updated in place), while the
+        iterations are plain: yields (:class:`Block`, seconds) and returns (outcome, the
+        next iteration): DONE or STOPPED (at the last row), or HANDOVER (the next iteration
+        is the per-iteration path's)."""
+        from ..interrupts import Terminated, deferred_signals
+
+        nt = len(self.exp.tracked)
+        bounds = np.array([np.inf if stop.divergence is None else stop.divergence,
+                           -np.inf if stop.tolerance is None else stop.tolerance, self.root])
+        size, i = 4, first
+        while i <= iterations:
+            count = min(size, iterations - i + 1)
+            keep = storage.keep_mask(i, count)
+            stored = tuple(np.empty((int(keep.sum()), drive.shape[0], w))
+                           for w in self.widths.values())
+            rows = np.empty((count, 3 + 2 * nt))
+            pending = None
+            t0 = time.perf_counter()
+            try:
+                with deferred_signals():   # a signal waits for the block, then ends the run
+                    outcome, done, _ = call(self.kernel, i, count, iterations, drive,
+                                            self.sim, self.meas, self.law, self.sat,
+                                            self.tracked, bounds, keep, rows, stored,
+                                            self.work)
+            except (KeyboardInterrupt, Terminated) as exc:     # raised once it returned
+                pending = exc
+            elapsed = time.perf_counter() - t0
+            if done:
+                yield self._block(i, rows[:done], keep[:done], stored, done), elapsed
+            if pending is not None:
+                raise pending
+            i += done
+            if outcome != DONE or i > iterations:
+                return outcome, i
+            fits = (2 * size * self.per_iteration <= MAX_BLOCK_BYTES
+                    if keep.any() else True)
+            if elapsed < BLOCK_SECONDS / 2 and size < MAX_BLOCK and fits:
+                size *= 2
+            elif elapsed > 2 * BLOCK_SECONDS and size > 1:
+                size //= 2
+        return DONE, i
+
+    def _block(self, first, rows, keep, stored, done) -> Block:
+        full = np.empty((done, len(self.names)))
+        nt = len(self.exp.tracked)
+        full[:, :3 + 2 * nt] = rows
+        with np.errstate(over="ignore"):     # the norms: sqrt(N+1) rms, as iteration_metrics
+            full[:, 3 + 2 * nt] = rows[:, 2] * self.root
+            full[:, 4 + 2 * nt:] = rows[:, 3 + nt:3 + 2 * nt] * self.root
+        names = list(self.widths)
+        kept = [first + b for b in range(done) if keep[b]]
+        stored_list = [(j, {name: stored[c][n].copy() for c, name in enumerate(names)})
+                       for n, j in enumerate(kept)]
+        b = done - 1
+        if keep[b]:
+            last = stored_list[-1][1]
+        else:
+            xs, _, ufs, ufbs, y, e, _ = self.work[b % 2]
+            last = {"u": ufs.copy(), "u_fb": ufbs.copy(), "y": y.copy(), "e": e.copy(),
+                    "x": xs.copy()}
+        return Block(first, self.names, full, stored_list, last)
+
+
+@njit(cache=True, error_model="numpy")
+def measure_linear_args(x, xdot, u, ufb, a, y, e, edot):
+    """:func:`~.engine.measure_linear` with its arguments as one tuple (the block's form)."""
+    measure_linear(x, xdot, u, ufb, *a, y, e, edot)
+
+
+@njit(cache=True, error_model="numpy")
+def measure_exact_args(x, xdot, u, ufb, a, y, e, edot):
+    """:func:`~.engine.measure_exact` with its arguments as one tuple (the block's form)."""
+    measure_exact(x, xdot, *a[:8], y, e, edot, *a[8:])
+
+
+def plan(exp, law) -> Plan | None:
+    """A :class:`Plan` when this experiment's loop can run in compiled blocks, else None:
+    a simulated plant without noise, a compiled measurement, a law with a compiled update
+    (``Law.compiled_update``) and no probe experiments."""
+    if not ENABLED or getattr(exp, "engine", None) is None or exp.machine is not None or \
+            law.probes:
+        return None
+    noise = exp.noise.spec
+    if any(getattr(noise, s).active for s in ("disturbance", "output", "reset")):
+        return None
+    if not (exp.measure.compiled or exp.measure.linear):
+        return None
+    compiled = law.compiled_update()
+    if compiled is None or law.drive_width != exp.plant.nu:
+        return None
+    return Plan(exp, *compiled)
+
+
+__all__ = ["Block", "Plan", "plan", "run_block"]

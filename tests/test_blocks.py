@@ -1,0 +1,130 @@
+"""Iterations in compiled blocks give exactly what the per-iteration path gives: the same
+metrics, trajectories, stored iterations, status and message, on every shipped config and
+through every way a run ends."""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+
+import h5py
+import numpy as np
+import pytest
+from conftest import CONFIGS, config
+from test_faults import assert_nothing_lost, iterations_done, popen, wait_for
+
+import ilcbench
+from ilcbench import api
+from ilcbench.simulation import blocks
+
+
+def both(spec, *overrides):
+    """(per-iteration result, blocks result) of one spec, in memory."""
+    try:
+        blocks.ENABLED = False
+        slow = ilcbench.simulate(spec, list(overrides))
+    finally:
+        blocks.ENABLED = True
+    return slow, ilcbench.simulate(spec, list(overrides))
+
+
+def assert_same(slow, fast):
+    assert (fast.status, fast.message) == (slow.status, slow.message)
+    assert list(fast.columns) == list(slow.columns)
+    for name, values in slow.columns.items():
+        assert np.array_equal(np.asarray(fast.columns[name]), np.asarray(values),
+                              equal_nan=True), name
+    assert fast.trials.iterations == slow.trials.iterations
+    assert sorted(fast.trials.data) == sorted(slow.trials.data)
+    for name in slow.trials.data:
+        assert np.array_equal(fast.trials[name], slow.trials[name], equal_nan=True), name
+    assert fast.summary == slow.summary
+
+
+PLANNED = [p.stem for p in sorted(CONFIGS.glob("*.yaml"))
+           if p.stem != "machine_rehearsal"
+           and (exp := api.prepare(p)) is not None and blocks.plan(exp, exp.law) is not None]
+
+
+def test_the_papers_laws_and_the_linear_studies_run_in_blocks():
+    assert {"linear_discrete", "learning_transient", "wang_anticipatory", "wang_discrete",
+            "wang_scara"} <= set(PLANNED)
+    for name in ("wang_anticipatory_noisy", "learning_transient_q", "delchev_pdp"):
+        exp = api.prepare(config(name))        # noise, a Q filter, an on-line part
+        assert blocks.plan(exp, exp.law) is None, name
+
+
+@pytest.mark.parametrize("name", PLANNED)
+def test_every_shipped_config_is_bit_identical_in_blocks(name):
+    assert_same(*both(config(name)))
+
+
+@pytest.mark.parametrize("storage", [["storage.trajectories=every", "storage.every=7"],
+                                     ["storage.trajectories=first_last"],
+                                     ["storage.trajectories=none"]])
+def test_every_storage_choice_keeps_the_same_iterations(storage):
+    slow, fast = both(config("linear_discrete"), "iterations=45", *storage)
+    assert_same(slow, fast)
+
+
+@pytest.mark.parametrize("overrides", [
+    ["stop.tolerance=1e-4"],                                   # completed early
+    ["law.gains.L=30", "stop.divergence=50"],                  # the divergence bound
+    ["law.gains.L=30", "stop.divergence=null", "iterations=400"],   # the state blows up
+])
+def test_every_way_a_run_ends_is_the_same(overrides):
+    slow, fast = both(config("linear_discrete"), *overrides)
+    assert slow.status in ("completed", "diverged")
+    assert_same(slow, fast)
+
+
+def test_an_overflowing_error_and_update_are_the_same():
+    """A feed-through plant (y = u) under a huge gain: trial 1's squared error overflows (the
+    metrics are taken of e / max|e|, scaled back) and then the update overflows."""
+    spec = {"name": "feedthrough", "plant": {"kind": "linear", "time": "discrete", "A": 0.5,
+                                             "B": 0.0, "C": 0.0, "D": 1.0},
+            "reference": {"kind": "expression", "position": ["sin(t)"]},
+            "grid": {"T": 1.0, "h": 0.1}, "law": {"kind": "p_type", "gains": {"L": 1e300}},
+            "iterations": 5, "stop": {"divergence": None}}
+    slow, fast = both(spec)
+    assert "produced a non-finite input" in slow.message and slow.max_errors[1] > 1e299
+    assert_same(slow, fast)
+
+
+def test_the_block_size_never_changes_a_result(monkeypatch):
+    slow, _ = both(config("learning_transient"), "iterations=300")
+    for seconds in (1e-9, 10.0):          # one iteration a block; blocks as long as allowed
+        monkeypatch.setattr(blocks, "BLOCK_SECONDS", seconds)
+        assert_same(slow, ilcbench.simulate(config("learning_transient"), ["iterations=300"]))
+
+
+def test_a_run_directory_is_the_same_from_blocks(tmp_path):
+    dirs = {}
+    for enabled in (False, True):
+        blocks.ENABLED = enabled
+        try:
+            dirs[enabled] = api.run(config("wang_discrete"), [], out=tmp_path / str(enabled),
+                                    plots=False).path
+        finally:
+            blocks.ENABLED = True
+    assert (dirs[False] / "metrics.csv").read_bytes() == (dirs[True] / "metrics.csv").read_bytes()
+    with h5py.File(dirs[False] / "trials.h5") as a, h5py.File(dirs[True] / "trials.h5") as b:
+        for name in ("u", "u_fb", "y", "e", "x"):
+            assert np.array_equal(a["iterations"][name][()], b["iterations"][name][()])
+        assert list(a["stored_iterations"][()]) == list(b["stored_iterations"][()])
+
+
+def test_ctrl_c_during_a_block_keeps_every_completed_iteration(tmp_path):
+    out = tmp_path / "r"
+    proc = popen("run", config("linear_discrete"), "iterations=1000000",
+                 "stop.divergence=null", "--out", out, "--no-plots", "-q")
+    wait_for(lambda: iterations_done(out) >= 1000, what="a thousand iterations")
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    meta = api.load_result(out)
+    assert meta.status == "interrupted"
+    done = assert_nothing_lost(out, 1000)
+    with open(out / "metrics.csv") as fh:
+        assert len(list(csv.DictReader(fh))) == done == len(meta.max_errors)
