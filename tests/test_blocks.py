@@ -49,9 +49,11 @@ PLANNED = [p.stem for p in sorted(CONFIGS.glob("*.yaml"))
 
 def test_the_papers_laws_and_the_linear_studies_run_in_blocks():
     assert {"linear_discrete", "learning_transient", "wang_anticipatory", "wang_discrete",
-            "wang_scara"} <= set(PLANNED)
-    for name in ("wang_anticipatory_noisy", "learning_transient_q", "delchev_pdp"):
-        exp = api.prepare(config(name))        # noise, a Q filter, an on-line part
+            "wang_scara", "delchev_pdp", "delchev_pdp_matched"} <= set(PLANNED)
+    for name, overrides in (("wang_anticipatory_noisy", []), ("learning_transient_q", []),
+                            ("delchev_pdp", ["law.inertia_at=current"]),
+                            ("servo_two_mass", ["law={kind: gradient, beta: 1.0}"])):
+        exp = api.prepare(config(name), overrides)   # noise, Q, an on-line part, no kernel
         assert blocks.plan(exp, exp.law) is None, name
 
 
@@ -128,3 +130,26 @@ def test_ctrl_c_during_a_block_keeps_every_completed_iteration(tmp_path):
     done = assert_nothing_lost(out, 1000)
     with open(out / "metrics.csv") as fh:
         assert len(list(csv.DictReader(fh))) == done == len(meta.max_errors)
+
+
+def test_a_full_disk_in_a_block_keeps_what_the_per_iteration_path_keeps(tmp_path,
+                                                                         monkeypatch):
+    from ilcbench.rundir import writer as storage
+
+    real, results = storage.free_bytes, {}
+    for enabled in (False, True):
+        calls = []
+
+        def shrinking(path, calls=calls):
+            calls.append(path)
+            return real(path) if len(calls) <= 4 else 1000     # 1 start check + 3 iterations
+
+        monkeypatch.setattr(storage, "free_bytes", shrinking)
+        monkeypatch.setattr(blocks, "ENABLED", enabled)
+        results[enabled] = api.run(config("wang_discrete"), [], out=tmp_path / str(enabled),
+                                   plots=False)
+    slow, fast = results[False], results[True]
+    assert slow.status == fast.status == "failed" and "iteration 3 needs" in fast.message
+    assert fast.message == slow.message.replace(str(slow.path), str(fast.path))
+    assert fast.summary == slow.summary and len(fast.max_errors) == 3
+    assert (fast.path / "metrics.csv").read_bytes() == (slow.path / "metrics.csv").read_bytes()

@@ -156,9 +156,10 @@ class Law:
         raise NotImplementedError
 
     def compiled_update(self):
-        """(kernel, args) when ``learn`` is the compiled ``kernel(u, e, edot, *args, out)``
-        (no Q filter, no probes), so that many iterations can run in one compiled call
-        (:mod:`ilcbench.simulation.blocks`); None (the default): the Python path."""
+        """(kernel, args) when ``learn`` is the compiled ``kernel(u, measured, *args, out)``
+        (``measured``: :func:`measured_arrays`; no Q filter, no probes), so that many
+        iterations can run in one compiled call (:mod:`ilcbench.simulation.blocks`); None
+        (the default): the Python path."""
         return None
 
     def bind(self, exp) -> None:
@@ -197,6 +198,18 @@ class Law:
 
 
 LAWS.base = Law
+
+
+def measured_arrays(m) -> tuple:
+    """A measured trial as a compiled update reads it: (e, e', x, e_p, e_p', e_p''), each
+    C-contiguous float (N+1, n); the position-signal errors (N+1, 0) where the plant has
+    none."""
+    none = np.empty((len(m.e), 0))
+
+    def c(a):
+        return none if a is None else np.ascontiguousarray(a, dtype=np.float64)
+
+    return c(m.e), c(m.edot), c(m.x), c(m.ep), c(m.ep_dot), c(m.ep_ddot)
 
 
 def _per_input(value, nu: int, default: float, name: str) -> np.ndarray:

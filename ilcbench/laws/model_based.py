@@ -30,7 +30,7 @@ from pydantic import Field
 from ..errors import Invalid
 from ..jit import call, inlined, specialise
 from ..spec.model import LawSpec, StrictModel
-from .base import LAWS, Law, feedforward
+from .base import LAWS, Law, feedforward, measured_arrays
 
 
 def _per_joint(value, n, name):
@@ -45,10 +45,11 @@ def _per_joint(value, n, name):
 inertia = None  # bound per plant by ilcbench.jit.specialise
 
 
-def pdp_step(x, p, u, ep, ep_dot, ep_ddot, Lp, Lv, gear, out):
+def pdp_step(u, measured, p, Lp, Lv, gear, out):
     """out[k] = u[k] + A(q[k]; p) w[k], w = gear (e'' + Lv e' + Lp e), for every sample k
-    in one pass (x = (q, qd) rows); ``inertia`` is bound as a global by
-    :func:`ilcbench.jit.specialise`."""
+    in one pass (``measured`` as :func:`~ilcbench.laws.base.measured_arrays`, x = (q, qd)
+    rows); ``inertia`` is bound as a global by :func:`ilcbench.jit.specialise`."""
+    x, ep, ep_dot, ep_ddot = measured[2], measured[3], measured[4], measured[5]
     n = u.shape[1]
     w = np.empty(n)
     for k in range(x.shape[0]):
@@ -118,11 +119,17 @@ class ModelBasedPDP(Law):
             w = self.gear * (m.ep_ddot + self.Lv * m.ep_dot + self.Lp * m.ep)
             return np.concatenate([u, w], axis=1)
         out = np.empty_like(u, dtype=np.float64)
-        step = specialise(pdp_step, cache=":" not in self.plant.kind, inertia=self.plant.inertia)
-        c = np.ascontiguousarray
-        call(step, c(m.x), self.plant.p_model, c(u, dtype=np.float64), c(m.ep), c(m.ep_dot),
-             c(m.ep_ddot), self.Lp, self.Lv, c(self.gear, dtype=np.float64), out)
+        step, args = self.compiled_update()
+        call(step, np.ascontiguousarray(u, dtype=np.float64), measured_arrays(m), *args, out)
         return out
+
+    def compiled_update(self):
+        if self.online or self.Q.active:        # the on-line part: the drive carries w_l
+            return None
+        step = specialise(pdp_step, cache=":" not in self.plant.kind, inertia=self.plant.inertia)
+        return step, (self.plant.p_model, np.ascontiguousarray(self.Lp, dtype=np.float64),
+                      np.ascontiguousarray(self.Lv, dtype=np.float64),
+                      np.ascontiguousarray(self.gear, dtype=np.float64))
 
     def condition(self, exp, **options):
         """Delchev (5)/(11): ||I - A^(q) A(q)^-1|| < 1, over the plant's configurations."""

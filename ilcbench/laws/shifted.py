@@ -19,36 +19,36 @@ from pydantic import Field
 from ..errors import Invalid
 from ..jit import call, njit
 from ..spec.model import LawSpec, Matrix, StrictModel
-from .base import LAWS, Law, as_gain
+from .base import LAWS, Law, as_gain, measured_arrays
 
 SIGNALS = {"e": 0, "edot": 1, "ediff": 2}     # the measured signal a term's gain multiplies
 
 
 @njit(cache=True, error_model="numpy")
-def shifted_update(u, e, edot, u0, gamma, G, codes, shifts, delta, h, out):
+def shifted_update(u, measured, u0, gamma, G, codes, shifts, delta, h, out):
     """out = (1 - gamma) u + gamma u0 + sum_t G_t(k) s_t(min(k + shift_t, N)), s_t being e,
-    e' or (e(k + delta) - e(k)) / h: the whole family in one pass. Both the per-iteration
-    path and the compiled blocks (ilcbench.simulation.blocks) call this, so they agree bit
-    for bit."""
+    e' or (e(k + delta) - e(k)) / h: the whole family in one pass (``measured`` as
+    :func:`~ilcbench.laws.base.measured_arrays`). Both the per-iteration path and the
+    compiled blocks (ilcbench.simulation.blocks) call this, so they agree bit for bit."""
+    e, edot = measured[0], measured[1]
     n1, nu = out.shape
     ny = e.shape[1]
     for k in range(n1):
         for i in range(nu):
             out[k, i] = (1.0 - gamma) * u[k, i] + gamma * u0[k, i]
     for t in range(codes.shape[0]):
+        code, shift = codes[t], shifts[t]
+        signal = edot if code == 1 else e
         for k in range(n1):
-            idx = min(k + shifts[t], n1 - 1)
+            idx = min(k + shift, n1 - 1)
             ahead = min(idx + delta, n1 - 1)
             for i in range(nu):
                 acc = 0.0
                 for j in range(ny):
-                    if codes[t] == 0:
-                        sig = e[idx, j]
-                    elif codes[t] == 1:
-                        sig = edot[idx, j]
+                    if code == 2:
+                        acc += G[t, k, i, j] * ((e[ahead, j] - e[idx, j]) / h)
                     else:
-                        sig = (e[ahead, j] - e[idx, j]) / h
-                    acc += G[t, k, i, j] * sig
+                        acc += G[t, k, i, j] * signal[idx, j]
                 out[k, i] = out[k, i] + acc
 
 
@@ -134,9 +134,8 @@ class ShiftedLaw(Law):
 
     def _update_impl(self, u, m):
         out = np.empty((self.N + 1, self.plant.nu))
-        call(shifted_update, np.ascontiguousarray(u, dtype=np.float64),
-             np.ascontiguousarray(m.e, dtype=np.float64),
-             np.ascontiguousarray(m.edot, dtype=np.float64), *self._args, out)
+        call(shifted_update, np.ascontiguousarray(u, dtype=np.float64), measured_arrays(m),
+             *self._args, out)
         return out
 
     def compiled_update(self):

@@ -268,15 +268,28 @@ class RunWriter(Observer):
 
     def block(self, block):
         """A compiled block: its stored trajectories, then its metrics rows in one write
-        (each line as ``csv_line`` writes it: the iteration, then floats as repr)."""
-        for i, arrays in block.offers():
-            self.trials.offer(i, arrays, f"iteration {i}")
-        rows = block.rows
+        (each line as ``csv_line`` writes it: the iteration, then floats as repr). If a
+        trajectory cannot be stored (a full disk), the rows before its iteration are
+        written, as the per-iteration path would have, and the error says how many
+        (``completed_rows``)."""
+        i = block.first
+        try:
+            for i, arrays in block.offers():
+                self.trials.offer(i, arrays, f"iteration {i}")
+        except BaseException as exc:
+            exc.completed_rows = i - block.first
+            self._rows(block.rows[:exc.completed_rows], block.names)
+            raise
+        self._rows(block.rows, block.names)
+
+    def _rows(self, rows, names):
+        if not len(rows):
+            return
         self.metrics.write("".join(
             f"{int(r[0])},{','.join(map(repr, r[1:]))}\n" for r in rows.tolist()))
         self.metrics.flush()
         self.count += len(rows)
-        judged = rows[:, block.names.index(self.judged)]
+        judged = rows[:, names.index(self.judged)]
         self.errors.extend(zip(rows[:, 1].tolist(), judged.tolist(), strict=True))
         self._progress()
 

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..jit import call, kernel, njit, specialise
-from .engine import error_stats, measure_exact, measure_linear
+from .engine import RATE_NONE, error_stats, measure_exact, measure_linear
 
 ENABLED = True           # False: every run on the per-iteration path (tests compare them)
 BLOCK_SECONDS = 0.02     # a block's wall time, the most a signal waits
@@ -90,12 +90,12 @@ def run_block(first, count, last, drive, sim, meas, law, sat, tracked, bounds, k
     n_stored = 0
     for b in range(count):
         i = first + b
-        xs, xdots, ufs, ufbs, y, e, edot = work[b % 2]
+        xs, xdots, ufs, ufbs, y, e, edot, ep, ep_dot, ep_ddot = work[b % 2]
         done = trial(sim[0], sim[1], sim[2], sim[3], sim[4], drive, *sim[5:], xs, xdots,
                      ufs, ufbs)
         if done < n1:
             return HANDOVER, b, n_stored
-        measure(xs, xdots, ufs, ufbs, meas, y, e, edot)
+        measure(xs, xdots, ufs, ufbs, meas, y, e, edot, ep, ep_dot, ep_ddot)
         error_stats(e, tracked, stats)
         if not _plain(stats, bounds[2], nt):
             return HANDOVER, b, n_stored
@@ -108,7 +108,7 @@ def run_block(first, count, last, drive, sim, meas, law, sat, tracked, bounds, k
             return STOPPED, b + 1, n_stored
         if i == last:
             return DONE, b + 1, n_stored
-        update(ufs, e, edot, *law, nxt)
+        update(ufs, (e, edot, xs, ep, ep_dot, ep_ddot), *law, nxt)
         if not _saturated(nxt, sat, drive):
             return HANDOVER, b, n_stored
     return DONE, count, n_stored
@@ -161,12 +161,13 @@ class Plan:
     def __init__(self, exp, update_kernel, update_args):
         engine, m, plant = exp.engine, exp.measure, exp.plant
         n1, nx, nu, ny = len(exp.t), plant.nx, plant.nu, plant.ny
-        if m.linear:
-            self.meas, mkernel = m.linear_args, measure_linear_args
+        if m.linear:             # e' only for a law that reads it (Law.uses_rate)
+            self.meas = m.linear_args[:5] + (m.linear_args[5] if exp.law.uses_rate
+                                             else RATE_NONE,)
+            mkernel, npos = measure_linear_args, 0
         else:
-            self.meas = (m.gear, *m.layout, m.yd, m.yd_dot, *m.pd,
-                         *(np.empty((n1, plant.npos)) for _ in range(3)))
-            mkernel = measure_exact_args
+            self.meas = (m.gear, *m.layout, m.yd, m.yd_dot, *m.pd)
+            mkernel, npos = measure_exact_args, plant.npos
         self.kernel = specialise(run_block, cache=engine.cached, trial=engine.kernel,
                                  measure=mkernel, update=update_kernel)
         self.exp, self.law = exp, update_args
@@ -178,7 +179,8 @@ class Plan:
         self.sat = np.ascontiguousarray(exp.law.saturation, dtype=np.float64)
         self.tracked = np.asarray(exp.tracked, dtype=np.int64)
         self.widths = {"u": nu, "u_fb": nu, "y": ny, "e": ny, "x": nx}
-        self.work = tuple(tuple(np.empty((n1, w)) for w in (nx, nx, nu, nu, ny, ny, ny))
+        self.work = tuple(tuple(np.empty((n1, w)) for w in (nx, nx, nu, nu, ny, ny, ny, npos,
+                                                           npos, npos))
                           for _ in range(2))
         self.per_iteration = n1 * sum(self.widths.values()) * 8     # bytes, if stored
         from .metrics import metric_names
@@ -196,7 +198,9 @@ class Plan:
         nt = len(self.exp.tracked)
         bounds = np.array([np.inf if stop.divergence is None else stop.divergence,
                            -np.inf if stop.tolerance is None else stop.tolerance, self.root])
-        size, i = 4, first
+        # a block holds what it stores: at most MAX_BLOCK_BYTES of it (one iteration at least)
+        cap = max(1, MAX_BLOCK_BYTES // self.per_iteration) if storage.keeps_any() else MAX_BLOCK
+        size, i = min(4, cap), first
         while i <= iterations:
             count = min(size, iterations - i + 1)
             keep = storage.keep_mask(i, count)
@@ -221,9 +225,7 @@ class Plan:
             i += done
             if outcome != DONE or i > iterations:
                 return outcome, i
-            fits = (2 * size * self.per_iteration <= MAX_BLOCK_BYTES
-                    if keep.any() else True)
-            if elapsed < BLOCK_SECONDS / 2 and size < MAX_BLOCK and fits:
+            if elapsed < BLOCK_SECONDS / 2 and 2 * size <= min(MAX_BLOCK, cap):
                 size *= 2
             elif elapsed > 2 * BLOCK_SECONDS and size > 1:
                 size //= 2
@@ -238,28 +240,28 @@ class Plan:
             full[:, 4 + 2 * nt:] = rows[:, 3 + nt:3 + 2 * nt] * self.root
         names = list(self.widths)
         kept = [first + b for b in range(done) if keep[b]]
-        stored_list = [(j, {name: stored[c][n].copy() for c, name in enumerate(names)})
+        stored_list = [(j, {name: stored[c][n] for c, name in enumerate(names)})  # fresh
                        for n, j in enumerate(kept)]
         b = done - 1
         if keep[b]:
             last = stored_list[-1][1]
         else:
-            xs, _, ufs, ufbs, y, e, _ = self.work[b % 2]
+            xs, _, ufs, ufbs, y, e = self.work[b % 2][:6]
             last = {"u": ufs.copy(), "u_fb": ufbs.copy(), "y": y.copy(), "e": e.copy(),
                     "x": xs.copy()}
         return Block(first, self.names, full, stored_list, last)
 
 
 @njit(cache=True, error_model="numpy")
-def measure_linear_args(x, xdot, u, ufb, a, y, e, edot):
-    """:func:`~.engine.measure_linear` with its arguments as one tuple (the block's form)."""
+def measure_linear_args(x, xdot, u, ufb, a, y, e, edot, ep, ep_dot, ep_ddot):
+    """:func:`~.engine.measure_linear` in the block's form (its arguments as one tuple)."""
     measure_linear(x, xdot, u, ufb, *a, y, e, edot)
 
 
 @njit(cache=True, error_model="numpy")
-def measure_exact_args(x, xdot, u, ufb, a, y, e, edot):
-    """:func:`~.engine.measure_exact` with its arguments as one tuple (the block's form)."""
-    measure_exact(x, xdot, *a[:8], y, e, edot, *a[8:])
+def measure_exact_args(x, xdot, u, ufb, a, y, e, edot, ep, ep_dot, ep_ddot):
+    """:func:`~.engine.measure_exact` in the block's form (its arguments as one tuple)."""
+    measure_exact(x, xdot, *a, y, e, edot, ep, ep_dot, ep_ddot)
 
 
 def plan(exp, law) -> Plan | None:

@@ -155,6 +155,49 @@ def simulate(method, linear, x0, h, substeps, drive, sat, ref, dist, pt, pm, gai
     return n_samples
 
 
+@njit(cache=True, error_model="numpy")
+def simulate_linear_map(method, linear, x0, h, substeps, drive, sat, ref, dist, pt, pm,
+                        gains, gear, xs, xdots, ufs, ufbs):
+    """:func:`simulate` for its commonest hot case, a discrete linear plant x+ = A x + B u
+    without feedback (``pt`` = (A, B) row-major): the same operations in the same order, so
+    the same bits (tested), without the stage machinery: about 5x faster per sample, which
+    is what a long learning study of a small plant spends its time on."""
+    n1, nx, nu = xs.shape[0], x0.shape[0], ufs.shape[1]
+    x = x0.copy()
+    nxt = np.empty(nx)
+    u = np.empty(nu)
+    for m in range(n1):
+        last = m == n1 - 1
+        k = m - 1 if last else m
+        frac = 1.0 if (last and linear) else 0.0    # at t = T the input's left limit
+        for j in range(nu):
+            uf = drive[k, j] + frac * (drive[k + 1, j] - drive[k, j])
+            if uf > sat[j]:
+                uf = sat[j]
+            elif uf < -sat[j]:
+                uf = -sat[j]
+            ufs[m, j] = uf
+            ufbs[m, j] = 0.0
+            u[j] = uf + 0.0
+        for i in range(nx):
+            acc = 0.0
+            for j in range(nx):
+                acc += pt[i * nx + j] * x[j]
+            base = nx * nx + i * nu
+            for j in range(nu):
+                acc += pt[base + j] * u[j]
+            nxt[i] = acc + dist[k, i]
+            xs[m, i] = x[i]
+            xdots[m, i] = np.nan if last else (nxt[i] - x[i]) / h
+        if last:
+            break
+        for i in range(nx):
+            x[i] = nxt[i]
+        if _bad(x):
+            return m + 1
+    return n1
+
+
 def stage_times(n: int, h: float, substeps: int) -> np.ndarray:
     """Times (steps, 3) of the three RK4 stage slots of every integration step."""
     hs = h / substeps
@@ -225,11 +268,15 @@ def measure_exact(x, xdot, gear, index, order, yd, yd_dot, pd, vd, ad, y, e, edo
             edot[k, c] = yd_dot[k, c] - rate
 
 
+RATE_EXACT, RATE_DIFFERENCE, RATE_NONE = 0, 1, 2     # how measure_linear takes y'
+
+
 @njit(cache=True, error_model="numpy")
-def measure_linear(x, xdot, u, ufb, C, D, yd, yd_dot, h, exact_rate, y, e, edot):
+def measure_linear(x, xdot, u, ufb, C, D, yd, yd_dot, h, rate, y, e, edot):
     """The noise-free measurement of a linear plant in one pass: y = C x + D (u + u_fb),
-    e = y_d - y, and e' = y_d' - y' with y' = C x' (``exact_rate``: a continuous plant) or
-    numpy.gradient's differences of y (second order inside, first order at the ends)."""
+    e = y_d - y, and e' = y_d' - y' with y' = C x' (``rate`` RATE_EXACT: a continuous
+    plant) or numpy.gradient's differences of y (RATE_DIFFERENCE: second order inside,
+    first order at the ends); RATE_NONE leaves e' alone (a law that never reads it)."""
     n1, ny = y.shape
     for k in range(n1):
         for c in range(ny):
@@ -241,9 +288,11 @@ def measure_linear(x, xdot, u, ufb, C, D, yd, yd_dot, h, exact_rate, y, e, edot)
                 feed += D[c, j] * (u[k, j] + ufb[k, j])
             y[k, c] = acc + feed
             e[k, c] = yd[k, c] - y[k, c]
+    if rate == RATE_NONE:
+        return
     for k in range(n1):
         for c in range(ny):
-            if exact_rate:
+            if rate == RATE_EXACT:
                 rate = 0.0
                 for i in range(x.shape[1]):
                     rate += C[c, i] * xdot[k, i]
@@ -290,6 +339,14 @@ class Engine:
     @property
     def kernel(self):
         """The compiled trial (loaded from numba's cache, or compiled, on first use)."""
+        from ..feedback import fb_none
+        from ..laws.base import feedforward
+        from ..plants.linear import linear_rhs
+
+        if self._kernel is None and self.method == METHODS["map"] and self.cached and \
+                self.plant.rhs is linear_rhs and self.feedback.kernel is fb_none and \
+                self.input_stage is feedforward and self.substeps == 1:
+            self._kernel = simulate_linear_map
         if self._kernel is None:
             plugin = not self.cached
             self._kernel = specialise(

@@ -274,11 +274,17 @@ def _deliver(record, observers, columns) -> tuple[int, dict]:
     row) for the progress display."""
     with deferred_signals():
         if isinstance(record, Block):
-            for obs in observers:
-                obs.block(record)
-            for key, values in zip(record.names, record.rows.T, strict=True):
-                columns.setdefault(key, array("d")).frombytes(
-                    np.ascontiguousarray(values).tobytes())
+            done = len(record)
+            try:
+                for obs in observers:
+                    obs.block(record)
+            except Exception as exc:     # the iterations before the failing one count
+                done = getattr(exc, "completed_rows", 0)
+                raise
+            finally:
+                for key, values in zip(record.names, record.rows[:done].T, strict=True):
+                    columns.setdefault(key, array("d")).frombytes(
+                        np.ascontiguousarray(values).tobytes())
             return record.first + len(record) - 1, record.row(len(record) - 1)
         for obs in observers:
             obs.iteration(record)

@@ -60,6 +60,7 @@ class MeasurementModel:
             self.gear = np.ascontiguousarray(plant.gear(plant.p_true), dtype=np.float64)
         # a linear plant's noise-free measurement, compiled as well (y = C x + D u)
         from ..plants.linear import Linear
+        from .engine import RATE_DIFFERENCE, RATE_EXACT
 
         self.linear = (isinstance(plant, Linear) and not noise.spec.output.active
                        and type(plant).positions is Linear.positions
@@ -69,7 +70,8 @@ class MeasurementModel:
                                 np.ascontiguousarray(plant.D, dtype=np.float64),
                                 np.ascontiguousarray(yd, dtype=np.float64),
                                 np.ascontiguousarray(yd_dot, dtype=np.float64), float(h),
-                                plant.time == "continuous" and not difference)
+                                RATE_EXACT if plant.time == "continuous" and not difference
+                                else RATE_DIFFERENCE)
 
     def __call__(self, i: int, data) -> tuple[Measured, np.ndarray]:
         """(what the law sees, the measured outputs y) of trial i."""

@@ -261,6 +261,10 @@ class Selector:
         return {"all": True, "every": i % s.every == 0, "first_last": i == 0,
                 "none": False}[s.trajectories]
 
+    def keeps_any(self) -> bool:
+        """Whether iterations past the first are stored as they complete."""
+        return self.storage.trajectories in ("all", "every")
+
     def keep_mask(self, first: int, count: int):
         """``keeps`` for iterations first .. first+count-1, as a boolean array."""
         import numpy as np
