@@ -67,23 +67,29 @@ def floor_two_cores(iterations: int, repeats: int) -> float:
     return 2 * repeats * (iterations + 1) / seconds
 
 
-def long_study(iterations: int) -> tuple[float, float]:
+def long_study(iterations: int) -> tuple[float, float, float]:
+    """(iterations/s in memory, iterations/s writing its run directory, peak RSS MiB) of a
+    10^5-iteration study of a 100-sample linear plant, trajectories not stored."""
     code = f"""
 import resource, sys, tempfile, time
+import ilcbench
 from ilcbench import api
+spec = {str(ROOT / 'configs' / 'linear_discrete.yaml')!r}
+study = ["grid.h=null", "grid.N=100", "grid.T=1", "iterations={iterations}",
+         "stop.divergence=null", "storage.trajectories=none"]
 with tempfile.TemporaryDirectory() as tmp:
-    api.run({str(ROOT / 'configs' / 'linear_discrete.yaml')!r}, ["iterations=0"],
-            out=tmp + "/w", plots=False)
+    api.run(spec, ["iterations=0"], out=tmp + "/w", plots=False)     # warm: the kernels
     t = time.perf_counter()
-    api.run({str(ROOT / 'configs' / 'linear_discrete.yaml')!r}, ["grid.h=null", "grid.N=100",
-            "grid.T=1", "iterations={iterations}", "stop.divergence=null",
-            "storage.trajectories=none"], out=tmp + "/r", plots=False)
-    print(({iterations} + 1) / (time.perf_counter() - t),
+    ilcbench.simulate(spec, study)
+    memory = ({iterations} + 1) / (time.perf_counter() - t)
+    t = time.perf_counter()
+    api.run(spec, study, out=tmp + "/r", plots=False)
+    print(memory, ({iterations} + 1) / (time.perf_counter() - t),
           resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 """
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          cwd=ROOT, check=True).stdout.split()
-    return float(out[0]), int(out[1]) / 1024
+    return float(out[0]), float(out[1]), int(out[2]) / 1024
 
 
 def peak_memory(samples: int, iterations: int) -> tuple[float, float]:
@@ -192,12 +198,25 @@ def main(quick: bool = False):
         f"{', '.join(f'{v:.2f}' for v in sweeps)}); the numba floor on two cores: "
         f"{floor_rate:.0f} trials/s, "
         f"ratio {floor_rate / sweep_rate:.1f}x")
-    # 8. a long study: 10^5 iterations of a 100-sample linear plant, nothing stored
+    # 8. a long study: 10^5 iterations of a 100-sample linear plant, nothing stored, against
+    # the hand-written floors (benchmarks/floor_iterations.py), alternating
+    import floor_iterations
+
     n_long = 100_000 if not quick else 10_000
-    long_rate, long_rss = long_study(n_long)
-    row("8. long study: 100-sample linear plant, trajectories not stored (iterations/s)",
-        round(long_rate), ">= 5000", long_rate >= 5000,
-        f"{n_long} iterations; peak RSS {long_rss:.0f} MiB")
+    studies, loops, tight = [], [], []
+    for _ in range(1 if quick else 3):
+        loops.append(floor_iterations.run(n_long, floor_iterations.study_loops))
+        studies.append(long_study(n_long))
+        tight.append(floor_iterations.run(n_long, floor_iterations.study))
+    memory = statistics.median(s[0] for s in studies)
+    on_disk = statistics.median(s[1] for s in studies)
+    floor_loops, floor_tight = statistics.median(loops), statistics.median(tight)
+    row("8. long study: 10^5 iterations, 100-sample linear plant, in memory (iterations/s)",
+        round(memory), ">= 1/3 of the floor", memory >= floor_loops / 3,
+        f"the floor (loops over the matrices): {floor_loops:.0f}/s, ratio "
+        f"{floor_loops / memory:.1f}x; the two states in registers: {floor_tight:.0f}/s "
+        f"({floor_tight / memory:.1f}x); with its run directory (metrics.csv): "
+        f"{on_disk:.0f}/s; peak RSS {max(s[2] for s in studies):.0f} MiB")
     # 9. what each storage choice costs, Delchev, 41 iterations
     costs = {}
     for label, extra in (("all, raw", []), ("all, gzip", ["storage.compression=gzip"]),

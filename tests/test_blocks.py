@@ -153,3 +153,25 @@ def test_a_full_disk_in_a_block_keeps_what_the_per_iteration_path_keeps(tmp_path
     assert fast.message == slow.message.replace(str(slow.path), str(fast.path))
     assert fast.summary == slow.summary and len(fast.max_errors) == 3
     assert (fast.path / "metrics.csv").read_bytes() == (slow.path / "metrics.csv").read_bytes()
+
+
+def test_an_observer_without_a_block_method_sees_every_iteration():
+    """An observer of its own (only ``iteration``) gets one record per iteration from a
+    block, with the trajectories of those the storage choice keeps and of the last."""
+    from ilcbench.simulation.loop import Observer, run_loop
+
+    class Counting(Observer):
+        def __init__(self):
+            self.seen = []
+
+        def iteration(self, record):
+            self.seen.append((record.i, record.arrays is not None, record.row["max_error"]))
+
+    exp = api.prepare(config("linear_discrete"), ["iterations=25", "storage.trajectories=every",
+                                                  "storage.every=10"])
+    counting = Counting()
+    result = run_loop(exp, [counting])
+    assert [i for i, _, _ in counting.seen] == list(range(26))
+    assert [e for _, _, e in counting.seen] == list(result.max_errors)
+    with_arrays = {i for i, has, _ in counting.seen if has}
+    assert {0, 10, 20, 25} <= with_arrays

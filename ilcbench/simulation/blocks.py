@@ -143,17 +143,6 @@ class Block:
         if not self.stored or self.stored[-1][0] != last:
             yield last, self.last
 
-    def records(self):
-        """The block as per-iteration records (an observer without a ``block`` method):
-        trajectories for the stored iterations and the last, None for the others."""
-        from .loop import IterationRecord
-
-        stored = dict(self.stored)
-        for b in range(len(self)):
-            i = self.first + b
-            arrays = stored.get(i, self.last if b == len(self) - 1 else None)
-            yield IterationRecord(i, arrays, self.row(b))
-
 
 class Plan:
     """An experiment whose loop runs in compiled blocks (see :func:`plan`)."""

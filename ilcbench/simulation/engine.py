@@ -309,6 +309,13 @@ _REF_TABLES = Memo(8, 256 << 20)    # reference tables by (reference, grid): Eng
 REF_CHUNK = 1 << 13         # stage times tabulated at a time (Engine._tabulate)
 
 
+def _is(function, name: str) -> bool:
+    """Whether a compiled function is ilcbench's ``name`` (module.function), by its name:
+    the engine does not import the components it runs."""
+    py = getattr(function, "py_func", function)
+    return f"{py.__module__}.{py.__qualname__}" == f"ilcbench.{name}"
+
+
 class Engine:
     """Binds a plant, a feedback controller and a law's input stage to the compiled kernel
     for one trial grid."""
@@ -339,13 +346,10 @@ class Engine:
     @property
     def kernel(self):
         """The compiled trial (loaded from numba's cache, or compiled, on first use)."""
-        from ..feedback import fb_none
-        from ..laws.base import feedforward
-        from ..plants.linear import linear_rhs
-
         if self._kernel is None and self.method == METHODS["map"] and self.cached and \
-                self.plant.rhs is linear_rhs and self.feedback.kernel is fb_none and \
-                self.input_stage is feedforward and self.substeps == 1:
+                self.substeps == 1 and _is(self.plant.rhs, "plants.linear.linear_rhs") and \
+                _is(self.feedback.kernel, "feedback.fb_none") and \
+                _is(self.input_stage, "laws.base.feedforward"):
             self._kernel = simulate_linear_map
         if self._kernel is None:
             plugin = not self.cached

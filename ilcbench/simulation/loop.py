@@ -40,9 +40,13 @@ class Observer:
 
     def block(self, block) -> None:
         """Iterations run in one compiled call (:class:`~ilcbench.simulation.blocks.Block`);
-        by default each as its record (trajectories for the stored ones and the last)."""
-        for record in block.records():
-            self.iteration(record)
+        by default each as its record: trajectories for the stored iterations and the
+        last, None for the others."""
+        stored = dict(block.stored)
+        for b in range(len(block)):
+            i = block.first + b
+            arrays = stored.get(i, block.last if b == len(block) - 1 else None)
+            self.iteration(IterationRecord(i, arrays, block.row(b)))
 
     def probe(self, record: IterationRecord) -> None:
         """A law's extra experiment on the plant after iteration ``record.i`` (model-free

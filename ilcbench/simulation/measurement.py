@@ -59,12 +59,11 @@ class MeasurementModel:
                            np.array([o for _, _, o in plant.layout], dtype=np.int64))
             self.gear = np.ascontiguousarray(plant.gear(plant.p_true), dtype=np.float64)
         # a linear plant's noise-free measurement, compiled as well (y = C x + D u)
-        from ..plants.linear import Linear
         from .engine import RATE_DIFFERENCE, RATE_EXACT
 
-        self.linear = (isinstance(plant, Linear) and not noise.spec.output.active
-                       and type(plant).positions is Linear.positions
-                       and type(plant).outputs is Linear.outputs)
+        self.linear = (plant.linear and not noise.spec.output.active
+                       and type(plant).positions.__qualname__ == "Linear.positions"
+                       and type(plant).outputs.__qualname__ == "Plant.outputs")
         if self.linear:
             self.linear_args = (np.ascontiguousarray(plant.C, dtype=np.float64),
                                 np.ascontiguousarray(plant.D, dtype=np.float64),
