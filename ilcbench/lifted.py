@@ -98,6 +98,20 @@ def _adjoint(A, B, C, varying, e):
     return out
 
 
+@njit(cache=True, error_model="numpy")
+def gradient_step(u, measured, A, B, C, varying, beta, out):
+    """out = u + beta P' e on samples 0..N-1 and out(N) = out(N-1) (gradient ILC; sample N
+    reaches no measured output), e(1..N) = measured[0][1:]: the update of
+    :class:`~ilcbench.laws.modern.Gradient`, in the compiled-update form."""
+    du = _adjoint(A, B, C, varying, measured[0][1:])
+    n = du.shape[0]
+    for t in range(n):
+        for j in range(du.shape[1]):
+            out[t, j] = u[t, j] + beta * du[t, j]
+    for j in range(du.shape[1]):
+        out[n, j] = out[n - 1, j]
+
+
 class NormOptimal:
     """The minimiser du of |e - P du|_W^2 + r |du|^2 + s |u + du|^2 (W = w I), by dynamic
     programming on the model: the value function V_t(z) = z' S_t z - 2 z' v_t of the model's

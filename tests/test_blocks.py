@@ -52,7 +52,7 @@ def test_the_papers_laws_and_the_linear_studies_run_in_blocks():
             "wang_scara", "delchev_pdp", "delchev_pdp_matched"} <= set(PLANNED)
     for name, overrides in (("wang_anticipatory_noisy", []), ("learning_transient_q", []),
                             ("delchev_pdp", ["law.inertia_at=current"]),
-                            ("servo_two_mass", ["law={kind: gradient, beta: 1.0}"])):
+                            ("servo_two_mass", ["law={kind: norm_optimal}"])):
         exp = api.prepare(config(name), overrides)   # noise, Q, an on-line part, no kernel
         assert blocks.plan(exp, exp.law) is None, name
 
@@ -175,3 +175,26 @@ def test_an_observer_without_a_block_method_sees_every_iteration():
     assert [e for _, _, e in counting.seen] == list(result.max_errors)
     with_arrays = {i for i, has, _ in counting.seen if has}
     assert {0, 10, 20, 25} <= with_arrays
+
+
+def test_gradient_ilc_runs_in_blocks_bit_for_bit():
+    """u+ = u + beta P' e: the compiled step is numpy's u + beta * adjoint(e) exactly, and
+    the blocks give what the per-iteration path gives (the servo under PID, and the arm's
+    linearisation along the reference)."""
+    from ilcbench.lifted import adjoint
+
+    exp = api.prepare(config("servo_two_mass"), ["law={kind: gradient, beta: 1.0}"])
+    assert blocks.plan(exp, exp.law) is not None
+    res = ilcbench.simulate(config("servo_two_mass"), ["law={kind: gradient, beta: 1.0}",
+                                                       "iterations=3"])
+    law, e, u = exp.law, res.trials["e"][1], res.trials["u"][1]
+    m = type("M", (), {"e": e, "edot": e, "x": res.trials["x"][1], "ep": None,
+                       "ep_dot": None, "ep_ddot": None})()
+    want = np.empty_like(u)
+    want[:-1] = u[:-1] + 1.0 * adjoint(law.model, e[1:])
+    want[-1] = want[-2]
+    np.testing.assert_array_equal(law.learn(u, m), want)
+    for name, overrides in (("servo_two_mass", ["law={kind: gradient, beta: 1.0}"]),
+                            ("delchev_pdp_matched", ["law={kind: gradient, beta: 0.5}",
+                                                     "iterations=5"])):
+        assert_same(*both(config(name), *overrides))

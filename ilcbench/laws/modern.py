@@ -26,7 +26,7 @@ from pydantic import Field
 
 from ..errors import Invalid
 from ..spec.model import LawSpec, Matrix, StrictModel
-from .base import LAWS, Law, apply_gain, as_gain
+from .base import LAWS, Law, apply_gain, as_gain, measured_arrays
 
 
 class ModelLaw(Law):
@@ -297,7 +297,20 @@ class Gradient(ModelLaw):
         return adjoint(self.model, e)
 
     def _update_impl(self, u, m):       # on a robot: the adjoint of its linearisation
-        return self.finish(u, self.spec.beta * self.adjoint(m.e[1:]))
+        from ..jit import call
+
+        step, args = self._step()
+        out = np.empty((self.N + 1, self.plant.nu))
+        call(step, np.ascontiguousarray(u, dtype=np.float64), measured_arrays(m), *args, out)
+        return out
+
+    def _step(self):
+        from ..lifted import gradient_step
+
+        return gradient_step, (*self.model.arrays, float(self.spec.beta))
+
+    def compiled_update(self):
+        return None if self.Q.active else self._step()
 
     def frequency(self, G, w):
         return np.ones_like(G), self.spec.beta * np.conj(G)
