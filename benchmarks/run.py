@@ -153,6 +153,27 @@ def main(quick: bool = False):
     row("3. whole process, warm cache (s)", round(warm, 2), "< 2", warm < 2,
         "breakdown of one run: " + ", ".join(f"{k} {v:.2f}" for k, v in timings.items())
         + f" (no plots); first run after install (cold cache) {cold:.2f} s")
+    # 3b. one run's fixed cost: the run (no figures) against a process that only imports
+    # numpy, numba and h5py (and one that also loads a cached compiled function, as any
+    # numba program does once), plus the run's own compute, alternating
+    def python_wall(code):
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-c", code], check=True, cwd=HERE)
+        return time.perf_counter() - t0
+
+    walls, imports, loads = [], [], []
+    for _ in range(1 if quick else 3):
+        walls.append(cli_wall(["run", DELCHEV, "--out", tempfile.mkdtemp() + "/r", "-q",
+                               "--no-plots"]))
+        imports.append(python_wall("import numpy, numba, h5py"))
+        loads.append(python_wall("import numpy, numba, h5py, floor_numba; floor_numba.run(0)"))
+    wall, imp, load = (statistics.median(v) for v in (walls, imports, loads))
+    compute = sum(timings[k] for k in ("simulate_s", "update_s", "write_s", "reference_s"))
+    row("3b. one run's fixed cost: run --no-plots vs imports + compute (ratio)",
+        round(wall / (imp + compute), 2), "<= 1.5", wall / (imp + compute) <= 1.5,
+        f"run {wall:.2f} s; import numpy, numba, h5py {imp:.2f} s; with a cached numba "
+        f"function loaded {load:.2f} s (ratio to that + compute "
+        f"{wall / (load + compute):.2f}); compute {compute:.2f} s")
     help_s, _ = median_of(lambda: cli_wall(["--help"]), 5)
     validate_s, _ = median_of(lambda: cli_wall(["validate", DELCHEV]), 3)
     row("4. start-up: ilcbench --help (s)", round(help_s, 3), "< 0.3", help_s < 0.3,
