@@ -198,3 +198,41 @@ def test_gradient_ilc_runs_in_blocks_bit_for_bit():
                             ("delchev_pdp_matched", ["law={kind: gradient, beta: 0.5}",
                                                      "iterations=5"])):
         assert_same(*both(config(name), *overrides))
+
+
+@pytest.mark.parametrize("interpolation", ["hold", "linear"])
+def test_the_linear_map_trial_is_the_general_kernel_bit_for_bit(interpolation):
+    """A discrete linear plant's own trial (plants/linear.py map_trial) against the engine's
+    general kernel: states, inputs, rates and samples completed, with saturation, a
+    disturbance (a closed loop's exogenous input) and a blow-up."""
+    from ilcbench.jit import specialise
+    from ilcbench.simulation.engine import STATE_VIEWS, _state_array, simulate
+
+    rng = np.random.default_rng(3)
+    spec = {"name": "map", "plant": {"kind": "linear", "time": "discrete",
+                                     "A": rng.normal(0, 0.4, (3, 3)).tolist(),
+                                     "B": rng.normal(0, 1, (3, 2)).tolist(),
+                                     "C": rng.normal(0, 1, (2, 3)).tolist()},
+            "reference": {"kind": "expression", "position": ["sin(t)", "cos(t)"]},
+            "grid": {"T": 1.0, "h": 0.02},
+            "law": {"kind": "p_type", "gains": {"L": 0.3}, "saturation": 0.8,
+                    "interpolation": interpolation}, "iterations": 1}
+    exp = api.prepare(spec)
+    engine, plant = exp.engine, exp.plant
+    assert engine.kernel is plant.map_trial
+    general = specialise(simulate, rhs=plant.rhs, fb=exp.feedback.kernel,
+                         ff=exp.law.input_stage, inertia=plant.inertia, bias=plant.bias,
+                         state=STATE_VIEWS.get(plant.nx, _state_array))
+    for x0 in (np.ones(3), np.full(3, 9e99)):        # the second blows up at once
+        drive = rng.normal(0, 1.0, (51, 2))             # saturated at 0.8
+        dist = rng.normal(0, 0.1, (50, 3))
+        outs = []
+        for kernel in (plant.map_trial, general):
+            bufs = [np.empty((51, w)) for w in (3, 3, 2, 2)]
+            done = kernel(engine.method, interpolation == "linear", x0, engine.h, 1,
+                          drive, engine.sat, engine.ref, dist, plant.p_true, plant.p_model,
+                          engine.gains, engine.gear, *bufs)
+            outs.append((done, [b[:done] for b in bufs]))
+        assert outs[0][0] == outs[1][0] and (outs[0][0] < 51) == (x0[0] > 1)
+        for a, b in zip(outs[0][1], outs[1][1], strict=True):
+            np.testing.assert_array_equal(a, b)

@@ -20,7 +20,8 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from ..errors import Invalid
-from ..jit import inlined
+from ..jit import inlined, njit
+from ..simulation.engine import BLOWUP
 from ..spec.model import PlantSpec
 from .base import PLANTS, Plant
 
@@ -38,6 +39,46 @@ def linear_rhs(t, x, u, p, inertia, bias, A, h, out):
         for j in range(nu):
             s += p[base + j] * u[j]
         out[i] = s
+
+
+@njit(cache=True, error_model="numpy")
+def map_trial(method, linear, x0, h, substeps, drive, sat, ref, dist, pt, pm, gains, gear,
+              xs, xdots, ufs, ufbs):
+    """The engine's trial (:func:`~ilcbench.simulation.engine.simulate`, its signature) for
+    a discrete linear plant without feedback: the same operations in the same order, so
+    the same bits (tested), without the stage machinery: 2x faster a trial, which is what a
+    long learning study of a small plant spends its time on."""
+    n1, nx, nu = xs.shape[0], x0.shape[0], ufs.shape[1]
+    x = x0.copy()
+    nxt = np.empty(nx)
+    u = np.empty(nu)
+    for m in range(n1):
+        last = m == n1 - 1
+        k = m - 1 if last else m
+        frac = 1.0 if (last and linear) else 0.0    # at t = T the input's left limit
+        for j in range(nu):
+            uf = drive[k, j] + frac * (drive[k + 1, j] - drive[k, j])
+            if uf > sat[j]:
+                uf = sat[j]
+            elif uf < -sat[j]:
+                uf = -sat[j]
+            ufs[m, j] = uf
+            ufbs[m, j] = 0.0
+            u[j] = uf + 0.0                         # the feedback's zero, as the engine adds
+        linear_rhs(0.0, x, u, pt, None, None, None, None, nxt)
+        bad = False
+        for i in range(nx):
+            nxt[i] += dist[k, i]
+            xs[m, i] = x[i]
+            xdots[m, i] = np.nan if last else (nxt[i] - x[i]) / h
+            bad = bad or not (abs(nxt[i]) < BLOWUP)     # also true for nan
+        if last:
+            break
+        for i in range(nx):
+            x[i] = nxt[i]
+        if bad:
+            return m + 1
+    return n1
 
 
 class ChannelNames(PlantSpec):
@@ -117,6 +158,7 @@ class Linear(Plant):
     DEFAULT_MODEL_SET = None
     linear = True
     rhs = staticmethod(linear_rhs)
+    map_trial = staticmethod(map_trial)       # the engine's fast trial when time: discrete
 
     def __init__(self, spec: LinearSpec):
         (A, B, C, D), (self.Am, self.Bm, self.Cm, self.Dm) = self.matrices(spec)

@@ -155,49 +155,6 @@ def simulate(method, linear, x0, h, substeps, drive, sat, ref, dist, pt, pm, gai
     return n_samples
 
 
-@njit(cache=True, error_model="numpy")
-def simulate_linear_map(method, linear, x0, h, substeps, drive, sat, ref, dist, pt, pm,
-                        gains, gear, xs, xdots, ufs, ufbs):
-    """:func:`simulate` for its commonest hot case, a discrete linear plant x+ = A x + B u
-    without feedback (``pt`` = (A, B) row-major): the same operations in the same order, so
-    the same bits (tested), without the stage machinery: about 5x faster per sample, which
-    is what a long learning study of a small plant spends its time on."""
-    n1, nx, nu = xs.shape[0], x0.shape[0], ufs.shape[1]
-    x = x0.copy()
-    nxt = np.empty(nx)
-    u = np.empty(nu)
-    for m in range(n1):
-        last = m == n1 - 1
-        k = m - 1 if last else m
-        frac = 1.0 if (last and linear) else 0.0    # at t = T the input's left limit
-        for j in range(nu):
-            uf = drive[k, j] + frac * (drive[k + 1, j] - drive[k, j])
-            if uf > sat[j]:
-                uf = sat[j]
-            elif uf < -sat[j]:
-                uf = -sat[j]
-            ufs[m, j] = uf
-            ufbs[m, j] = 0.0
-            u[j] = uf + 0.0
-        for i in range(nx):
-            acc = 0.0
-            for j in range(nx):
-                acc += pt[i * nx + j] * x[j]
-            base = nx * nx + i * nu
-            for j in range(nu):
-                acc += pt[base + j] * u[j]
-            nxt[i] = acc + dist[k, i]
-            xs[m, i] = x[i]
-            xdots[m, i] = np.nan if last else (nxt[i] - x[i]) / h
-        if last:
-            break
-        for i in range(nx):
-            x[i] = nxt[i]
-        if _bad(x):
-            return m + 1
-    return n1
-
-
 def stage_times(n: int, h: float, substeps: int) -> np.ndarray:
     """Times (steps, 3) of the three RK4 stage slots of every integration step."""
     hs = h / substeps
@@ -346,11 +303,13 @@ class Engine:
     @property
     def kernel(self):
         """The compiled trial (loaded from numba's cache, or compiled, on first use)."""
-        if self._kernel is None and self.method == METHODS["map"] and self.cached and \
-                self.substeps == 1 and _is(self.plant.rhs, "plants.linear.linear_rhs") and \
+        fast = getattr(self.plant, "map_trial", None)   # a linear plant's discrete map
+        if self._kernel is None and fast is not None and self.method == METHODS["map"] and \
+                self.cached and self.substeps == 1 and \
+                _is(self.plant.rhs, "plants.linear.linear_rhs") and \
                 _is(self.feedback.kernel, "feedback.fb_none") and \
                 _is(self.input_stage, "laws.base.feedforward"):
-            self._kernel = simulate_linear_map
+            self._kernel = fast
         if self._kernel is None:
             plugin = not self.cached
             self._kernel = specialise(
@@ -421,4 +380,4 @@ class Engine:
         return xs[1]
 
 
-__all__ = ["Engine", "TrialData", "simulate", "stage_times"]
+__all__ = ["BLOWUP", "Engine", "TrialData", "simulate", "stage_times"]
