@@ -23,6 +23,7 @@ import json
 import os
 import time
 import zlib
+from array import array
 from pathlib import Path
 
 import numpy as np
@@ -243,10 +244,11 @@ class RunWriter(Observer):
         on = exp.spec.metrics.monotone_on
         self.judged = judged_column(on)
         self.summarize = lambda errors: summarize(
-            [e[0] for e in errors], "running", self.condition,
+            np.array(errors[0]), "running", self.condition,
             exp.spec.metrics.monotone_tolerance, exp.spec.stop.tolerance,
-            [e[1] for e in errors], on)
-        self.errors = []                # (max_error, the judged measure) per iteration
+            np.array(errors[1]), on)
+        # (max_error, the judged measure) per iteration: 16 bytes an iteration
+        self.errors = (array("d"), array("d"))
         self.last_progress = time.perf_counter()   # a short run writes progress only at its end
         write_json(self.dir / layout.SUMMARY, self.summarize(self.errors), durable=False)
         write_json(self.dir / layout.META, self.meta, durable=False)
@@ -263,7 +265,8 @@ class RunWriter(Observer):
         self.metrics.write(csv_line(record.row.values()))
         self.metrics.flush()
         self.count += 1
-        self.errors.append((record.row["max_error"], record.row[self.judged]))
+        self.errors[0].append(record.row["max_error"])
+        self.errors[1].append(record.row[self.judged])
         self._progress()
 
     def block(self, block):
@@ -290,7 +293,8 @@ class RunWriter(Observer):
         self.metrics.flush()
         self.count += len(rows)
         judged = rows[:, names.index(self.judged)]
-        self.errors.extend(zip(rows[:, 1].tolist(), judged.tolist(), strict=True))
+        self.errors[0].frombytes(np.ascontiguousarray(rows[:, 1]).tobytes())
+        self.errors[1].frombytes(np.ascontiguousarray(judged).tobytes())
         self._progress()
 
     def _progress(self):
