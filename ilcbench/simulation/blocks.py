@@ -2,7 +2,8 @@
 
 Where the trial, its measurement and the law's update are all compiled (a simulated plant
 without noise, a measurement in :mod:`.engine`, a law whose ``compiled_update`` gives its
-kernel: the error-shift family of the papers), one call of :func:`run_block` runs a block of
+kernel: the papers' error-shift laws, Delchev's PD-P, gradient ILC), one call of
+:func:`run_block` runs a block of
 iterations: trial, measurement, metrics (``error_stats``), the stop rules and the storage
 selection, then the update, exactly the kernels the per-iteration path of
 :func:`~ilcbench.simulation.loop.iterate` calls one by one, so both give the same bits.
