@@ -48,9 +48,11 @@ PLANNED = [p.stem for p in sorted(CONFIGS.glob("*.yaml"))
 
 
 def test_the_papers_laws_and_the_linear_studies_run_in_blocks():
-    assert {"linear_discrete", "learning_transient", "wang_anticipatory", "wang_discrete",
-            "wang_scara", "delchev_pdp", "delchev_pdp_matched"} <= set(PLANNED)
-    for name, overrides in (("wang_anticipatory_noisy", []), ("learning_transient_q", []),
+    assert {"linear_discrete", "learning_transient", "learning_transient_q", "servo_two_mass",
+            "wang_anticipatory", "wang_discrete", "wang_scara", "delchev_pdp",
+            "delchev_pdp_matched"} <= set(PLANNED)
+    for name, overrides in (("wang_anticipatory_noisy", []),
+                            ("learning_transient_q", ["law.filter.ends=gust"]),
                             ("delchev_pdp", ["law.inertia_at=current"]),
                             ("servo_two_mass", ["law={kind: norm_optimal}"])):
         exp = api.prepare(config(name), overrides)   # noise, Q, an on-line part, no kernel
@@ -236,3 +238,10 @@ def test_the_linear_map_trial_is_the_general_kernel_bit_for_bit(interpolation):
         assert outs[0][0] == outs[1][0] and (outs[0][0] < 51) == (x0[0] > 1)
         for a, b in zip(outs[0][1], outs[1][1], strict=True):
             np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("variant", [["law.filter.phase=causal"], ["law.filter.ends=none"],
+                                     ["law.filter.convention=backward_forward"],
+                                     ["law.filter.ends=odd", "law.gains.L=0.5"]])
+def test_learning_filters_run_in_blocks_bit_for_bit(variant):
+    assert_same(*both(config("learning_transient_q"), "iterations=60", *variant))

@@ -136,3 +136,41 @@ def test_bad_filters_are_located_spec_errors(tmp_path, bad, field, words):
     text = "\n".join(info.value.problems)
     assert f"{field}:" in text and words in text, text
     assert cli("validate", str(path)).returncode == 2
+
+
+def _scipy_filter(f, x):
+    """Q as scipy and numpy compute it: sosfilt passes (from the first sample's steady
+    state, or from rest with ends: none) on numpy.pad's extension."""
+    spec = f.spec
+
+    def one(x):
+        if spec.ends == "none":
+            return signal.sosfilt(f.sos, x, axis=0)
+        return signal.sosfilt(f.sos, x, axis=0, zi=f.zi[:, :, None] * x[:1][None])[0]
+
+    if spec.phase == "causal":
+        return one(x)
+    n = f.padlen if spec.ends != "none" else 0
+    if n:
+        x = np.pad(x, [(n, n), (0, 0)], mode="edge") if spec.ends == "constant" else \
+            np.pad(x, [(n, n), (0, 0)], mode="reflect", reflect_type=spec.ends)
+    y = one(one(x[::-1])[::-1]) if spec.convention == "backward_forward" else \
+        one(one(x)[::-1])[::-1]
+    return y[n:len(y) - n] if n else y
+
+
+@pytest.mark.parametrize("design", [{"cutoff": 3.0, "order": 4}, {"cutoff": 10.0, "order": 8},
+                                    {"s": {"num": [1.0], "den": [0.05, 1.0]}},
+                                    {"fir": [0.25, 0.5, 0.25]},
+                                    {"b": [0.2, 0.3], "a": [1.0, -0.5]}])
+def test_the_compiled_filter_is_scipys_bit_for_bit(design):
+    """Q runs compiled (the same kernel in the per-iteration path and in compiled blocks):
+    every phase, end handling and convention equals scipy's sosfilt on numpy's pad."""
+    rng = np.random.default_rng(0)
+    for phase in ("zero", "causal"):
+        for ends in ("odd", "even", "constant", "none"):
+            for convention in ("forward_backward", "backward_forward"):
+                f = LearningFilter(FilterSpec(**design, phase=phase, ends=ends,
+                                              convention=convention), 0.01, 201)
+                x = rng.normal(size=(201, 2)).cumsum(axis=0)
+                np.testing.assert_array_equal(f(x), _scipy_filter(f, x))

@@ -156,10 +156,10 @@ class Law:
         raise NotImplementedError
 
     def compiled_update(self):
-        """(kernel, args) when ``learn`` is the compiled ``kernel(u, measured, *args, out)``
-        (``measured``: :func:`measured_arrays`; no Q filter, no probes), so that many
-        iterations can run in one compiled call (:mod:`ilcbench.simulation.blocks`); None
-        (the default): the Python path."""
+        """(kernel, args) when ``_update_impl`` is the compiled ``kernel(u, measured, *args,
+        out)`` (``measured``: :func:`measured_arrays`), so that many iterations can run in
+        one compiled call (:mod:`ilcbench.simulation.blocks`, which applies Q as well);
+        None (the default): the Python path."""
         return None
 
     def bind(self, exp) -> None:
@@ -270,8 +270,3 @@ def as_gain(value, nu: int, ny: int, n_samples: int, name: str) -> np.ndarray:
     else:
         raise bad("a gain has at most 3 dimensions")
     return np.broadcast_to(g, (n_samples, nu, ny))
-
-
-def apply_gain(G: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """(N+1, nu, ny) x (N+1, ny) -> (N+1, nu)."""
-    return np.einsum("kij,kj->ki", G, s)

@@ -35,6 +35,10 @@ How it is applied along the trial (the conventions of the tools people compare w
   - ``gust``: Gustafsson's initial conditions (the two passes' states chosen so that
     forward-backward and backward-forward agree), no extension.
 
+Q runs compiled (:func:`apply_sos`, scipy's ``sosfilt`` on numpy's ``pad`` in their
+operations and order, bit for bit: tested), so that the iterations of a filtered law can run
+in compiled blocks; Gustafsson's ends use scipy's ``filtfilt`` itself.
+
 Which suits what: a signal that is not zero at the trial's ends (a learned input holding a
 load, a ramp) wants ``even`` or ``constant``, or ``gust``; ``odd`` continues the slope and
 can extrapolate wildly for a low cut-off (on ``configs/learning_transient_q.yaml`` the
@@ -49,7 +53,73 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import Invalid
+from ..jit import njit
 from ..spec.model import FilterSpec
+
+# how apply_sos extends the trial (ends: odd, even, constant; none and gust: not at all)
+ENDS = {"odd": 0, "even": 1, "constant": 2, "none": 3}
+
+
+@njit(cache=True, error_model="numpy")
+def _sos_pass(sos, zi, x, steady, out):
+    """scipy.signal.sosfilt along axis 0, column by column, in its operations and their
+    order (direct form II transposed), from rest or from the steady state of x[0]."""
+    z = np.empty((sos.shape[0], 2))
+    for c in range(x.shape[1]):
+        for s in range(sos.shape[0]):
+            z[s, 0] = zi[s, 0] * x[0, c] if steady else 0.0
+            z[s, 1] = zi[s, 1] * x[0, c] if steady else 0.0
+        for n in range(x.shape[0]):
+            x_cur = x[n, c]
+            for s in range(sos.shape[0]):
+                x_new = sos[s, 0] * x_cur + z[s, 0]
+                z[s, 0] = sos[s, 1] * x_cur - sos[s, 4] * x_new + z[s, 1]
+                z[s, 1] = sos[s, 2] * x_cur - sos[s, 5] * x_new
+                x_cur = x_new
+            out[n, c] = x_cur
+
+
+@njit(cache=True, error_model="numpy")
+def apply_sos(x, sos, zi, zero_phase, ends, pad, backward_first, out):
+    """Q applied to x (n, columns) into out: one causal pass, or two passes (zero phase) on
+    the trial extended by ``pad`` samples at each end (numpy.pad's odd or even reflection,
+    or the end sample: ``ENDS``), each pass from its first sample's steady state (from rest
+    with ends: none), as scipy's sosfilt and numpy's pad compute them."""
+    n, cols = x.shape
+    steady = ends != 3
+    if not zero_phase:
+        _sos_pass(sos, zi, x, steady, out)
+        return
+    p = pad if ends != 3 else 0
+    ext = np.empty((n + 2 * p, cols))
+    for c in range(cols):
+        for k in range(n):
+            ext[p + k, c] = x[k, c]
+        for j in range(p):            # ext[p - 1 - j] mirrors x[j + 1], the right side x[n - 2 - j]
+            if ends == 0:
+                ext[p - 1 - j, c] = 2 * x[0, c] - x[j + 1, c]
+                ext[p + n + j, c] = 2 * x[n - 1, c] - x[n - 2 - j, c]
+            elif ends == 1:
+                ext[p - 1 - j, c] = x[j + 1, c]
+                ext[p + n + j, c] = x[n - 2 - j, c]
+            else:
+                ext[p - 1 - j, c] = x[0, c]
+                ext[p + n + j, c] = x[n - 1, c]
+    first = np.empty_like(ext)
+    second = np.empty_like(ext)
+    if backward_first:
+        _sos_pass(sos, zi, ext[::-1], steady, first)
+        _sos_pass(sos, zi, first[::-1], steady, second)
+        for k in range(n):
+            for c in range(cols):
+                out[k, c] = second[p + k, c]
+    else:
+        _sos_pass(sos, zi, ext, steady, first)
+        _sos_pass(sos, zi, first[::-1], steady, second)
+        m = n + 2 * p
+        for k in range(n):
+            for c in range(cols):
+                out[k, c] = second[m - 1 - p - k, c]
 
 
 def _sections(spec: FilterSpec, h: float, where) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -178,39 +248,33 @@ class LearningFilter:
     def active(self) -> bool:
         return self.spec is not None
 
-    def _pass(self, x: np.ndarray) -> np.ndarray:
-        """One causal pass along axis 0, from the steady state of x[0] or from zero."""
-        from scipy import signal
-
-        if self.spec.ends == "none":
-            return signal.sosfilt(self.sos, x, axis=0)
-        zi = self.zi[:, :, None] * x[:1][None]          # (sections, 2, columns)
-        return signal.sosfilt(self.sos, x, axis=0, zi=zi)[0]
+    @property
+    def compiled(self) -> tuple | None:
+        """The arguments of :func:`apply_sos` after x (Gustafsson's ends: None, scipy's
+        filtfilt)."""
+        spec = self.spec
+        if spec is None or spec.ends == "gust":
+            return None
+        return (np.ascontiguousarray(self.sos, dtype=np.float64),
+                np.ascontiguousarray(self.zi, dtype=np.float64), spec.phase == "zero",
+                ENDS[spec.ends], int(self.padlen), spec.convention == "backward_forward")
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         if self.spec is None:
             return x
-        from scipy import signal
+        args = self.compiled
+        if args is None:            # Gustafsson's ends: scipy's filtfilt on (b, a)
+            from scipy import signal
 
-        spec = self.spec
-        if spec.phase == "causal":
-            return self._pass(x)
-        backward_first = spec.convention == "backward_forward"
-        if spec.ends == "gust":
-            if backward_first:      # the same method on the reversed trial
+            if self.spec.convention == "backward_forward":   # the same on the reversed trial
                 return signal.filtfilt(self.b, self.a, x[::-1], axis=0, method="gust")[::-1]
             return signal.filtfilt(self.b, self.a, x, axis=0, method="gust")
-        n = 0
-        if spec.ends != "none":
-            n = self.padlen
-            width = [(n, n)] + [(0, 0)] * (x.ndim - 1)
-            x = np.pad(x, width, mode="edge") if spec.ends == "constant" else \
-                np.pad(x, width, mode="reflect", reflect_type=spec.ends)
-        if backward_first:
-            y = self._pass(self._pass(x[::-1])[::-1])
-        else:
-            y = self._pass(self._pass(x)[::-1])[::-1]
-        return np.ascontiguousarray(y[n:len(y) - n] if n else y)
+        from ..jit import call
+
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        out = np.empty_like(x)
+        call(apply_sos, x.reshape(len(x), -1), *args, out.reshape(len(x), -1))
+        return out
 
     def response(self, w: np.ndarray) -> np.ndarray:
         """Q(e^{j w h}) at angular frequencies w [rad/s]: Q (causal) or |Q|^2 (zero)."""

@@ -124,7 +124,7 @@ class ModelBasedPDP(Law):
         return out
 
     def compiled_update(self):
-        if self.online or self.Q.active:        # the on-line part: the drive carries w_l
+        if self.online:        # the on-line part: the drive carries w_l
             return None
         step = specialise(pdp_step, cache=":" not in self.plant.kind, inertia=self.plant.inertia)
         return step, (self.plant.p_model, np.ascontiguousarray(self.Lp, dtype=np.float64),

@@ -26,7 +26,8 @@ from pydantic import Field
 
 from ..errors import Invalid
 from ..spec.model import LawSpec, Matrix, StrictModel
-from .base import LAWS, Law, apply_gain, as_gain, measured_arrays
+from .base import LAWS, Law, as_gain, measured_arrays
+from .shifted import shifted_args, shifted_update
 
 
 class ModelLaw(Law):
@@ -144,10 +145,19 @@ class QFiltered(ModelLaw):
             raise Invalid.at(("gains", sorted(extra)[0]), "q_filtered has one gain, L")
         self.L = as_gain(spec.gains.get("L", 1.0), plant.nu, plant.ny, self.N + 1, "L")
         self.l = spec.lookahead
+        # the P-type step with lookahead is the error-shift kernel's: u + L e(t + l)
+        self._args = shifted_args(self.u0, 0.0, [(self.L, "e", self.l)], 1, self.h)
 
     def _update_impl(self, u, m):
-        idx = np.minimum(np.arange(self.N + 1) + self.l, self.N)
-        return u + apply_gain(self.L, m.e[idx])
+        from ..jit import call
+
+        out = np.empty((self.N + 1, self.plant.nu))
+        call(shifted_update, np.ascontiguousarray(u, dtype=np.float64), measured_arrays(m),
+             *self._args, out)
+        return out
+
+    def compiled_update(self):
+        return shifted_update, self._args
 
     def frequency(self, G, w):
         z = np.exp(1j * w * self.h)
@@ -310,7 +320,7 @@ class Gradient(ModelLaw):
         return gradient_step, (*self.model.arrays, float(self.spec.beta))
 
     def compiled_update(self):
-        return None if self.Q.active else self._step()
+        return self._step()
 
     def frequency(self, G, w):
         return np.ones_like(G), self.spec.beta * np.conj(G)

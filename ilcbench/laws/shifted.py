@@ -52,6 +52,16 @@ def shifted_update(u, measured, u0, gamma, G, codes, shifts, delta, h, out):
                 out[k, i] = out[k, i] + acc
 
 
+def shifted_args(u0, gamma, terms, delta_steps, h) -> tuple:
+    """The arguments of :func:`shifted_update` after ``measured``, laid out once: terms are
+    (gain (N+1, nu, ny), signal name, shift in samples)."""
+    return (np.ascontiguousarray(u0, dtype=np.float64), float(gamma),
+            np.ascontiguousarray(np.stack([g for g, _, _ in terms]), dtype=np.float64),
+            np.array([SIGNALS[name] for _, name, _ in terms], dtype=np.int64),
+            np.array([shift for _, _, shift in terms], dtype=np.int64), int(delta_steps),
+            float(h))
+
+
 class ShiftedLaw(Law):
     """Subclasses list ``terms``: (gain field, signal, shift in samples), and say how their
     condition reads: ``condition_form`` (see :func:`ilcbench.analysis.shift_condition`), the
@@ -70,13 +80,7 @@ class ShiftedLaw(Law):
         self.terms = [(as_gain(getattr(spec.gains, name), plant.nu, plant.ny, n, name),
                        signal, shift) for name, signal, shift in self._terms()]
         gamma = float(getattr(spec, "forgetting", 0.0) or 0.0)
-        # the update's arguments for shifted_update, laid out once
-        self._args = (np.ascontiguousarray(self.u0, dtype=np.float64), gamma,
-                      np.ascontiguousarray(np.stack([g for g, _, _ in self.terms]),
-                                           dtype=np.float64),
-                      np.array([SIGNALS[name] for _, name, _ in self.terms], dtype=np.int64),
-                      np.array([shift for _, _, shift in self.terms], dtype=np.int64),
-                      int(self.delta_steps), float(self.h))
+        self._args = shifted_args(self.u0, gamma, self.terms, self.delta_steps, self.h)
 
     def _delta_steps(self, spec) -> int:
         delta = getattr(spec, "delta", None)
@@ -139,7 +143,7 @@ class ShiftedLaw(Law):
         return out
 
     def compiled_update(self):
-        return None if self.Q.active else (shifted_update, self._args)
+        return shifted_update, self._args
 
 
 class _Derivative(LawSpec):

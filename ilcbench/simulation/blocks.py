@@ -2,7 +2,8 @@
 
 Where the trial, its measurement and the law's update are all compiled (a simulated plant
 without noise, a measurement in :mod:`.engine`, a law whose ``compiled_update`` gives its
-kernel: the papers' error-shift laws, Delchev's PD-P, gradient ILC), one call of
+kernel: the papers' error-shift laws, Delchev's PD-P, gradient and Q-filtered ILC, any of
+them with a learning filter Q), one call of
 :func:`run_block` runs a block of
 iterations: trial, measurement, metrics (``error_stats``), the stop rules and the storage
 selection, then the update, exactly the kernels the per-iteration path of
@@ -24,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..jit import call, kernel, njit, specialise
+from ..laws.filters import apply_sos
 from .engine import RATE_NONE, error_stats, measure_exact, measure_linear
 
 ENABLED = True           # False: every run on the per-iteration path (tests compare them)
@@ -73,14 +75,15 @@ def _saturated(nxt, sat, drive):
     return True
 
 
-def run_block(first, count, last, drive, sim, meas, law, sat, tracked, bounds, keep,
+def run_block(first, count, last, drive, sim, meas, law, q, sat, tracked, bounds, keep,
               rows, stored, work):
     """Iterations first .. first+count-1 (at most up to ``last``); returns (outcome, done,
     stored): DONE (all of them, or ``last`` reached), STOPPED (a stop rule after ``done``
     iterations) or HANDOVER (iteration first+done is left to the per-iteration path).
 
     ``drive`` is trial ``first``'s drive and becomes the next one's; ``sim`` and ``meas``
-    the trial's and the measurement's arguments; ``law`` the update's; ``bounds`` =
+    the trial's and the measurement's arguments; ``law`` the update's; ``q`` = (filtered,
+    the learning filter's arguments of :func:`~ilcbench.laws.filters.apply_sos`); ``bounds`` =
     (divergence, tolerance, sqrt(N+1)); ``keep[b]``: store iteration first+b in
     ``stored`` (u, u_fb, y, e, x; rows in order); ``work``: two sets of trial buffers used
     in turn, so the last completed iteration's trajectories are intact when the block ends.
@@ -88,6 +91,7 @@ def run_block(first, count, last, drive, sim, meas, law, sat, tracked, bounds, k
     n1, nt = drive.shape[0], tracked.shape[0]
     stats = np.empty(rows.shape[1] - 1)
     nxt = np.empty(drive.shape)
+    filtered = np.empty(drive.shape)
     n_stored = 0
     for b in range(count):
         i = first + b
@@ -110,7 +114,11 @@ def run_block(first, count, last, drive, sim, meas, law, sat, tracked, bounds, k
         if i == last:
             return DONE, b + 1, n_stored
         update(ufs, (e, edot, xs, ep, ep_dot, ep_ddot), *law, nxt)
-        if not _saturated(nxt, sat, drive):
+        if q[0]:
+            apply_sos(nxt, *q[1], filtered)
+            if not _saturated(filtered, sat, drive):
+                return HANDOVER, b, n_stored
+        elif not _saturated(nxt, sat, drive):
             return HANDOVER, b, n_stored
     return DONE, count, n_stored
 
@@ -161,6 +169,8 @@ class Plan:
         self.kernel = specialise(run_block, cache=engine.cached, trial=engine.kernel,
                                  measure=mkernel, update=update_kernel)
         self.exp, self.law = exp, update_args
+        q = exp.law.Q.compiled      # a law without Q: its arguments' types, never used
+        self.q = (q is not None, q or (np.zeros((1, 6)), np.zeros((1, 2)), False, 3, 0, False))
         x0 = exp.x0 + exp.noise.draw("reset", "reset", 0, (nx,))     # 0.0: noise-free
         self.sim = (engine.method, engine.interpolation == "linear",
                     np.ascontiguousarray(x0, dtype=np.float64), engine.h, engine.substeps,
@@ -202,7 +212,8 @@ class Plan:
             try:
                 with deferred_signals():   # a signal waits for the block, then ends the run
                     outcome, done, _ = call(self.kernel, i, count, iterations, drive,
-                                            self.sim, self.meas, self.law, self.sat,
+                                            self.sim, self.meas, self.law, self.q,
+                                            self.sat,
                                             self.tracked, bounds, keep, rows, stored,
                                             self.work)
             except (KeyboardInterrupt, Terminated) as exc:     # raised once it returned
@@ -267,7 +278,8 @@ def plan(exp, law) -> Plan | None:
     if not (exp.measure.compiled or exp.measure.linear):
         return None
     compiled = law.compiled_update()
-    if compiled is None or law.drive_width != exp.plant.nu:
+    if compiled is None or law.drive_width != exp.plant.nu or \
+            (law.Q.active and law.Q.compiled is None):     # Gustafsson's ends: scipy's
         return None
     return Plan(exp, *compiled)
 
