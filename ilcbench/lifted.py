@@ -112,6 +112,20 @@ def gradient_step(u, measured, A, B, C, varying, beta, out):
         out[n, j] = out[n - 1, j]
 
 
+@njit(cache=True, error_model="numpy")
+def norm_optimal_step(u, measured, A, B, C, varying, K, SB, G, w, s, out):
+    """out = u + du on samples 0..N-1, du the norm-optimal step by the costate sweep of
+    :class:`NormOptimal` (its gains K, SB, G), and out(N) = out(N-1): the recursive update of
+    the law :class:`ilcbench.laws.modern.NormOptimal`, in the compiled-update form."""
+    du = _sweep(A, B, C, varying, K, SB, G, w, s, measured[0][1:], u[:-1])
+    n = du.shape[0]
+    for t in range(n):
+        for j in range(du.shape[1]):
+            out[t, j] = u[t, j] + du[t, j]
+    for j in range(du.shape[1]):
+        out[n, j] = out[n - 1, j]
+
+
 class NormOptimal:
     """The minimiser du of |e - P du|_W^2 + r |du|^2 + s |u + du|^2 (W = w I), by dynamic
     programming on the model: the value function V_t(z) = z' S_t z - 2 z' v_t of the model's

@@ -245,3 +245,39 @@ def test_the_linear_map_trial_is_the_general_kernel_bit_for_bit(interpolation):
                                      ["law.filter.ends=odd", "law.gains.L=0.5"]])
 def test_learning_filters_run_in_blocks_bit_for_bit(variant):
     assert_same(*both(config("learning_transient_q"), "iterations=60", *variant))
+
+
+def test_norm_optimal_by_its_recursion_runs_in_blocks_bit_for_bit():
+    """The recursive norm-optimal step (Riccati gains once, a costate sweep per update) is
+    the old u + solve(e, u) exactly, and runs in blocks; the lifted method does not."""
+    law = "law={kind: norm_optimal, weights: {error: 1.0, change: 1.0e-4}, method: recursive}"
+    exp = api.prepare(config("servo_two_mass"), [law])
+    assert blocks.plan(exp, exp.law) is not None
+    res = ilcbench.simulate(config("servo_two_mass"), [law, "iterations=2"])
+    e, u = res.trials["e"][1], res.trials["u"][1]
+    m = type("M", (), {"e": e, "edot": e, "x": res.trials["x"][1], "ep": None,
+                       "ep_dot": None, "ep_ddot": None})()
+    want = np.empty_like(u)
+    want[:-1] = u[:-1] + exp.law._factor.solve(e[1:], u[:-1])
+    want[-1] = want[-2]
+    np.testing.assert_array_equal(exp.law.learn(u, m), want)
+    lifted = api.prepare(config("servo_two_mass"), [law.replace("recursive", "lifted")])
+    assert blocks.plan(lifted, lifted.law) is None
+    for name, overrides in (("servo_two_mass", [law]),
+                            ("delchev_pdp_matched", [law, "iterations=4"])):
+        assert_same(*both(config(name), *overrides))
+
+
+def test_a_law_built_on_a_shipped_one_runs_its_own_update():
+    """A subclass that changes the update of a law with a compiled kernel is not run with
+    its parent's kernel: it stays on the per-iteration path, and its update is what runs."""
+    from ilcbench.laws.shifted import OneStep
+
+    class Halved(OneStep):
+        def _update_impl(self, u, m):
+            return 0.5 * super()._update_impl(u, m) + 0.5 * u
+
+    exp = api.prepare(config("linear_discrete"), ["iterations=3"])
+    law = Halved(exp.law.spec, exp.plant, exp.spec.grid)
+    law.bind(exp)
+    assert blocks.plan(exp, law) is None and blocks.plan(exp, exp.law) is not None

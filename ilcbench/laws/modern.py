@@ -219,6 +219,24 @@ class NormOptimal(ModelLaw):
                              "the step is the model's inverse, P'P may be singular")
         self._factor = None
 
+    def _recursive_step(self):
+        from ..lifted import norm_optimal_step
+
+        f = self._factor
+        return norm_optimal_step, (*self.model.arrays, f.K, f.SB, f.G, float(f.w), float(f.s))
+
+    def compiled_update(self):
+        """The recursive method's step (the Riccati gains once); the lifted one, a dense
+        solve by LAPACK, and a robot relinearised along every trial stay in Python."""
+        if not self.recursive or (not self.linear and self.spec.linearise == "trial"):
+            return None
+        if self._factor is None:
+            from ..lifted import NormOptimal as Riccati
+
+            w = self.spec.weights
+            self._factor = Riccati(self.model, w.error, w.change, w.input)
+        return self._recursive_step()
+
     def _update_impl(self, u, m):
         from scipy.linalg import cho_factor, cho_solve
 
@@ -233,7 +251,13 @@ class NormOptimal(ModelLaw):
                 self._factor = None
             if self._factor is None:
                 self._factor = Riccati(self.model, w.error, w.change, w.input)
-            return self.finish(u, self._factor.solve(m.e[1:], u[:-1]).ravel())
+            from ..jit import call
+
+            step, args = self._recursive_step()
+            out = np.empty((self.N + 1, self.plant.nu))
+            call(step, np.ascontiguousarray(u, dtype=np.float64), measured_arrays(m), *args,
+                 out)
+            return out
         P = self.P
         if self._factor is None:         # P'WP (an N^3 product) once per experiment
             n = P.shape[1]
