@@ -224,32 +224,33 @@ def _combination_labels(rows: list[dict], keys: list[str]) -> tuple[list[str], i
     return [t if len(t) <= width else t[:width - 1] + "…" for t in labels], width
 
 
+def _labelled_table(rows: list[dict], keys: list[str], header: str, cells) -> str:
+    """One line per row: its combination label, then ``cells(row)``; ``header`` above."""
+    labels, width = _combination_labels(rows, keys)
+    return "\n".join([f"{'combination':<{width}} {header}"] + [
+        f"{label:<{width}} {cells(r)}" for r, label in zip(rows, labels, strict=True)])
+
+
 def _sweep_table(rows: list[dict], keys: list[str]) -> str:
     """The combinations with their results; a swept float to 6 digits (results.csv has it
     exactly), a label too long for the column cut with an ellipsis, never mid-number."""
     def num(v, fmt="10.3e"):
         return format(v, fmt) if isinstance(v, float) and v == v else "-".rjust(10)
 
-    labels, width = _combination_labels(rows, keys)
-    lines = [f"{'combination':<{width}} {'status':<10} {'e0':>10} {'e_final':>10} "
-             f"{'peak/e0':>10} monotone"]
-    for r, label in zip(rows, labels, strict=True):
-        lines.append(f"{label:<{width}} {r['status']:<10} {num(r.get('e0'))} "
-                     f"{num(r.get('e_final'))} {num(r.get('peak_ratio'), '10.3f')} "
-                     f"{r.get('monotone')}")
-    return "\n".join(lines)
+    return _labelled_table(
+        rows, keys, f"{'status':<10} {'e0':>10} {'e_final':>10} {'peak/e0':>10} monotone",
+        lambda r: f"{r['status']:<10} {num(r.get('e0'))} {num(r.get('e_final'))} "
+                  f"{num(r.get('peak_ratio'), '10.3f')} {r.get('monotone')}")
 
 
 def _replicates_table(rows: list[dict], keys: list[str]) -> str:
     """Per combination: its runs, e_final's median and 5-95 % range, the monotone share."""
-    labels, width = _combination_labels(rows, [k for k in keys if k != "replicate"])
-    lines = [f"{'combination':<{width}} {'runs':>4} {'e_final median':>15} "
-             f"{'5 %':>10} {'95 %':>10} monotone"]
-    for r, label in zip(rows, labels, strict=True):
-        lines.append(f"{label:<{width}} {int(r['runs']):>4} {r['e_final_median']:>15.3e} "
-                     f"{r['e_final_q05']:>10.3e} {r['e_final_q95']:>10.3e} "
-                     f"{r['monotone_fraction']:.0%}")
-    return "\n".join(lines)
+    return _labelled_table(
+        rows, [k for k in keys if k != "replicate"],
+        f"{'runs':>4} {'e_final median':>15} {'5 %':>10} {'95 %':>10} monotone",
+        lambda r: f"{int(r['runs']):>4} {r['e_final_median']:>15.3e} "
+                  f"{r['e_final_q05']:>10.3e} {r['e_final_q95']:>10.3e} "
+                  f"{r['monotone_fraction']:.0%}")
 
 
 @app.command()

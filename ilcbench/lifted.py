@@ -62,12 +62,8 @@ def _mv(M, x, out, add):
 
 @njit(inline="always", error_model="numpy")
 def _mtv(M, x, out, add):
-    """out = M' x (+ out if add)."""
-    for j in range(M.shape[1]):
-        acc = out[j] if add else 0.0
-        for i in range(M.shape[0]):
-            acc += M[i, j] * x[i]
-        out[j] = acc
+    """out = M' x (+ out if add): M x on the transposed view, the same operations."""
+    _mv(M.T, x, out, add)
 
 
 @njit(cache=True, error_model="numpy")

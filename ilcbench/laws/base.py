@@ -159,8 +159,19 @@ class Law:
         """(kernel, args) when ``_update_impl`` is the compiled ``kernel(u, measured, *args,
         out)`` (``measured``: :func:`measured_arrays`), so that many iterations can run in
         one compiled call (:mod:`ilcbench.simulation.blocks`, which applies Q as well);
-        None (the default): the Python path."""
+        None (the default): the Python path. Such a law's ``_update_impl`` is
+        :meth:`compiled_step`, so both paths run the same kernel."""
         return None
+
+    def compiled_step(self, u, m, step: tuple | None = None) -> np.ndarray:
+        """``compiled_update``'s kernel (or ``step``'s: a law whose kernel changes from
+        trial to trial) on (u, m): the next drive before Q."""
+        from ..jit import call
+
+        kernel, args = step or self.compiled_update()
+        out = np.empty((self.N + 1, self.drive_width))
+        call(kernel, np.ascontiguousarray(u, dtype=np.float64), measured_arrays(m), *args, out)
+        return out
 
     def bind(self, exp) -> None:
         """Called once the experiment is built (a law that needs more than its plant)."""

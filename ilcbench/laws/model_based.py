@@ -28,9 +28,9 @@ import numpy as np
 from pydantic import Field
 
 from ..errors import Invalid
-from ..jit import call, inlined, specialise
+from ..jit import inlined, specialise
 from ..spec.model import LawSpec, StrictModel
-from .base import LAWS, Law, feedforward, measured_arrays
+from .base import LAWS, Law, feedforward
 
 
 def _per_joint(value, n, name):
@@ -118,10 +118,7 @@ class ModelBasedPDP(Law):
         if self.online:
             w = self.gear * (m.ep_ddot + self.Lv * m.ep_dot + self.Lp * m.ep)
             return np.concatenate([u, w], axis=1)
-        out = np.empty_like(u, dtype=np.float64)
-        step, args = self.compiled_update()
-        call(step, np.ascontiguousarray(u, dtype=np.float64), measured_arrays(m), *args, out)
-        return out
+        return self.compiled_step(u, m)
 
     def compiled_update(self):
         if self.online:        # the on-line part: the drive carries w_l

@@ -26,7 +26,7 @@ from pydantic import Field
 
 from ..errors import Invalid
 from ..spec.model import LawSpec, Matrix, StrictModel
-from .base import LAWS, Law, as_gain, measured_arrays
+from .base import LAWS, Law, as_gain
 from .shifted import shifted_args, shifted_update
 
 
@@ -149,12 +149,7 @@ class QFiltered(ModelLaw):
         self._args = shifted_args(self.u0, 0.0, [(self.L, "e", self.l)], 1, self.h)
 
     def _update_impl(self, u, m):
-        from ..jit import call
-
-        out = np.empty((self.N + 1, self.plant.nu))
-        call(shifted_update, np.ascontiguousarray(u, dtype=np.float64), measured_arrays(m),
-             *self._args, out)
-        return out
+        return self.compiled_step(u, m)
 
     def compiled_update(self):
         return shifted_update, self._args
@@ -220,21 +215,21 @@ class NormOptimal(ModelLaw):
         self._factor = None
 
     def _recursive_step(self):
+        """(kernel, args) of the recursive step; the Riccati gains made once per model."""
+        from ..lifted import NormOptimal as Riccati
         from ..lifted import norm_optimal_step
 
+        if self._factor is None:
+            w = self.spec.weights
+            self._factor = Riccati(self.model, w.error, w.change, w.input)
         f = self._factor
         return norm_optimal_step, (*self.model.arrays, f.K, f.SB, f.G, float(f.w), float(f.s))
 
     def compiled_update(self):
-        """The recursive method's step (the Riccati gains once); the lifted one, a dense
-        solve by LAPACK, and a robot relinearised along every trial stay in Python."""
+        """The recursive method's step (the lifted one is a dense solve by LAPACK); a robot
+        relinearised along every trial has a step of each trial's own: none for blocks."""
         if not self.recursive or (not self.linear and self.spec.linearise == "trial"):
             return None
-        if self._factor is None:
-            from ..lifted import NormOptimal as Riccati
-
-            w = self.spec.weights
-            self._factor = Riccati(self.model, w.error, w.change, w.input)
         return self._recursive_step()
 
     def _update_impl(self, u, m):
@@ -242,22 +237,13 @@ class NormOptimal(ModelLaw):
 
         w = self.spec.weights
         if self.recursive:
-            from ..lifted import NormOptimal as Riccati
 
             if not self.linear and self.spec.linearise == "trial":
                 from ..analysis import linearised_model  # along the trial just measured
 
                 self._model = linearised_model(self._exp, "model", states=m.x, drive=u)
                 self._factor = None
-            if self._factor is None:
-                self._factor = Riccati(self.model, w.error, w.change, w.input)
-            from ..jit import call
-
-            step, args = self._recursive_step()
-            out = np.empty((self.N + 1, self.plant.nu))
-            call(step, np.ascontiguousarray(u, dtype=np.float64), measured_arrays(m), *args,
-                 out)
-            return out
+            return self.compiled_step(u, m, self._recursive_step())
         P = self.P
         if self._factor is None:         # P'WP (an N^3 product) once per experiment
             n = P.shape[1]
@@ -331,20 +317,12 @@ class Gradient(ModelLaw):
         return adjoint(self.model, e)
 
     def _update_impl(self, u, m):       # on a robot: the adjoint of its linearisation
-        from ..jit import call
+        return self.compiled_step(u, m)
 
-        step, args = self._step()
-        out = np.empty((self.N + 1, self.plant.nu))
-        call(step, np.ascontiguousarray(u, dtype=np.float64), measured_arrays(m), *args, out)
-        return out
-
-    def _step(self):
+    def compiled_update(self):
         from ..lifted import gradient_step
 
         return gradient_step, (*self.model.arrays, float(self.spec.beta))
-
-    def compiled_update(self):
-        return self._step()
 
     def frequency(self, G, w):
         return np.ones_like(G), self.spec.beta * np.conj(G)

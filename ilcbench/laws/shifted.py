@@ -17,9 +17,9 @@ import numpy as np
 from pydantic import Field
 
 from ..errors import Invalid
-from ..jit import call, njit
+from ..jit import njit
 from ..spec.model import LawSpec, Matrix, StrictModel
-from .base import LAWS, Law, as_gain, measured_arrays
+from .base import LAWS, Law, as_gain
 
 SIGNALS = {"e": 0, "edot": 1, "ediff": 2}     # the measured signal a term's gain multiplies
 
@@ -137,10 +137,7 @@ class ShiftedLaw(Law):
         return np.full_like(z, 1.0 - gamma), L
 
     def _update_impl(self, u, m):
-        out = np.empty((self.N + 1, self.plant.nu))
-        call(shifted_update, np.ascontiguousarray(u, dtype=np.float64), measured_arrays(m),
-             *self._args, out)
-        return out
+        return self.compiled_step(u, m)
 
     def compiled_update(self):
         return shifted_update, self._args
