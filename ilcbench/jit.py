@@ -53,6 +53,8 @@ def cache_dir() -> str:
 import types  # noqa: E402
 
 import numba  # noqa: E402
+import numba.extending  # noqa: E402
+import numpy as np  # noqa: E402
 from numba import njit  # noqa: E402
 
 if "NUMBA_CACHE_DIR" not in os.environ:
@@ -65,6 +67,51 @@ inlined = njit(inline="always", error_model="numpy")
 """Decorator for kernel functions that take other kernel functions as arguments (mechanical
 dynamics, feedback laws). Never cached on their own: numba keys such a cache entry by the
 argument functions' addresses, so it would miss in every new process and grow the cache."""
+
+
+
+def with_item(x, i, v):
+    """x with x[i] = v: an array written in place (and returned), a tuple rebuilt, so that
+    a kernel is written once for a state in an array (any size) or in a tuple (its size
+    known to the compiler: kept in registers)."""
+    if isinstance(x, tuple):
+        return x[:i] + (v,) + x[i + 1:]
+    x[i] = v
+    return x
+
+
+@numba.extending.overload(with_item, inline="always")
+def _with_item(x, i, v):
+    if isinstance(x, numba.types.Array):
+        def write(x, i, v):
+            x[i] = v
+            return x
+        return write
+    if isinstance(x, numba.types.UniTuple):
+        from numba.cpython.unsafe.tuple import tuple_setitem
+
+        def rebuild(x, i, v):
+            return tuple_setitem(x, i, v)
+        return rebuild
+    return None
+
+
+def state_pair(x0):
+    """(the state, a spare) to start a trial from x0 with :func:`with_item`: for an array a
+    copy and an empty array (the two swap each step), for a tuple x0 twice."""
+    if isinstance(x0, tuple):
+        return x0, x0
+    return x0.copy(), np.empty_like(x0)
+
+
+@numba.extending.overload(state_pair, inline="always")
+def _state_pair(x0):
+    if isinstance(x0, numba.types.Array):
+        return lambda x0: (x0.copy(), np.empty_like(x0))
+    if isinstance(x0, numba.types.UniTuple):
+        return lambda x0: (x0, x0)
+    return None
+
 
 _SPECIALISED: dict = {}
 

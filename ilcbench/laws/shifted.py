@@ -37,18 +37,19 @@ def shifted_update(u, measured, u0, gamma, G, codes, shifts, delta, h, out):
         for i in range(nu):
             out[k, i] = (1.0 - gamma) * u[k, i] + gamma * u0[k, i]
     for t in range(codes.shape[0]):
-        code, shift = codes[t], shifts[t]
+        code, shift, g = codes[t], shifts[t], G[t]
         signal = edot if code == 1 else e
         for k in range(n1):
             idx = min(k + shift, n1 - 1)
             ahead = min(idx + delta, n1 - 1)
             for i in range(nu):
                 acc = 0.0
-                for j in range(ny):
-                    if code == 2:
-                        acc += G[t, k, i, j] * ((e[ahead, j] - e[idx, j]) / h)
-                    else:
-                        acc += G[t, k, i, j] * signal[idx, j]
+                if code == 2:
+                    for j in range(ny):
+                        acc += g[k, i, j] * ((e[ahead, j] - e[idx, j]) / h)
+                else:
+                    for j in range(ny):
+                        acc += g[k, i, j] * signal[idx, j]
                 out[k, i] = out[k, i] + acc
 
 

@@ -20,25 +20,66 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from ..errors import Invalid
-from ..jit import inlined, njit
-from ..simulation.engine import BLOWUP
+from ..jit import inlined, kernel, njit, state_pair, with_item
+from ..simulation.engine import (
+    BLOWUP,
+    RATE_EXACT,
+    measure_linear_rate,
+    measure_linear_sample,
+    stats_end,
+    stats_sample,
+)
 from ..spec.model import PlantSpec
 from .base import PLANTS, Plant
+
+
+@kernel
+def linear_row(i, x, u, p):
+    """(A x + B u)_i with p = (A row-major, B row-major); x an array or a tuple."""
+    nx, nu = len(x), u.shape[0]
+    s = 0.0
+    for j in range(nx):
+        s += p[i * nx + j] * x[j]
+    base = nx * nx + i * nu
+    for j in range(nu):
+        s += p[base + j] * u[j]
+    return s
 
 
 @inlined
 def linear_rhs(t, x, u, p, inertia, bias, A, h, out):
     """out = A x + B u with p = (A row-major, B row-major)."""
-    nx = len(x)         # x: an array, or a tuple (see engine.STATE_VIEWS)
-    nu = u.shape[0]
-    for i in range(nx):
-        s = 0.0
-        for j in range(nx):
-            s += p[i * nx + j] * x[j]
-        base = nx * nx + i * nu
-        for j in range(nu):
-            s += p[base + j] * u[j]
-        out[i] = s
+    for i in range(len(x)):     # x: an array, or a tuple (see engine.STATE_VIEWS)
+        out[i] = linear_row(i, x, u, p)
+
+
+@kernel
+def _map_sample(m, x, nxt, u, linear, h, drive, sat, dist, pt, xs, xdots, ufs, ufbs):
+    """Sample m of :func:`map_trial`: its input and state recorded, x' (with ``xdots``
+    given an array) and the next state: (x_{m+1}, a spare, whether it blew up). The state
+    is an array (``nxt`` another: the two swap) or a tuple (in registers, ``nxt`` = x)."""
+    n1, nu = xs.shape[0], ufs.shape[1]
+    last = m == n1 - 1
+    k = m - 1 if last else m
+    frac = 1.0 if (last and linear) else 0.0    # at t = T the input's left limit
+    for j in range(nu):
+        uf = drive[k, j] + frac * (drive[k + 1, j] - drive[k, j])
+        if uf > sat[j]:
+            uf = sat[j]
+        elif uf < -sat[j]:
+            uf = -sat[j]
+        ufs[m, j] = uf
+        ufbs[m, j] = 0.0
+        u[j] = uf + 0.0                         # the feedback's zero, as the engine adds
+    bad = False
+    for i in range(len(x)):
+        v = linear_row(i, x, u, pt) + dist[k, i]
+        xs[m, i] = x[i]
+        if xdots.shape[0]:
+            xdots[m, i] = np.nan if last else (v - x[i]) / h
+        bad |= not (abs(v) < BLOWUP)            # also true for nan
+        nxt = with_item(nxt, i, v)
+    return nxt, x, bad
 
 
 @njit(cache=True, error_model="numpy")
@@ -48,36 +89,38 @@ def map_trial(method, linear, x0, h, substeps, drive, sat, ref, dist, pt, pm, ga
     a discrete linear plant without feedback: the same operations in the same order, so
     the same bits (tested), without the stage machinery: 2x faster a trial, which is what a
     long learning study of a small plant spends its time on."""
-    n1, nx, nu = xs.shape[0], x0.shape[0], ufs.shape[1]
-    x = x0.copy()
-    nxt = np.empty(nx)
-    u = np.empty(nu)
+    n1 = xs.shape[0]
+    (x, nxt), u = state_pair(x0), np.empty(ufs.shape[1])
     for m in range(n1):
-        last = m == n1 - 1
-        k = m - 1 if last else m
-        frac = 1.0 if (last and linear) else 0.0    # at t = T the input's left limit
-        for j in range(nu):
-            uf = drive[k, j] + frac * (drive[k + 1, j] - drive[k, j])
-            if uf > sat[j]:
-                uf = sat[j]
-            elif uf < -sat[j]:
-                uf = -sat[j]
-            ufs[m, j] = uf
-            ufbs[m, j] = 0.0
-            u[j] = uf + 0.0                         # the feedback's zero, as the engine adds
-        linear_rhs(0.0, x, u, pt, None, None, None, None, nxt)
-        bad = False
-        for i in range(nx):
-            nxt[i] += dist[k, i]
-            xs[m, i] = x[i]
-            xdots[m, i] = np.nan if last else (nxt[i] - x[i]) / h
-            bad = bad or not (abs(nxt[i]) < BLOWUP)     # also true for nan
-        if last:
-            break
-        for i in range(nx):
-            x[i] = nxt[i]
-        if bad:
+        x, nxt, bad = _map_sample(m, x, nxt, u, linear, h, drive, sat, dist, pt, xs, xdots,
+                                  ufs, ufbs)
+        if bad and m < n1 - 1:
             return m + 1
+    return n1
+
+
+@njit(cache=True, error_model="numpy")
+def map_trial_measured(sim, drive, meas, w, tracked, stats):
+    """:func:`map_trial`, its linear measurement and its metrics in one pass over the samples
+    (the measured-trial form of :mod:`ilcbench.simulation.blocks`; the state ``sim[2]`` a
+    tuple, kept in registers, or an array): the same operations as the three kernels one after the
+    other, so the same bits, in one pass that keeps the state out of memory."""
+    linear, x0, h, sat, dist, pt = sim[1], sim[2], sim[3], sim[5], sim[7], sim[8]
+    xs, xdots, ufs, ufbs, y, e, edot = w[:7]
+    C, D, yd, yd_dot, hm, rate = meas
+    n1 = xs.shape[0]
+    rates = xdots if rate == RATE_EXACT else xdots[:0]     # x' only where e' needs it
+    (x, nxt), u = state_pair(x0), np.empty(ufs.shape[1])
+    stats[:] = 0.0
+    for m in range(n1):
+        x, nxt, bad = _map_sample(m, x, nxt, u, linear, h, drive, sat, dist, pt, xs, rates,
+                                  ufs, ufbs)
+        if bad and m < n1 - 1:
+            return m + 1
+        measure_linear_sample(m, xs, ufs, ufbs, C, D, yd, y, e)
+        stats_sample(e, m, tracked, stats)
+    measure_linear_rate(xdots, C, yd_dot, hm, rate, y, edot)
+    stats_end(stats, n1)
     return n1
 
 
@@ -159,6 +202,7 @@ class Linear(Plant):
     linear = True
     rhs = staticmethod(linear_rhs)
     map_trial = staticmethod(map_trial)       # the engine's fast trial when time: discrete
+    map_trial_measured = staticmethod(map_trial_measured)     # ... and with its measurement
 
     def __init__(self, spec: LinearSpec):
         (A, B, C, D), (self.Am, self.Bm, self.Cm, self.Dm) = self.matrices(spec)

@@ -32,6 +32,7 @@ ENABLED = True           # False: every run on the per-iteration path (tests com
 BLOCK_SECONDS = 0.02     # a block's wall time, the most a signal waits
 MAX_BLOCK = 1 << 16      # iterations in one block, at most
 MAX_BLOCK_BYTES = 32 << 20   # trajectories a block may hold for storage
+REGISTER_STATE = 8       # states a fused trial keeps in registers, at most
 
 # run_block's outcomes
 DONE, STOPPED, HANDOVER = 0, 1, 2
@@ -65,14 +66,29 @@ def _store(stored, n, ufs, ufbs, y, e, xs):
 @kernel
 def _saturated(nxt, sat, drive):
     """drive = sat(nxt), as Law.update clips; False (drive untouched) if nxt is not finite."""
+    finite = True
     for k in range(nxt.shape[0]):
         for j in range(nxt.shape[1]):
-            if not np.isfinite(nxt[k, j]):
-                return False
+            finite &= np.isfinite(nxt[k, j])        # no branch: the loop stays short
+    if not finite:
+        return False
     for k in range(nxt.shape[0]):
         for j in range(nxt.shape[1]):
             drive[k, j] = min(max(nxt[k, j], -sat[j]), sat[j])
     return True
+
+
+def measured_trial(sim, drive, meas, w, tracked, stats):
+    """A block's trial: the engine's ``trial`` (``sim``: its arguments around the drive),
+    then, if it completed, ``measure`` and the metrics; the samples completed. A plant may
+    give this in one pass (``map_trial_measured`` of a discrete linear plant)."""
+    xs, xdots, ufs, ufbs, y, e, edot, ep, ep_dot, ep_ddot = w
+    done = trial(sim[0], sim[1], sim[2], sim[3], sim[4], drive, *sim[5:], xs, xdots, ufs,
+                 ufbs)
+    if done == xs.shape[0]:
+        measure(xs, xdots, ufs, ufbs, meas, y, e, edot, ep, ep_dot, ep_ddot)
+        error_stats(e, tracked, stats)
+    return done
 
 
 def run_block(first, count, last, drive, sim, meas, law, q, sat, tracked, bounds, keep,
@@ -95,14 +111,10 @@ def run_block(first, count, last, drive, sim, meas, law, q, sat, tracked, bounds
     n_stored = 0
     for b in range(count):
         i = first + b
-        xs, xdots, ufs, ufbs, y, e, edot, ep, ep_dot, ep_ddot = work[b % 2]
-        done = trial(sim[0], sim[1], sim[2], sim[3], sim[4], drive, *sim[5:], xs, xdots,
-                     ufs, ufbs)
-        if done < n1:
-            return HANDOVER, b, n_stored
-        measure(xs, xdots, ufs, ufbs, meas, y, e, edot, ep, ep_dot, ep_ddot)
-        error_stats(e, tracked, stats)
-        if not _plain(stats, bounds[2], nt):
+        w = work[b % 2]
+        xs, xdots, ufs, ufbs, y, e, edot, ep, ep_dot, ep_ddot = w
+        if trial(sim, drive, meas, w, tracked, stats) < n1 or \
+                not _plain(stats, bounds[2], nt):
             return HANDOVER, b, n_stored
         rows[b, 0] = i
         rows[b, 1:] = stats
@@ -166,14 +178,20 @@ class Plan:
         else:
             self.meas = (m.gear, *m.layout, m.yd, m.yd_dot, *m.pd)
             mkernel, npos = measure_exact_args, plant.npos
-        self.kernel = specialise(run_block, cache=engine.cached, trial=engine.kernel,
-                                 measure=mkernel, update=update_kernel)
+        fused = getattr(plant, "map_trial_measured", None)     # the state in a tuple
+        fused = fused if m.linear and fused is not None and \
+            engine.kernel is plant.map_trial else None
+        self.kernel = specialise(run_block, cache=engine.cached, trial=fused or specialise(
+            measured_trial, cache=engine.cached, trial=engine.kernel, measure=mkernel),
+            update=update_kernel)
         self.exp, self.law = exp, update_args
         q = exp.law.Q.compiled      # a law without Q: its arguments' types, never used
         self.q = (q is not None, q or (np.zeros((1, 6)), np.zeros((1, 2)), False, 3, 0, False))
         x0 = exp.x0 + exp.noise.draw("reset", "reset", 0, (nx,))     # 0.0: noise-free
+        x0 = np.ascontiguousarray(x0, dtype=np.float64)
         self.sim = (engine.method, engine.interpolation == "linear",
-                    np.ascontiguousarray(x0, dtype=np.float64), engine.h, engine.substeps,
+                    tuple(map(float, x0)) if fused and nx <= REGISTER_STATE else x0,
+                    engine.h, engine.substeps,
                     engine.sat, engine.ref, np.ascontiguousarray(exp.disturbance(0)),
                     plant.p_true, plant.p_model, engine.gains, engine.gear)
         self.sat = np.ascontiguousarray(exp.law.saturation, dtype=np.float64)

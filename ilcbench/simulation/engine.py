@@ -177,28 +177,42 @@ class TrialData:
         return self.completed == self.x.shape[0]
 
 
-@njit(cache=True, error_model="numpy")
-def error_stats(e, tracked, out):
-    """One pass over e for every metric of a trial (six numpy passes cost 8x more): out =
-    [max_t |e_T(t)|, rms_t |e_T(t)|, max_t |e_j(t)| for j in T, rms_t e_j for j in T]."""
+@kernel
+def stats_sample(e, k, tracked, out):
+    """Sample k's share of :func:`error_stats` (out zeroed first), so that a trial kernel
+    can gather the metrics while it runs (:func:`~ilcbench.plants.linear.map_trial_measured`)."""
     nt = tracked.shape[0]
-    out[:] = 0.0
-    for k in range(e.shape[0]):
-        sq = 0.0
-        for n in range(nt):
-            v = e[k, tracked[n]]
-            sq += v * v
-            if abs(v) > out[2 + n] or v != v:
-                out[2 + n] = abs(v)
-            out[2 + nt + n] += v * v
-        if sq > out[0] or sq != sq:
-            out[0] = sq
-        out[1] += sq
-    rows = max(1, e.shape[0])
+    sq = 0.0
+    for n in range(nt):
+        v = e[k, tracked[n]]
+        sq += v * v
+        if abs(v) > out[2 + n] or v != v:
+            out[2 + n] = abs(v)
+        out[2 + nt + n] += v * v
+    if sq > out[0] or sq != sq:
+        out[0] = sq
+    out[1] += sq
+
+
+@kernel
+def stats_end(out, samples):
+    """:func:`error_stats` after its last sample: the square roots."""
+    nt = (out.shape[0] - 2) // 2
+    rows = max(1, samples)
     out[0] = np.sqrt(out[0])
     out[1] = np.sqrt(out[1] / rows)
     for n in range(nt):
         out[2 + nt + n] = np.sqrt(out[2 + nt + n] / rows)
+
+
+@njit(cache=True, error_model="numpy")
+def error_stats(e, tracked, out):
+    """One pass over e for every metric of a trial (six numpy passes cost 8x more): out =
+    [max_t |e_T(t)|, rms_t |e_T(t)|, max_t |e_j(t)| for j in T, rms_t e_j for j in T]."""
+    out[:] = 0.0
+    for k in range(e.shape[0]):
+        stats_sample(e, k, tracked, out)
+    stats_end(out, e.shape[0])
 
 
 @njit(cache=True, error_model="numpy")
@@ -228,38 +242,50 @@ def measure_exact(x, xdot, gear, index, order, yd, yd_dot, pd, vd, ad, y, e, edo
 RATE_EXACT, RATE_DIFFERENCE, RATE_NONE = 0, 1, 2     # how measure_linear takes y'
 
 
+@kernel
+def measure_linear_sample(k, x, u, ufb, C, D, yd, y, e):
+    """Sample k of :func:`measure_linear`: y = C x + D (u + u_fb), e = y_d - y."""
+    for c in range(y.shape[1]):
+        acc = 0.0
+        for i in range(x.shape[1]):
+            acc += C[c, i] * x[k, i]
+        feed = 0.0
+        for j in range(u.shape[1]):
+            feed += D[c, j] * (u[k, j] + ufb[k, j])
+        y[k, c] = acc + feed
+        e[k, c] = yd[k, c] - y[k, c]
+
+
+@kernel
+def measure_linear_rate(xdot, C, yd_dot, h, rate, y, edot):
+    """e' = y_d' - y' once y is measured (see :func:`measure_linear`)."""
+    n1, ny = y.shape
+    if rate == RATE_NONE:
+        return
+    for k in range(n1):
+        for c in range(ny):
+            if rate == RATE_EXACT:
+                slope = 0.0
+                for i in range(xdot.shape[1]):
+                    slope += C[c, i] * xdot[k, i]
+            elif k == 0:
+                slope = (y[1, c] - y[0, c]) / h
+            elif k == n1 - 1:
+                slope = (y[k, c] - y[k - 1, c]) / h
+            else:
+                slope = (y[k + 1, c] - y[k - 1, c]) / (2.0 * h)
+            edot[k, c] = yd_dot[k, c] - slope
+
+
 @njit(cache=True, error_model="numpy")
 def measure_linear(x, xdot, u, ufb, C, D, yd, yd_dot, h, rate, y, e, edot):
     """The noise-free measurement of a linear plant in one pass: y = C x + D (u + u_fb),
     e = y_d - y, and e' = y_d' - y' with y' = C x' (``rate`` RATE_EXACT: a continuous
     plant) or numpy.gradient's differences of y (RATE_DIFFERENCE: second order inside,
     first order at the ends); RATE_NONE leaves e' alone (a law that never reads it)."""
-    n1, ny = y.shape
-    for k in range(n1):
-        for c in range(ny):
-            acc = 0.0
-            for i in range(x.shape[1]):
-                acc += C[c, i] * x[k, i]
-            feed = 0.0
-            for j in range(u.shape[1]):
-                feed += D[c, j] * (u[k, j] + ufb[k, j])
-            y[k, c] = acc + feed
-            e[k, c] = yd[k, c] - y[k, c]
-    if rate == RATE_NONE:
-        return
-    for k in range(n1):
-        for c in range(ny):
-            if rate == RATE_EXACT:
-                rate = 0.0
-                for i in range(x.shape[1]):
-                    rate += C[c, i] * xdot[k, i]
-            elif k == 0:
-                rate = (y[1, c] - y[0, c]) / h
-            elif k == n1 - 1:
-                rate = (y[k, c] - y[k - 1, c]) / h
-            else:
-                rate = (y[k + 1, c] - y[k - 1, c]) / (2.0 * h)
-            edot[k, c] = yd_dot[k, c] - rate
+    for k in range(y.shape[0]):
+        measure_linear_sample(k, x, u, ufb, C, D, yd, y, e)
+    measure_linear_rate(xdot, C, yd_dot, h, rate, y, edot)
 
 
 _REF_TABLES = Memo(8, 256 << 20)    # reference tables by (reference, grid): Engine.ref

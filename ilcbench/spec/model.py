@@ -269,7 +269,11 @@ class Selector:
         """``keeps`` for iterations first .. first+count-1, as a boolean array."""
         import numpy as np
 
-        return np.fromiter((self.keeps(i) for i in range(first, first + count)), bool, count)
+        i = np.arange(first, first + count)
+        kind = self.storage.trajectories
+        if kind == "every":
+            return i % self.storage.every == 0
+        return i == 0 if kind == "first_last" else np.full(count, kind == "all")
 
     def last(self) -> list:
         pending, self.pending = self.pending, None
