@@ -72,6 +72,14 @@ def _saturated(nxt, sat, drive):
             finite &= np.isfinite(nxt[k, j])        # no branch: the loop stays short
     if not finite:
         return False
+    bounded = False
+    for j in range(sat.shape[0]):
+        bounded |= sat[j] < np.inf
+    if not bounded:             # sat(v) = v for a finite v: a copy, which the compiler
+        flat, out = nxt.reshape(-1), drive.reshape(-1)     # vectorises, gives the same bits
+        for k in range(flat.shape[0]):
+            out[k] = flat[k]
+        return True
     for k in range(nxt.shape[0]):
         for j in range(nxt.shape[1]):
             drive[k, j] = min(max(nxt[k, j], -sat[j]), sat[j])
