@@ -240,6 +240,121 @@ def test_the_linear_map_trial_is_the_general_kernel_bit_for_bit(interpolation):
             np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.parametrize("nx", [3, blocks.REGISTER_STATE + 2])
+def test_the_one_pass_measured_map_trial_is_the_three_kernels_bit_for_bit(nx):
+    """map_trial_measured (trial, measurement and metrics in one pass; the state in a tuple
+    up to REGISTER_STATE states, else in arrays) against map_trial, measure_linear and
+    error_stats one after the other, with a feed-through D, saturation, a disturbance, the
+    differenced rate and a blow-up."""
+    from ilcbench.plants.linear import map_trial_measured
+    from ilcbench.simulation.engine import RATE_DIFFERENCE, error_stats, measure_linear
+
+    rng = np.random.default_rng(5)
+    spec = {"name": "map", "plant": {"kind": "linear", "time": "discrete",
+                                     "A": rng.normal(0, 0.3, (nx, nx)).tolist(),
+                                     "B": rng.normal(0, 1, (nx, 2)).tolist(),
+                                     "C": rng.normal(0, 1, (2, nx)).tolist(),
+                                     "D": rng.normal(0, 1, (2, 2)).tolist()},
+            "reference": {"kind": "expression", "position": ["sin(t)", "cos(t)"]},
+            "grid": {"T": 1.0, "h": 0.02},
+            "law": {"kind": "d_type", "gains": {"L": 0.3}, "saturation": 0.8,
+                    "derivative": "difference"},
+            "iterations": 1}
+    exp = api.prepare(spec)
+    engine, plant, m = exp.engine, exp.plant, exp.measure
+    C, D, yd, yd_dot, h = m.linear_args[:5]
+    tracked = np.array([1, 0])
+    for x0 in (rng.normal(0, 1, nx), np.full(nx, 9e99)):       # the second blows up
+        drive, dist = rng.normal(0, 1.0, (51, 2)), rng.normal(0, 0.1, (50, nx))
+        sim = (engine.method, False, x0, engine.h, 1, engine.sat, engine.ref, dist,
+               plant.p_true, plant.p_model, engine.gains, engine.gear)
+        bufs = [np.empty((51, w)) for w in (nx, nx, 2, 2, 2, 2, 2)]
+        done = plant.map_trial(*sim[:5], drive, *sim[5:], *bufs[:4])
+        stats = np.empty(6)
+        if done == 51:
+            measure_linear(*bufs[:4], C, D, yd, yd_dot, h, RATE_DIFFERENCE, *bufs[4:])
+            error_stats(bufs[5], tracked, stats)
+        state = tuple(x0) if nx <= blocks.REGISTER_STATE else x0
+        work = [np.empty((51, w)) for w in (nx, nx, 2, 2, 2, 2, 2, 0, 0, 0)]
+        fused = np.empty(6)
+        assert map_trial_measured(sim[:2] + (state,) + sim[3:], drive,
+                                  (C, D, yd, yd_dot, h, RATE_DIFFERENCE), tuple(work),
+                                  tracked, fused) == done
+        if done < 51:
+            assert x0[0] > 1
+            continue
+        np.testing.assert_array_equal(fused, stats)
+        for name, a, b in zip(("x", "x'", "u", "u_fb", "y", "e", "e'"), work[:7], bufs,
+                              strict=True):
+            if name != "x'":             # x' only where e' is C x' (a continuous plant)
+                np.testing.assert_array_equal(a, b, err_msg=name)
+
+
+def test_the_exact_rate_is_c_x_dot_at_every_sample():
+    """measure_linear's e' = y_d' - C x' (RATE_EXACT) at every sample, not only where the
+    first sample's slope happened to be zero."""
+    from ilcbench.simulation.engine import RATE_EXACT, measure_linear
+
+    rng = np.random.default_rng(2)
+    x, xdot, u = rng.normal(size=(20, 3)), rng.normal(size=(20, 3)), rng.normal(size=(20, 1))
+    C, D = rng.normal(size=(2, 3)), np.zeros((2, 1))
+    yd, yd_dot = rng.normal(size=(20, 2)), rng.normal(size=(20, 2))
+    xdot[0] = 0.0                           # the first slope exactly zero
+    y, e, edot = np.empty((20, 2)), np.empty((20, 2)), np.empty((20, 2))
+    measure_linear(x, xdot, u, np.zeros_like(u), C, D, yd, yd_dot, 0.1, RATE_EXACT, y, e,
+                   edot)
+    np.testing.assert_allclose(edot, yd_dot - xdot @ C.T, rtol=1e-14, atol=1e-14)
+
+
+@pytest.mark.parametrize("storage", [{"trajectories": "all"}, {"trajectories": "none"},
+                                     {"trajectories": "first_last"},
+                                     {"trajectories": "every", "every": 7}])
+def test_a_storage_mask_is_keeps_for_every_iteration(storage):
+    from ilcbench.spec.model import Storage
+
+    selector = Storage(**storage).selector()
+    for first, count in ((0, 1), (0, 30), (5, 23), (98, 9)):
+        assert selector.keep_mask(first, count).tolist() == \
+            [selector.keeps(i) for i in range(first, first + count)]
+
+
+def test_a_state_with_items_set_is_the_same_for_an_array_and_a_tuple():
+    from numba import njit
+
+    from ilcbench.jit import state_pair, with_item
+
+    @njit
+    def fill(x0):
+        x, spare = state_pair(x0)
+        for i in range(len(x)):
+            x = with_item(x, i, x[i] + i)
+        return x, spare
+
+    assert fill((1.0, 2.0, 3.0)) == ((1.0, 3.0, 5.0), (1.0, 2.0, 3.0))
+    array = np.array([1.0, 2.0, 3.0])
+    out, spare = fill(array)
+    assert out.tolist() == [1.0, 3.0, 5.0] and array.tolist() == [1.0, 2.0, 3.0]
+    assert spare.shape == (3,)
+    assert with_item((1.0, 2.0), 1, 5.0) == (1.0, 5.0)       # the Python fallbacks
+    assert state_pair((1.0,)) == ((1.0,), (1.0,))
+
+
+def test_a_larger_linear_plant_runs_in_blocks_bit_for_bit():
+    """A state past REGISTER_STATE keeps its arrays in the one-pass trial."""
+    rng = np.random.default_rng(8)
+    nx = blocks.REGISTER_STATE + 3
+    A = rng.normal(0, 0.25, (nx, nx))
+    spec = {"name": "large", "plant": {"kind": "linear", "time": "discrete", "A": A.tolist(),
+                                       "B": rng.normal(0, 1, (nx, 1)).tolist(),
+                                       "C": rng.normal(0, 1, (1, nx)).tolist()},
+            "reference": {"kind": "expression", "position": ["sin(2*t)"]},
+            "grid": {"T": 1.0, "h": 0.02}, "law": {"kind": "one_step", "gains": {"L": 0.2}},
+            "iterations": 40, "stop": {"divergence": None}}
+    exp = api.prepare(spec)
+    assert blocks.plan(exp, exp.law) is not None
+    assert_same(*both(spec))
+
+
 @pytest.mark.parametrize("variant", [["law.filter.phase=causal"], ["law.filter.ends=none"],
                                      ["law.filter.convention=backward_forward"],
                                      ["law.filter.ends=odd", "law.gains.L=0.5"]])
