@@ -94,18 +94,28 @@ def _adjoint(A, B, C, varying, e):
     return out
 
 
+@njit(inline="always", error_model="numpy")
+def _finish(u, du, scale, repeat_step, out):
+    """out = u + scale du on the samples du has; past them out(j) = out(n-1) (the input
+    repeats: sample N reaches no measured output) or, with ``repeat_step``, u(j) +
+    scale du(n-1) (the step repeats)."""
+    n = du.shape[0]
+    for t in range(u.shape[0]):
+        for j in range(u.shape[1]):
+            if t < n:
+                out[t, j] = u[t, j] + scale * du[t, j]
+            elif repeat_step:
+                out[t, j] = u[t, j] + scale * du[n - 1, j]
+            else:
+                out[t, j] = out[n - 1, j]
+
+
 @njit(cache=True, error_model="numpy")
 def gradient_step(u, measured, A, B, C, varying, beta, out):
     """out = u + beta P' e on samples 0..N-1 and out(N) = out(N-1) (gradient ILC; sample N
     reaches no measured output), e(1..N) = measured[0][1:]: the update of
     :class:`~ilcbench.laws.modern.Gradient`, in the compiled-update form."""
-    du = _adjoint(A, B, C, varying, measured[0][1:])
-    n = du.shape[0]
-    for t in range(n):
-        for j in range(du.shape[1]):
-            out[t, j] = u[t, j] + beta * du[t, j]
-    for j in range(du.shape[1]):
-        out[n, j] = out[n - 1, j]
+    _finish(u, _adjoint(A, B, C, varying, measured[0][1:]), beta, False, out)
 
 
 @njit(cache=True, error_model="numpy")
@@ -113,13 +123,49 @@ def norm_optimal_step(u, measured, A, B, C, varying, K, SB, G, w, s, out):
     """out = u + du on samples 0..N-1, du the norm-optimal step by the costate sweep of
     :class:`NormOptimal` (its gains K, SB, G), and out(N) = out(N-1): the recursive update of
     the law :class:`ilcbench.laws.modern.NormOptimal`, in the compiled-update form."""
-    du = _sweep(A, B, C, varying, K, SB, G, w, s, measured[0][1:], u[:-1])
-    n = du.shape[0]
-    for t in range(n):
-        for j in range(du.shape[1]):
-            out[t, j] = u[t, j] + du[t, j]
-    for j in range(du.shape[1]):
-        out[n, j] = out[n - 1, j]
+    _finish(u, _sweep(A, B, C, varying, K, SB, G, w, s, measured[0][1:], u[:-1]), 1.0, False,
+            out)
+
+
+@njit(cache=True, error_model="numpy")
+def affine_step(u, measured, M, K, shift, repeat_step, out):
+    """A lifted law's update as matrix-vector products: du = M u(0..n-1) + K e(shift..)
+    (row-major vectors; M with no rows: no u term; n = rows of K / nu), out = u + du on
+    samples 0..n-1 and past them as :func:`_finish` says. The dense lifted norm-optimal and
+    inverse-model updates, in the compiled-update form."""
+    e = measured[0]
+    nu, ny = u.shape[1], e.shape[1]
+    n, m = K.shape[0] // nu, K.shape[1] // ny
+    uv, ev = u[:n].reshape(-1), e[shift:shift + m].reshape(-1)     # C-contiguous: views
+    du = np.empty((n, nu))
+    flat = du.reshape(-1)
+    for r in range(n * nu):
+        acc = 0.0
+        for c in range(m * ny):
+            acc += K[r, c] * ev[c]
+        if M.shape[0]:
+            for c in range(n * nu):
+                acc += M[r, c] * uv[c]
+        flat[r] = acc
+    _finish(u, du, 1.0, repeat_step, out)
+
+
+@njit(cache=True, error_model="numpy")
+def inverse_step(u, measured, A, B, CAd, Minv, d, alpha, out):
+    """out = u + alpha du, du(0..N-d) = the exact inverse recursion of :func:`invert` on
+    e(1..N), its last step repeated: the recursive inverse-model update."""
+    _finish(u, _invert(A, B, CAd, Minv, measured[0][1:], d), alpha, True, out)
+
+
+@njit(cache=True, error_model="numpy")
+def tikhonov_step(u, measured, A, B, C, varying, K, SB, G, d, alpha, out):
+    """out = u + alpha du, du(0..N-d) the Tikhonov inverse argmin |e - P du|^2 + eps |du|^2
+    by the sweep of :class:`NormOptimal` (w = 1, r = eps, s = 0), its last step repeated:
+    the recursive regularised inverse-model update."""
+    N = u.shape[0] - 1
+    du = _sweep(A, B, C, varying, K, SB, G, 1.0, 0.0, measured[0][1:],
+                np.zeros((N, u.shape[1])))
+    _finish(u, du[:N - d + 1], alpha, True, out)
 
 
 class NormOptimal:
@@ -225,10 +271,14 @@ def invert(model: Model, e: np.ndarray, d: int) -> np.ndarray:
     """du(0..N-d) with (P du)(d..N) = e(d..N) exactly, by the inverse recursion
     du_t = M^+ (e_{t+d} - C A^d z_t), z_{t+1} = A z_t + B du_t, M = C A^{d-1} B (an LTI
     model; M^+ its inverse, or its pseudo-inverse with more outputs than inputs)."""
+    return _invert(*inverse_arrays(model, d), np.ascontiguousarray(e, dtype=float), d)
+
+
+def inverse_arrays(model: Model, d: int) -> tuple:
+    """(A, B, C A^d, M^+) of the inverse recursion (:func:`invert`)."""
     A, B, C = model.A[0], model.B[0], model.C[0]
     Ad1 = np.linalg.matrix_power(A, d - 1)
-    Minv = np.linalg.pinv(C @ Ad1 @ B)
-    return _invert(A, B, C @ Ad1 @ A, Minv, np.ascontiguousarray(e, dtype=float), d)
+    return A, B, np.ascontiguousarray(C @ Ad1 @ A), np.linalg.pinv(C @ Ad1 @ B)
 
 
 @njit(cache=True, error_model="numpy")
@@ -242,4 +292,6 @@ def _invert(A, B, CAd, Minv, e, d):
     return du
 
 
-__all__ = ["Model", "NormOptimal", "adjoint", "apply", "invert", "relative_degree"]
+__all__ = ["Model", "NormOptimal", "adjoint", "affine_step", "apply", "gradient_step",
+           "inverse_arrays", "inverse_step", "invert", "norm_optimal_step", "relative_degree",
+           "tikhonov_step"]

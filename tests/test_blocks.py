@@ -54,9 +54,12 @@ def test_the_papers_laws_and_the_linear_studies_run_in_blocks():
     for name, overrides in (("wang_anticipatory_noisy", []),
                             ("learning_transient_q", ["law.filter.ends=gust"]),
                             ("delchev_pdp", ["law.inertia_at=current"]),
-                            ("servo_two_mass", ["law={kind: norm_optimal}"])):
+                            ("servo_two_mass", ["law={kind: model_free_gradient, "
+                                                "beta: 1.0}"]),
+                            ("servo_two_mass", ["law={kind: constrained, bounds: "
+                                                "{input: 5.0}}"])):
         exp = api.prepare(config(name), overrides)   # noise, Q, an on-line part, no kernel
-        assert blocks.plan(exp, exp.law) is None, name
+        assert blocks.plan(exp, exp.law) is None, name      # probes, a QP
 
 
 @pytest.mark.parametrize("name", PLANNED)
@@ -240,6 +243,43 @@ def test_the_linear_map_trial_is_the_general_kernel_bit_for_bit(interpolation):
             np.testing.assert_array_equal(a, b)
 
 
+LIFTED = ["{kind: norm_optimal, method: lifted, weights: {change: 0.01}}",
+          "{kind: norm_optimal, method: lifted, weights: {change: 0.01, input: 0.001}}",
+          "{kind: norm_optimal, method: lifted, form: ql, weights: {change: 0.01, input: 0.01}}",
+          "{kind: inverse_model, method: lifted, alpha: 0.5, filter: {cutoff: 10}}",
+          "{kind: inverse_model, method: lifted, alpha: 0.8, regularisation: 1e-4}",
+          "{kind: inverse_model, method: recursive, alpha: 0.5, filter: {cutoff: 10}}",
+          "{kind: inverse_model, method: recursive, alpha: 0.8, regularisation: 1e-4}"]
+
+
+@pytest.mark.parametrize("law", LIFTED)
+def test_the_lifted_laws_run_in_blocks_bit_for_bit(law):
+    """The dense lifted laws as one matrix-vector step, the inverse recursions compiled."""
+    overrides = [f"law={law}", "iterations=12", "stop.divergence=null"]
+    exp = api.prepare(config("servo_two_mass"), overrides)
+    assert blocks.plan(exp, exp.law) is not None
+    assert_same(*both(config("servo_two_mass"), *overrides))
+
+
+def test_the_lifted_step_is_the_norm_optimal_solve():
+    """u+ = u + (P'WP + (r + s) I)^-1 (P'W e - s u) (Amann, Owens & Rogers 1996), the lifted
+    update as the matrix-vector step computes it, against a direct solve."""
+    exp = api.prepare(config("servo_two_mass"), ["law={kind: norm_optimal, method: lifted, "
+                                                 "weights: {error: 2.0, change: 0.05, "
+                                                 "input: 0.01}}", "grid.T=1"])
+    law = exp.law
+    data, m, _ = exp.trial(0, law.initial_drive() + 0.3)
+    u = data.u
+    P = law.P
+    n = P.shape[1]
+    du = np.linalg.solve(2.0 * P.T @ P + 0.06 * np.eye(n),
+                         2.0 * P.T @ m.e[1:].ravel() - 0.01 * u[:-1].ravel())
+    nxt = law.update(u, m)
+    scale = np.abs(du).max()
+    np.testing.assert_allclose(nxt[:-1].ravel() - u[:-1].ravel(), du, atol=1e-10 * scale)
+    np.testing.assert_array_equal(nxt[-1], nxt[-2])
+
+
 @pytest.mark.parametrize("nx", [3, blocks.REGISTER_STATE + 2])
 def test_the_one_pass_measured_map_trial_is_the_three_kernels_bit_for_bit(nx):
     """map_trial_measured (trial, measurement and metrics in one pass; the state in a tuple
@@ -364,7 +404,8 @@ def test_learning_filters_run_in_blocks_bit_for_bit(variant):
 
 def test_norm_optimal_by_its_recursion_runs_in_blocks_bit_for_bit():
     """The recursive norm-optimal step (Riccati gains once, a costate sweep per update) is
-    the old u + solve(e, u) exactly, and runs in blocks; the lifted method does not."""
+    the old u + solve(e, u) exactly, and runs in blocks (the lifted method too: see
+    test_the_lifted_laws_run_in_blocks_bit_for_bit)."""
     law = "law={kind: norm_optimal, weights: {error: 1.0, change: 1.0e-4}, method: recursive}"
     exp = api.prepare(config("servo_two_mass"), [law])
     assert blocks.plan(exp, exp.law) is not None
@@ -376,8 +417,6 @@ def test_norm_optimal_by_its_recursion_runs_in_blocks_bit_for_bit():
     want[:-1] = u[:-1] + exp.law._factor.solve(e[1:], u[:-1])
     want[-1] = want[-2]
     np.testing.assert_array_equal(exp.law.learn(u, m), want)
-    lifted = api.prepare(config("servo_two_mass"), [law.replace("recursive", "lifted")])
-    assert blocks.plan(lifted, lifted.law) is None
     for name, overrides in (("servo_two_mass", [law]),
                             ("delchev_pdp_matched", [law, "iterations=4"])):
         assert_same(*both(config(name), *overrides))

@@ -225,42 +225,46 @@ class NormOptimal(ModelLaw):
         f = self._factor
         return norm_optimal_step, (*self.model.arrays, f.K, f.SB, f.G, float(f.w), float(f.s))
 
+    def _lifted_step(self):
+        """(kernel, args) of the lifted update du = M u + K e (:func:`ilcbench.lifted.affine_step`),
+        its matrices made once per experiment (an N^3 factorisation): direct,
+        K = H^-1 P'W and M = -s H^-1 with H = P'WP + (r + s) I; ql, M = Q - I and K = Q L."""
+        from ..lifted import affine_step
+
+        if self._factor is None:
+            from scipy.linalg import cho_factor, cho_solve
+
+            w, P = self.spec.weights, self.P
+            eye = np.eye(P.shape[1])
+            H = w.error * P.T @ P
+            full = cho_factor(H + (w.change + w.input) * eye)
+            if self.spec.form == "ql":
+                Q = cho_solve(full, H + w.change * eye)
+                L = cho_solve(cho_factor(H + w.change * eye), w.error * P.T)
+                M, K = Q - eye, Q @ L
+            else:
+                K = cho_solve(full, w.error * P.T)
+                M = -w.input * cho_solve(full, eye) if w.input > 0 else np.empty((0, 0))
+            self._factor = (np.ascontiguousarray(M), np.ascontiguousarray(K))
+        return affine_step, (*self._factor, 1, False)
+
     def compiled_update(self):
-        """The recursive method's step (the lifted one is a dense solve by LAPACK); a robot
+        """The lifted step (matrix-vector products) or the recursive one; a robot
         relinearised along every trial has a step of each trial's own: none for blocks."""
-        if not self.recursive or (not self.linear and self.spec.linearise == "trial"):
+        if not self.recursive:
+            return self._lifted_step()
+        if not self.linear and self.spec.linearise == "trial":
             return None
         return self._recursive_step()
 
     def _update_impl(self, u, m):
-        from scipy.linalg import cho_factor, cho_solve
+        if self.recursive and not self.linear and self.spec.linearise == "trial":
+            from ..analysis import linearised_model  # along the trial just measured
 
-        w = self.spec.weights
-        if self.recursive:
-
-            if not self.linear and self.spec.linearise == "trial":
-                from ..analysis import linearised_model  # along the trial just measured
-
-                self._model = linearised_model(self._exp, "model", states=m.x, drive=u)
-                self._factor = None
+            self._model = linearised_model(self._exp, "model", states=m.x, drive=u)
+            self._factor = None
             return self.compiled_step(u, m, self._recursive_step())
-        P = self.P
-        if self._factor is None:         # P'WP (an N^3 product) once per experiment
-            n = P.shape[1]
-            H = w.error * P.T @ P
-            full = cho_factor(H + (w.change + w.input) * np.eye(n))
-            if self.spec.form == "ql":
-                Q = cho_solve(full, H + w.change * np.eye(n))
-                L = cho_solve(cho_factor(H + w.change * np.eye(n)), w.error * P.T)
-                self._factor = (Q, L)
-            else:
-                self._factor = full
-        if self.spec.form == "ql":
-            Q, L = self._factor
-            v = Q @ (u[:-1].ravel() + L @ m.e[1:].ravel())
-            return self.finish(u, v - u[:-1].ravel())
-        rhs = w.error * P.T @ m.e[1:].ravel() - w.input * u[:-1].ravel()
-        return self.finish(u, cho_solve(self._factor, rhs))
+        return self.compiled_step(u, m)
 
     def frequency(self, G, w):
         W = self.spec.weights
@@ -477,39 +481,34 @@ class InverseModel(ModelLaw):
                 raise Invalid.at("kind", "the model's Markov parameters are all singular")
         return self._d
 
-    def _update_impl(self, u, m):
-        d, N, nu = self.d, self.N, self.plant.nu
-        eps = self.spec.regularisation
+    def compiled_update(self):
+        """The step in compiled form: the lifted one, du = alpha P_d^-1 e(d..N) (or
+        Tikhonov's) as one matrix-vector product (:func:`ilcbench.lifted.affine_step`), its
+        matrix made once (an N^3 solve); the recursive one, the inverse recursion
+        (:func:`~ilcbench.lifted.inverse_step`) or Tikhonov's sweep."""
+        from .. import lifted
+
+        d, eps, alpha = self.d, self.spec.regularisation, float(self.spec.alpha)
+        if self.recursive and eps > 0:
+            if self._factor is None:       # Tikhonov: norm-optimal with W = 1, R = eps
+                self._factor = lifted.NormOptimal(self.model, 1.0, eps, 0.0)
+            f = self._factor
+            return lifted.tikhonov_step, (*self.model.arrays, f.K, f.SB, f.G, d, alpha)
         if self.recursive:
-            du = self._recursive_step(m.e[1:], d, eps)
-        else:
-            du = self._lifted_step(m.e, d, eps)
-        du = du.reshape(-1, nu)[:N - d + 1]
-        step = np.zeros((N + 1, nu))
-        step[:N - d + 1] = self.spec.alpha * du
-        step[N - d + 1:] = step[N - d]
-        return u + step
+            return lifted.inverse_step, (*lifted.inverse_arrays(self.model, d), d, alpha)
+        if self._factor is None:
+            from scipy.linalg import cho_factor, cho_solve, solve_triangular
 
-    def _recursive_step(self, e, d, eps):
-        from ..lifted import NormOptimal as Riccati
-        from ..lifted import invert
+            N, ny, nu = self.N, self.plant.ny, self.plant.nu
+            rows = self.P[(d - 1) * ny:, :(N - d + 1) * nu]      # y_d..y_N from u_0..u_{N-d}
+            eye = np.eye(rows.shape[1])
+            K = cho_solve(cho_factor(rows.T @ rows + eps * eye), rows.T) if eps > 0 else \
+                solve_triangular(rows, eye, lower=True)
+            self._factor = np.ascontiguousarray(alpha * K)
+        return lifted.affine_step, (np.empty((0, 0)), self._factor, d, True)
 
-        if eps == 0:
-            return invert(self.model, e, d)
-        if self._factor is None:           # Tikhonov: norm-optimal with W = 1, R = eps
-            self._factor = Riccati(self.model, 1.0, eps, 0.0)
-        return self._factor.solve(e, np.zeros((self.N, self.plant.nu)))
-
-    def _lifted_step(self, e, d, eps):
-        from scipy.linalg import cho_factor, cho_solve, solve_triangular
-
-        N, ny, nu = self.N, self.plant.ny, self.plant.nu
-        rows = self.P[(d - 1) * ny:, :(N - d + 1) * nu]          # y_d..y_N from u_0..u_{N-d}
-        if eps > 0:
-            if self._factor is None:
-                self._factor = cho_factor(rows.T @ rows + eps * np.eye(rows.shape[1]))
-            return cho_solve(self._factor, rows.T @ e[d:].ravel())
-        return solve_triangular(rows, e[d:].ravel(), lower=True)
+    def _update_impl(self, u, m):
+        return self.compiled_step(u, m)
 
     def frequency(self, G, w):
         eps = self.spec.regularisation          # G^-1 (with its lookahead), or Tikhonov's
