@@ -55,14 +55,22 @@ class RunCollection(Sequence):
 
     def __init__(self, path: Path, table, status: str = "completed"):
         self.path = Path(path)
-        self.table = table            # pandas DataFrame, one row per run
+        self._table = table           # a DataFrame, or the CSV file it is read from
         self.status = status          # completed, interrupted or terminated
         self.warnings: list[str] = []
         self._rows: list[dict] | None = None
         self._members: dict[int, object] = {}
 
+    @property
+    def table(self):
+        """pandas DataFrame, one row per run (read on first use: a campaign run from the
+        command line, which prints its rows, never imports pandas, a quarter of a second)."""
+        if isinstance(self._table, Path):
+            self._table = read_table(self._table)
+        return self._table
+
     def __len__(self) -> int:
-        return len(self.table)
+        return len(self._rows) if self._rows is not None else len(self.table)
 
     @property
     def rows(self) -> list[dict]:
@@ -86,6 +94,8 @@ class RunCollection(Sequence):
 
     @property
     def failed(self) -> int:
+        if self._rows is not None:
+            return sum(row.get("status") == "failed" for row in self._rows)
         return int((self.table["status"] == "failed").sum()) if len(self.table) else 0
 
     @property

@@ -411,9 +411,7 @@ def run_sweep(p: Plan, out: Path, workers: int | None = None, resume: bool = Fal
     if p.replicate_axis:
         write_replicates(out, ordered, [k for k in p.grid if k not in NOT_SPEC],
                          p.replicate_axis)
-    from .results import read_table
-
-    result = SweepResult(out, sweep_info(p), read_table(out / layout.RESULTS), status)
+    result = SweepResult(out, sweep_info(p), out / layout.RESULTS, status)
     result._rows = ordered          # exactly as written (the table is read back from disk)
     if status != "completed":
         raise SweepInterrupted(status, result)
