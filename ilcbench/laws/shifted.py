@@ -33,10 +33,11 @@ def shifted_update(u, measured, u0, gamma, G, codes, shifts, delta, h, out):
     e, edot = measured[0], measured[1]
     n1, nu = out.shape
     ny = e.shape[1]
-    for k in range(n1):
-        for i in range(nu):
-            out[k, i] = (1.0 - gamma) * u[k, i] + gamma * u0[k, i]
-    for t in range(codes.shape[0]):
+    if codes.shape[0] == 0:
+        for k in range(n1):
+            for i in range(nu):
+                out[k, i] = (1.0 - gamma) * u[k, i] + gamma * u0[k, i]
+    for t in range(codes.shape[0]):     # the first term's pass makes the forgetting part
         code, shift, g = codes[t], shifts[t], G[t]
         signal = edot if code == 1 else e
         for k in range(n1):
@@ -50,7 +51,8 @@ def shifted_update(u, measured, u0, gamma, G, codes, shifts, delta, h, out):
                 else:
                     for j in range(ny):
                         acc += g[k, i, j] * signal[idx, j]
-                out[k, i] = out[k, i] + acc
+                part = (1.0 - gamma) * u[k, i] + gamma * u0[k, i] if t == 0 else out[k, i]
+                out[k, i] = part + acc
 
 
 def shifted_args(u0, gamma, terms, delta_steps, h) -> tuple:

@@ -32,7 +32,7 @@ ENABLED = True           # False: every run on the per-iteration path (tests com
 BLOCK_SECONDS = 0.02     # a block's wall time, the most a signal waits
 MAX_BLOCK = 1 << 16      # iterations in one block, at most
 MAX_BLOCK_BYTES = 32 << 20   # trajectories a block may hold for storage
-REGISTER_STATE = 8       # states a fused trial keeps in registers, at most
+REGISTER_STATE = 8       # states (inputs, tracked outputs) a fused trial keeps in registers
 
 # run_block's outcomes
 DONE, STOPPED, HANDOVER = 0, 1, 2
@@ -64,26 +64,21 @@ def _store(stored, n, ufs, ufbs, y, e, xs):
 
 
 @kernel
-def _saturated(nxt, sat, drive):
-    """drive = sat(nxt), as Law.update clips; False (drive untouched) if nxt is not finite."""
+def _clipped(nxt, sat):
+    """nxt = sat(nxt) in place, as Law.update clips; False (nxt left as it is) if nxt is not
+    finite."""
     finite = True
     for k in range(nxt.shape[0]):
         for j in range(nxt.shape[1]):
             finite &= np.isfinite(nxt[k, j])        # no branch: the loop stays short
-    if not finite:
-        return False
     bounded = False
     for j in range(sat.shape[0]):
         bounded |= sat[j] < np.inf
-    if not bounded:             # sat(v) = v for a finite v: a copy, which the compiler
-        flat, out = nxt.reshape(-1), drive.reshape(-1)     # vectorises, gives the same bits
-        for k in range(flat.shape[0]):
-            out[k] = flat[k]
-        return True
-    for k in range(nxt.shape[0]):
-        for j in range(nxt.shape[1]):
-            drive[k, j] = min(max(nxt[k, j], -sat[j]), sat[j])
-    return True
+    if finite and bounded:      # sat(v) = v for a finite v: nothing to do unbounded
+        for k in range(nxt.shape[0]):
+            for j in range(nxt.shape[1]):
+                nxt[k, j] = min(max(nxt[k, j], -sat[j]), sat[j])
+    return finite
 
 
 def measured_trial(sim, drive, meas, w, tracked, stats):
@@ -112,35 +107,47 @@ def run_block(first, count, last, drive, sim, meas, law, q, sat, tracked, bounds
     ``stored`` (u, u_fb, y, e, x; rows in order); ``work``: two sets of trial buffers used
     in turn, so the last completed iteration's trajectories are intact when the block ends.
     """
-    n1, nt = drive.shape[0], tracked.shape[0]
+    n1, nt = drive.shape[0], len(tracked)
     stats = np.empty(rows.shape[1] - 1)
     nxt = np.empty(drive.shape)
     filtered = np.empty(drive.shape)
-    n_stored = 0
+    cur, home = drive, True     # the next drive is made in a spare buffer and swapped in
+    outcome, done, n_stored = DONE, count, 0
     for b in range(count):
         i = first + b
         w = work[b % 2]
         xs, xdots, ufs, ufbs, y, e, edot, ep, ep_dot, ep_ddot = w
-        if trial(sim, drive, meas, w, tracked, stats) < n1 or \
+        if trial(sim, cur, meas, w, tracked, stats) < n1 or \
                 not _plain(stats, bounds[2], nt):
-            return HANDOVER, b, n_stored
+            outcome, done = HANDOVER, b
+            break
         rows[b, 0] = i
         rows[b, 1:] = stats
         if keep[b]:
             _store(stored, n_stored, ufs, ufbs, y, e, xs)
             n_stored += 1
         if stats[0] > bounds[0] or stats[0] <= bounds[1]:
-            return STOPPED, b + 1, n_stored
+            outcome, done = STOPPED, b + 1
+            break
         if i == last:
-            return DONE, b + 1, n_stored
+            done = b + 1
+            break
         update(ufs, (e, edot, xs, ep, ep_dot, ep_ddot), *law, nxt)
         if q[0]:
             apply_sos(nxt, *q[1], filtered)
-            if not _saturated(filtered, sat, drive):
-                return HANDOVER, b, n_stored
-        elif not _saturated(nxt, sat, drive):
-            return HANDOVER, b, n_stored
-    return DONE, count, n_stored
+            if not _clipped(filtered, sat):
+                outcome, done = HANDOVER, b
+                break
+            cur, filtered = filtered, cur
+        else:
+            if not _clipped(nxt, sat):
+                outcome, done = HANDOVER, b
+                break
+            cur, nxt = nxt, cur
+        home = not home
+    if not home:
+        drive[:] = cur
+    return outcome, done, n_stored
 
 
 @dataclass
@@ -197,13 +204,14 @@ class Plan:
         self.q = (q is not None, q or (np.zeros((1, 6)), np.zeros((1, 2)), False, 3, 0, False))
         x0 = exp.x0 + exp.noise.draw("reset", "reset", 0, (nx,))     # 0.0: noise-free
         x0 = np.ascontiguousarray(x0, dtype=np.float64)
-        self.sim = (engine.method, engine.interpolation == "linear",
-                    tuple(map(float, x0)) if fused and nx <= REGISTER_STATE else x0,
-                    engine.h, engine.substeps,
-                    engine.sat, engine.ref, np.ascontiguousarray(exp.disturbance(0)),
+        self.tracked = np.asarray(exp.tracked, dtype=np.int64)
+        sat = engine.sat
+        if fused and max(nx, nu, len(self.tracked)) <= REGISTER_STATE:   # in registers
+            x0, sat, self.tracked = (tuple(v.tolist()) for v in (x0, sat, self.tracked))
+        self.sim = (engine.method, engine.interpolation == "linear", x0, engine.h,
+                    engine.substeps, sat, engine.ref, np.ascontiguousarray(exp.disturbance(0)),
                     plant.p_true, plant.p_model, engine.gains, engine.gear)
         self.sat = np.ascontiguousarray(exp.law.saturation, dtype=np.float64)
-        self.tracked = np.asarray(exp.tracked, dtype=np.int64)
         self.widths = {"u": nu, "u_fb": nu, "y": ny, "e": ny, "x": nx}
         self.work = tuple(tuple(np.empty((n1, w)) for w in (nx, nx, nu, nu, ny, ny, ny, npos,
                                                            npos, npos))
@@ -266,7 +274,7 @@ class Plan:
             full[:, 3 + 2 * nt] = rows[:, 2] * self.root
             full[:, 4 + 2 * nt:] = rows[:, 3 + nt:3 + 2 * nt] * self.root
         names = list(self.widths)
-        kept = [first + b for b in range(done) if keep[b]]
+        kept = (first + np.flatnonzero(keep[:done])).tolist()
         stored_list = [(j, {name: stored[c][n] for c, name in enumerate(names)})  # fresh
                        for n, j in enumerate(kept)]
         b = done - 1

@@ -21,9 +21,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba.extending
 import numpy as np
 
-from ..jit import call, kernel, njit, specialise
+from ..jit import call, kernel, njit, specialise, with_item
 from ..memo import Memo
 
 METHODS = {"rk4": 0, "euler": 1, "map": 2}
@@ -177,21 +178,42 @@ class TrialData:
         return self.completed == self.x.shape[0]
 
 
+def stats_start(tracked, out):
+    """The zeros :func:`stats_sample` gathers into: ``out`` zeroed, or for ``tracked`` a
+    tuple (its length known to the compiler) a tuple of as many zeros as ``out`` holds."""
+    if isinstance(tracked, tuple):
+        return (0.0,) * (2 + 2 * len(tracked))
+    out[:] = 0.0
+    return out
+
+
+@numba.extending.overload(stats_start, inline="always")
+def _stats_start(tracked, out):
+    if isinstance(tracked, numba.types.UniTuple):
+        zeros = (0.0,) * (2 + 2 * tracked.count)
+        return lambda tracked, out: zeros
+    def zeroed(tracked, out):
+        out[:] = 0.0
+        return out
+    return zeroed
+
+
 @kernel
 def stats_sample(e, k, tracked, out):
-    """Sample k's share of :func:`error_stats` (out zeroed first), so that a trial kernel
-    can gather the metrics while it runs (:func:`~ilcbench.plants.linear.map_trial_measured`)."""
-    nt = tracked.shape[0]
+    """Sample k's share of :func:`error_stats`, gathered into ``out`` (zeros first) and
+    returned: an array, or a tuple that a trial kernel keeps in registers while it runs
+    (:func:`~ilcbench.plants.linear.map_trial_measured`)."""
+    nt = len(tracked)
     sq = 0.0
     for n in range(nt):
         v = e[k, tracked[n]]
         sq += v * v
         if abs(v) > out[2 + n] or v != v:
-            out[2 + n] = abs(v)
-        out[2 + nt + n] += v * v
+            out = with_item(out, 2 + n, abs(v))
+        out = with_item(out, 2 + nt + n, out[2 + nt + n] + v * v)
     if sq > out[0] or sq != sq:
-        out[0] = sq
-    out[1] += sq
+        out = with_item(out, 0, sq)
+    return with_item(out, 1, out[1] + sq)
 
 
 @kernel
@@ -209,9 +231,9 @@ def stats_end(out, samples):
 def error_stats(e, tracked, out):
     """One pass over e for every metric of a trial (six numpy passes cost 8x more): out =
     [max_t |e_T(t)|, rms_t |e_T(t)|, max_t |e_j(t)| for j in T, rms_t e_j for j in T]."""
-    out[:] = 0.0
+    out = stats_start(tracked, out)
     for k in range(e.shape[0]):
-        stats_sample(e, k, tracked, out)
+        out = stats_sample(e, k, tracked, out)
     stats_end(out, e.shape[0])
 
 
@@ -244,14 +266,15 @@ RATE_EXACT, RATE_DIFFERENCE, RATE_NONE = 0, 1, 2     # how measure_linear takes 
 
 @kernel
 def measure_linear_sample(k, x, u, ufb, C, D, yd, y, e):
-    """Sample k of :func:`measure_linear`: y = C x + D (u + u_fb), e = y_d - y."""
+    """Sample k of :func:`measure_linear` from that sample's state, input and feedback
+    (array rows, or tuples in registers): y = C x + D (u + u_fb), e = y_d - y."""
     for c in range(y.shape[1]):
         acc = 0.0
-        for i in range(x.shape[1]):
-            acc += C[c, i] * x[k, i]
+        for i in range(len(x)):
+            acc += C[c, i] * x[i]
         feed = 0.0
-        for j in range(u.shape[1]):
-            feed += D[c, j] * (u[k, j] + ufb[k, j])
+        for j in range(len(u)):
+            feed += D[c, j] * (u[j] + ufb[j])
         y[k, c] = acc + feed
         e[k, c] = yd[k, c] - y[k, c]
 
@@ -284,7 +307,7 @@ def measure_linear(x, xdot, u, ufb, C, D, yd, yd_dot, h, rate, y, e, edot):
     plant) or numpy.gradient's differences of y (RATE_DIFFERENCE: second order inside,
     first order at the ends); RATE_NONE leaves e' alone (a law that never reads it)."""
     for k in range(y.shape[0]):
-        measure_linear_sample(k, x, u, ufb, C, D, yd, y, e)
+        measure_linear_sample(k, x[k], u[k], ufb[k], C, D, yd, y, e)
     measure_linear_rate(xdot, C, yd_dot, h, rate, y, edot)
 
 
