@@ -295,8 +295,8 @@ class Linear(Plant):
         """G(e^{j w h}) of the sampled plant, (len(w), ny, nu), at angular frequencies w."""
         A, B, C, D = self.discrete(h, which)
         z = np.exp(1j * np.asarray(w) * h)
-        eye = np.eye(A.shape[0])
-        return np.stack([C @ np.linalg.solve(zk * eye - A, B) + D for zk in z])
+        pencil = z[:, None, None] * np.eye(A.shape[0]) - A       # one batched solve
+        return C @ np.linalg.solve(pencil, np.broadcast_to(B, (len(z),) + B.shape)) + D
 
     def lifted(self, N: int, h: float, which: str = "true", substeps: int = 1,
                method: str = "zoh") -> np.ndarray:
