@@ -10,7 +10,6 @@ failing law, Ctrl-C or SIGTERM (see :mod:`ilcbench.interrupts`).
 from __future__ import annotations
 
 import time
-from array import array
 from dataclasses import dataclass
 
 import numpy as np
@@ -213,7 +212,7 @@ def run_loop(exp, observers=(), progress=None, condition=None, timings=None) -> 
                "reference_s": 0.0} | (timings or {})
     result = Result(spec=spec, experiment=exp, condition=condition, timings=timings,
                     warnings=list(exp.warnings))
-    columns: dict[str, array] = {}
+    metrics = _Metrics()
     status, message = "completed", ""
     probes = 0
     try:
@@ -237,22 +236,22 @@ def run_loop(exp, observers=(), progress=None, condition=None, timings=None) -> 
                     for obs in observers:
                         obs.probe(record)
                 continue
-            latest = _deliver(record, observers, columns)
+            latest = _deliver(record, observers, metrics)
             timings["write_s"] += time.perf_counter() - t2
             if progress is not None:
                 progress(*latest)
     except KeyboardInterrupt:
         status = "interrupted"
-        message = f"interrupted after {_count(columns)} completed iteration(s); all are kept"
+        message = f"interrupted after {len(metrics)} completed iteration(s); all are kept"
     except Terminated:
         status = "terminated"
-        message = f"terminated after {_count(columns)} completed iteration(s); all are kept"
+        message = f"terminated after {len(metrics)} completed iteration(s); all are kept"
     except LawContractError as exc:
         status, message = "failed", str(exc)
     except Exception as exc:  # a bug, a plugin error or the disk: keep what we have, report
         status, message = "failed", _describe(exc)
     finally:
-        result.columns = columns
+        result.columns = columns = metrics.joined()
         result.status, result.message = status, message
         on = spec.metrics.monotone_on
         result.summary = summarize(np.asarray(columns.get("max_error", [])), status,
@@ -272,7 +271,7 @@ def run_loop(exp, observers=(), progress=None, condition=None, timings=None) -> 
     return result
 
 
-def _deliver(record, observers, columns) -> tuple[int, dict]:
+def _deliver(record, observers, metrics) -> tuple[int, dict]:
     """An iteration's record, or a compiled block of them, to the observers and the metrics
     columns, stored whole or not at all (signals wait meanwhile); (the latest iteration, its
     row) for the progress display."""
@@ -286,15 +285,51 @@ def _deliver(record, observers, columns) -> tuple[int, dict]:
                 done = getattr(exc, "completed_rows", 0)
                 raise
             finally:
-                for key, values in zip(record.names, record.rows[:done].T, strict=True):
-                    columns.setdefault(key, array("d")).frombytes(
-                        np.ascontiguousarray(values).tobytes())
+                metrics.add_block(record.names, record.rows[:done])
             return record.first + len(record) - 1, record.row(len(record) - 1)
         for obs in observers:
             obs.iteration(record)
-        for key, value in record.row.items():
-            columns.setdefault(key, array("d")).append(value)
+        metrics.add_row(record.row)
         return record.i, record.row
+
+
+class _Metrics:
+    """The metrics columns as the loop grows them: a compiled block's rows are kept whole,
+    an iteration's row as it came, and the columns are made once, at the end, as numpy
+    arrays (``iteration`` as integers, as a run directory reads back). Grown block by
+    block, array('d') columns were reallocated and copied again and again: 18 ms for 10^5
+    rows."""
+
+    def __init__(self):
+        self.names: list[str] = []
+        self.parts: list[np.ndarray] = []       # rows, in order
+        self.rows: list[list[float]] = []       # iterations' rows since the last part
+
+    def add_block(self, names: list[str], rows: np.ndarray) -> None:
+        self._close()
+        self.names = self.names or list(names)
+        self.parts.append(rows)
+
+    def add_row(self, row: dict) -> None:
+        self.names = self.names or list(row)
+        self.rows.append([row[name] for name in self.names])
+
+    def _close(self) -> None:
+        if self.rows:
+            self.parts.append(np.array(self.rows, dtype=float).reshape(len(self.rows), -1))
+            self.rows = []
+
+    def joined(self) -> dict[str, np.ndarray]:
+        self._close()
+        if not self.parts:
+            return {}
+        rows = np.concatenate(self.parts) if len(self.parts) > 1 else self.parts[0]
+        columns = {name: rows[:, c].copy() for c, name in enumerate(self.names)}
+        columns["iteration"] = columns["iteration"].astype(int)
+        return columns
+
+    def __len__(self) -> int:
+        return len(self.rows) + sum(len(r) for r in self.parts)
 
 
 def _finish(observers, result) -> None:
@@ -309,10 +344,6 @@ def _finish(observers, result) -> None:
                 result.message = (result.message + "; " if result.message else "") + \
                     _describe(exc)
                 result.summary["status"] = result.status
-
-
-def _count(columns) -> int:
-    return len(columns.get("iteration", ()))
 
 
 def _describe(exc: BaseException) -> str:
