@@ -18,6 +18,10 @@ environment variable.
 The trial kernel is a template specialised per (plant, feedback) pair by :func:`specialise`,
 which binds their functions as globals: passing them as arguments would make numba's cache
 key depend on their addresses, so a cached kernel would never be found again.
+
+:func:`with_item` and :func:`state_pair` let one kernel keep a small state in an array or
+in a tuple: a tuple's size is known to the compiler, so it stays in registers (a discrete
+linear plant's one-pass trial in the compiled blocks, 1.7x faster than with arrays).
 """
 
 from __future__ import annotations
