@@ -193,9 +193,9 @@ class Plan:
         else:
             self.meas = (m.gear, *m.layout, m.yd, m.yd_dot, *m.pd)
             mkernel, npos = measure_exact_args, plant.npos
-        fused = getattr(plant, "map_trial_measured", None)     # the state in a tuple
-        fused = fused if m.linear and fused is not None and \
-            engine.kernel is plant.map_trial else None
+        # a discrete linear plant's trial, measurement and metrics in one pass
+        fused = plant.map_trial_measured if m.linear and \
+            engine.kernel is getattr(plant, "map_trial", None) else None
         self.kernel = specialise(run_block, cache=engine.cached, trial=fused or specialise(
             measured_trial, cache=engine.cached, trial=engine.kernel, measure=mkernel),
             update=update_kernel)
