@@ -125,10 +125,8 @@ def map_trial_measured(sim, drive, meas, w, tracked, stats):
             return m + 1
         measure_linear_sample(m, state, u, zero, C, D, yd, y, e)    # u + 0: the same bits
         acc = stats_sample(e, m, tracked, acc)
-    for c in range(stats.shape[0]):
-        stats[c] = acc[c]
     measure_linear_rate(xdots, C, yd_dot, hm, rate, y, edot)
-    stats_end(stats, n1)
+    stats_end(acc, n1, stats)
     return n1
 
 

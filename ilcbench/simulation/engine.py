@@ -199,26 +199,35 @@ def _stats_start(tracked, out):
 
 
 @kernel
+def _peak(m, v):
+    """max(m, v), a nan v kept (a metric that is nan says so)."""
+    return v if v > m or v != v else m
+
+
+@kernel
 def stats_sample(e, k, tracked, out):
     """Sample k's share of :func:`error_stats`, gathered into ``out`` (zeros first) and
     returned: an array, or a tuple that a trial kernel keeps in registers while it runs
-    (:func:`~ilcbench.plants.linear.map_trial_measured`)."""
+    (:func:`~ilcbench.plants.linear.map_trial_measured`). Written without branches around
+    ``with_item``: for an array, numba then keeps no reference-count traffic in the loop
+    (with them, 20x slower: 390 us for 6284 samples of 2 channels, measured)."""
     nt = len(tracked)
     sq = 0.0
     for n in range(nt):
         v = e[k, tracked[n]]
         sq += v * v
-        if abs(v) > out[2 + n] or v != v:
-            out = with_item(out, 2 + n, abs(v))
+        out = with_item(out, 2 + n, _peak(out[2 + n], abs(v)))
         out = with_item(out, 2 + nt + n, out[2 + nt + n] + v * v)
-    if sq > out[0] or sq != sq:
-        out = with_item(out, 0, sq)
+    out = with_item(out, 0, _peak(out[0], sq))
     return with_item(out, 1, out[1] + sq)
 
 
 @kernel
-def stats_end(out, samples):
-    """:func:`error_stats` after its last sample: the square roots."""
+def stats_end(acc, samples, out):
+    """:func:`error_stats` after its last sample: what :func:`stats_sample` gathered in
+    ``acc`` (``out`` itself, or a tuple) into ``out``, and the square roots."""
+    for c in range(out.shape[0]):
+        out[c] = acc[c]
     nt = (out.shape[0] - 2) // 2
     rows = max(1, samples)
     out[0] = np.sqrt(out[0])
@@ -230,11 +239,12 @@ def stats_end(out, samples):
 @njit(cache=True, error_model="numpy")
 def error_stats(e, tracked, out):
     """One pass over e for every metric of a trial (six numpy passes cost 8x more): out =
-    [max_t |e_T(t)|, rms_t |e_T(t)|, max_t |e_j(t)| for j in T, rms_t e_j for j in T]."""
-    out = stats_start(tracked, out)
+    [max_t |e_T(t)|, rms_t |e_T(t)|, max_t |e_j(t)| for j in T, rms_t e_j for j in T].
+    ``tracked``: an array, or a tuple (the metrics then gathered in registers)."""
+    acc = stats_start(tracked, out)
     for k in range(e.shape[0]):
-        out = stats_sample(e, k, tracked, out)
-    stats_end(out, e.shape[0])
+        acc = stats_sample(e, k, tracked, acc)
+    stats_end(acc, e.shape[0], out)
 
 
 @njit(cache=True, error_model="numpy")
