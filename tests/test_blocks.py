@@ -285,7 +285,7 @@ def test_the_one_pass_measured_map_trial_is_the_three_kernels_bit_for_bit(nx):
     """map_trial_measured (trial, measurement and metrics in one pass; the state in a tuple
     up to REGISTER_STATE states, else in arrays) against map_trial, measure_linear and
     error_stats one after the other, with a feed-through D, saturation, a disturbance, the
-    differenced rate and a blow-up."""
+    differenced rate and a blow-up (u_fb's buffer zero beforehand, as the plan makes it)."""
     from ilcbench.plants.linear import map_trial_measured
     from ilcbench.simulation.engine import RATE_DIFFERENCE, error_stats, measure_linear
 
@@ -316,6 +316,7 @@ def test_the_one_pass_measured_map_trial_is_the_three_kernels_bit_for_bit(nx):
             error_stats(bufs[5], tracked, stats)
         state = tuple(x0) if nx <= blocks.REGISTER_STATE else x0
         work = [np.empty((51, w)) for w in (nx, nx, 2, 2, 2, 2, 2, 0, 0, 0)]
+        work[3][:] = 0.0            # u_fb: zeros the fused trial leaves as they are
         fused = np.empty(6)
         assert map_trial_measured(sim[:2] + (state,) + sim[3:], drive,
                                   (C, D, yd, yd_dot, h, RATE_DIFFERENCE), tuple(work),

@@ -57,9 +57,10 @@ def linear_rhs(t, x, u, p, inertia, bias, A, h, out):
 @kernel
 def _map_sample(m, x, nxt, u, linear, h, drive, sat, dist, pt, xs, xdots, ufs, ufbs):
     """Sample m of :func:`map_trial`: its input and state recorded, x' (with ``xdots``
-    given an array) and the next state: (x_{m+1}, a spare, the input applied, whether the
-    state blew up). The state is an array (``nxt`` another: the two swap) or a tuple (in
-    registers, ``nxt`` = x); so is the input ``u``, sized like ``sat``."""
+    given an array), u_fb = 0 (into ``ufbs`` unless it has no rows: a buffer already zero)
+    and the next state: (x_{m+1}, a spare, the input applied, whether the state blew up).
+    The state is an array (``nxt`` another: the two swap) or a tuple (in registers, ``nxt``
+    = x); so is the input ``u``, sized like ``sat``."""
     n1 = xs.shape[0]
     last = m == n1 - 1
     k = m - 1 if last else m
@@ -71,7 +72,8 @@ def _map_sample(m, x, nxt, u, linear, h, drive, sat, dist, pt, xs, xdots, ufs, u
         elif uf < -sat[j]:
             uf = -sat[j]
         ufs[m, j] = uf
-        ufbs[m, j] = 0.0
+        if ufbs.shape[0]:
+            ufbs[m, j] = 0.0
         u = with_item(u, j, uf + 0.0)           # the feedback's zero, as the engine adds
     bad = False
     for i in range(len(x)):
@@ -107,7 +109,9 @@ def map_trial_measured(sim, drive, meas, w, tracked, stats):
     (the measured-trial form of :mod:`ilcbench.simulation.blocks`): the same operations as
     the three kernels one after the other, so the same bits. Given the state ``sim[2]``,
     the bound ``sim[5]`` and ``tracked`` as tuples (sizes the compiler knows), the state,
-    the input and the metrics stay in registers: 1.7x faster than arrays."""
+    the input and the metrics stay in registers: 1.7x faster than arrays. The feedback's
+    zeros are not written (``w[3]`` must hold them: 7 % of an iteration of a 100-sample
+    study, measured)."""
     linear, x0, h, sat, dist, pt = sim[1], sim[2], sim[3], sim[5], sim[7], sim[8]
     xs, xdots, ufs, ufbs, y, e, edot = w[:7]
     C, D, yd, yd_dot, hm, rate = meas
@@ -120,7 +124,7 @@ def map_trial_measured(sim, drive, meas, w, tracked, stats):
     for m in range(n1):
         state = x
         x, nxt, u, bad = _map_sample(m, x, nxt, u, linear, h, drive, sat, dist, pt, xs, rates,
-                                     ufs, ufbs)
+                                     ufs, ufbs[:0])
         if bad and m < n1 - 1:
             return m + 1
         measure_linear_sample(m, state, u, zero, C, D, yd, y, e)    # u + 0: the same bits

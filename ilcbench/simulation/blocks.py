@@ -104,11 +104,13 @@ def run_block(first, count, last, drive, sim, meas, law, q, sat, tracked, bounds
     the trial's and the measurement's arguments; ``law`` the update's; ``q`` = (filtered,
     the learning filter's arguments of :func:`~ilcbench.laws.filters.apply_sos`); ``bounds`` =
     (divergence, tolerance, sqrt(N+1)); ``keep[b]``: store iteration first+b in
-    ``stored`` (u, u_fb, y, e, x; rows in order); ``work``: two sets of trial buffers used
-    in turn, so the last completed iteration's trajectories are intact when the block ends.
+    ``stored`` (u, u_fb, y, e, x; rows in order); ``rows``: the metrics rows, columns as
+    :func:`~ilcbench.simulation.metrics.metric_names` (the norms sqrt(N+1) rms); ``work``:
+    two sets of trial buffers used in turn, so the last completed iteration's trajectories
+    are intact when the block ends.
     """
     n1, nt = drive.shape[0], len(tracked)
-    stats = np.empty(rows.shape[1] - 1)
+    stats = np.empty(2 + 2 * nt)
     nxt = np.empty(drive.shape)
     filtered = np.empty(drive.shape)
     cur, home = drive, True     # the next drive is made in a spare buffer and swapped in
@@ -121,8 +123,11 @@ def run_block(first, count, last, drive, sim, meas, law, q, sat, tracked, bounds
                 not _plain(stats, bounds[2], nt):
             outcome, done = HANDOVER, b
             break
-        rows[b, 0] = i
-        rows[b, 1:] = stats
+        rows[b, 0] = i            # the row as iteration_metrics makes it: the norms last
+        rows[b, 1:3 + 2 * nt] = stats
+        rows[b, 3 + 2 * nt] = stats[1] * bounds[2]
+        for n in range(nt):
+            rows[b, 4 + 2 * nt + n] = stats[2 + nt + n] * bounds[2]
         if keep[b]:
             _store(stored, n_stored, ufs, ufbs, y, e, xs)
             n_stored += 1
@@ -213,7 +218,8 @@ class Plan:
                     plant.p_true, plant.p_model, engine.gains, engine.gear)
         self.sat = np.ascontiguousarray(exp.law.saturation, dtype=np.float64)
         self.widths = {"u": nu, "u_fb": nu, "y": ny, "e": ny, "x": nx}
-        self.work = tuple(tuple(np.empty((n1, w)) for w in (nx, nx, nu, nu, ny, ny, ny, npos,
+        # zeros: a fused trial leaves u_fb (3) as it is, zero
+        self.work = tuple(tuple(np.zeros((n1, w)) for w in (nx, nx, nu, nu, ny, ny, ny, npos,
                                                            npos, npos))
                           for _ in range(2))
         self.per_iteration = n1 * sum(self.widths.values()) * 8     # bytes, if stored
@@ -229,7 +235,6 @@ class Plan:
         is the per-iteration path's)."""
         from ..interrupts import Terminated, deferred_signals
 
-        nt = len(self.exp.tracked)
         bounds = np.array([np.inf if stop.divergence is None else stop.divergence,
                            -np.inf if stop.tolerance is None else stop.tolerance, self.root])
         # a block holds what it stores: at most MAX_BLOCK_BYTES of it (one iteration at least)
@@ -240,7 +245,7 @@ class Plan:
             keep = storage.keep_mask(i, count)
             stored = tuple(np.empty((int(keep.sum()), drive.shape[0], w))
                            for w in self.widths.values())
-            rows = np.empty((count, 3 + 2 * nt))
+            rows = np.empty((count, len(self.names)))
             pending = None
             t0 = time.perf_counter()
             try:
@@ -267,12 +272,6 @@ class Plan:
         return DONE, i
 
     def _block(self, first, rows, keep, stored, done) -> Block:
-        full = np.empty((done, len(self.names)))
-        nt = len(self.exp.tracked)
-        full[:, :3 + 2 * nt] = rows
-        with np.errstate(over="ignore"):     # the norms: sqrt(N+1) rms, as iteration_metrics
-            full[:, 3 + 2 * nt] = rows[:, 2] * self.root
-            full[:, 4 + 2 * nt:] = rows[:, 3 + nt:3 + 2 * nt] * self.root
         names = list(self.widths)
         kept = (first + np.flatnonzero(keep[:done])).tolist()
         stored_list = [(j, {name: stored[c][n] for c, name in enumerate(names)})  # fresh
@@ -284,7 +283,7 @@ class Plan:
             xs, _, ufs, ufbs, y, e = self.work[b % 2][:6]
             last = {"u": ufs.copy(), "u_fb": ufbs.copy(), "y": y.copy(), "e": e.copy(),
                     "x": xs.copy()}
-        return Block(first, self.names, full, stored_list, last)
+        return Block(first, self.names, rows, stored_list, last)
 
 
 @njit(cache=True, error_model="numpy")

@@ -324,7 +324,8 @@ class _Metrics:
         if not self.parts:
             return {}
         rows = np.concatenate(self.parts) if len(self.parts) > 1 else self.parts[0]
-        columns = {name: rows[:, c].copy() for c, name in enumerate(self.names)}
+        table = np.ascontiguousarray(rows.T)      # one transposing copy: the columns in rows
+        columns = dict(zip(self.names, table, strict=True))
         columns["iteration"] = columns["iteration"].astype(int)
         return columns
 
