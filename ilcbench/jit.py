@@ -54,6 +54,36 @@ def cache_dir() -> str:
     return os.path.join(base, f"numba-{source_hash()}")
 
 
+def blas_alone() -> None:
+    """Load scipy's BLAS pointers (``scipy.linalg.cython_blas``) on their own, before numba.
+
+    numba's first compilation or cache load checks for a BLAS by importing that module,
+    and Python imports the package first: all of scipy.linalg's Python API (0.1-0.2 s,
+    measured), which no ilcbench run needs to load a kernel. The extension module alone
+    takes a millisecond, and numba's kernels reach it the same way (``sys.modules``); a
+    later ``import scipy.linalg`` works as ever (only ``scipy.linalg.cython_blas`` is not
+    its attribute then: ``from scipy.linalg import cython_blas`` still finds it). Anything
+    unexpected leaves the normal import to numba.
+    """
+    import importlib.machinery
+    import importlib.util
+    import sys
+
+    name = "scipy.linalg.cython_blas"
+    if name in sys.modules or "scipy.linalg" in sys.modules:
+        return
+    try:
+        package = importlib.util.find_spec("scipy.linalg")    # imports scipy (light) only
+        spec = importlib.machinery.PathFinder.find_spec(name, package.submodule_search_locations)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        spec.loader.exec_module(module)
+    except Exception:  # noqa: BLE001 - numba imports it its own way
+        sys.modules.pop(name, None)
+
+
+blas_alone()
+
 import types  # noqa: E402
 
 import numba  # noqa: E402

@@ -3,6 +3,10 @@
 The spec's ``kind:`` picks a class from a registry, as SciPy's ``solve_ivp`` picks a solver
 from ``METHODS``. A kind of the form ``package.module:Class`` imports a user plugin (this runs
 that module's code, exactly as ``python -c "import package.module"`` would).
+
+A registry knows ilcbench's own kinds by name before their modules are imported
+(:meth:`Registry.ship`): a run imports the plant and law modules its spec names, not all of
+them (their pydantic models and kernels cost 50-80 ms of a run's start, measured).
 """
 
 from __future__ import annotations
@@ -26,6 +30,17 @@ class Registry(Generic[T]):
         self.what = what
         self.base = base        # a plugin must subclass it (set once the base class exists)
         self._items: dict[str, type[T]] = {}
+        self._shipped: dict[str, str] = {}     # kind -> the module that registers it
+
+    def ship(self, package: str, modules: dict[str, tuple[str, ...]]) -> None:
+        """The kinds that each module of ``package`` registers, imported on first use."""
+        for module, names in modules.items():
+            for name in names:
+                self._shipped[name] = f"{package}.{module}"
+
+    def _import(self, names) -> None:
+        for module in sorted({self._shipped[n] for n in names if n not in self._items}):
+            importlib.import_module(module)
 
     def register(self, name: str, example: dict | None = None):
         """Register a class as ``name``. ``example``: the spec sections of a short experiment
@@ -42,21 +57,24 @@ class Registry(Generic[T]):
         return deco
 
     def __contains__(self, name: str) -> bool:
-        return name in self._items
+        return name in self._items or name in self._shipped
 
     def __iter__(self) -> Iterator[str]:
-        return iter(sorted(self._items))
+        return iter(sorted(set(self._items) | set(self._shipped)))
 
     def items(self):
+        self._import(self._shipped)
         return sorted(self._items.items())
 
     def get(self, name: str) -> type[T]:
         """The class registered as ``name``, or a plugin ``module:Class``; KeyError with a hint."""
+        if name in self._shipped:
+            self._import([name])
         if name in self._items:
             return self._items[name]
         if ":" in name:
             return self._load_plugin(name)
-        raise KeyError(f"unknown {self.what} '{name}'{suggest(name, self._items)}; "
+        raise KeyError(f"unknown {self.what} '{name}'{suggest(name, list(self))}; "
                        f"choose one of: {', '.join(self)}")
 
     def _load_plugin(self, ref: str) -> type[T]:

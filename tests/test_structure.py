@@ -107,6 +107,34 @@ def test_help_does_not_import_heavy_libraries():
     assert "ilcbench run configs/wang_anticipatory.yaml" in out.stdout
 
 
+def test_the_registries_name_what_their_modules_register():
+    """``LAWS.ship`` and ``PLANTS.ship`` (kinds known before their modules are imported) list
+    exactly what each module registers; a run of one plant and law imports only theirs."""
+    code = ("import sys\nfrom ilcbench.runner import prepare\n"
+            "prepare('configs/delchev_pdp.yaml')\n"
+            "print(sorted(m for m in sys.modules if m.startswith(('ilcbench.laws.', "
+            "'ilcbench.plants.'))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=ROOT)
+    assert out.stdout.split("\n")[0] == str(["ilcbench.laws.base", "ilcbench.laws.filters",
+                                              "ilcbench.laws.model_based",
+                                              "ilcbench.plants.base",
+                                              "ilcbench.plants.scara"]), out.stderr
+    import importlib
+    import pkgutil
+
+    import ilcbench.laws
+    import ilcbench.plants
+
+    for package in (ilcbench.laws, ilcbench.plants):
+        registry = package.LAWS if package is ilcbench.laws else package.PLANTS
+        for info in pkgutil.iter_modules(package.__path__):
+            importlib.import_module(f"{package.__name__}.{info.name}")
+        registered = {name: registry.get(name).__module__ for name in registry._items}
+        assert registered == registry._shipped
+        assert list(registry) == sorted(registered)
+
+
 COMPLEXITY_OFFENDERS = {"campaign/sweep.py": 1, "simulation/engine.py": 1,
                         "simulation/experiment.py": 1, "spec/expressions.py": 1}
 
