@@ -22,6 +22,9 @@ key depend on their addresses, so a cached kernel would never be found again.
 :func:`with_item` and :func:`state_pair` let one kernel keep a small state in an array or
 in a tuple: a tuple's size is known to the compiler, so it stays in registers (a discrete
 linear plant's one-pass trial in the compiled blocks, 1.7x faster than with arrays).
+:func:`borrowed` gives a hot loop views of its arrays that numba does not reference-count
+(atomic operations around every inlined call and every call's array arguments: a fifth of
+a robot's trial).
 """
 
 from __future__ import annotations
@@ -145,6 +148,58 @@ def _state_pair(x0):
     if isinstance(x0, numba.types.UniTuple):
         return lambda x0: (x0, x0)
     return None
+
+
+@numba.extending.intrinsic
+def borrowed(typingctx, value):
+    """``value`` with its arrays (at any depth of tuples) as views numba does not
+    reference-count; anything else as it is. Their owners must outlive the views: the
+    caller's arguments do, a kernel's own arrays need :func:`keep_alive`; a view is never
+    returned from a kernel (nothing would own its memory).
+
+    Numba keeps an atomic increment/decrement pair around every inlined call that writes
+    an array in a loop, and one per array argument of every call: in a robot's trial a
+    fifth of its time, in a compiled block of a small plant's iterations a sixth (measured
+    with perf: NRT_incref and NRT_decref; a Delchev trial 1.49 ms, borrowed 1.20, the same
+    bits)."""
+    from numba.core import cgutils
+
+    def array_view(context, builder, ty, val):
+        cls = context.make_array(ty)
+        src, out = cls(context, builder, value=val), cls(context, builder)
+        for field in ("data", "shape", "strides", "itemsize", "nitems"):
+            setattr(out, field, getattr(src, field))
+        out.meminfo = cgutils.get_null_value(out.meminfo.type)
+        out.parent = cgutils.get_null_value(out.parent.type)
+        return out._getvalue()
+
+    def view(context, builder, ty, val):
+        if isinstance(ty, numba.types.Array):
+            return array_view(context, builder, ty, val)
+        if isinstance(ty, numba.types.BaseTuple):
+            items = [view(context, builder, t, builder.extract_value(val, i))
+                     for i, t in enumerate(ty)]
+            return context.make_tuple(builder, ty, items)
+        if context.enable_nrt:       # returned as a new reference, as numba expects
+            context.nrt.incref(builder, ty, val)
+        return val
+
+    def has_array(ty):
+        return isinstance(ty, numba.types.Array) or \
+            isinstance(ty, numba.types.BaseTuple) and any(has_array(t) for t in ty)
+
+    if not has_array(value):
+        return None
+    return value(value), lambda context, builder, sig, args: view(context, builder, value,
+                                                                  args[0])
+
+
+@numba.extending.intrinsic
+def keep_alive(typingctx, owner):
+    """A use of ``owner`` that does nothing: numba frees a variable after its last use, so
+    this keeps the owner of :func:`borrowed` views alive up to here."""
+    return numba.types.none(owner), lambda context, builder, sig, args: \
+        context.get_dummy_value()
 
 
 _SPECIALISED: dict = {}

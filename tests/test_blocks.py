@@ -359,6 +359,38 @@ def test_a_storage_mask_is_keeps_for_every_iteration(storage):
             [selector.keeps(i) for i in range(first, first + count)]
 
 
+def test_borrowed_views_write_their_owners_and_leave_every_reference_count_as_it_was():
+    """ilcbench.jit.borrowed: views (at any depth of tuples, other items as they are) that
+    read and write their owners' memory, a kernel's own arrays kept by keep_alive, and no
+    reference gained or lost by the caller's arrays."""
+    import sys
+
+    from numba import njit
+
+    from ilcbench.jit import borrowed, keep_alive
+
+    @njit
+    def fill(a, pair):
+        held = (np.empty(3),)
+        (own,) = borrowed(held)
+        v, (w, k) = borrowed((a, pair))
+        for i in range(3):
+            own[i] = i * k
+            v[i] = own[i] + 1.0
+            w[i] = -v[i]
+        total = own.sum()
+        keep_alive(held)
+        return total
+
+    a, b = np.zeros(3), np.zeros(3)
+    before = sys.getrefcount(a), sys.getrefcount(b)
+    for _ in range(3):
+        assert fill(a, (b, 2.0)) == 6.0
+    np.testing.assert_array_equal(a, [1.0, 3.0, 5.0])
+    np.testing.assert_array_equal(b, [-1.0, -3.0, -5.0])
+    assert (sys.getrefcount(a), sys.getrefcount(b)) == before
+
+
 def test_a_state_with_items_set_is_the_same_for_an_array_and_a_tuple():
     from numba import njit
 

@@ -20,7 +20,7 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from ..errors import Invalid
-from ..jit import inlined, kernel, njit, state_pair, with_item
+from ..jit import borrowed, inlined, kernel, njit, state_pair, with_item
 from ..simulation.engine import (
     BLOWUP,
     RATE_EXACT,
@@ -112,9 +112,12 @@ def map_trial_measured(sim, drive, meas, w, tracked, stats):
     the input and the metrics stay in registers: 1.7x faster than arrays. The feedback's
     zeros are not written (``w[3]`` must hold them: 7 % of an iteration of a 100-sample
     study, measured)."""
-    linear, x0, h, sat, dist, pt = sim[1], sim[2], sim[3], sim[5], sim[7], sim[8]
-    xs, xdots, ufs, ufbs, y, e, edot = w[:7]
-    C, D, yd, yd_dot, hm, rate = meas
+    linear, x0, h, sat = sim[1], sim[2], sim[3], sim[5]
+    # the arrays through views numba does not reference-count (the caller holds them: see
+    # ilcbench.jit.borrowed)
+    drive, dist, pt = borrowed((drive, sim[7], sim[8]))
+    xs, xdots, ufs, ufbs, y, e, edot = borrowed(w[:7])
+    (C, D, yd), (yd_dot, hm, rate) = borrowed(meas[:3]), meas[3:]
     n1 = xs.shape[0]
     rates = xdots if rate == RATE_EXACT else xdots[:0]     # x' only where e' needs it
     (x, nxt), (u, zero) = state_pair(x0), state_pair(sat)

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..jit import call, kernel, njit, specialise
+from ..jit import borrowed, call, keep_alive, kernel, njit, specialise
 from ..laws.filters import apply_sos
 from .engine import RATE_NONE, error_stats, measure_exact, measure_linear
 
@@ -110,10 +110,12 @@ def run_block(first, count, last, drive, sim, meas, law, q, sat, tracked, bounds
     are intact when the block ends.
     """
     n1, nt = drive.shape[0], len(tracked)
-    stats = np.empty(2 + 2 * nt)
-    nxt = np.empty(drive.shape)
-    filtered = np.empty(drive.shape)
-    cur, home = drive, True     # the next drive is made in a spare buffer and swapped in
+    # every array through views numba does not reference-count in the calls of the loop
+    # (ilcbench.jit.borrowed): the caller holds the arguments, ``held`` the block's own
+    sim, meas, law, q, work = borrowed((sim, meas, law, q, work))
+    held = (np.empty(2 + 2 * nt), np.empty(drive.shape), np.empty(drive.shape))
+    stats, nxt, filtered = borrowed(held)
+    cur, home = borrowed(drive), True   # the next drive is made in a spare buffer, swapped in
     outcome, done, n_stored = DONE, count, 0
     for b in range(count):
         i = first + b
@@ -152,6 +154,7 @@ def run_block(first, count, last, drive, sim, meas, law, q, sat, tracked, bounds
         home = not home
     if not home:
         drive[:] = cur
+    keep_alive(held)
     return outcome, done, n_stored
 
 

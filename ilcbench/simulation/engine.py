@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numba.extending
 import numpy as np
 
-from ..jit import call, kernel, njit, specialise, with_item
+from ..jit import borrowed, call, keep_alive, kernel, njit, specialise, with_item
 from ..memo import Memo
 
 METHODS = {"rk4": 0, "euler": 1, "map": 2}
@@ -82,16 +82,11 @@ def simulate(method, linear, x0, h, substeps, drive, sat, ref, dist, pt, pm, gai
     nx = x0.shape[0]
     nu = ufs.shape[1]
     hs = h / substeps
-    x = x0.copy()
-    xt = np.empty(nx)
-    K = np.empty((4, nx))
-    kout = np.empty(nx)
-    A = np.empty((nu, nu))  # scratch for A(q), h(q, qd) and computed-torque accelerations
-    hb = np.empty(nu)
-    ab = np.empty(nu)
-    uf = np.empty(nu)
-    ufb = np.empty(nu)
-    u = np.empty(nu)
+    # the state and the stage's buffers (A, hb, ab: scratch for A(q), h(q, qd) and the
+    # computed-torque accelerations), used through views numba does not reference-count
+    held = (x0.copy(), np.empty(nx), np.empty((4, nx)), np.empty(nx), np.empty((nu, nu)),
+            np.empty(nu), np.empty(nu), np.empty(nu), np.empty(nu), np.empty(nu))
+    x, xt, K, kout, A, hb, ab, uf, ufb, u = borrowed(held)
     for m in range(steps + 1):
         last = m == steps          # one more stage-0 evaluation records the sample t = T
         mm = steps - 1 if last else m
@@ -153,6 +148,7 @@ def simulate(method, linear, x0, h, substeps, drive, sat, ref, dist, pt, pm, gai
                 x[i] += hs / 6.0 * (K[0, i] + 2.0 * K[1, i] + 2.0 * K[2, i] + K[3, i])
         if _bad(x):
             return k + 1
+    keep_alive(held)
     return n_samples
 
 
