@@ -42,6 +42,33 @@ def _control(t, q1, q2, v1, v2, uf1, uf2, kp, kv, ph):
     return uf1 + a11 * w1 + a12 * w2 + h1, uf2 + a12 * w1 + a22 * w2 + h2
 
 
+@njit(cache=True, inline="always")
+def _step(t, h, s, uk, uk1, kp, kv, p, ph):
+    """One RK4 step of :func:`trial` from state s = (q1, q2, v1, v2) at t with the
+    feed-forward samples uk, uk1 (pairs) at its ends: (the state at t + h, the
+    accelerations at t). ``trial`` keeps its own copy, unchanged since the floor was first
+    measured (written with this step it runs 6 % slower)."""
+    q1, q2, v1, v2 = s
+    ua, ub = _control(t, q1, q2, v1, v2, uk[0], uk[1], kp, kv, ph)
+    a1, a2 = _accel(q1, q2, v1, v2, ua, ub, p)
+    um1, um2 = 0.5 * (uk[0] + uk1[0]), 0.5 * (uk[1] + uk1[1])
+    k1 = (v1, v2, a1, a2)
+    ua, ub = _control(t + h / 2, q1 + h / 2 * k1[0], q2 + h / 2 * k1[1],
+                      v1 + h / 2 * k1[2], v2 + h / 2 * k1[3], um1, um2, kp, kv, ph)
+    s1 = (q1 + h / 2 * k1[0], q2 + h / 2 * k1[1], v1 + h / 2 * k1[2], v2 + h / 2 * k1[3])
+    k2 = (s1[2], s1[3]) + _accel(s1[0], s1[1], s1[2], s1[3], ua, ub, p)
+    s2 = (q1 + h / 2 * k2[0], q2 + h / 2 * k2[1], v1 + h / 2 * k2[2], v2 + h / 2 * k2[3])
+    ua, ub = _control(t + h / 2, s2[0], s2[1], s2[2], s2[3], um1, um2, kp, kv, ph)
+    k3 = (s2[2], s2[3]) + _accel(s2[0], s2[1], s2[2], s2[3], ua, ub, p)
+    s3 = (q1 + h * k3[0], q2 + h * k3[1], v1 + h * k3[2], v2 + h * k3[3])
+    ua, ub = _control(t + h, s3[0], s3[1], s3[2], s3[3], uk1[0], uk1[1], kp, kv, ph)
+    k4 = (s3[2], s3[3]) + _accel(s3[0], s3[1], s3[2], s3[3], ua, ub, p)
+    return ((q1 + h / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0]),
+             q2 + h / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1]),
+             v1 + h / 6 * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2]),
+             v2 + h / 6 * (k1[3] + 2 * k2[3] + 2 * k3[3] + k4[3])), (a1, a2))
+
+
 @njit(cache=True)
 def trial(u, h, kp, kv, p, ph, x, acc):
     """One trial: x (N+1, 4) states and acc (N+1, 2) accelerations at the samples."""
@@ -74,6 +101,24 @@ def trial(u, h, kp, kv, p, ph, x, acc):
         v2 += h / 6 * (k1[3] + 2 * k2[3] + 2 * k3[3] + k4[3])
 
 
+@njit(cache=True)
+def trial_batch(u, h, kp, kv, p, ph, x, acc):
+    """``trial`` for B combinations at once, in lockstep (u (B, N+1, 2), kp and kv (B,), x
+    and acc (B, N+1, .)): the steps of different combinations are independent, so the
+    processor overlaps them. ``make bench`` measures what that is worth."""
+    B, n = u.shape[0], u.shape[1] - 1
+    s = np.zeros((B, 4))
+    for k in range(n + 1):
+        last = min(k + 1, n)     # at t = T the accelerations only (the step is dropped)
+        for b in range(B):
+            nxt, a = _step(k * h, h, (s[b, 0], s[b, 1], s[b, 2], s[b, 3]),
+                           (u[b, k, 0], u[b, k, 1]), (u[b, last, 0], u[b, last, 1]), kp[b],
+                           kv[b], p, ph)
+            x[b, k, 0], x[b, k, 1], x[b, k, 2], x[b, k, 3] = s[b, 0], s[b, 1], s[b, 2], s[b, 3]
+            acc[b, k, 0], acc[b, k, 1] = a
+            s[b, 0], s[b, 1], s[b, 2], s[b, 3] = nxt
+
+
 def reference(t):
     return (np.stack([0.25 - 0.25 * np.cos(2 * t), 0.5 - 0.5 * np.cos(t)], 1),
             np.stack([0.5 * np.sin(2 * t), 0.5 * np.sin(t)], 1),
@@ -102,3 +147,32 @@ def run(iterations=40, N=6283, T=2 * np.pi, kp=1.0, kv=8.0, lp=2.0, lv=8.0):
             ESTIMATED[2]
         u = u + np.stack([a11 * w[:, 0] + a12 * w[:, 1], a12 * w[:, 0] + a22 * w[:, 1]], 1)
     return emax, sim
+
+
+def batch_speedup(B=8, repeats=3, N=6283, T=2 * np.pi):
+    """(seconds per trial one at a time, seconds per trial B in lockstep, whether the
+    batched trajectories are the single ones bit for bit), the fastest of ``repeats``,
+    for B combinations of the sweep's feedback gains and random feed-forwards."""
+    import time
+
+    h = T / N
+    rng = np.random.default_rng(0)
+    u = rng.normal(0.0, 0.01, (B, N + 1, 2))
+    kp, kv = np.linspace(0.5, 4.0, B), np.linspace(1.0, 8.0, B)
+    xb, ab = np.empty((B, N + 1, 4)), np.empty((B, N + 1, 2))
+    x, a = np.empty((N + 1, 4)), np.empty((N + 1, 2))
+    trial_batch(u, h, kp, kv, STANDARD, ESTIMATED, xb, ab)
+    same = True
+    for b in range(B):
+        trial(u[b], h, kp[b], kv[b], STANDARD, ESTIMATED, x, a)
+        same &= bool(np.array_equal(x, xb[b]) and np.array_equal(a, ab[b]))
+    one, batched = np.inf, np.inf
+    for _ in range(repeats):           # alternating, so that both see the same machine
+        t0 = time.perf_counter()
+        for b in range(B):
+            trial(u[b], h, kp[b], kv[b], STANDARD, ESTIMATED, x, a)
+        one = min(one, (time.perf_counter() - t0) / B)
+        t0 = time.perf_counter()
+        trial_batch(u, h, kp, kv, STANDARD, ESTIMATED, xb, ab)
+        batched = min(batched, (time.perf_counter() - t0) / B)
+    return one, batched, same

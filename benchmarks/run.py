@@ -219,6 +219,13 @@ def main(quick: bool = False):
         f"{', '.join(f'{v:.2f}' for v in sweeps)}); the numba floor on two cores: "
         f"{floor_rate:.0f} trials/s, "
         f"ratio {floor_rate / sweep_rate:.1f}x")
+    # 7b. several combinations in one compiled call: the floor's kernel, 8 combinations in
+    # lockstep against one at a time (what batching a sweep could gain; ilcbench does not)
+    one, batched, same = floor_numba.batch_speedup(8, 3 if quick else 7)
+    row("7b. 8 Delchev combinations in one compiled call, in lockstep (the floor's kernel)",
+        round(one / batched, 2), "measured", True,
+        f"{batched * 1e3:.3f} ms a trial batched, {one * 1e3:.3f} ms one at a time (the "
+        f"same bits: {same}); not in ilcbench: its sweeps run one combination a call")
     # 8. a long study: 10^5 iterations of a 100-sample linear plant, nothing stored, against
     # the hand-written floors (benchmarks/floor_iterations.py), alternating
     import floor_iterations

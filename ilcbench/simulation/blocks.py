@@ -112,7 +112,7 @@ def run_block(first, count, last, drive, sim, meas, law, q, sat, tracked, bounds
     n1, nt = drive.shape[0], len(tracked)
     # every array through views numba does not reference-count in the calls of the loop
     # (ilcbench.jit.borrowed): the caller holds the arguments, ``held`` the block's own
-    sim, meas, law, q, work = borrowed((sim, meas, law, q, work))
+    sim, meas, law, q, stored, work = borrowed((sim, meas, law, q, stored, work))
     held = (np.empty(2 + 2 * nt), np.empty(drive.shape), np.empty(drive.shape))
     stats, nxt, filtered = borrowed(held)
     cur, home = borrowed(drive), True   # the next drive is made in a spare buffer, swapped in
