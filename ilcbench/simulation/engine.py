@@ -122,8 +122,9 @@ def simulate(method, linear, x0, h, substeps, drive, sat, ref, dist, pt, pm, gai
             for j in range(nu):
                 u[j] = uf[j] + ufb[j]
             rhs(tt, xv, u, pt, inertia, bias, A, hb, kout)
-            for i in range(nx):
-                K[st, i] = kout[i] + dist[k, i]
+            kv = state(kout)     # read back as scalars: a vector load of the values just
+            for i in range(nx):  # stored one by one stalls (store forwarding; 10 %, perf)
+                K[st, i] = kv[i] + dist[k, i]
             if st == 0 and (last or m % substeps == 0):
                 ks = n_samples - 1 if last else m // substeps
                 for i in range(nx):
