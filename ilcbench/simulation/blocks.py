@@ -51,16 +51,13 @@ def _plain(stats, root, nt):
 
 
 @kernel
-def _store(stored, n, ufs, ufbs, y, e, xs):
-    for k in range(ufs.shape[0]):
-        for j in range(ufs.shape[1]):
-            stored[0][n, k, j] = ufs[k, j]
-            stored[1][n, k, j] = ufbs[k, j]
-        for j in range(y.shape[1]):
-            stored[2][n, k, j] = y[k, j]
-            stored[3][n, k, j] = e[k, j]
-        for j in range(xs.shape[1]):
-            stored[4][n, k, j] = xs[k, j]
+def _kept(w, stored, n):
+    """Trial buffers ``w`` with the stored arrays of kept iteration n (u, u_fb, y, e, x) in
+    place of their own: its trial writes them where they are kept, not copied there after
+    (0.1 ms an iteration of a Delchev run, which keeps every iteration by default)."""
+    xs, xdots, ufs, ufbs, y, e, edot, ep, ep_dot, ep_ddot = w
+    return (stored[4][n], xdots, stored[0][n], stored[1][n], stored[2][n], stored[3][n], edot,
+            ep, ep_dot, ep_ddot)
 
 
 @kernel
@@ -104,7 +101,8 @@ def run_block(first, count, last, drive, sim, meas, law, q, sat, tracked, bounds
     the trial's and the measurement's arguments; ``law`` the update's; ``q`` = (filtered,
     the learning filter's arguments of :func:`~ilcbench.laws.filters.apply_sos`); ``bounds`` =
     (divergence, tolerance, sqrt(N+1)); ``keep[b]``: store iteration first+b in
-    ``stored`` (u, u_fb, y, e, x; rows in order); ``rows``: the metrics rows, columns as
+    ``stored`` (u, u_fb, y, e, x; rows in order; zeros beforehand: a fused trial leaves u_fb
+    as it is); ``rows``: the metrics rows, columns as
     :func:`~ilcbench.simulation.metrics.metric_names` (the norms sqrt(N+1) rms); ``work``:
     two sets of trial buffers used in turn, so the last completed iteration's trajectories
     are intact when the block ends.
@@ -119,7 +117,7 @@ def run_block(first, count, last, drive, sim, meas, law, q, sat, tracked, bounds
     outcome, done, n_stored = DONE, count, 0
     for b in range(count):
         i = first + b
-        w = work[b % 2]
+        w = _kept(work[b % 2], stored, n_stored) if keep[b] else work[b % 2]
         xs, xdots, ufs, ufbs, y, e, edot, ep, ep_dot, ep_ddot = w
         if trial(sim, cur, meas, w, tracked, stats) < n1 or \
                 not _plain(stats, bounds[2], nt):
@@ -130,9 +128,7 @@ def run_block(first, count, last, drive, sim, meas, law, q, sat, tracked, bounds
         rows[b, 3 + 2 * nt] = stats[1] * bounds[2]
         for n in range(nt):
             rows[b, 4 + 2 * nt + n] = stats[2 + nt + n] * bounds[2]
-        if keep[b]:
-            _store(stored, n_stored, ufs, ufbs, y, e, xs)
-            n_stored += 1
+        n_stored += keep[b]
         if stats[0] > bounds[0] or stats[0] <= bounds[1]:
             outcome, done = STOPPED, b + 1
             break
@@ -246,7 +242,7 @@ class Plan:
         while i <= iterations:
             count = min(size, iterations - i + 1)
             keep = storage.keep_mask(i, count)
-            stored = tuple(np.empty((int(keep.sum()), drive.shape[0], w))
+            stored = tuple(np.zeros((int(keep.sum()), drive.shape[0], w))
                            for w in self.widths.values())
             rows = np.empty((count, len(self.names)))
             pending = None
