@@ -359,6 +359,27 @@ def test_a_storage_mask_is_keeps_for_every_iteration(storage):
             [selector.keeps(i) for i in range(first, first + count)]
 
 
+def test_error_stats_agree_for_tracked_as_an_array_and_a_tuple_and_keep_a_nan():
+    """error_stats' metrics against numpy's, for ``tracked`` as an array and as a tuple
+    (gathered in registers), bit for bit with each other; a nan sample makes the maxima
+    nan, as a metric of a trial that went wrong must say."""
+    from ilcbench.simulation.engine import error_stats
+
+    e = np.random.default_rng(3).normal(size=(500, 3))
+    for data in (e, np.where(np.arange(500)[:, None] == 7, np.nan, e)):
+        outs = []
+        for tracked in (np.array([2, 0]), (2, 0)):
+            out = np.empty(6)
+            error_stats(data, tracked, out)
+            outs.append(out)
+        np.testing.assert_array_equal(outs[0], outs[1])
+        sub = data[:, [2, 0]]
+        norm = np.sqrt((sub ** 2).sum(axis=1))
+        expected = [norm.max(), np.sqrt((norm ** 2).mean()), *np.abs(sub).max(axis=0),
+                    *np.sqrt((sub ** 2).mean(axis=0))]
+        np.testing.assert_allclose(outs[0], expected, rtol=1e-12)
+
+
 def test_borrowed_views_write_their_owners_and_leave_every_reference_count_as_it_was():
     """ilcbench.jit.borrowed: views (at any depth of tuples, other items as they are) that
     read and write their owners' memory, a kernel's own arrays kept by keep_alive, and no
