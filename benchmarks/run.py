@@ -223,7 +223,7 @@ def main(quick: bool = False):
     # lockstep against one at a time (what batching a sweep could gain; ilcbench does not)
     one, batched, same = floor_numba.batch_speedup(8, 3 if quick else 7)
     row("7b. 8 Delchev combinations in one compiled call, in lockstep (the floor's kernel)",
-        round(one / batched, 2), "measured", True,
+        round(one / batched, 2), "> 1 (it pays)", one > batched and same,
         f"{batched * 1e3:.3f} ms a trial batched, {one * 1e3:.3f} ms one at a time (the "
         f"same bits: {same}); not in ilcbench: its sweeps run one combination a call")
     # 8. a long study: 10^5 iterations of a 100-sample linear plant, nothing stored, against

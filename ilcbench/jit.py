@@ -58,31 +58,36 @@ def cache_dir() -> str:
 
 
 def blas_alone() -> None:
-    """Load scipy's BLAS pointers (``scipy.linalg.cython_blas``) on their own, before numba.
+    """Load scipy's BLAS and LAPACK pointers (``scipy.linalg.cython_blas``,
+    ``cython_lapack``) on their own, before numba.
 
-    numba's first compilation or cache load checks for a BLAS by importing that module,
-    and Python imports the package first: all of scipy.linalg's Python API (0.1-0.2 s,
-    measured), which no ilcbench run needs to load a kernel. The extension module alone
-    takes a millisecond, and numba's kernels reach it the same way (``sys.modules``); a
-    later ``import scipy.linalg`` works as ever (only ``scipy.linalg.cython_blas`` is not
-    its attribute then: ``from scipy.linalg import cython_blas`` still finds it). Anything
-    unexpected leaves the normal import to numba.
+    numba's first compilation or cache load checks for a BLAS by importing the first, a
+    kernel using LAPACK imports the second, and Python imports their package first: all of
+    scipy.linalg's Python API (0.1-0.2 s, measured), which no ilcbench run needs to load a
+    kernel. The two extension modules alone take 4 ms beyond ``import scipy``, and numba
+    reaches them the same way (``sys.modules``); a later ``import scipy.linalg`` works as
+    ever (only their attributes on it are missing: ``from scipy.linalg import cython_blas``
+    still finds them). Anything unexpected leaves the normal import to numba.
     """
     import importlib.machinery
     import importlib.util
     import sys
 
-    name = "scipy.linalg.cython_blas"
-    if name in sys.modules or "scipy.linalg" in sys.modules:
+    if "scipy.linalg" in sys.modules:
         return
-    try:
-        package = importlib.util.find_spec("scipy.linalg")    # imports scipy (light) only
-        spec = importlib.machinery.PathFinder.find_spec(name, package.submodule_search_locations)
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module
-        spec.loader.exec_module(module)
-    except Exception:  # noqa: BLE001 - numba imports it its own way
-        sys.modules.pop(name, None)
+    for name in ("scipy.linalg.cython_blas", "scipy.linalg.cython_lapack"):
+        if name in sys.modules:
+            continue
+        try:
+            package = importlib.util.find_spec("scipy.linalg")    # imports scipy (light)
+            spec = importlib.machinery.PathFinder.find_spec(name,
+                                                            package.submodule_search_locations)
+            module = importlib.util.module_from_spec(spec)
+            sys.modules[name] = module
+            spec.loader.exec_module(module)
+        except Exception:  # noqa: BLE001 - numba imports it its own way
+            sys.modules.pop(name, None)
+            return
 
 
 blas_alone()

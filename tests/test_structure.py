@@ -107,6 +107,22 @@ def test_help_does_not_import_heavy_libraries():
     assert "ilcbench run configs/wang_anticipatory.yaml" in out.stdout
 
 
+def test_numba_finds_its_blas_without_importing_scipy_linalg():
+    """ilcbench.jit.blas_alone: a compiled matrix product and solve work (numba's BLAS and
+    LAPACK) with scipy.linalg's Python API not imported, and importing it later works."""
+    code = ("import sys\nimport numpy as np\nimport ilcbench.jit\nfrom numba import njit\n"
+            "f = njit(lambda a, b: (a @ b, np.linalg.solve(a, b)))\n"
+            "p, s = f(2 * np.eye(3), np.ones((3, 3)))\n"
+            "print('scipy.linalg' in sys.modules, p[0, 0], s[0, 0])\n"
+            "import scipy.linalg\nfrom scipy.linalg import cython_blas\n"
+            "print(scipy.linalg.solve(2 * np.eye(2), np.ones(2))[0], cython_blas is "
+            "sys.modules['scipy.linalg.cython_blas'])")
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env=env, cwd=ROOT)
+    assert out.stdout.split("\n")[:2] == ["False 2.0 0.5", "0.5 True"], out.stderr
+
+
 def test_the_registries_name_what_their_modules_register():
     """``LAWS.ship`` and ``PLANTS.ship`` (kinds known before their modules are imported) list
     exactly what each module registers; a run of one plant and law imports only theirs."""
