@@ -87,3 +87,22 @@ def test_a_replicated_sweep_prints_one_row_per_combination(tmp_path):
     assert "e_final median" in lines[0]
     assert [ln.split()[0] for ln in lines[1:3]] == ["bound=[0.0005,", "bound=[0.001,"]
     assert "'5e-4'" not in out.stdout and lines[3].startswith("sweep directory")
+
+
+def test_a_shipped_config_named_from_another_directory_says_how_to_get_it(tmp_path):
+    """``ilcbench validate configs/NAME.yaml`` outside a clone: exit 2, and the message names
+    ``ilcbench examples``, after which the same command works as printed."""
+    import subprocess
+    import sys
+
+    def cli(*args):
+        return subprocess.run([sys.executable, "-m", "ilcbench", *args], cwd=tmp_path,
+                              capture_output=True, text=True)
+
+    missing = cli("validate", "configs/wang_anticipatory.yaml")
+    assert missing.returncode == 2
+    assert "ilcbench examples ." in missing.stderr, missing.stderr
+    assert "Traceback" not in missing.stderr
+    assert "ilcbench examples" not in cli("validate", "configs/no_such.yaml").stderr
+    assert cli("examples", ".").returncode == 0
+    assert cli("validate", "configs/wang_anticipatory.yaml").returncode == 0

@@ -173,6 +173,17 @@ def parse_yaml(text: str | bytes, name: str, document: bool = True) -> tuple[Any
     return data, source
 
 
+def _shipped_hint(path: Path) -> str:
+    """For a missing configs/NAME.yaml that ilcbench ships: how to get it here."""
+    from ..shipped import DATA
+
+    if path.exists() or path.parent.name != "configs" or \
+            not (DATA / "configs" / path.name).is_file():
+        return ""
+    return (f" (ilcbench ships {path.name}: `ilcbench examples {path.parent.parent}` copies "
+            f"the shipped configs into {path.parent})")
+
+
 def read_spec_file(path: str | Path) -> tuple[dict, Source]:
     path = Path(path)
     try:
@@ -183,7 +194,8 @@ def read_spec_file(path: str | Path) -> tuple[dict, Source]:
     except IsADirectoryError:
         raise SpecError([f"{path}: is a directory; give a spec file (or DIR/spec.yaml)"]) from None
     except OSError as exc:
-        raise SpecError([f"{path}: cannot read: {exc.strerror or exc}"]) from None
+        raise SpecError([f"{path}: cannot read: {exc.strerror or exc}{_shipped_hint(path)}"]) \
+            from None
     data, source = parse_yaml(raw, str(path))
     source.base_dir = path.parent
     return data, source
