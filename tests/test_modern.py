@@ -60,6 +60,37 @@ def test_transfer_function_is_sampled_like_scipy(tmp_path):
     np.testing.assert_allclose(p.frequency_response(w, 0.01)[:, 0, 0], H, rtol=1e-8)
 
 
+def test_a_state_space_plant_is_held_like_scipy_and_imports_no_scipy_signal():
+    """plants.linear.zero_order_hold is cont2discrete(method="zoh") bit for bit (any size,
+    stable or not), and a run of a linear plant given by its matrices, discrete or
+    continuous, never imports scipy.signal (half a second of every run and sweep plan)."""
+    import subprocess
+    import sys
+
+    from ilcbench.plants.linear import zero_order_hold
+
+    rng = np.random.default_rng(3)
+    for n, m, h in ((1, 1, 0.01), (2, 1, 0.001), (4, 3, 0.05), (7, 2, 1.0)):
+        A, B = rng.normal(size=(n, n)), rng.normal(size=(n, m))
+        ad, bd, _, _, _ = signal.cont2discrete((A, B, np.eye(n), np.zeros((n, m))), h,
+                                               method="zoh")
+        mine = zero_order_hold(A, B, h)
+        assert np.array_equal(mine[0], ad) and np.array_equal(mine[1], bd)
+    continuous = {"name": "c", "plant": {"kind": "linear", "time": "continuous",
+                                         "A": [[0, 1], [-4, -0.4]], "B": [[0], [1]],
+                                         "C": [[1, 0]]},
+                  "reference": {"kind": "expression", "position": ["sin(pi*t)**2"]},
+                  "grid": {"T": 1.0, "h": 0.01}, "law": {"kind": "p_type",
+                                                          "gains": {"L": 0.5}}}
+    code = ("import sys\nfrom ilcbench import simulate\n"
+            f"for spec in ('configs/linear_discrete.yaml', {continuous!r}):\n"
+            "    r = simulate(spec, ['iterations=2'])\n"
+            "    print(r.status, 'scipy.signal' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=config("linear_discrete").parent.parent)
+    assert out.stdout.split("\n")[:2] == ["completed False"] * 2, out.stderr
+
+
 def test_a_mimo_transfer_matrix_and_state_space(tmp_path):
     spec = write_spec(tmp_path, """
 name: mimo

@@ -137,6 +137,18 @@ def map_trial_measured(sim, drive, meas, w, tracked, stats):
     return n1
 
 
+def zero_order_hold(A: np.ndarray, B: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """(A_d, B_d) = (e^{Ah}, int_0^h e^{As} ds B): the exponential of [[A, B], [0, 0]] h, as
+    scipy.signal.cont2discrete(method="zoh") computes it (the same bits, tested), without
+    importing scipy.signal, which costs a run half a second (measured)."""
+    from scipy.linalg import expm
+
+    n, m = A.shape[0], B.shape[1]
+    block = np.vstack((np.hstack((A, B)), np.zeros((m, n + m))))
+    top = expm(h * block)[:n, :]
+    return top[:, :n], top[:, n:]
+
+
 class ChannelNames(PlantSpec):
     """Names and units of a linear plant's channels (default u1.., y1..; no unit)."""
 
@@ -287,14 +299,11 @@ class Linear(Plant):
 
     def discrete(self, h: float, which: str = "true"):
         """(A_d, B_d, C, D) sampled at h with a zero-order hold (as given if discrete)."""
-        from scipy.signal import cont2discrete
-
         A, B, C, D = (self.A, self.B, self.C, self.D) if which == "true" else \
             (self.Am, self.Bm, self.Cm, self.Dm)
         if self.time != "continuous":
             return A, B, C, D
-        Ad, Bd, _, _, _ = cont2discrete((A, B, C, D), h, method="zoh")
-        return Ad, Bd, C, D
+        return (*zero_order_hold(A, B, h), C, D)
 
     def frequency_response(self, w: np.ndarray, h: float, which: str = "model") -> np.ndarray:
         """G(e^{j w h}) of the sampled plant, (len(w), ny, nu), at angular frequencies w."""
