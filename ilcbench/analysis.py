@@ -576,12 +576,19 @@ def linearised_numbers(exp, max_size: int = 1000) -> dict | None:
             "about": "the reference trajectory (inverse dynamics), forward differences"}
 
 
+PROBE_COMPILED = True    # False: every law probed from Python (tests compare)
+
+
 def lifted_iteration(law, plant, N: int, h: float, t,
                      with_input: bool = True) -> tuple[np.ndarray | None, np.ndarray]:
     """(M, K) with u_{i+1}(0..N) = M u_i(0..N) + K e_i(1..N) + c, probed from the law's own
-    update (it is linear in u and e); ``with_input=False`` skips M (None)."""
+    update (it is linear in u and e); ``with_input=False`` skips M (None). A compiled law is
+    probed in one compiled call (``Law.lifted_probe``), any other a column at a time."""
     from .simulation.measurement import Measured
 
+    probed = law.lifted_probe(t, plant.nx, with_input) if PROBE_COMPILED else None
+    if probed is not None:
+        return probed[1:]
     ny, nu = plant.ny, plant.nu
 
     def response(u, e):

@@ -489,3 +489,50 @@ def test_a_law_built_on_a_shipped_one_runs_its_own_update():
     law = Halved(exp.law.spec, exp.plant, exp.spec.grid)
     law.bind(exp)
     assert blocks.plan(exp, law) is None and blocks.plan(exp, exp.law) is not None
+
+
+@pytest.mark.parametrize("name, overrides", [
+    ("linear_discrete", []), ("learning_transient", []), ("learning_transient_q", []),
+    ("learning_transient_q", ["law.filter.phase=causal"]),
+    ("learning_transient_q", ["law.filter.ends=gust"]),          # Q by scipy: from Python
+    ("servo_two_mass", []), ("servo_two_mass", ["law.interpolation=linear"]),
+    *(("servo_two_mass", [f"law={law}"]) for law in LIFTED),
+    ("servo_two_mass", ["law={kind: norm_optimal, weights: {error: 1.0, change: 1.0e-4}, "
+                        "method: recursive}"])])
+def test_the_lifted_probe_in_one_compiled_call_is_the_column_by_column_one(name, overrides):
+    """``Law.lifted_probe`` (one compiled call) and the probe a column at a time from Python
+    give the same M and K, bit for bit, and so the same condition."""
+    from ilcbench import analysis
+
+    exp = api.prepare(config(name), overrides)
+    args = (exp.law, exp.plant, exp.engine.N, exp.engine.h, exp.t)
+    compiled = exp.law.lifted_probe(exp.t, exp.plant.nx, True)
+    assert (compiled is None) == ("law.filter.ends=gust" in overrides)
+    conditions = []
+    for compiled in (False, True):
+        analysis._MEMO.clear()          # the condition itself, not the memoised one
+        analysis.PROBE_COMPILED = compiled
+        try:
+            conditions.append(exp.condition().details)
+            if not compiled:
+                slow = analysis.lifted_iteration(*args)
+        finally:
+            analysis.PROBE_COMPILED = True
+    fast = analysis.lifted_iteration(*args)
+    for a, b in zip(slow, fast, strict=True):
+        assert np.array_equal(a, b) and a.flags.c_contiguous == b.flags.c_contiguous
+    assert conditions[0] == conditions[1] and "norm" in conditions[0]
+
+
+def test_a_law_built_on_a_shipped_one_is_probed_through_its_own_update():
+    from ilcbench.laws.shifted import OneStep
+
+    class Halved(OneStep):
+        def _update_impl(self, u, m):
+            return 0.5 * super()._update_impl(u, m) + 0.5 * u
+
+    exp = api.prepare(config("linear_discrete"))
+    law = Halved(exp.law.spec, exp.plant, exp.spec.grid)
+    law.bind(exp)
+    assert law.lifted_probe(exp.t, exp.plant.nx, True) is None
+    assert exp.law.lifted_probe(exp.t, exp.plant.nx, True) is not None

@@ -17,6 +17,7 @@ from ..errors import Invalid
 from ..jit import inlined
 from ..registry import Registry
 from ..spec.model import LawSpec
+from .filters import apply_sos
 
 LAWS: Registry = Registry("learning law")
 
@@ -163,6 +164,46 @@ class Law:
         :meth:`compiled_step`, so both paths run the same kernel."""
         return None
 
+    def own_kernel(self) -> tuple | None:
+        """``compiled_update()`` when it is all there is to this law's learning step: the
+        class that gives it also gives ``_update_impl``, and ``learn``, ``update`` and
+        ``linear_update`` are the base law's. A subclass that changes any of them (a plugin's
+        law built on a shipped one) is run and probed through Python."""
+        cls = type(self)
+
+        def owner(name):
+            return next(c for c in cls.__mro__ if name in c.__dict__)
+
+        if owner("compiled_update") is not owner("_update_impl") or \
+                {owner(n) for n in ("learn", "update", "linear_update")} != {Law}:
+            return None
+        return self.compiled_update()
+
+    def lifted_probe(self, t, nx: int, with_input: bool):
+        """(offset, M, K) of :func:`ilcbench.analysis.lifted_iteration` in one compiled call:
+        the law's kernel (and Q) on every unit input and error, as that function probes it a
+        column at a time (the same bits; 1-2 ms for 200 samples where 400 calls from Python
+        took 9, measured); None where the step is not one compiled kernel (Gustafsson's ends
+        included: Q is scipy's there)."""
+        compiled = self.own_kernel()
+        if compiled is None or (self.Q.active and self.Q.compiled is None):
+            return None
+        from ..jit import call, specialise
+
+        kernel, args = compiled
+        n1, nu, ny = self.N + 1, self.plant.nu, self.plant.ny
+        u = np.zeros((n1, self.drive_width))
+        measured = (np.zeros((n1, ny)), np.zeros((n1, ny)), np.zeros((n1, nx))) + \
+            (np.empty((n1, 0)),) * 3
+        Mt = np.empty((n1 * nu if with_input else 0, n1 * nu))
+        Kt = np.empty(((n1 - 1) * ny, n1 * nu))
+        offset = np.empty(n1 * nu)
+        probe = specialise(probe_lifted, cache=":" not in self.kind, update=kernel)
+        call(probe, u, measured, args, self.Q.kernel_args(), Mt, Kt, offset,
+             np.empty(u.shape), np.empty(u.shape))
+        return offset, np.ascontiguousarray(Mt.T) if with_input else None, \
+            np.ascontiguousarray(Kt.T)
+
     def compiled_step(self, u, m, step: tuple | None = None) -> np.ndarray:
         """``compiled_update``'s kernel (or ``step``'s: a law whose kernel changes from
         trial to trial) on (u, m): the next drive before Q."""
@@ -209,6 +250,45 @@ class Law:
 
 
 LAWS.base = Law
+
+
+update = None     # bound per law by ilcbench.jit.specialise (probe_lifted's kernel)
+
+
+def probe_lifted(u, measured, args, q, Mt, Kt, offset, out, filtered):
+    """Probe ``update`` (a law's compiled step, then Q: ``q`` = (active, the arguments of
+    :func:`~.filters.apply_sos`)) at u = 0, e = 0 into ``offset``, then at each unit input
+    sample (the rows of Mt, M's transpose, if it has any) and each unit error sample
+    e(1..N) (the rows of Kt), minus the offset: u and e (``measured[0]``, zeros) are left as
+    they came. Rows, not columns: written along memory (3x faster for 1000 samples)."""
+    e = measured[0]
+    n1, ny = u.shape[0], e.shape[1]
+    nu = Kt.shape[1] // n1
+    inputs = Mt.shape[0]
+    for p in range(-1, inputs + Kt.shape[0]):
+        c = p - inputs
+        if 0 <= p < inputs:
+            u[p // nu, p % nu] = 1.0
+        elif c >= 0:
+            e[1 + c // ny, c % ny] = 1.0
+        update(u, measured, *args, out)
+        v = out
+        if q[0]:
+            apply_sos(out, *q[1], filtered)
+            v = filtered
+        for k in range(n1):
+            for j in range(nu):
+                r = v[k, j]
+                if p < 0:
+                    offset[k * nu + j] = r
+                elif c < 0:
+                    Mt[p, k * nu + j] = r - offset[k * nu + j]
+                else:
+                    Kt[c, k * nu + j] = r - offset[k * nu + j]
+        if 0 <= p < inputs:
+            u[p // nu, p % nu] = 0.0
+        elif c >= 0:
+            e[1 + c // ny, c % ny] = 0.0
 
 
 def measured_arrays(m) -> tuple:

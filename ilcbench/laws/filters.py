@@ -259,6 +259,13 @@ class LearningFilter:
                 np.ascontiguousarray(self.zi, dtype=np.float64), spec.phase == "zero",
                 ENDS[spec.ends], int(self.padlen), spec.convention == "backward_forward")
 
+    def kernel_args(self) -> tuple:
+        """(active, :attr:`compiled`) as a compiled loop takes Q; inactive, arguments of
+        the right types that are never used."""
+        args = self.compiled
+        return (args is not None, args or (np.zeros((1, 6)), np.zeros((1, 2)), False, 3, 0,
+                                           False))
+
     def __call__(self, x: np.ndarray) -> np.ndarray:
         if self.spec is None:
             return x

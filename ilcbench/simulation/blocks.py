@@ -204,8 +204,7 @@ class Plan:
             measured_trial, cache=engine.cached, trial=engine.kernel, measure=mkernel),
             update=update_kernel)
         self.exp, self.law = exp, update_args
-        q = exp.law.Q.compiled      # a law without Q: its arguments' types, never used
-        self.q = (q is not None, q or (np.zeros((1, 6)), np.zeros((1, 2)), False, 3, 0, False))
+        self.q = exp.law.Q.kernel_args()
         x0 = exp.x0 + exp.noise.draw("reset", "reset", 0, (nx,))     # 0.0: noise-free
         x0 = np.ascontiguousarray(x0, dtype=np.float64)
         self.tracked = np.asarray(exp.tracked, dtype=np.int64)
@@ -297,17 +296,6 @@ def measure_exact_args(x, xdot, u, ufb, a, y, e, edot, ep, ep_dot, ep_ddot):
     measure_exact(x, xdot, *a, y, e, edot, ep, ep_dot, ep_ddot)
 
 
-def _owns_its_update(cls) -> bool:
-    """Whether the class that gives the compiled update also gives ``_update_impl``, and
-    ``learn`` and ``update`` are the base law's: a subclass that changes any of them (a
-    plugin's law built on a shipped one) runs on the per-iteration path."""
-    def owner(name):
-        return next(c for c in cls.__mro__ if name in c.__dict__)
-
-    base = {owner("learn").__module__, owner("update").__module__}
-    return owner("compiled_update") is owner("_update_impl") and base == {"ilcbench.laws.base"}
-
-
 def plan(exp, law) -> Plan | None:
     """A :class:`Plan` when this experiment's loop can run in compiled blocks, else None:
     a simulated plant without noise, a compiled measurement, a law with a compiled update
@@ -320,7 +308,7 @@ def plan(exp, law) -> Plan | None:
         return None
     if not (exp.measure.compiled or exp.measure.linear):
         return None
-    compiled = law.compiled_update() if _owns_its_update(type(law)) else None
+    compiled = law.own_kernel()
     if compiled is None or law.drive_width != exp.plant.nu or \
             (law.Q.active and law.Q.compiled is None):     # Gustafsson's ends: scipy's
         return None
