@@ -60,6 +60,51 @@ def test_transfer_function_is_sampled_like_scipy(tmp_path):
     np.testing.assert_allclose(p.frequency_response(w, 0.01)[:, 0, 0], H, rtol=1e-8)
 
 
+@pytest.mark.filterwarnings("ignore:Badly conditioned")
+@pytest.mark.parametrize("method", ["zoh", "tustin", "foh"])
+def test_transfer_functions_are_realised_as_python_control_realises_them(method):
+    """plants.lti samples and realises as python-control 0.10 does (control.tf, control.ss,
+    control.sample_system; it is not imported at run time): the same matrices bit for bit,
+    for transfer functions with leading zeros, a zero numerator, a gain, a pure integrator,
+    a MIMO matrix and closed loops, and a run of the shipped transfer-function configs never
+    imports python-control."""
+    import subprocess
+    import sys
+
+    import control
+
+    from ilcbench.plants import lti
+
+    def theirs(num, den, h):
+        tf = control.tf(num, den)
+        ss = control.ss(tf if h is None else control.sample_system(tf, h, method))
+        return ss.A, ss.B, ss.C, ss.D
+
+    cases = [([12047.2], [1.0, 45.8, 1694.6, 12047.2]), ([0.0, 0.0, 2.0, 1.0], [1.0, 3.0, 2.0]),
+             ([0.0], [1.0, 2.0]), ([3.0], [2.0]), ([1.0], [1.0, 0.0]), ([2.0, 1.0], [0.1, 1.0]),
+             ([1.0, 0.5, 0.25], [0.0, 1.0, 1.5, 0.5]), ([5.0, 1.0, 4.0], [1.0, 2.0, 6.0])]
+    for num, den in cases:
+        for h in (None, 0.01, 0.2):
+            mine = lti._state_space(num, den, h, method)
+            for a, b in zip(mine, theirs(num, den, h), strict=True):
+                assert a.shape == b.shape and np.array_equal(a, b), (num, den, h)
+    A, B = [[0.0, 1.0], [-4.0, -1.0]], [[0.0], [1.0]]
+    d = control.sample_system(control.ss(A, B, [[1.0, 0.0]], [[0.0]]), 0.05, method)
+    for a, b in zip(lti._sampled_ss(A, B, [[1.0, 0.0]], [[0.0]], 0.05, method),
+                    (d.A, d.B, d.C, d.D), strict=True):
+        assert np.array_equal(a, b)
+    mimo = lti.realise([[[1.0], [2.0, 1.0]], [[0.0], [1.0]]],
+                       [[[1.0, 1.0], [1.0, 3.0]], [[1.0], [1.0, 0.5, 2.0]]], 0.01, method)
+    assert [m.shape for m in mimo] == [(4, 4), (4, 2), (2, 4), (2, 2)]
+    code = ("import sys\nfrom ilcbench import runner\n"
+            "for name in ('learning_transient', 'learning_transient_q', 'servo_two_mass'):\n"
+            "    runner.prepare(f'configs/{name}.yaml')\n"
+            "print([m for m in ('control', 'matplotlib') if m in sys.modules])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         cwd=config("linear_discrete").parent.parent)
+    assert out.stdout.strip() == "[]", out.stderr
+
+
 def test_a_state_space_plant_is_held_like_scipy_and_imports_no_scipy_signal():
     """plants.linear.zero_order_hold is cont2discrete(method="zoh") bit for bit (any size,
     stable or not), and a run of a linear plant given by its matrices, discrete or

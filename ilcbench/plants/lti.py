@@ -1,11 +1,13 @@
 """Linear plants as control engineers write them: transfer functions or continuous state
-space, with a sample interval, discretised by python-control.
+space, with a sample interval, discretised as python-control discretises them.
 
 ``transfer_function``: ``num`` and ``den`` in s, highest power first; a SISO plant as two lists,
 a MIMO one as an ny x nu matrix of lists (element (i, j) from input j to output i).
-``state_space``: continuous ``A, B, C, D``. Both are sampled at ``h`` with
-``control.sample_system`` (``discretisation: zoh``, the default: the input is held over each
-sample, as a DAC does; or ``tustin``/``foh``) and realised in state space; a MIMO transfer
+``state_space``: continuous ``A, B, C, D``. Both are sampled at ``h`` as
+``control.sample_system`` samples them (``discretisation: zoh``, the default: the input is
+held over each sample, as a DAC does; or ``tustin``/``foh``: scipy.signal's cont2discrete,
+which python-control calls) and realised in state space as ``control.ss`` realises them
+(scipy.signal's tf2ss); a MIMO transfer
 matrix is realised element by element and stacked (a non-minimal realisation: python-control
 makes a minimal one only with Slycot, which ilcbench does not need). The result is a discrete
 ``linear`` plant, so the lifted check and the lifted prediction are exact.
@@ -131,14 +133,52 @@ def _elements(num, den) -> list[list[tuple[Poly, Poly]]]:
     return grid
 
 
-def _sampled(system, h: float, method: str):
-    import control
+# python-control's sampling and realisation (control.tf, control.ss, control.sample_system,
+# version 0.10 without Slycot), step by step with the scipy.signal functions it calls: the
+# same matrices bit for bit (tests/test_modern.py compares them), without importing
+# python-control, which costs a run 1.2 s (it loads matplotlib and scipy.stats, measured),
+# and the same whether or not Slycot is installed (with it, python-control realises
+# transfer functions another way).
 
-    return control.sample_system(system, h, method)
+
+def _polynomial(coefficients) -> np.ndarray:
+    """A polynomial as control.tf keeps it: floats, leading zeros dropped (all zeros: 0)."""
+    c = np.atleast_1d(np.asarray(coefficients, dtype=float))
+    nonzero = np.flatnonzero(c)
+    return c[nonzero[0]:] if nonzero.size else np.zeros(1)
+
+
+def _transfer(num, den) -> tuple[np.ndarray, np.ndarray]:
+    """(num, den) as control.tf(num, den) holds them (a zero numerator over 1)."""
+    num, den = _polynomial(num), _polynomial(den)
+    return num, (np.ones(1) if not np.any(num) else den)
+
+
+def _state_space(num, den, h: float | None, method: str) -> tuple[np.ndarray, ...]:
+    """(A, B, C, D) of control.ss(tf) or control.ss(control.sample_system(tf, h, method))."""
+    from scipy import signal
+
+    num, den = _transfer(num, den)
+    if h is not None:
+        numd, dend, _ = signal.cont2discrete((num, den), h, method)
+        num, den = _transfer(numd[0, :], dend)
+    if len(num) == 1 and len(den) == 1:            # static: a gain
+        return np.zeros((0, 0)), np.zeros((0, 1)), np.zeros((1, 0)), \
+            np.array([[num[0] / den[0]]])
+    return tuple(np.asarray(m, dtype=float) for m in signal.tf2ss(num, den))
+
+
+def _sampled_ss(A, B, C, D, h: float, method: str) -> tuple[np.ndarray, ...]:
+    """(A_d, B_d, C, D) of control.sample_system(control.ss(A, B, C, D), h, method)."""
+    from scipy import signal
+
+    Ad, Bd, Cd, Dd, _ = signal.cont2discrete(tuple(np.atleast_2d(np.asarray(m, dtype=float))
+                                                   for m in (A, B, C, D)), h, method)
+    return Ad, Bd, Cd, Dd
 
 
 def _guarded(where, build):
-    """A realisation python-control or scipy refuses is a located spec problem."""
+    """A realisation scipy refuses is a located spec problem."""
     import warnings
 
     from scipy.signal import BadCoefficients
@@ -155,7 +195,6 @@ def _guarded(where, build):
 
 def realise(num, den, h: float | None, method: str) -> tuple[np.ndarray, ...]:
     """(A, B, C, D) of a transfer matrix sampled at h (continuous for h = None)."""
-    import control
     from scipy.linalg import block_diag
 
     grid = _elements(num, den)
@@ -164,9 +203,7 @@ def realise(num, den, h: float | None, method: str) -> tuple[np.ndarray, ...]:
     for i in range(ny):
         for j in range(nu):
             n, d = grid[i][j]
-            tf = control.tf(n, d)
-            sys = control.ss(tf if h is None else _sampled(tf, h, method))
-            blocks.append((i, j, sys.A, sys.B, sys.C, sys.D))
+            blocks.append((i, j, *_state_space(n, d, h, method)))
     A = block_diag(*[b[2] for b in blocks]) if any(b[2].size for b in blocks) else \
         np.zeros((0, 0))
     nx = A.shape[0]
@@ -185,10 +222,7 @@ def close_loop(A, B, C, D, controller, h, method, inject):
     """The loop from (u_ilc, r) to y: (A, B_u, C, D_u), B_r, D_r. With h the controller is
     sampled and the loop closed at the samples (A, B, C, D discrete); with h = None the
     continuous loop (A, B, C, D continuous) is closed."""
-    import control
-
-    K = control.tf(controller["num"], controller["den"])
-    K = control.ss(K if h is None else _sampled(K, h, method))
+    Kx, Kb, Kc, Kd = _state_space(controller["num"], controller["den"], h, method)
     if B.shape[1] != 1 or C.shape[0] != 1:
         raise Invalid.at("controller", "a feedback controller closes SISO loops only")
     if np.any(D != 0):
@@ -196,7 +230,6 @@ def close_loop(A, B, C, D, controller, h, method, inject):
                          "direct feedthrough from u to y)")
     # y = C x (strictly proper); the controller K = (Kx, Kb, Kc, Kd) sees w - y and adds v:
     # u_plant = Kc z + Kd (w - C x) + v,  (w, v) = (r, u_ilc) or (r + u_ilc, 0)
-    Kx, Kb, Kc, Kd = K.A, K.B, K.C, K.D
     m = Kx.shape[0]
     Acl = np.block([[A - B @ Kd @ C, B @ Kc], [-Kb @ C, Kx]])
     Bw = np.vstack([B @ Kd, Kb])              # the path of w
@@ -210,12 +243,10 @@ def close_loop(A, B, C, D, controller, h, method, inject):
 
 def sample_loop(A, Bu, C, D, Br, h, method):
     """A continuous system with inputs (u, r), sampled as one: (A, B_u, C, D), B_r."""
-    import control
-
-    d = _sampled(control.ss(A, np.hstack([Bu, Br]), C, np.hstack([D, np.zeros_like(D)])),
-                 h, method)
+    Ad, Bd, Cd, Dd = _sampled_ss(A, np.hstack([Bu, Br]), C, np.hstack([D, np.zeros_like(D)]),
+                                 h, method)
     nu = Bu.shape[1]
-    return (d.A, d.B[:, :nu], d.C, d.D[:, :nu]), d.B[:, nu:]
+    return (Ad, Bd[:, :nu], Cd, Dd[:, :nu]), Bd[:, nu:]
 
 
 class Sampled(Linear):
@@ -245,7 +276,7 @@ class Sampled(Linear):
     "reference": {"kind": "expression", "position": ["sin(pi*t)**2"]},
     "grid": {"T": 1.0, "h": 0.05}})
 class TransferFunction(Sampled):
-    title = "transfer function(s) in s, sampled (python-control); optional feedback loop"
+    title = "transfer function(s) in s, sampled (as python-control); optional feedback loop"
     source = "classic ILC: plants as control engineers write them"
     Spec = TransferSpec
 
@@ -285,18 +316,15 @@ class TransferFunction(Sampled):
     "reference": {"kind": "expression", "position": ["sin(pi*t)**2"]},
     "grid": {"T": 1.0, "h": 0.05}})
 class StateSpace(Sampled):
-    title = "continuous state space (A, B, C, D), sampled (python-control)"
+    title = "continuous state space (A, B, C, D), sampled (as python-control)"
     source = "classic ILC"
     Spec = StateSpaceSpec
 
     def matrices(self, spec):
-        import control
-
         def sample(A, B, C, D):
             D = np.zeros((np.shape(C)[0], np.shape(B)[1])) + np.asarray(D, float)
             if spec.Br is None:
-                d = _sampled(control.ss(A, B, C, D), spec.h, spec.discretisation)
-                return (d.A, d.B, d.C, d.D), None
+                return _sampled_ss(A, B, C, D, spec.h, spec.discretisation), None
             return sample_loop(np.asarray(A, float), np.asarray(B, float),
                                np.asarray(C, float), D, np.asarray(spec.Br, float), spec.h,
                                spec.discretisation)
