@@ -174,6 +174,13 @@ def main(quick: bool = False):
         f"run {wall:.2f} s; import numpy, numba, h5py {imp:.2f} s; with a cached numba "
         f"function loaded {load:.2f} s (ratio to that + compute "
         f"{wall / (load + compute):.2f}); compute {compute:.2f} s")
+    tf_run, _ = median_of(lambda: cli_wall(["run", ROOT / "configs" / "learning_transient.yaml",
+                                            "--out", tempfile.mkdtemp() + "/r", "-q",
+                                            "--no-plots", "iterations=40"]),
+                          1 if quick else 3)
+    row("3c. a transfer-function plant's run (learning_transient, 41 iterations, no figures, s)",
+        round(tf_run, 2), "measured", True, "its start includes scipy.signal (0.55-0.66 s), "
+        "which samples and realises the transfer function")
     help_s, _ = median_of(lambda: cli_wall(["--help"]), 5)
     validate_s, _ = median_of(lambda: cli_wall(["validate", DELCHEV]), 3)
     row("4. start-up: ilcbench --help (s)", round(help_s, 3), "< 0.3", help_s < 0.3,
@@ -225,7 +232,28 @@ def main(quick: bool = False):
     row("7b. 8 Delchev combinations in one compiled call, in lockstep (the floor's kernel)",
         round(one / batched, 2), "> 1 (it pays)", one > batched and same,
         f"{batched * 1e3:.3f} ms a trial batched, {one * 1e3:.3f} ms one at a time (the "
-        f"same bits: {same}); not in ilcbench: its sweeps run one combination a call")
+        f"same bits: {same}); ilcbench's engine run so, measured, gains nothing: docs/performance.md")
+    # 7c. a sweep of a small plant (100-200 samples: trials of microseconds), end to end:
+    # what is left is each run's own cost (its directory, its condition, building it) and
+    # the sweep's start and figures; per run, with the sweep's start and figures removed
+    def small_sweep(plots):
+        with tempfile.TemporaryDirectory() as tmp:
+            return cli_wall(["sweep", ROOT / "configs" / "linear_discrete.yaml",
+                             f"law.gains.L=linspace(1,4,{combos})", "--set", "iterations=40",
+                             "--workers", "2", "--out", Path(tmp) / "s"]
+                            + ([] if plots else ["--no-plots"]))
+
+    small, bare = (statistics.median(small_sweep(p) for _ in range(1 if quick else 3))
+                   for p in (True, False))
+    one_run = statistics.median(cli_wall(["run", ROOT / "configs" / "linear_discrete.yaml",
+                                          "--out", tempfile.mkdtemp() + "/r", "-q",
+                                          "--no-plots", "iterations=40"])
+                                for _ in range(1 if quick else 3))
+    row("7c. sweep of a small plant: 64 combinations of linear_discrete x 41 trials, 2 workers "
+        "(s)", round(small, 2), "measured", True,
+        f"without figures {bare:.2f} s; one such run alone {one_run:.2f} s; per run in the "
+        f"sweep about {2 * (bare - one_run) / combos * 1e3:.0f} ms of a worker (its directory, "
+        f"condition and building: the trials take microseconds)")
     # 8. a long study: 10^5 iterations of a 100-sample linear plant, nothing stored, against
     # the hand-written floors (benchmarks/floor_iterations.py), alternating
     import floor_iterations
