@@ -52,9 +52,9 @@ def source_hash() -> str:
 
 
 def cache_dir() -> str:
-    base = os.environ.get("ILCBENCH_CACHE") or os.path.join(
-        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "ilcbench")
-    return os.path.join(base, f"numba-{source_hash()}")
+    from .memo import cache_base
+
+    return os.path.join(cache_base(), f"numba-{source_hash()}")
 
 
 def blas_alone() -> None:

@@ -1,7 +1,47 @@
-"""Per-process memos: what a worker computes once and reuses for every run of a sweep (a
-reference table, a convergence condition, a new trials.h5's bytes)."""
+"""Memos: per process, what a worker computes once and reuses for every run of a sweep (a
+reference table, a convergence condition, a new trials.h5's bytes); on disk, what every
+later process can reuse (:func:`on_disk`: a sampled plant's matrices)."""
 
 from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+
+def cache_base() -> Path:
+    """ilcbench's cache directory: ``$ILCBENCH_CACHE``, else ``$XDG_CACHE_HOME/ilcbench``
+    (``~/.cache/ilcbench``)."""
+    return Path(os.environ.get("ILCBENCH_CACHE") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "ilcbench"))
+
+
+def on_disk(namespace: str, key, compute, sources=()) -> dict:
+    """``compute()`` (a dict of float arrays) memoised in ``cache_base()/namespace``, keyed
+    by ``key`` (JSON data) and the text of the ``sources`` files that compute it: a later
+    process reads the arrays back instead of computing them (and importing what that
+    needs). A missing, damaged or unwritable cache file only means computing again."""
+    import numpy as np
+
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode())
+    for source in sources:
+        digest.update(Path(source).read_bytes())
+    path = cache_base() / namespace / f"{digest.hexdigest()[:24]}.npz"
+    try:
+        with np.load(path, allow_pickle=False) as stored:
+            return {name: stored[name] for name in stored.files}
+    except Exception:  # noqa: BLE001 - absent or damaged: computed again, below
+        pass
+    value = compute()
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
+        np.savez(tmp, **value)
+        os.replace(tmp, path)          # whole or not at all, whoever writes it first
+    except OSError:
+        pass
+    return value
 
 
 def _nbytes(value) -> int:

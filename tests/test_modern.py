@@ -105,6 +105,49 @@ def test_transfer_functions_are_realised_as_python_control_realises_them(method)
     assert out.stdout.strip() == "[]", out.stderr
 
 
+def test_a_sampled_plant_is_read_back_from_the_cache_without_scipy_signal(tmp_path):
+    """A transfer-function or state-space plant's matrices are memoised on disk
+    (ilcbench.memo.on_disk): a later process reads them back, the same bits, without
+    importing scipy.signal; a damaged cache file is computed again and rewritten, and
+    another plant gets an entry of its own."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import hashlib, sys\nfrom ilcbench import runner\n"
+            "p = runner.prepare(sys.argv[1], sys.argv[2:]).plant\n"
+            "h = hashlib.sha256()\n"
+            "for m in (p.A, p.B, p.C, p.D, p.Am, p.Bm, p.Cm, p.Dm, p.Br):\n"
+            "    h.update(b'-' if m is None else m.tobytes() + str(m.shape).encode())\n"
+            "print('scipy.signal' in sys.modules, h.hexdigest())")
+    env = os.environ | {"ILCBENCH_CACHE": str(tmp_path)}
+
+    def build(name, *overrides):
+        out = subprocess.run([sys.executable, "-c", code, str(config(name)), *overrides],
+                             capture_output=True, text=True, env=env,
+                             cwd=config(name).parent.parent)
+        assert out.returncode == 0, out.stderr
+        imported, digest = out.stdout.split()
+        return imported == "True", digest
+
+    loop = "plant.controller={num: [2.0, 1.0], den: [0.1, 1.0]}"      # with B_r
+    state_space = ("plant={kind: state_space, A: [[0, 1], [-4, -1]], B: [[0], [1]], "
+                   "C: [[1, 0]], h: 0.01}")
+    for overrides in ([loop], [state_space], []):
+        computed, digest = build("learning_transient", *overrides)
+        assert computed and build("learning_transient", *overrides) == (False, digest)
+    entries = sorted((tmp_path / "sampled").glob("*.npz"))
+    assert len(entries) == 3
+    for entry in entries:
+        entry.write_bytes(b"not an npz")
+    assert build("learning_transient") == (True, digest)
+    assert build("learning_transient") == (False, digest)
+    other = build("learning_transient", "plant.den=[1.0, 45.8, 1694.6, 12000.0]")
+    assert other[0] and other[1] != digest
+    assert len(list((tmp_path / "sampled").glob("*.npz"))) == 4
+    assert not list((tmp_path / "sampled").glob(".*"))      # no temporary file left
+
+
 def test_a_state_space_plant_is_held_like_scipy_and_imports_no_scipy_signal():
     """plants.linear.zero_order_hold is cont2discrete(method="zoh") bit for bit (any size,
     stable or not), and a run of a linear plant given by its matrices, discrete or

@@ -255,6 +255,34 @@ class Sampled(Linear):
 
     Br = None
 
+    def matrices(self, spec):
+        """(true, model) from :meth:`_sample`, memoised on disk (:func:`~ilcbench.memo.on_disk`,
+        keyed by the plant section, this module's code and numpy's and scipy's versions):
+        a later run of the same plant reads its matrices back instead of importing
+        scipy.signal, 0.55-0.66 s of such a run (measured). Every matrix C-contiguous,
+        whether computed or read back."""
+        import scipy
+
+        from ..memo import on_disk
+
+        def compute():
+            true, model, Br = self._sample(spec)
+            out = dict(zip(("A", "B", "C", "D", "Am", "Bm", "Cm", "Dm"),
+                           (np.ascontiguousarray(m, dtype=float) for m in (*true, *model)),
+                           strict=True))
+            return out if Br is None else out | {"Br": np.ascontiguousarray(Br, dtype=float)}
+
+        key = {"plant": spec.model_dump(mode="json"), "numpy": np.__version__,
+               "scipy": scipy.__version__}
+        m = on_disk("sampled", key, compute, sources=[__file__])
+        self.Br = m.get("Br")
+        return tuple(m[k] for k in ("A", "B", "C", "D")), \
+            tuple(m[k] for k in ("Am", "Bm", "Cm", "Dm"))
+
+    def _sample(self, spec):
+        """((A, B, C, D) simulated, (A, B, C, D) the model, B_r or None), sampled."""
+        raise NotImplementedError
+
     def time_domain(self, spec) -> str:
         return "discrete"
 
@@ -280,7 +308,7 @@ class TransferFunction(Sampled):
     source = "classic ILC: plants as control engineers write them"
     Spec = TransferSpec
 
-    def matrices(self, spec):
+    def _sample(self, spec):
         # the continuous loop is closed before sampling, so the plant stays continuous here
         whole = spec.controller is not None and spec.loop == "continuous"
         h = None if whole else spec.h
@@ -289,6 +317,7 @@ class TransferFunction(Sampled):
         true = _guarded("num", lambda: realise(spec.num, spec.den, h, spec.discretisation))
         model = true if spec.model_num is None else _guarded("model_num", lambda: realise(
             spec.model_num, spec.model_den, h, spec.discretisation))
+        Br = None
         if spec.controller is not None:
             def closed(system):
                 *loop, Br, _ = close_loop(*system, spec.controller, h, spec.discretisation,
@@ -296,11 +325,11 @@ class TransferFunction(Sampled):
                 return sample_loop(*loop, Br, spec.h, spec.discretisation) if whole else \
                     (tuple(loop), Br)
 
-            true, self.Br = _guarded("controller", lambda: closed(true))
+            true, Br = _guarded("controller", lambda: closed(true))
             model, _ = _guarded("controller", lambda: closed(model))
         if not np.all(np.isfinite(true[0])) or not np.all(np.isfinite(model[0])):
             raise Invalid.at("den", "the sampled plant is not finite")
-        return tuple(true), tuple(model)
+        return tuple(true), tuple(model), Br
 
     def model_name(self, spec) -> str:
         return "model_num/model_den" if spec.model_num is not None else "standard"
@@ -320,7 +349,7 @@ class StateSpace(Sampled):
     source = "classic ILC"
     Spec = StateSpaceSpec
 
-    def matrices(self, spec):
+    def _sample(self, spec):
         def sample(A, B, C, D):
             D = np.zeros((np.shape(C)[0], np.shape(B)[1])) + np.asarray(D, float)
             if spec.Br is None:
@@ -329,10 +358,10 @@ class StateSpace(Sampled):
                                np.asarray(C, float), D, np.asarray(spec.Br, float), spec.h,
                                spec.discretisation)
 
-        true, self.Br = _guarded("A", lambda: sample(spec.A, spec.B, spec.C, spec.D))
+        true, Br = _guarded("A", lambda: sample(spec.A, spec.B, spec.C, spec.D))
         model, _ = _guarded("model_A", lambda: sample(spec.model_A or spec.A, spec.model_B or
                                                       spec.B, spec.model_C or spec.C, spec.D))
-        return true, model
+        return true, model, Br
 
     def model_name(self, spec) -> str:
         return "model_A/model_B/model_C" if any(
