@@ -12,8 +12,9 @@ that editing ``cli.py`` recompiles nothing: ``~/.cache/ilcbench/numba-<hash>``, 
 ``$ILCBENCH_CACHE/numba-<hash>``. Plugin plants run an uncached copy of the kernel.
 
 The one piece of global state this module sets, on import: ``numba.config.CACHE_DIR``, unless
-``NUMBA_CACHE_DIR`` is set in the environment (then numba's own setting wins). It changes no
-environment variable.
+``NUMBA_CACHE_DIR`` is set in the environment (then numba's own setting wins); it then keeps
+the caches of the :data:`KEEP_CACHES` most recently used other versions beside it and removes
+older ones (:func:`prune_caches`). It changes no environment variable.
 
 The trial kernel is a template specialised per (plant, feedback) pair by :func:`specialise`,
 which binds their functions as globals: passing them as arguments would make numba's cache
@@ -55,6 +56,30 @@ def cache_dir() -> str:
     from .memo import cache_base
 
     return os.path.join(cache_base(), f"numba-{source_hash()}")
+
+
+KEEP_CACHES = 6      # compiled caches of other ilcbench versions kept beside this one's
+
+
+def prune_caches(current: str, keep: int = KEEP_CACHES) -> None:
+    """Mark ``current`` as just used (its time) and remove all but the ``keep`` most
+    recently used other ``numba-*`` caches beside it: every version of ilcbench (every
+    edit of a kernel's source) compiles into a directory of its own, 5-10 MB each, which
+    would otherwise pile up for ever. A version whose cache is removed compiles again."""
+    import shutil
+
+    try:
+        os.makedirs(current, exist_ok=True)
+        os.utime(current)
+        others = [e for e in os.scandir(os.path.dirname(current)) if e.is_dir() and
+                  e.name.startswith("numba-") and e.path != os.path.normpath(current)]
+    except OSError:
+        return
+    if len(others) <= keep:
+        return
+    others.sort(key=lambda e: e.stat().st_mtime, reverse=True)
+    for stale in others[keep:]:
+        shutil.rmtree(stale.path, ignore_errors=True)
 
 
 def blas_alone() -> None:
@@ -101,6 +126,7 @@ from numba import njit  # noqa: E402
 
 if "NUMBA_CACHE_DIR" not in os.environ:
     numba.config.CACHE_DIR = cache_dir()
+    prune_caches(numba.config.CACHE_DIR)
 
 kernel = njit(cache=True, inline="always", error_model="numpy")
 """Decorator for leaf functions the trial kernel calls (plant dynamics, helpers)."""

@@ -165,3 +165,23 @@ def test_the_complexity_gate_only_shrinks():
             found[path.relative_to(PACKAGE).as_posix()] = count
     assert all(found.get(k, 0) <= n for k, n in COMPLEXITY_OFFENDERS.items())
     assert set(found) <= set(COMPLEXITY_OFFENDERS), found
+
+
+def test_old_compiled_caches_are_pruned_and_the_current_one_kept(tmp_path):
+    """ilcbench.jit.prune_caches: the current cache marked as just used, the most recently
+    used others kept, older ones removed, nothing else touched."""
+    from ilcbench.jit import prune_caches
+
+    for i in range(10):
+        old = tmp_path / f"numba-{i:012x}"
+        (old / "sub").mkdir(parents=True)
+        (old / "sub" / "index.nbi").write_bytes(b"x")
+        os.utime(old, (1000 + i, 1000 + i))
+    (tmp_path / "sampled").mkdir()
+    current = tmp_path / "numba-current"
+    prune_caches(str(current), keep=3)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        ["numba-current", "sampled"] + [f"numba-{i:012x}" for i in (7, 8, 9)])
+    assert current.stat().st_mtime > 2000
+    prune_caches(str(current), keep=3)          # nothing more to do
+    assert len(list(tmp_path.iterdir())) == 5
