@@ -184,7 +184,7 @@ def _guarded(where, build):
     from scipy.signal import BadCoefficients
 
     try:
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(), np.errstate(all="ignore"):   # judged by the caller
             warnings.simplefilter("ignore", BadCoefficients)   # leading zeros of a numerator
             return build()
     except Invalid:
