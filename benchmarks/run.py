@@ -174,13 +174,16 @@ def main(quick: bool = False):
         f"run {wall:.2f} s; import numpy, numba, h5py {imp:.2f} s; with a cached numba "
         f"function loaded {load:.2f} s (ratio to that + compute "
         f"{wall / (load + compute):.2f}); compute {compute:.2f} s")
-    tf_run, _ = median_of(lambda: cli_wall(["run", ROOT / "configs" / "learning_transient.yaml",
-                                            "--out", tempfile.mkdtemp() + "/r", "-q",
-                                            "--no-plots", "iterations=40"]),
-                          1 if quick else 3)
+    def tf_wall():
+        return cli_wall(["run", ROOT / "configs" / "learning_transient.yaml", "--out",
+                         tempfile.mkdtemp() + "/r", "-q", "--no-plots", "iterations=40"])
+
+    tf_first = tf_wall()    # compiles this plant's kernels if new, samples it (scipy.signal)
+    tf_run, _ = median_of(tf_wall, 1 if quick else 3)
     row("3c. a transfer-function plant's run (learning_transient, 41 iterations, no figures, s)",
-        round(tf_run, 2), "measured", True, "its start includes scipy.signal (0.55-0.66 s), "
-        "which samples and realises the transfer function")
+        round(tf_run, 2), "measured", True, f"warm: its sampled matrices read back from "
+        f"~/.cache/ilcbench/sampled, no scipy.signal; the first of these runs {tf_first:.2f} s "
+        "(slower where the plant is new to the caches)")
     help_s, _ = median_of(lambda: cli_wall(["--help"]), 5)
     validate_s, _ = median_of(lambda: cli_wall(["validate", DELCHEV]), 3)
     row("4. start-up: ilcbench --help (s)", round(help_s, 3), "< 0.3", help_s < 0.3,
@@ -232,7 +235,8 @@ def main(quick: bool = False):
     row("7b. 8 Delchev combinations in one compiled call, in lockstep (the floor's kernel)",
         round(one / batched, 2), "> 1 (it pays)", one > batched and same,
         f"{batched * 1e3:.3f} ms a trial batched, {one * 1e3:.3f} ms one at a time (the "
-        f"same bits: {same}); ilcbench's engine run so, measured, gains nothing: docs/performance.md")
+        f"same bits: {same}); ilcbench's engine run so, measured, gains nothing: "
+        "docs/performance.md")
     # 7c. a sweep of a small plant (100-200 samples: trials of microseconds), end to end:
     # what is left is each run's own cost (its directory, its condition, building it) and
     # the sweep's start and figures; per run, with the sweep's start and figures removed

@@ -177,7 +177,7 @@ def run(spec: SpecArg, overrides: OverridesArg = None,
     from .figures.helper import FigureHelper
 
     # loads matplotlib on the idle core while this process loads the run machinery
-    figures = None if no_plots else FigureHelper.start()
+    figures = None if no_plots else FigureHelper.start("run")
     try:
         exp = api.prepare(spec, overrides or [])      # validated once here, warnings shown
         _warn(exp.warnings)
@@ -313,7 +313,7 @@ def sweep(spec: ResumableSpecArg = None,
         if not no_plots:              # loads matplotlib on the idle core while we plan
             from .figures.helper import FigureHelper
 
-            figures = FigureHelper.start()
+            figures = FigureHelper.start("sweep")
 
         def on_plan(p):
             planned.append(p)

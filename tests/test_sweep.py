@@ -251,7 +251,7 @@ from ilcbench.figures.plots import draw_run_plots, sweep_plots
 from ilcbench.campaign.results import load_sweep
 
 out = Path(sys.argv[1])
-helper = FigureHelper.start()
+helper = FigureHelper.start("sweep")
 p = sw.plan(sys.argv[2], ["law.gains.L=[[1,2]],[[2,2]]", "iterations=2,3"], [])
 sw.run_sweep(p, out / "s", workers=1)
 drawn = helper.sweep_figures(out / "s")
@@ -293,6 +293,22 @@ def test_the_figure_helper_draws_what_the_driver_would_and_the_driver_takes_over
     assert proc.returncode == 0, proc.stderr
     assert "ok 3 3" in proc.stdout
     assert "error: " in proc.stdout and "nothing" in proc.stdout
+
+
+def test_a_runs_figures_are_drawn_without_pandas(tmp_path):
+    """The helper of ``ilcbench run`` loads what a run's figures read with, not pandas (a
+    sweep's figures read results.csv with it): 0.3 s less before the figures can start."""
+    code = ("import importlib, sys\nfrom pathlib import Path\nfrom ilcbench import api\n"
+            "from ilcbench.figures import helper\n"
+            f"api.run({str(config('wang_discrete'))!r}, ['iterations=2'], "
+            f"out={str(tmp_path / 'r')!r}, plots=False)\n"
+            "[importlib.import_module(m) for m in helper.PRELOAD['run']]\n"
+            f"drawn = helper.run_figures(Path({str(tmp_path / 'r')!r}))\n"
+            "print(sorted(p.name for p in drawn), 'pandas' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=300)
+    assert out.stdout.strip().endswith("False"), out.stdout + out.stderr
+    assert "convergence.png" in out.stdout
 
 
 def test_the_sweep_table_rounds_floats_and_never_cuts_a_number():

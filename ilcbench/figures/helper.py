@@ -1,12 +1,14 @@
 """A helper process that loads the plotting libraries while a run or a sweep goes on, then
 draws its figures.
 
-Figures need matplotlib (and a sweep's, pandas): 0.35-0.6 s of imports, measured, before they
-take about as long again to draw. ``ilcbench run`` and ``ilcbench sweep`` fork this helper
-first thing, while the driver imports the run machinery on one core and the other is idle:
-the imports happen there. When the work is done the driver names its directory; the helper
-reads it back, draws the figures (side by side, :func:`ilcbench.figures.plots.draw_side_by_side`)
-and answers with their paths or the error. If the helper cannot start or dies, the driver
+Figures need matplotlib: 0.35-0.6 s of imports, measured, before they take about as long
+again to draw; a sweep's also pandas (0.3 s more, on the path of a run's figures when it
+was loaded for them too: a run of the Delchev design with figures 2.0-2.3 -> 1.7-1.8 s).
+``ilcbench run`` and ``ilcbench sweep`` fork this helper first thing, while the driver
+imports the run machinery on one core and the other is idle: the imports happen there.
+When the work is done the driver names its directory; the helper reads it back, draws the
+figures (side by side, :func:`ilcbench.figures.plots.draw_side_by_side`) and answers with
+their paths or the error. If the helper cannot start or dies, the driver
 draws them itself.
 
 The helper and its copies are a process group of their own: Ctrl-C reaches the driver only
@@ -21,8 +23,12 @@ from pathlib import Path
 
 from ..rundir import layout
 
+# what each kind of figures reads its directory with, loaded before the driver asks
+PRELOAD = {"run": ("h5py", "ilcbench.result"), "sweep": ("pandas", "ilcbench.campaign.results")}
 
-def _serve(conn, drivers_end, driver: int) -> None:
+
+def _serve(conn, drivers_end, driver: int, kind: str) -> None:
+    import importlib
     import signal
 
     drivers_end.close()          # else this copy of it would keep the pipe open forever
@@ -33,10 +39,8 @@ def _serve(conn, drivers_end, driver: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     try:
-        import pandas  # noqa: F401
-
-        from ..rundir import reader as results  # noqa: F401
-
+        for module in PRELOAD[kind]:
+            importlib.import_module(module)
         _warm_up()
     except Exception:  # noqa: BLE001 - drawing will say what is missing
         pass
@@ -109,7 +113,9 @@ class FigureHelper:
         self.process, self.conn = process, conn
 
     @classmethod
-    def start(cls) -> FigureHelper | None:
+    def start(cls, kind: str = "run") -> FigureHelper | None:
+        """A helper for ``kind`` ("run" or "sweep") figures: it loads what they read
+        with (it draws either)."""
         import multiprocessing
 
         if "fork" not in multiprocessing.get_all_start_methods() or (os.cpu_count() or 1) < 2:
@@ -117,7 +123,7 @@ class FigureHelper:
         ctx = multiprocessing.get_context("fork")
         try:
             mine, theirs = ctx.Pipe()
-            process = ctx.Process(target=_serve, args=(theirs, mine, os.getpid()),
+            process = ctx.Process(target=_serve, args=(theirs, mine, os.getpid(), kind),
                                   daemon=True, name="ilcbench-figures")
             process.start()
         except OSError:
