@@ -41,7 +41,7 @@ def _serve(conn, drivers_end, driver: int, kind: str) -> None:
     try:
         for module in PRELOAD[kind]:
             importlib.import_module(module)
-        _warm_up()
+        _warm_up(kind)
     except Exception:  # noqa: BLE001 - drawing will say what is missing
         pass
     while True:
@@ -62,10 +62,11 @@ def _serve(conn, drivers_end, driver: int, kind: str) -> None:
             os._exit(0)
 
 
-def _warm_up() -> None:
-    """Draw a throwaway figure with what the real ones use (log axes, mathtext, a colour
-    bar, cell text): font, glyph and mathtext caches filled once here, not in every copy
-    (0.1 s less for a sweep's three figures, measured), while the driver still loads."""
+def _warm_up(kind: str) -> None:
+    """Draw a throwaway figure with what the real ones use (log axes, mathtext; a sweep's
+    also a colour bar and cell text): font, glyph and mathtext caches filled once here, not
+    in every copy (0.1 s less for a sweep's three figures, measured), while the driver
+    still loads."""
     import io
 
     import numpy as np
@@ -74,15 +75,18 @@ def _warm_up() -> None:
     from .plots import _plt
 
     plt = _plt()
-    fig, (a, b) = plt.subplots(1, 2, figsize=(6, 3))
+    fig, axes = plt.subplots(1, 2 if kind == "sweep" else 1, figsize=(6, 3), squeeze=False)
+    a = axes[0, 0]
     a.semilogy([0, 1, 2], [1.0, 1e-3, 1e-6], "o--", label="x")
     a.set_xlabel("iteration $l$")
     a.set_ylabel(r"max tracking error $e_l^{\max}$")
     a.set_title("t", fontsize=8)
     a.legend(fontsize=7)
-    image = b.imshow(np.array([[1e-8, 1e-5], [1e-6, 1e-7]]), norm=LogNorm(1e-8, 1e-5))
-    b.text(0, 0, "1.9e-08", fontsize=4.5)
-    fig.colorbar(image, ax=b, label="final max error $e^{\\max}$")
+    if kind == "sweep":
+        b = axes[0, 1]
+        image = b.imshow(np.array([[1e-8, 1e-5], [1e-6, 1e-7]]), norm=LogNorm(1e-8, 1e-5))
+        b.text(0, 0, "1.9e-08", fontsize=4.5)
+        fig.colorbar(image, ax=b, label="final max error $e^{\\max}$")
     fig.savefig(io.BytesIO(), format="png")
     plt.close(fig)
 
