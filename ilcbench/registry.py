@@ -20,9 +20,11 @@ T = TypeVar("T")
 
 
 def suggest(name: str, choices) -> str:
-    """Return ``" (did you mean 'x'?)"`` for the closest choice, or an empty string."""
-    close = difflib.get_close_matches(str(name), [str(c) for c in choices], n=1, cutoff=0.6)
-    return f" (did you mean '{close[0]}'?)" if close else ""
+    """Return ``" (did you mean 'x'?)"`` for the closest choice, or an empty string; case
+    does not count (``Y`` is suggested for ``y``)."""
+    folded = {str(c).lower(): str(c) for c in reversed(list(choices))}    # the first wins
+    close = difflib.get_close_matches(str(name).lower(), list(folded), n=1, cutoff=0.6)
+    return f" (did you mean '{folded[close[0]]}'?)" if close else ""
 
 
 class Registry(Generic[T]):

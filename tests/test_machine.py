@@ -185,6 +185,88 @@ def test_the_change_gate_refuses_and_the_output_gate_predicts(tmp_path):
     assert "output: the model predicts |y|" in session.ledger()["refused"]["why"]
 
 
+def _ms(text: str) -> str:
+    """A log's text with its time in milliseconds (its header saying so)."""
+    lines = text.splitlines()
+    out = [lines[0].replace("time", "time [ms]", 1)]
+    for line in lines[1:]:
+        t, rest = line.split(",", 1)
+        out.append(f"{float(t) * 1e3!r},{rest}")
+    return "\n".join(out) + "\n"
+
+
+def _units_row(text: str) -> str:
+    """The header's units moved to a row of their own under it (a DAQ's export)."""
+    lines = text.splitlines()
+    names = [c.split(" [")[0] for c in lines[0].split(",")]
+    units = ["s"] + [c.split(" [")[1].rstrip("]") if " [" in c else ""
+                     for c in lines[0].split(",")[1:]]
+    return "\n".join([",".join(names), ",".join(units), *lines[1:]]) + "\n"
+
+
+LAB_WRITTEN = {
+    "semicolons and decimal commas": lambda text: text.replace(",", ";").replace(".", ","),
+    "tabs": lambda text: text.replace(",", "\t"),
+    "comment lines above the header": lambda text: "# DAQ export\n#   rate 1 kHz\n" + text,
+    "a byte-order mark and CRLF": lambda text: "\ufeff" + text.replace("\n", "\r\n"),
+    "a row of units": _units_row,
+    "time in ms": _ms,
+}
+
+
+@pytest.mark.parametrize("name", list(LAB_WRITTEN))
+def test_a_log_as_labs_write_it_reads_as_the_plain_one(tmp_path, name):
+    """Spreadsheets and DAQs write CSV their own ways: the same log, read the same (its
+    columns, units and time in seconds), and recorded the same."""
+    from ilcbench.machine.ingest import read_log
+
+    session = rehearse(SPEC, out=tmp_path / "s", trials=2)
+    plain = _log(session, tmp_path)
+    other = tmp_path / "lab.csv"
+    other.write_bytes(LAB_WRITTEN[name](plain.read_text()).encode("utf-8"))
+    a, b = read_log(plain), read_log(other)
+    assert list(a.columns) == list(b.columns) and a.time == b.time
+    assert {k: v for k, v in b.units.items() if k != b.time} == a.units
+    for column in a.columns:
+        assert np.allclose(a.columns[column], b.columns[column], rtol=1e-12, atol=0)
+    copy = rehearse(SPEC, out=tmp_path / "copy", trials=2)
+    got, want = copy.record(other)["metrics"], session.record(plain)["metrics"]
+    assert got["max_error"] == pytest.approx(want["max_error"], rel=1e-9)
+
+
+@pytest.mark.parametrize("change, words", [
+    (lambda text: text.replace("time,", "time [h],", 1), "time column 'time' is in h"),
+    (lambda text: _ms(text).replace("time [ms]", "time", 1),
+     "times more coarsely than the 100 Hz grid: it cannot carry the trial (is its time in "
+     "ms"),
+    (lambda text: text.replace("y [mm]", "Y [mm]", 1), "no column 'y' (did you mean 'Y'?)"),
+    (lambda text: "\n".join(line if k != 41 else line.rsplit(",", 1)[0] + ","
+                            for k, line in enumerate(text.splitlines())),
+     "column 'y' is not finite at row 41 (empty or NaN)"),
+])
+def test_a_log_whose_time_or_columns_cannot_be_trusted_is_refused(tmp_path, change, words):
+    """A time in ms that its header does not name reads as a log a thousand times slower:
+    refused, not learned from (an unknown time unit too); a column differing in case is
+    suggested; an empty field names its row."""
+    session = rehearse(SPEC, out=tmp_path / "s", trials=2)
+    bad = _log(session, tmp_path)
+    bad.write_text(change(bad.read_text()))
+    with pytest.raises(LogError) as info:
+        session.record(bad)
+    assert words in str(info.value), str(info.value)
+
+
+def test_a_repeated_time_stamp_is_named_as_a_number(tmp_path):
+    from ilcbench.machine.ingest import read_log
+
+    session = rehearse(SPEC, out=tmp_path / "s", trials=2)
+    log = _log(session, tmp_path, back=lambda f: f.assign(time=f["time"].where(
+        f.index != 30, f["time"].shift(1))))
+    with pytest.raises(LogError, match=r"at row 31 \(\d+\.\d+ then \d+\.\d+\)"):
+        session.record(log)
+    assert read_log(log).units == {"u": "V", "y": "mm"}
+
+
 @pytest.mark.parametrize("suffix", [".parquet", ".h5"])
 def test_parquet_and_hdf5_logs(tmp_path, suffix):
     session = rehearse(SPEC, out=tmp_path / "s", trials=2)

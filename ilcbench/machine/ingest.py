@@ -4,12 +4,18 @@ A log is a table with a time column (any name: ``--time COLUMN``, else the first
 ``time``, ``time_s``, ``timestamp``) and a column per output channel (and, often, the input
 the rig applied). CSV, Parquet (pyarrow) and HDF5 (one 1-D dataset per column, at the root
 or in a group ``log``) are read; a header ``y [rad]`` gives the column ``y`` the unit
-``rad``, which must match the spec's unit. The log has its own clock: any start, any rate,
+``rad``, which must match the spec's unit, and so does a row of units under the header (a
+DAQ's export: ``time,u,y`` then ``s,V,mm``); time in ``ms``, ``us``, ``ns`` or ``min`` is
+read in seconds. A CSV as spreadsheets and DAQs write it is
+read as such: ``#`` comment lines above the header, ``;`` or tab between the fields, a
+decimal comma with them (a European locale). The log has its own clock: any start, any rate,
 jitter, more or fewer samples than the grid.
 
 **Validation** names the file and the reason: a missing or misnamed column (with the
 nearest name), a non-finite value (its row), time not strictly increasing (its row), a log
-that does not cover the trial.
+that does not cover the trial, a log sampled more than :data:`COARSEST` grid steps apart
+(a log at 1 kHz whose time is in ms and whose header does not say so reads as a 1 Hz log:
+learning from it would be learning from three samples).
 
 **Alignment** finds t0, the log's time at the trial's start (``--align``):
 
@@ -34,6 +40,7 @@ interpolation. The method is reported.
 from __future__ import annotations
 
 import hashlib
+import itertools
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,6 +51,12 @@ from ..errors import UsageError
 from ..registry import suggest
 
 TIME_NAMES = ("t", "time", "time_s", "timestamp")
+# a time column's unit (its header's or its units row's) in seconds: it is read in seconds
+TIME_UNITS = {"s": 1.0, "sec": 1.0, "ms": 1e-3, "us": 1e-6, "µs": 1e-6, "μs": 1e-6,
+              "ns": 1e-9, "min": 60.0}
+# a log sampled more coarsely than this many grid steps cannot carry the trial (most often
+# its time is in ms or µs and its header does not say so): refused
+COARSEST = 4.0
 HEADER = re.compile(r"^\s*(.*?)\s*\[(.*)\]\s*$")       # "y [rad]" -> ("y", "rad")
 FORMATS = {".csv": "csv", ".txt": "csv", ".parquet": "parquet", ".pq": "parquet",
            ".h5": "hdf5", ".hdf5": "hdf5"}
@@ -110,8 +123,9 @@ def read_log(path, time_column: str | None = None) -> Log:
     except LogError:
         raise
     except Exception as exc:  # noqa: BLE001 - any reader's complaint is the file's problem
+        reason = " ".join(str(exc).split())[:200]       # pandas' reasons span lines
         raise LogError(f"{path}: cannot be read as {fmt} ({type(exc).__name__}: "
-                       f"{str(exc)[:200]})") from None
+                       f"{reason})") from None
     columns, units = {}, {}
     for name, values in raw.items():
         match = HEADER.match(str(name))
@@ -132,6 +146,13 @@ def read_log(path, time_column: str | None = None) -> Log:
     elif time_column not in columns:
         raise LogError(f"{path}: no time column '{time_column}'"
                        f"{suggest(time_column, columns)}; columns: {', '.join(columns)}")
+    unit = units.get(time_column)
+    if unit is not None:
+        if unit not in TIME_UNITS:
+            raise LogError(f"{path}: the time column '{time_column}' is in {unit}; a log's "
+                           f"time is read in {', '.join(TIME_UNITS)}")
+        columns[time_column] = columns[time_column] * TIME_UNITS[unit]
+        units[time_column] = "s"
     return Log(path, sha256(path), columns, units, time_column)
 
 
@@ -154,8 +175,56 @@ def _read(path: Path, fmt: str) -> dict:
         return out
     import pandas as pd
 
-    frame = pd.read_csv(path) if fmt == "csv" else pd.read_parquet(path)
-    return {name: frame[name].to_numpy() for name in frame.columns}
+    frame = pd.read_csv(path, **_csv_layout(path)) if fmt == "csv" else pd.read_parquet(path)
+    return _units_row(frame)
+
+
+def _csv_layout(path: Path) -> dict:
+    """pandas' options for a CSV as labs write it, from its first lines: comment lines
+    (``#``) above the header skipped; ``;`` or a tab between fields where the header has no
+    comma, then a decimal comma where the numbers have one."""
+    with open(path, encoding="utf-8-sig", errors="replace") as f:
+        head = list(itertools.islice(f, 64))
+    skip = 0
+    while skip < len(head) and head[skip].lstrip().startswith("#"):
+        skip += 1
+    header = head[skip] if skip < len(head) else ""
+    options: dict = {"skiprows": skip} if skip else {}
+    sep = next((c for c in (";", "\t") if "," not in header and c in header), None)
+    if sep:
+        options["sep"] = sep
+        if any(re.search(r"\d,\d", line) for line in head[skip + 1:]):
+            options["decimal"] = ","
+    return options
+
+
+def _units_row(frame) -> dict:
+    """The columns of a table, a row of units under its header (the first row's fields
+    words or empty, every later row numbers) moved into the names: ``u`` over ``V`` is
+    ``u [V]``; an empty field is a column without a unit."""
+    import pandas as pd
+
+    plain = {name: frame[name].to_numpy() for name in frame.columns}
+    names = [str(n) for n in frame.columns]
+    first = list(frame.iloc[0]) if len(frame) > 1 else []
+    words = [isinstance(v, str) and not _is_number(v) for v in first]
+    if not any(words) or any(HEADER.match(n) for n in names) or \
+            not all(w or pd.isna(v) for w, v in zip(words, first, strict=True)):
+        return plain
+    try:
+        rest = [pd.to_numeric(frame[c].iloc[1:]).to_numpy() for c in frame.columns]
+    except (TypeError, ValueError):
+        return plain
+    return {(f"{n} [{u.strip()}]" if w and u.strip() else n): v
+            for n, u, w, v in zip(names, first, words, rest, strict=True)}
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def _validate(log: Log, needed: list[str], units: dict[str, str]) -> None:
@@ -174,13 +243,14 @@ def _validate(log: Log, needed: list[str], units: dict[str, str]) -> None:
         bad = ~np.isfinite(log.columns[name])
         if bad.any():
             row = int(np.argmax(bad))
-            raise LogError(f"{path}: column '{name}' is not finite at row {row + 1} (value "
-                           f"{log.columns[name][row]})")
+            value = float(log.columns[name][row])
+            raise LogError(f"{path}: column '{name}' is not finite at row {row + 1} ("
+                           + ("empty or NaN" if np.isnan(value) else f"value {value}") + ")")
     steps = np.diff(t)
     if np.any(steps <= 0):
         row = int(np.argmax(steps <= 0)) + 1
-        raise LogError(f"{path}: time is not strictly increasing at row {row + 1} ({t[row - 1]!r}"
-                       f" then {t[row]!r})")
+        raise LogError(f"{path}: time is not strictly increasing at row {row + 1} "
+                       f"({float(t[row - 1])!r} then {float(t[row])!r})")
 
 
 def _uniform(t: np.ndarray, values: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
@@ -245,6 +315,11 @@ def ingest(log: Log, t: np.ndarray, outputs: list[str], inputs: list[str],
     T = float(t[-1])
     step = float(np.median(np.diff(lt)))
     rate = 1.0 / step
+    if step > COARSEST * h:
+        raise LogError(f"{log.path}: sampled at {rate:.6g} Hz, {step / h:.3g} times more "
+                       f"coarsely than the {1 / h:.6g} Hz grid: it cannot carry the trial "
+                       f"(is its time in ms or µs? say so in its header, e.g. "
+                       f"'{log.time} [ms]')")
     Y = np.column_stack([log.columns[c] for c in outputs])
     has_u = all(c in log.columns for c in inputs)
     if has_u:
