@@ -256,6 +256,27 @@ def test_a_log_whose_time_or_columns_cannot_be_trusted_is_refused(tmp_path, chan
     assert words in str(info.value), str(info.value)
 
 
+def test_a_trial_run_with_the_last_input_again_is_refused_unless_forced(tmp_path):
+    """The rig played the previous trial's input instead of next_input.csv (a file not
+    copied): its logged input says so, and learning from it would take the wrong step. The
+    log is refused (exit 2, nothing changed); --force records it, noted."""
+    session = rehearse(SPEC, out=tmp_path / "s", trials=3)
+    machine = Machine(session.experiment, 7)
+    _, old = session.next_input()
+    session.record(machine.log(old, tmp_path / "t3.csv"))
+    before = {p.name: p.read_bytes() for p in session.path.iterdir() if p.is_file()}
+    stale = machine.log(old, tmp_path / "t4.csv")
+    r = cli("session", "record", session.path, stale)
+    assert r.returncode == 2 and "the logged input is trial 3's input" in r.stderr, r.stderr
+    assert "did not play inputs/input_004.csv" in r.stderr
+    assert {p.name: p.read_bytes() for p in session.path.iterdir() if p.is_file()} == before
+    entry = session.record(stale, force=True)
+    assert entry["trial"] == 4 and any("trial 3's input" in n for n in entry["notes"])
+    _, new = session.next_input()
+    played = session.record(machine.log(new, tmp_path / "t5.csv"))    # the right one: no word
+    assert not any("input" in n for n in played["notes"])
+
+
 def test_a_repeated_time_stamp_is_named_as_a_number(tmp_path):
     from ilcbench.machine.ingest import read_log
 

@@ -202,6 +202,10 @@ class Session:
                          list(exp.plant.input_names), exp.plant.units, sent=sent,
                          previous=prev_y, align=align, trigger=trigger, predicted=predicted,
                          hold=exp.law.interpolation == "hold")
+            stale = self._stale_input(ledger, got.u, sent)
+            if stale and not force:
+                raise LogError(f"{log.path}: {stale}: the rig did not play "
+                               f"{pending['input']}; play it and record that log (or --force)")
             copy = self.path / layout.LOGS / f"trial_{k:03d}-{log.sha256[:12]}" \
                 f"{log.path.suffix.lower()}"
             copy_atomic(log.path, copy)
@@ -211,7 +215,7 @@ class Session:
                      "log": str(copy.relative_to(self.path)), "log_sha256": log.sha256,
                      "source": str(log.path), "input": pending["input"],
                      "input_sha256": pending["sha256"], "basis": pending["basis"],
-                     "alignment": got.describe(), "notes": got.notes,
+                     "alignment": got.describe(), "notes": got.notes + [stale] * bool(stale),
                      "metrics": row, "gates": [], "rejected_why": ""}
             self._append_trajectory(k, sent, got.y, m)
             trials = ledger["trials"] + [entry]
@@ -316,6 +320,21 @@ class Session:
         write_input(path, self.experiment.t, u, list(self.experiment.plant.input_names))
         return {"trial": k, "input": str(path.relative_to(self.path)),
                 "sha256": sha256(path)}
+
+    def _stale_input(self, ledger, logged: np.ndarray | None, sent: np.ndarray) -> str:
+        """Why the logged input says the rig played the last trial's input again instead
+        of the one sent (clearly closer to it: half the distance or less), or ''. ILC
+        learns from the input it sent: a trial run with another teaches the wrong step."""
+        if logged is None or not ledger["trials"]:
+            return ""
+        last = ledger["trials"][-1]
+        before = self._read_input(last["input"])
+        scale = float(np.linalg.norm(sent)) or 1.0
+        to_sent, to_before = (float(np.linalg.norm(logged - u)) / scale for u in (sent, before))
+        if to_before >= 0.5 * to_sent:
+            return ""
+        return (f"the logged input is trial {last['trial']}'s input (relative distance "
+                f"{to_before:.3g}) rather than the one sent for this trial ({to_sent:.3g})")
 
     def _read_input(self, rel: str) -> np.ndarray:
         import pandas as pd
