@@ -4,6 +4,11 @@ from __future__ import annotations
 
 import fcntl
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pandas as pd
@@ -432,6 +437,57 @@ def test_a_failing_or_hanging_program_ends_the_run_failed(tmp_path):
     r = cli("run", spec, "--out", tmp_path / "t", "--no-plots")
     assert r.returncode == 1 and "did not finish within 0.5 s" in r.stderr, r.stderr
     assert ilcbench.load_result(tmp_path / "t").status == "failed"
+
+
+def _alive(pid: int) -> bool:
+    """Whether a process runs (a zombie does not), from /proc."""
+    from pathlib import Path
+
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def _hanging_spec(tmp_path, timeout):
+    spec = _command_spec(tmp_path, timeout=timeout)
+    text = spec.read_text().replace(
+        'run: ["{python}", rig.py, "{input}", "{output}", "1.0"]',
+        'run: [sh, -c, "sleep 300 & echo $! > started; sleep 300"]')
+    spec.write_text(text)
+    return spec
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="reads /proc")
+def test_a_program_that_outlives_its_timeout_ends_with_all_it_started(tmp_path):
+    """A timed-out program's group ends with it: the shell and the sleep it left running
+    in the background (a rig script's helper) are not left behind."""
+    res = api.run(_hanging_spec(tmp_path, timeout=1.0), out=tmp_path / "t", plots=False)
+    assert res.status == "failed" and "did not finish within 1 s" in res.message
+    assert not _alive(int((tmp_path / "started").read_text()))
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="reads /proc")
+@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_ctrl_c_or_sigterm_during_a_programs_trial_ends_the_program_too(tmp_path, sig, code):
+    """The program runs in a group of its own (a timeout must end all of it), so ilcbench
+    passes its Ctrl-C or SIGTERM on: the run ends interrupted at once, the program and what
+    it started with it."""
+    spec = _hanging_spec(tmp_path, timeout=600)
+    proc = subprocess.Popen([sys.executable, "-m", "ilcbench", "run", str(spec), "--out",
+                             str(tmp_path / "r"), "--no-plots", "-q"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        while not (tmp_path / "started").exists() or not (tmp_path / "started").read_text():
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.05)
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=120)   # the program's sleeps last 300 s
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == code, err
+    assert not _alive(int((tmp_path / "started").read_text()))
 
 
 SERVO_FMU = '''
