@@ -247,7 +247,10 @@ def test_a_log_as_labs_write_it_reads_as_the_plain_one(tmp_path, name):
     (lambda text: text.replace("y [mm]", "Y [mm]", 1), "no column 'y' (did you mean 'Y'?)"),
     (lambda text: "\n".join(line if k != 41 else line.rsplit(",", 1)[0] + ","
                             for k, line in enumerate(text.splitlines())),
-     "column 'y' is not finite at row 41 (empty or NaN)"),
+     "column 'y' is not finite at row 41 (missing: empty, NaN or NA)"),
+    (lambda text: "\n".join(line if k != 12 else line.rsplit(",", 1)[0] + ",overload"
+                            for k, line in enumerate(text.splitlines())),
+     "column 'y' is not numbers (row 12: 'overload')"),
 ])
 def test_a_log_whose_time_or_columns_cannot_be_trusted_is_refused(tmp_path, change, words):
     """A time in ms that its header does not name reads as a log a thousand times slower:

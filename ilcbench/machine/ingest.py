@@ -134,7 +134,9 @@ def read_log(path, time_column: str | None = None) -> Log:
         try:
             columns[key] = np.asarray(values, dtype=float)
         except (TypeError, ValueError):
-            raise LogError(f"{path}: column '{key}' is not numbers") from None
+            row = next((i for i, v in enumerate(values) if not _is_number(v)), 0)
+            raise LogError(f"{path}: column '{key}' is not numbers (row {row + 1}: "
+                           f"{str(values[row])[:40]!r})") from None
         if unit:
             units[key] = unit
     if time_column is None:
@@ -219,10 +221,10 @@ def _units_row(frame) -> dict:
             for n, u, w, v in zip(names, first, words, rest, strict=True)}
 
 
-def _is_number(text: str) -> bool:
+def _is_number(value) -> bool:
     try:
-        float(text)
-    except ValueError:
+        float(value)
+    except (TypeError, ValueError):
         return False
     return True
 
@@ -244,8 +246,8 @@ def _validate(log: Log, needed: list[str], units: dict[str, str]) -> None:
         if bad.any():
             row = int(np.argmax(bad))
             value = float(log.columns[name][row])
-            raise LogError(f"{path}: column '{name}' is not finite at row {row + 1} ("
-                           + ("empty or NaN" if np.isnan(value) else f"value {value}") + ")")
+            what = "missing: empty, NaN or NA" if np.isnan(value) else f"value {value}"
+            raise LogError(f"{path}: column '{name}' is not finite at row {row + 1} ({what})")
     steps = np.diff(t)
     if np.any(steps <= 0):
         row = int(np.argmax(steps <= 0)) + 1
