@@ -239,6 +239,25 @@ def test_a_log_as_labs_write_it_reads_as_the_plain_one(tmp_path, name):
     assert got["max_error"] == pytest.approx(want["max_error"], rel=1e-9)
 
 
+def test_iso_date_times_are_seconds_since_the_first(tmp_path):
+    """A PLC's or a database's time stamps (ISO 8601, with a zone or without): the same
+    log, its clock starting at zero, recorded the same."""
+    from ilcbench.machine.ingest import read_log
+
+    session = rehearse(SPEC, out=tmp_path / "s", trials=2)
+    plain = _log(session, tmp_path)
+    frame = pd.read_csv(plain)
+    start = pd.Timestamp("2026-12-22T05:00:00")
+    frame["time"] = [(start + pd.Timedelta(seconds=t)).isoformat() for t in frame["time"]]
+    stamped = tmp_path / "stamped.csv"
+    frame.to_csv(stamped, index=False)
+    a, b = read_log(plain), read_log(stamped)
+    assert np.abs((a.t - a.t[0]) - b.t).max() < 1e-8 and b.units["time"] == "s"
+    copy = rehearse(SPEC, out=tmp_path / "copy", trials=2)
+    got, want = copy.record(stamped)["metrics"], session.record(plain)["metrics"]
+    assert got["max_error"] == pytest.approx(want["max_error"], rel=1e-6)
+
+
 @pytest.mark.parametrize("change, words", [
     (lambda text: text.replace("time,", "time [h],", 1), "time column 'time' is in h"),
     (lambda text: _ms(text).replace("time [ms]", "time", 1),

@@ -6,7 +6,8 @@ the rig applied). CSV, Parquet (pyarrow) and HDF5 (one 1-D dataset per column, a
 or in a group ``log``) are read; a header ``y [rad]`` gives the column ``y`` the unit
 ``rad``, which must match the spec's unit, and so does a row of units under the header (a
 DAQ's export: ``time,u,y`` then ``s,V,mm``); time in ``ms``, ``us``, ``ns`` or ``min`` is
-read in seconds. A CSV as spreadsheets and DAQs write it is
+read in seconds, and ISO 8601 date-times (a PLC's or a database's time stamps) as seconds
+since the first. A CSV as spreadsheets and DAQs write it is
 read as such: ``#`` comment lines above the header, ``;`` or tab between the fields, a
 decimal comma with them (a European locale). The log has its own clock: any start, any rate,
 jitter, more or fewer samples than the grid.
@@ -126,28 +127,34 @@ def read_log(path, time_column: str | None = None) -> Log:
         reason = " ".join(str(exc).split())[:200]       # pandas' reasons span lines
         raise LogError(f"{path}: cannot be read as {fmt} ({type(exc).__name__}: "
                        f"{reason})") from None
-    columns, units = {}, {}
+    named, units = {}, {}
     for name, values in raw.items():
         match = HEADER.match(str(name))
         key, unit = (match.group(1), match.group(2).strip()) if match else (str(name).strip(),
                                                                            None)
-        try:
-            columns[key] = np.asarray(values, dtype=float)
-        except (TypeError, ValueError):
-            row = next((i for i, v in enumerate(values) if not _is_number(v)), 0)
-            raise LogError(f"{path}: column '{key}' is not numbers (row {row + 1}: "
-                           f"{str(values[row])[:40]!r})") from None
+        named[key] = values
         if unit:
             units[key] = unit
     if time_column is None:
-        lower = {k.lower(): k for k in columns}
+        lower = {k.lower(): k for k in named}
         time_column = next((lower[n] for n in TIME_NAMES if n in lower), None)
         if time_column is None:
             raise LogError(f"{path}: no time column (looked for {', '.join(TIME_NAMES)}; "
-                           f"columns: {', '.join(columns)}); name it with --time COLUMN")
-    elif time_column not in columns:
+                           f"columns: {', '.join(named)}); name it with --time COLUMN")
+    elif time_column not in named:
         raise LogError(f"{path}: no time column '{time_column}'"
-                       f"{suggest(time_column, columns)}; columns: {', '.join(columns)}")
+                       f"{suggest(time_column, named)}; columns: {', '.join(named)}")
+    columns = {}
+    for key, values in named.items():
+        try:
+            columns[key] = np.asarray(values, dtype=float)
+        except (TypeError, ValueError):
+            stamps = _date_times(values) if key == time_column else None
+            if stamps is None:
+                row = next((i for i, v in enumerate(values) if not _is_number(v)), 0)
+                raise LogError(f"{path}: column '{key}' is not numbers (row {row + 1}: "
+                               f"{str(values[row])[:40]!r})") from None
+            columns[key], units[key] = stamps, "s"
     unit = units.get(time_column)
     if unit is not None:
         if unit not in TIME_UNITS:
@@ -219,6 +226,18 @@ def _units_row(frame) -> dict:
         return plain
     return {(f"{n} [{u.strip()}]" if w and u.strip() else n): v
             for n, u, w, v in zip(names, first, words, rest, strict=True)}
+
+
+def _date_times(values) -> np.ndarray | None:
+    """ISO 8601 date-times (``2026-12-22T05:00:00.001``, a time zone or none) as seconds
+    since the first of them; None if they are not all such."""
+    import pandas as pd
+
+    try:
+        stamps = pd.to_datetime(pd.Series(values), format="ISO8601", utc=True)
+    except (TypeError, ValueError, OverflowError):
+        return None
+    return (stamps - stamps.iloc[0]).dt.total_seconds().to_numpy()
 
 
 def _is_number(value) -> bool:
