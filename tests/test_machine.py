@@ -350,6 +350,25 @@ def test_the_python_api_and_a_trigger_column(tmp_path):
         "waiting for trial 4"
 
 
+def test_rejecting_the_trial_whose_next_input_was_refused_clears_the_refusal(tmp_path):
+    """The outlier's spike makes the change gate refuse the input learned from it; rejected,
+    it takes that refusal with it: the session waits for the input learned before, and the
+    rehearsal ends with exit 0. An outlier the rehearsal does not run is a usage error,
+    before any directory is made."""
+    r = cli("session", "rehearse", SPEC, "--trials", "2", "--outlier", "1", "--out",
+            tmp_path / "s")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "refused:    change" in r.stdout and "waiting for trial 2" in r.stdout
+    status = Session(tmp_path / "s").status()
+    assert status["refused"] is None
+    for bad in ("2", "-1"):
+        r = cli("session", "rehearse", SPEC, "--trials", "2", "--outlier", bad, "--out",
+                tmp_path / f"bad{bad}")
+        assert r.returncode == 2 and f"--outlier {bad}: the rehearsal runs trials 0 to 1" \
+            in r.stderr, r.stderr
+        assert not (tmp_path / f"bad{bad}").exists()
+
+
 def test_the_commands_end_to_end(tmp_path):
     out = tmp_path / "rig"
     r = cli("session", "start", SPEC, "--out", out)

@@ -108,6 +108,14 @@ def rehearse(spec, overrides=(), out=None, trials: int | None = None, outliers=(
     from .gates import GateRefused
     from .session import Session
 
+    if outliers:                     # each must be a trial this rehearsal runs: said first
+        from ..runner import prepare
+
+        n = prepare(spec, list(overrides)).spec.iterations + 1
+        n = n if trials is None else min(trials, n)
+        wrong = [k for k in outliers if not 0 <= k < n]
+        if wrong:
+            raise UsageError(f"--outlier {wrong[0]}: the rehearsal runs trials 0 to {n - 1}")
     session = Session.start(spec, out=out, overrides=overrides, results_root=results_root,
                             argv=argv)
     machine = Machine(session.experiment, seed)

@@ -278,6 +278,8 @@ class Session:
                 raise UsageError(f"trial {trial} is already rejected ({entry['rejected_why']})")
             entry["accepted"], entry["rejected_why"] = False, str(why)
             ledger = dict(ledger, trials=trials)
+            if (ledger.get("refused") or {}).get("trial") == trial:
+                ledger["refused"] = None       # its gate's refusal went with it
             pending = ledger["pending"]
             if pending is not None and pending.get("basis") == trial:
                 basis = self._last_accepted(ledger)
