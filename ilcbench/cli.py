@@ -971,6 +971,15 @@ def session_rehearse(spec: SpecArg, overrides: OverridesArg = None,
     raise typer.Exit(1 if st["refused"] else 0)
 
 
+def _swallowed_interrupt(exc: SystemExit) -> bool:
+    """Whether typer made this exit of a Ctrl-C: one that lands while it parses the
+    arguments (importing what their types need: 0.1-0.25 s of a loaded machine's start) it
+    turns into a silent exit 130, raised from the KeyboardInterrupt; ours say so."""
+    inner = exc.__context__
+    return exc.code == 130 and inner is not None and \
+        isinstance(inner.__cause__, KeyboardInterrupt)
+
+
 def main() -> None:
     """The console entry point: SIGTERM raises like Ctrl-C does, and an interrupt at any
     moment (even while loading) exits 130 without a traceback."""
@@ -991,6 +1000,11 @@ def main() -> None:
         signals.ignore()
         sys.stderr.write("interrupted\n")
         sys.exit(130)
+    except SystemExit as exc:
+        if _swallowed_interrupt(exc):
+            signals.ignore()
+            sys.stderr.write("interrupted\n")
+        raise
     except signals.Terminated:
         signals.ignore()
         sys.stderr.write("terminated\n")

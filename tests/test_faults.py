@@ -181,6 +181,19 @@ def test_ctrl_c_during_start_up_prints_no_traceback(tmp_path, delay):
     assert "Traceback" not in err and "interrupted" in err
 
 
+def test_ctrl_c_while_the_arguments_are_parsed_says_interrupted():
+    """typer turns a Ctrl-C that lands while it parses the arguments into a silent exit 130
+    (a loaded machine's start spends 0.1-0.25 s there; found by signalling runs at every
+    delay beside two busy loops): the command still says so."""
+    code = ("import sys, typer.core\n"
+            "def parse(*args, **kw):\n    raise KeyboardInterrupt\n"
+            "typer.core.TyperGroup.make_context = parse\n"
+            "sys.argv = ['ilcbench', 'list']\n"
+            "from ilcbench.entry import main\nmain()\n")
+    proc = subprocess.run([PY, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 130 and proc.stderr == "interrupted\n", proc.stderr
+
+
 def test_kill_9_leaves_files_every_reader_opens(tmp_path):
     out = tmp_path / "r"
     proc = long_run(out)

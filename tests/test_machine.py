@@ -369,6 +369,39 @@ def test_rejecting_the_trial_whose_next_input_was_refused_clears_the_refusal(tmp
         assert not (tmp_path / f"bad{bad}").exists()
 
 
+@pytest.mark.parametrize("ledger, words", [
+    ({"planned": "x"}, "damaged ('planned' is str)"),
+    ({"trials": [1]}, "damaged (a trial's entry is incomplete)"),
+    ({"pending": {"basis": None}}, "damaged (the pending input is not named)"),
+    ({"trials": None}, "damaged ('trials' is NoneType)"),
+])
+def test_a_ledger_of_the_wrong_shape_is_named_damaged(tmp_path, ledger, words):
+    """session.json edited by hand or cut short into valid JSON of the wrong shape: every
+    command says it is damaged (exit 1), none fails inside."""
+    session = Session.start(SPEC, out=tmp_path / "s")
+    path = session.path / "session.json"
+    path.write_text(json.dumps(json.loads(path.read_text()) | ledger))
+    for args in (("status",), ("record", tmp_path / "no.csv")):
+        r = cli("session", args[0], session.path, *args[1:])
+        assert r.returncode == 1 and words in r.stderr and "internal error" not in r.stderr, \
+            r.stderr
+
+
+def test_a_missing_input_file_is_named(tmp_path):
+    session = Session.start(SPEC, out=tmp_path / "s")
+    (session.path / "inputs" / "input_000.csv").unlink()
+    r = cli("session", "record", session.path, _log_file(tmp_path))
+    assert r.returncode == 1 and "input_000.csv: missing (the input the ledger names" in \
+        r.stderr, r.stderr
+
+
+def _log_file(tmp_path):
+    path = tmp_path / "log.csv"
+    t = np.linspace(0, 2.2, 2201)
+    pd.DataFrame({"time": t, "u [V]": 0 * t, "y [mm]": 0 * t}).to_csv(path, index=False)
+    return path
+
+
 def test_the_commands_end_to_end(tmp_path):
     out = tmp_path / "rig"
     r = cli("session", "start", SPEC, "--out", out)

@@ -52,6 +52,28 @@ NOTEBOOK_COLUMNS = ("trial", "accepted", "recorded_at", "note", "max_error", "rm
                     "resampling", "gates", "rejected_why")
 
 
+# what every command reads of the ledger (session.json), checked before it is used
+LEDGER = {"planned": int, "trials": list, "pending": (dict, type(None)),
+          "refused": (dict, type(None))}
+ENTRY = ("trial", "accepted", "input", "log_sha256", "metrics")
+
+
+def _ledger_problem(ledger: dict) -> str:
+    """What is wrong with a ledger's shape, or ''."""
+    for key, kind in LEDGER.items():
+        if key not in ledger:
+            return f"no '{key}'"
+        if not isinstance(ledger[key], kind) or isinstance(ledger[key], bool):
+            return f"'{key}' is {type(ledger[key]).__name__}"
+    for entry in ledger["trials"]:
+        if not isinstance(entry, dict) or any(k not in entry for k in ENTRY):
+            return "a trial's entry is incomplete"
+    pending = ledger["pending"]
+    if pending is not None and not isinstance(pending.get("input"), str):
+        return "the pending input is not named"
+    return ""
+
+
 def _now() -> str:
     return dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
 
@@ -126,10 +148,14 @@ class Session:
         return self._exp
 
     def ledger(self) -> dict:
+        from ..errors import EnvironmentFailure
         from ..rundir.reader import read_json
 
         ledger = read_json(self.path / layout.SESSION)
         layout.check_schema(ledger.get("schema_version"), self.path / layout.SESSION)
+        problem = _ledger_problem(ledger)
+        if problem:
+            raise EnvironmentFailure(f"{self.path / layout.SESSION}: damaged ({problem})")
         return ledger
 
     def next_input(self) -> tuple[np.ndarray, np.ndarray]:
@@ -341,8 +367,17 @@ class Session:
     def _read_input(self, rel: str) -> np.ndarray:
         import pandas as pd
 
-        frame = pd.read_csv(self.path / rel)
-        return frame[list(self.experiment.plant.input_names)].to_numpy(float)
+        from ..errors import EnvironmentFailure
+
+        try:
+            frame = pd.read_csv(self.path / rel)
+            return frame[list(self.experiment.plant.input_names)].to_numpy(float)
+        except FileNotFoundError:
+            raise EnvironmentFailure(f"{self.path / rel}: missing (the input the ledger "
+                                     "names; the session directory is damaged)") from None
+        except (KeyError, ValueError) as exc:
+            raise EnvironmentFailure(f"{self.path / rel}: damaged ({type(exc).__name__}: "
+                                     f"{exc})") from None
 
     def _last_accepted(self, ledger) -> dict | None:
         return next((t for t in reversed(ledger["trials"]) if t["accepted"]), None)
