@@ -216,6 +216,7 @@ LAB_WRITTEN = {
     "a byte-order mark and CRLF": lambda text: "\ufeff" + text.replace("\n", "\r\n"),
     "a row of units": _units_row,
     "time in ms": _ms,
+    "numpy.savetxt's commented header": lambda text: "# " + text,
 }
 
 

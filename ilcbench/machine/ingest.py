@@ -190,8 +190,9 @@ def _read(path: Path, fmt: str) -> dict:
 
 def _csv_layout(path: Path) -> dict:
     """pandas' options for a CSV as labs write it, from its first lines: comment lines
-    (``#``) above the header skipped; ``;`` or a tab between fields where the header has no
-    comma, then a decimal comma where the numbers have one."""
+    (``#``) above the header skipped, or the last of them the header where numbers follow
+    (``numpy.savetxt(..., header=...)``); ``;`` or a tab between fields where the header has
+    no comma, then a decimal comma where the numbers have one."""
     with open(path, encoding="utf-8-sig", errors="replace") as f:
         head = list(itertools.islice(f, 64))
     skip = 0
@@ -199,11 +200,17 @@ def _csv_layout(path: Path) -> dict:
         skip += 1
     header = head[skip] if skip < len(head) else ""
     options: dict = {"skiprows": skip} if skip else {}
+    savetxt = bool(skip) and _is_number(re.split(r"[,;\t]", header)[0])
+    if savetxt:                    # numpy.savetxt's: the header is the last comment line
+        header = head[skip - 1].lstrip()[1:]
     sep = next((c for c in (";", "\t") if "," not in header and c in header), None)
     if sep:
         options["sep"] = sep
         if any(re.search(r"\d,\d", line) for line in head[skip + 1:]):
             options["decimal"] = ","
+    if savetxt:
+        names = [n.strip() for n in header.strip().split(sep or ",")]
+        options |= {"header": None, "names": names}
     return options
 
 
