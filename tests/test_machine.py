@@ -325,6 +325,29 @@ def test_parquet_and_hdf5_logs(tmp_path, suffix):
     assert entry["log"].endswith(suffix) and entry["alignment"]["delay"] > 0
 
 
+def test_an_hdf5_log_of_column_vectors(tmp_path):
+    """MATLAB and h5py users write (n, 1) columns or (1, n) rows: each is a column of the
+    log; other arrays (an image) are not columns."""
+    import h5py
+
+    from ilcbench.machine.ingest import read_log
+
+    session = rehearse(SPEC, out=tmp_path / "s", trials=2)
+    plain = _log(session, tmp_path)
+    frame = pd.read_csv(plain)
+    path = tmp_path / "vectors.h5"
+    with h5py.File(path, "w") as f:
+        f["time"] = frame["time"].to_numpy()[:, None]
+        f["u"] = frame["u [V]"].to_numpy()[None, :]
+        f["y"] = frame["y [mm]"].to_numpy()[:, None]
+        f["y"].attrs["units"] = "mm"
+        f["camera"] = np.zeros((3, 4))
+    log = read_log(path)
+    assert sorted(log.columns) == ["time", "u", "y"] and log.units == {"y": "mm"}
+    np.testing.assert_array_equal(log.columns["y"], frame["y [mm]"].to_numpy())
+    assert session.record(path)["trial"] == 2
+
+
 def test_the_python_api_and_a_trigger_column(tmp_path):
     """Lab code drives the rig from Python: the log is arrays, the trial starts at a
     trigger edge on a clock of its own."""

@@ -2,7 +2,8 @@
 
 A log is a table with a time column (any name: ``--time COLUMN``, else the first of ``t``,
 ``time``, ``time_s``, ``timestamp``) and a column per output channel (and, often, the input
-the rig applied). CSV, Parquet (pyarrow) and HDF5 (one 1-D dataset per column, at the root
+the rig applied). CSV, Parquet (pyarrow) and HDF5 (one 1-D dataset, or a (n, 1) or (1, n)
+one, per column, at the root
 or in a group ``log``) are read; a header ``y [rad]`` gives the column ``y`` the unit
 ``rad``, which must match the spec's unit, and so does a row of units under the header (a
 DAQ's export: ``time,u,y`` then ``s,V,mm``); time in ``ms``, ``us``, ``ns`` or ``min`` is
@@ -171,8 +172,10 @@ def _read(path: Path, fmt: str) -> dict:
 
         with h5py.File(path, "r") as f:
             group = f["log"] if "log" in f and isinstance(f["log"], h5py.Group) else f
-            out = {name: ds[()] for name, ds in group.items()
-                   if isinstance(ds, h5py.Dataset) and ds.ndim == 1}
+            # one 1-D dataset per column; a column vector (n, 1) or a row (1, n) is one too
+            out = {name: np.ravel(ds[()]) for name, ds in group.items()
+                   if isinstance(ds, h5py.Dataset) and ds.ndim in (1, 2)
+                   and (ds.ndim == 1 or 1 in ds.shape and ds.size > 1)}
             for name, ds in group.items():
                 unit = ds.attrs.get("units") if isinstance(ds, h5py.Dataset) else None
                 if unit is not None and name in out:
