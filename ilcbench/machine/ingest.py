@@ -3,15 +3,14 @@
 A log is a table with a time column (any name: ``--time COLUMN``, else the first of ``t``,
 ``time``, ``time_s``, ``timestamp``) and a column per output channel (and, often, the input
 the rig applied). CSV, Parquet (pyarrow) and HDF5 (one 1-D dataset, or a (n, 1) or (1, n)
-one, per column, at the root
-or in a group ``log``) are read; a header ``y [rad]`` gives the column ``y`` the unit
-``rad``, which must match the spec's unit, and so does a row of units under the header (a
-DAQ's export: ``time,u,y`` then ``s,V,mm``); time in ``ms``, ``us``, ``ns`` or ``min`` is
-read in seconds, and ISO 8601 date-times (a PLC's or a database's time stamps) as seconds
-since the first. A CSV as spreadsheets and DAQs write it is
-read as such: ``#`` comment lines above the header, ``;`` or tab between the fields, a
-decimal comma with them (a European locale). The log has its own clock: any start, any rate,
-jitter, more or fewer samples than the grid.
+one, per column, at the root or in a group ``log``) are read; a header ``y [rad]`` gives
+the column ``y`` the unit ``rad``, which must match the spec's unit, and so does a row of
+units under the header (a DAQ's export: ``time,u,y`` then ``s,V,mm``); time in ``ms``,
+``us``, ``ns`` or ``min`` is read in seconds, and ISO 8601 date-times (a PLC's or a
+database's time stamps) as seconds since the first. A CSV as spreadsheets and DAQs write it
+is read as such: ``#`` comment lines above the header, ``;`` or tab between the fields, a
+decimal comma with them (a European locale). The log has its own clock: any start, any
+rate, jitter, more or fewer samples than the grid.
 
 **Validation** names the file and the reason: a missing or misnamed column (with the
 nearest name), a non-finite value (its row), time not strictly increasing (its row), a log
