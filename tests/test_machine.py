@@ -5,6 +5,7 @@ from __future__ import annotations
 import fcntl
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -24,6 +25,22 @@ from ilcbench.machine.ingest import LogError
 from ilcbench.machine.rehearse import Machine, rehearse
 
 SPEC = config("machine_rehearsal")
+
+
+@pytest.fixture(scope="module")
+def _rehearsed(tmp_path_factory):
+    """A session of SPEC rehearsed for two trials, made once per module."""
+    return rehearse(SPEC, out=tmp_path_factory.mktemp("rehearsed") / "s", trials=2).path
+
+
+@pytest.fixture
+def two_trials(_rehearsed, tmp_path):
+    """``two_trials(name)``: a copy of that session of one's own, in tmp_path/name (each
+    test its own session, without rehearsing one each time)."""
+    def copy(name: str = "s") -> Session:
+        shutil.copytree(_rehearsed, tmp_path / name)
+        return Session(tmp_path / name)
+    return copy
 ACTUAL = ("plant={kind: transfer_function, num: [27.5], den: [1, 7, 25], model_num: [25.0], "
           "model_den: [1, 7, 25], h: 0.01}")
 
@@ -85,8 +102,8 @@ def _log(session, tmp_path, name="trial.csv", seed=0, **change):
     ({"units": lambda f: f.rename(columns={"y [mm]": "y [m]"})}, "is in m, the spec says mm"),
     ({"notime": lambda f: f.rename(columns={"time": "clock"})}, "no time column"),
 ])
-def test_a_bad_log_is_a_clear_error_and_changes_nothing(tmp_path, change, words):
-    session = rehearse(SPEC, out=tmp_path / "s", trials=2)
+def test_a_bad_log_is_a_clear_error_and_changes_nothing(two_trials, tmp_path, change, words):
+    session = two_trials()
     before = {p.name: p.read_bytes() for p in session.path.iterdir() if p.is_file()}
     bad = _log(session, tmp_path, **change)
     with pytest.raises(LogError) as info:
@@ -115,8 +132,9 @@ def test_the_same_log_twice_and_two_records_at_once_are_refused(tmp_path):
 
 
 @pytest.mark.parametrize("where", ["after the log is copied", "before the commit"])
-def test_a_record_killed_midway_leaves_the_session_as_before(tmp_path, monkeypatch, where):
-    session = rehearse(SPEC, out=tmp_path / "s", trials=2)
+def test_a_record_killed_midway_leaves_the_session_as_before(two_trials, tmp_path, monkeypatch,
+                                                              where):
+    session = two_trials()
     files = ("session.json", "metrics.csv", "notebook.csv", "next_input.csv", "summary.json")
     before = {name: (session.path / name).read_bytes() for name in files}
     log = _log(session, tmp_path)
@@ -221,12 +239,12 @@ LAB_WRITTEN = {
 
 
 @pytest.mark.parametrize("name", list(LAB_WRITTEN))
-def test_a_log_as_labs_write_it_reads_as_the_plain_one(tmp_path, name):
+def test_a_log_as_labs_write_it_reads_as_the_plain_one(two_trials, tmp_path, name):
     """Spreadsheets and DAQs write CSV their own ways: the same log, read the same (its
     columns, units and time in seconds), and recorded the same."""
     from ilcbench.machine.ingest import read_log
 
-    session = rehearse(SPEC, out=tmp_path / "s", trials=2)
+    session = two_trials()
     plain = _log(session, tmp_path)
     other = tmp_path / "lab.csv"
     other.write_bytes(LAB_WRITTEN[name](plain.read_text()).encode("utf-8"))
@@ -235,17 +253,17 @@ def test_a_log_as_labs_write_it_reads_as_the_plain_one(tmp_path, name):
     assert {k: v for k, v in b.units.items() if k != b.time} == a.units
     for column in a.columns:
         assert np.allclose(a.columns[column], b.columns[column], rtol=1e-12, atol=0)
-    copy = rehearse(SPEC, out=tmp_path / "copy", trials=2)
+    copy = two_trials("copy")
     got, want = copy.record(other)["metrics"], session.record(plain)["metrics"]
     assert got["max_error"] == pytest.approx(want["max_error"], rel=1e-9)
 
 
-def test_iso_date_times_are_seconds_since_the_first(tmp_path):
+def test_iso_date_times_are_seconds_since_the_first(two_trials, tmp_path):
     """A PLC's or a database's time stamps (ISO 8601, with a zone or without): the same
     log, its clock starting at zero, recorded the same."""
     from ilcbench.machine.ingest import read_log
 
-    session = rehearse(SPEC, out=tmp_path / "s", trials=2)
+    session = two_trials()
     plain = _log(session, tmp_path)
     frame = pd.read_csv(plain)
     start = pd.Timestamp("2026-12-22T05:00:00")
@@ -254,7 +272,7 @@ def test_iso_date_times_are_seconds_since_the_first(tmp_path):
     frame.to_csv(stamped, index=False)
     a, b = read_log(plain), read_log(stamped)
     assert np.abs((a.t - a.t[0]) - b.t).max() < 1e-8 and b.units["time"] == "s"
-    copy = rehearse(SPEC, out=tmp_path / "copy", trials=2)
+    copy = two_trials("copy")
     got, want = copy.record(stamped)["metrics"], session.record(plain)["metrics"]
     assert got["max_error"] == pytest.approx(want["max_error"], rel=1e-6)
 
@@ -272,11 +290,12 @@ def test_iso_date_times_are_seconds_since_the_first(tmp_path):
                             for k, line in enumerate(text.splitlines())),
      "column 'y' is not numbers (row 12: 'overload')"),
 ])
-def test_a_log_whose_time_or_columns_cannot_be_trusted_is_refused(tmp_path, change, words):
+def test_a_log_whose_time_or_columns_cannot_be_trusted_is_refused(two_trials, tmp_path, change,
+                                                                  words):
     """A time in ms that its header does not name reads as a log a thousand times slower:
     refused, not learned from (an unknown time unit too); a column differing in case is
     suggested; an empty field names its row."""
-    session = rehearse(SPEC, out=tmp_path / "s", trials=2)
+    session = two_trials()
     bad = _log(session, tmp_path)
     bad.write_text(change(bad.read_text()))
     with pytest.raises(LogError) as info:
@@ -305,10 +324,10 @@ def test_a_trial_run_with_the_last_input_again_is_refused_unless_forced(tmp_path
     assert not any("input" in n for n in played["notes"])
 
 
-def test_a_repeated_time_stamp_is_named_as_a_number(tmp_path):
+def test_a_repeated_time_stamp_is_named_as_a_number(two_trials, tmp_path):
     from ilcbench.machine.ingest import read_log
 
-    session = rehearse(SPEC, out=tmp_path / "s", trials=2)
+    session = two_trials()
     log = _log(session, tmp_path, back=lambda f: f.assign(time=f["time"].where(
         f.index != 30, f["time"].shift(1))))
     with pytest.raises(LogError, match=r"at row 31 \(\d+\.\d+ then \d+\.\d+\)"):
@@ -317,22 +336,22 @@ def test_a_repeated_time_stamp_is_named_as_a_number(tmp_path):
 
 
 @pytest.mark.parametrize("suffix", [".parquet", ".h5"])
-def test_parquet_and_hdf5_logs(tmp_path, suffix):
-    session = rehearse(SPEC, out=tmp_path / "s", trials=2)
+def test_parquet_and_hdf5_logs(two_trials, tmp_path, suffix):
+    session = two_trials()
     _, u = session.next_input()
     log = Machine(session.experiment).log(u, tmp_path / f"trial{suffix}")
     entry = session.record(log)
     assert entry["log"].endswith(suffix) and entry["alignment"]["delay"] > 0
 
 
-def test_an_hdf5_log_of_column_vectors(tmp_path):
+def test_an_hdf5_log_of_column_vectors(two_trials, tmp_path):
     """MATLAB and h5py users write (n, 1) columns or (1, n) rows: each is a column of the
     log; other arrays (an image) are not columns."""
     import h5py
 
     from ilcbench.machine.ingest import read_log
 
-    session = rehearse(SPEC, out=tmp_path / "s", trials=2)
+    session = two_trials()
     plain = _log(session, tmp_path)
     frame = pd.read_csv(plain)
     path = tmp_path / "vectors.h5"
