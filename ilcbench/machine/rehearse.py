@@ -105,25 +105,22 @@ def rehearse(spec, overrides=(), out=None, trials: int | None = None, outliers=(
     next input is run on the machine, logged to ``out/rehearsal/`` and recorded; the trials
     in ``outliers`` get a spike of ``spike`` in their outputs and are rejected as outliers.
     Returns the :class:`~ilcbench.machine.session.Session`."""
+    from ..runner import prepare
     from .gates import GateRefused
     from .session import Session
 
-    if outliers:                     # each must be a trial this rehearsal runs: said first
-        from ..runner import prepare
-
-        n = prepare(spec, list(overrides)).spec.iterations + 1
-        n = n if trials is None else min(trials, n)
-        wrong = [k for k in outliers if not 0 <= k < n]
-        if wrong:
-            raise UsageError(f"--outlier {wrong[0]}: the rehearsal runs trials 0 to {n - 1}")
+    exp = prepare(spec, list(overrides))       # once: the outliers are checked against it
+    n = exp.spec.iterations + 1 if trials is None else min(trials, exp.spec.iterations + 1)
+    wrong = [k for k in outliers if not 0 <= k < n]
+    if wrong:                        # said before any directory is made
+        raise UsageError(f"--outlier {wrong[0]}: the rehearsal runs trials 0 to {n - 1}")
     session = Session.start(spec, out=out, overrides=overrides, results_root=results_root,
-                            argv=argv)
+                            argv=argv, experiment=exp)
     machine = Machine(session.experiment, seed)
     suffix = {"csv": ".csv", "parquet": ".parquet", "hdf5": ".h5"}[machine.settings.format]
     folder = session.path / "rehearsal"
     folder.mkdir(exist_ok=True)
-    planned = session.ledger()["planned"]
-    for k in range(planned if trials is None else min(trials, planned)):
+    for k in range(n):
         _, u = session.next_input()
         log = machine.log(u, folder / f"machine_log_{k:03d}{suffix}",
                           spike=spike if k in outliers else 0.0)

@@ -91,13 +91,14 @@ class Session:
     # --- starting ---------------------------------------------------------------------------
     @classmethod
     def start(cls, spec, out: str | Path | None = None, overrides=(),
-              results_root: str | Path = "results", argv=None) -> Session:
+              results_root: str | Path = "results", argv=None, experiment=None) -> Session:
         """A new session of ``spec`` in ``out`` (must not exist or be empty; default
-        ``results_root/<name>/session-<UTC time>``): the first input is written."""
+        ``results_root/<name>/session-<UTC time>``): the first input is written.
+        ``experiment``: ``spec`` already prepared (as :func:`ilcbench.runner.prepare` does)."""
         from ..rundir.writer import TrialWriter, campaign_directory, write_atomic, write_json
         from ..runner import _spec_header, prepare, run_metadata
 
-        exp = prepare(spec, list(overrides))
+        exp = experiment if experiment is not None else prepare(spec, list(overrides))
         _check_law(exp)
         from .gates import check
 
