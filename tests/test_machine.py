@@ -585,11 +585,12 @@ def test_a_program_that_outlives_its_timeout_ends_with_all_it_started(tmp_path):
 
 
 @pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="reads /proc")
-@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143),
+                                       (signal.SIGHUP, 143)])
 def test_ctrl_c_or_sigterm_during_a_programs_trial_ends_the_program_too(tmp_path, sig, code):
     """The program runs in a group of its own (a timeout must end all of it), so ilcbench
-    passes its Ctrl-C or SIGTERM on: the run ends interrupted at once, the program and what
-    it started with it."""
+    passes its Ctrl-C or SIGTERM on (a closed terminal's SIGHUP as SIGTERM): the run ends
+    at once, the program and what it started with it."""
     spec = _hanging_spec(tmp_path, timeout=600)
     proc = subprocess.Popen([sys.executable, "-m", "ilcbench", "run", str(spec), "--out",
                              str(tmp_path / "r"), "--no-plots", "-q"],
