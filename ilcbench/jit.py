@@ -11,10 +11,12 @@ hash of the sources that are compiled (the modules that import this one, and thi
 that editing ``cli.py`` recompiles nothing: ``~/.cache/ilcbench/numba-<hash>``, or
 ``$ILCBENCH_CACHE/numba-<hash>``. Plugin plants run an uncached copy of the kernel.
 
-The one piece of global state this module sets, on import: ``numba.config.CACHE_DIR``, unless
+The global state this module sets, on import: ``numba.config.CACHE_DIR``, unless
 ``NUMBA_CACHE_DIR`` is set in the environment (then numba's own setting wins); it then keeps
 the caches of the :data:`KEEP_CACHES` most recently used other versions beside it and removes
-older ones (:func:`prune_caches`). It changes no environment variable.
+older ones (:func:`prune_caches`). And numba's cache load initialises its runtime alone,
+leaving its registries to the first compilation (:func:`lazy_registries`: a third of a
+second of every run's start). It changes no environment variable.
 
 The trial kernel is a template specialised per (plant, feedback) pair by :func:`specialise`,
 which binds their functions as globals: passing them as arguments would make numba's cache
@@ -115,6 +117,34 @@ def blas_alone() -> None:
             return
 
 
+def lazy_registries() -> None:
+    """Load cached machine code without numba's registries of implementations.
+
+    Before a cache load numba refreshes its typing and target contexts: it imports every
+    implementation it has (arrays, linalg, random, typed containers: 0.3 s of a 0.5 s first
+    call, measured) although machine code read back from the cache needs none of them,
+    only the runtime (NRT). Compiling refreshes them anyway (``CompilerBase`` does, and a
+    lowering that misses), so the cache load here initialises the runtime alone and a
+    later compilation finds everything as before. A numba without these internals is left
+    alone.
+    """
+    from numba.core import caching
+    from numba.core.runtime import nrt
+
+    cache = caching.Cache
+    if getattr(cache.load_overload, "lazy", False) or not all(
+            hasattr(cache, a) for a in ("_load_overload", "_guard_against_spurious_io_errors")):
+        return
+
+    def load_overload(self, sig, target_context):
+        nrt.rtsys.initialize(target_context)
+        with self._guard_against_spurious_io_errors():
+            return self._load_overload(sig, target_context)
+
+    load_overload.lazy = True
+    cache.load_overload = load_overload
+
+
 blas_alone()
 
 import types  # noqa: E402
@@ -123,6 +153,8 @@ import numba  # noqa: E402
 import numba.extending  # noqa: E402
 import numpy as np  # noqa: E402
 from numba import njit  # noqa: E402
+
+lazy_registries()
 
 if "NUMBA_CACHE_DIR" not in os.environ:
     numba.config.CACHE_DIR = cache_dir()

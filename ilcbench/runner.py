@@ -174,11 +174,15 @@ def _spec_header(spec, overrides) -> str:
 
 @functools.cache
 def _versions() -> dict:
+    """The versions of what a run may use: an imported module's own ``__version__``, the
+    installed distribution's for the others (reading its metadata costs 4 ms a package)."""
     versions = {"python": platform.python_version()}
     for pkg in ("numpy", "scipy", "numba", "llvmlite", "h5py", "pydantic", "pandas",
                 "matplotlib", "pyyaml", "typer"):
+        version = getattr(sys.modules.get("yaml" if pkg == "pyyaml" else pkg), "__version__",
+                          None)
         try:
-            versions[pkg] = metadata.version(pkg)
+            versions[pkg] = version if isinstance(version, str) else metadata.version(pkg)
         except metadata.PackageNotFoundError:
             pass
     return versions

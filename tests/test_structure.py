@@ -4,6 +4,7 @@ only, no global state changed on import, ``--help`` instant."""
 from __future__ import annotations
 
 import ast
+import math
 import os
 import subprocess
 import sys
@@ -121,6 +122,37 @@ def test_numba_finds_its_blas_without_importing_scipy_linalg():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          env=env, cwd=ROOT)
     assert out.stdout.split("\n")[:2] == ["False 2.0 0.5", "0.5 True"], out.stderr
+
+
+def test_a_cached_kernel_loads_without_numba_registries_and_compiling_still_works():
+    """ilcbench.jit.lazy_registries: loading cached machine code (here ``error_stats``,
+    cached by the first process) imports none of numba's implementation registries and
+    gives the same numbers; a compilation afterwards in the same process (arrays, linalg,
+    a typed dict: each needs the registries) finds them all."""
+    code = ("import sys\nimport numpy as np\nfrom ilcbench.simulation.engine import "
+            "error_stats\nout = np.empty(4)\n"
+            "error_stats(np.array([[3.0], [-4.0]]), np.zeros(1, dtype=np.int64), out)\n"
+            "print(out.tolist(), sorted(m for m in ('numba.np.linalg', 'numba.np.npyimpl', "
+            "'numba.typed.typeddict', 'numba.np.random.generator_methods') "
+            "if m in sys.modules))\n"
+            "from numba import njit, typed\n"
+            "@njit\ndef f(a):\n    d = typed.Dict()\n    d[1] = np.linalg.solve(a, np.ones(2))"
+            "[0]\n    return d[1] + np.sum(np.cos(a))\n"
+            "print(f(2 * np.eye(2)), bool(error_stats.stats.cache_hits))")
+    for _ in range(2):      # the first may compile into the cache; the second loads it
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                             cwd=ROOT)
+    lines = out.stdout.split("\n")
+    assert lines[0] == "[4.0, 3.5355339059327378, 4.0, 3.5355339059327378] []", out.stderr
+    value, hit = lines[1].split()
+    assert abs(float(value) - (2.5 + 2 * math.cos(2.0))) < 1e-12 and hit == "True", out.stderr
+    from numba.core import caching
+
+    import ilcbench.jit
+
+    assert caching.Cache.load_overload.lazy       # applied once, on import
+    ilcbench.jit.lazy_registries()
+    assert caching.Cache.load_overload.lazy
 
 
 def test_the_registries_name_what_their_modules_register():
