@@ -274,12 +274,18 @@ def specialise(template, cache: bool = True, **functions):
     A compiled function that receives jitted functions as arguments cannot be cached across
     processes (the cache key holds their addresses). Binding them as globals of a copy of the
     template, under a name unique to the combination, gives a cache entry of its own per
-    combination that a new process finds again.
+    combination that a new process finds again. An ``int`` bound so is a compile-time
+    constant (numba freezes globals): a loop over it has a trip count the compiler knows.
     """
-    key = (template, cache) + tuple(sorted((k, id(v)) for k, v in functions.items()))
+    def label(name, value):
+        if isinstance(value, int):
+            return f"{name}={value}"
+        return f"{name}={value.py_func.__module__}.{value.py_func.__qualname__}"
+
+    key = (template, cache) + tuple(sorted(
+        (k, v if isinstance(v, int) else id(v)) for k, v in functions.items()))
     if key not in _SPECIALISED:
-        labels = sorted(f"{k}={v.py_func.__module__}.{v.py_func.__qualname__}"
-                        for k, v in functions.items())
+        labels = sorted(label(k, v) for k, v in functions.items())
         digest = hashlib.sha256("|".join(labels).encode()).hexdigest()[:12]
         name = f"{template.__name__}__{digest}"
         env = dict(template.__globals__)

@@ -84,6 +84,37 @@ def test_rk4_matches_solve_ivp_scara_computed_torque():
     np.testing.assert_allclose(data.x, sol.y.T, rtol=0, atol=1e-7)
 
 
+@pytest.mark.parametrize("plant_kind, fb_kind, fb_opts, ref_kind", [
+    ("scara", "computed_torque", {"kp": 1.0, "kv": 8.0}, "delchev"),
+    ("single_link", "pd", {"kp": 3.0, "kv": 1.0}, "wang_single_link")])
+def test_the_kernel_with_its_sizes_fixed_is_the_general_one_bit_for_bit(plant_kind, fb_kind,
+                                                                        fb_opts, ref_kind):
+    """A plant whose state has a tuple view gets a kernel with its sizes bound as constants
+    (``NX``, ``NU``: its loops unrolled); the general kernel, sizes read from the arrays,
+    gives the same bits."""
+    from ilcbench.jit import call, specialise
+    from ilcbench.simulation import engine as eng_mod
+
+    plant, ref, eng, grid = _engine(plant_kind, {}, fb_kind, fb_opts, ref_kind, 1.0, 1e-2, 2,
+                                    "linear")
+    t = np.arange(grid.n + 1) * grid.dt
+    u = np.stack([0.05 * np.sin(t * (j + 1)) for j in range(plant.nu)], 1)
+    fixed = eng.run(u, np.full(plant.nx, 0.01), np.zeros((grid.n, plant.nx)))
+    assert "NX" in eng.kernel.py_func.__globals__ and \
+        eng.kernel.py_func.__globals__["NX"] == plant.nx
+    general = specialise(eng_mod.simulate, rhs=plant.rhs, fb=eng.feedback.kernel,
+                         ff=feedforward, inertia=plant.inertia, bias=plant.bias,
+                         state=eng_mod.STATE_VIEWS[plant.nx])
+    assert general.py_func.__globals__["NX"] == 0
+    n1 = grid.n + 1
+    out = [np.empty((n1, w)) for w in (plant.nx, plant.nx, plant.nu, plant.nu)]
+    call(general, eng.method, True, np.full(plant.nx, 0.01), eng.h, eng.substeps, u, eng.sat,
+         eng.ref, np.zeros((grid.n, plant.nx)), plant.p_true, plant.p_model, eng.gains,
+         eng.gear, *out)
+    for mine, theirs in zip((fixed.x, fixed.xdot, fixed.u, fixed.u_fb), out, strict=True):
+        assert np.array_equal(mine, theirs)
+
+
 def test_rk4_is_fourth_order():
     """Halving the step divides the error by ~16."""
     errs = []
