@@ -8,9 +8,11 @@ from pathlib import Path
 
 from ..rundir import layout
 
+# axes.titley fixed: matplotlib otherwise lays out every tick label to find what a title
+# must clear above the axes (none of these figures has anything there): 10 % of a figure
 STYLE = {"figure.dpi": 110, "savefig.dpi": 150, "axes.grid": True, "grid.alpha": 0.3,
          "axes.spines.top": False, "axes.spines.right": False, "font.size": 9,
-         "legend.frameon": False}
+         "legend.frameon": False, "axes.titley": 1.0}
 # margins of the single-axis (5.5 x 3.6 in) and per-channel run figures
 SINGLE = {"left": 0.14, "right": 0.97, "bottom": 0.14, "top": 0.91}
 PANELS = {"left": 0.15, "right": 0.97, "bottom": 0.09, "top": 0.93, "hspace": 0.12}
@@ -426,27 +428,40 @@ def _label(row, keys) -> str:
 
 
 def sweep_curves(sweep, keys, path: Path, title: str = "") -> Path:
+    import numpy as np
+
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 3.8))
     results = sweep.results
     n = max(1, len(results) - 1)
+    few = len(results) <= LEGEND_LIMIT
+    curves, colors, styles = [], [], []
     for i, row in results.iterrows():
         m = sweep.metrics.get(row["run"])
         if m is None:
             continue
         style = "-" if row.get("monotone") in (True, "True") else "--"
-        ax.semilogy(m["iteration"], m["max_error"], style, lw=1.2, color=family_color(i, n + 1),
-                    label=_label(row, keys),
-                    **({"marker": "o", "ms": 2.5} if len(results) <= LEGEND_LIMIT else {}))
+        if few:
+            ax.semilogy(m["iteration"], m["max_error"], style, lw=1.2, marker="o", ms=2.5,
+                        color=family_color(i, n + 1), label=_label(row, keys))
+        else:
+            curves.append(np.column_stack([m["iteration"], m["max_error"]]))
+            colors.append(family_color(i, n + 1))
+            styles.append(style)
+    if not few:     # one collection draws many curves in a fraction of their lines' time
+        from matplotlib.collections import LineCollection
+
+        ax.set_yscale("log")
+        ax.add_collection(LineCollection(curves, colors=colors, linestyles=styles, lw=1.2))
+        ax.autoscale_view()
     ax.set_xlabel("iteration $l$")
     ax.set_ylabel(r"max tracking error $e_l^{\max}$")
     ax.set_title(f"{title} (dashed: not monotone)", fontsize=8)
-    if len(results) <= LEGEND_LIMIT:
+    if few:
         ax.legend(fontsize=7, ncol=2 if len(results) > 6 else 1)
         return _save(fig, path)
     # many curves: a legend would cover the axes (and take most of the drawing time)
     import matplotlib
-    import numpy as np
     from matplotlib.cm import ScalarMappable
     from matplotlib.colors import ListedColormap, Normalize
 
