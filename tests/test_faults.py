@@ -402,6 +402,7 @@ BOMB = "\n".join(["a0: &a0 [x, x, x, x, x, x, x, x, x]"]
 ])
 def test_bombs_are_refused_in_well_under_a_second_of_cpu(tmp_path, what, text, words):
     path = write_spec(tmp_path, text)
+    api.validate(config("wang_discrete"))    # the imports a first validation does, not timed
     t0 = time.process_time()     # CPU time: a budget that a busy machine does not change
     with pytest.raises(SpecError) as info:
         api.validate(path)
@@ -409,8 +410,22 @@ def test_bombs_are_refused_in_well_under_a_second_of_cpu(tmp_path, what, text, w
     assert words in str(info.value), str(info.value)
 
 
+def test_an_alias_counts_its_whole_tree_where_it_is_used(tmp_path):
+    # aliases are counted from what was walked at the anchor, not walked again: the tree's
+    # height still counts at each place it is used, and so do its nodes
+    deep = "".join(" " * i + f"k{i}:\n" for i in range(30)) + " " * 30 + "1\n"
+    text = "a: &a\n" + "".join("  " + line + "\n" for line in deep.splitlines())
+    nested = "b:\n" + "".join(" " * i + f"c{i}:\n" for i in range(1, 30)) + " " * 30 + "*a\n"
+    with pytest.raises(SpecError, match="nested more than 50 levels"):
+        api.validate(write_spec(tmp_path, "name: x\n" + text + nested))
+    wide = "a: &a [" + ", ".join(["0"] * 999) + "]\nb: [" + ", ".join(["*a"] * 300) + "]\n"
+    with pytest.raises(SpecError, match="more than 250000 YAML nodes"):
+        api.validate(write_spec(tmp_path, "name: x\n" + wide))
+
+
 def test_a_bomb_as_an_override_is_refused(tmp_path):
     value = "{" + BOMB.replace("\n", ", ").replace("name: bomb, iterations: *a8", "b: *a8") + "}"
+    api.validate(config("wang_discrete"))    # the imports a first validation does, not timed
     t0 = time.process_time()
     with pytest.raises(SpecError, match="more than 250000 YAML nodes"):
         api.validate(config("wang_discrete"), [f"law.gains={value}"])

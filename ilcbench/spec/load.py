@@ -85,45 +85,56 @@ class _Budget:
 
     def __init__(self, name: str):
         self.name, self.nodes = name, 0
+        self.walked: dict[int, tuple[int, int]] = {}   # id(node) -> its (nodes, height)
 
     def refuse(self, node, why: str):
         raise SpecError([f"{self.name}:{node.start_mark.line + 1}: {why}"])
 
-    def visit(self, node, depth: int, path_ids: set):
-        self.nodes += 1
+    def count(self, node, nodes: int, depth: int):
+        self.nodes += nodes
         if self.nodes > MAX_NODES:
             self.refuse(node, f"the spec expands to more than {MAX_NODES} YAML nodes (aliases "
                               f"repeated inside aliases?); refused")
         if depth > MAX_DEPTH:
             self.refuse(node, f"nested more than {MAX_DEPTH} levels deep; refused")
-        if id(node) in path_ids:
-            self.refuse(node, "a recursive alias (a node that contains itself); refused")
 
 
 def _walk(node, path: tuple, lines: dict, problems: list, budget: _Budget,
-          path_ids: frozenset = frozenset()) -> None:
-    budget.visit(node, len(path), path_ids)
+          path_ids: frozenset = frozenset()) -> int:
+    """Record each path's line and check the budgets; the height of ``node``'s tree."""
     lines.setdefault(path, node.start_mark.line + 1)
-    if isinstance(node, yaml.MappingNode | yaml.SequenceNode):
-        inner = path_ids | {id(node)}
-        if isinstance(node, yaml.MappingNode):
-            seen = set()
-            for key_node, value_node in node.value:
-                if not isinstance(key_node, yaml.ScalarNode):
-                    what = "list" if isinstance(key_node, yaml.SequenceNode) else "mapping"
-                    problems.append(f"{budget.name}:{key_node.start_mark.line + 1}: "
-                                    f"{_dotted(path)}: a key must be a name, not a {what}")
-                    continue
-                key = key_node.value
-                if key in seen:
-                    problems.append(f"{budget.name}:{key_node.start_mark.line + 1}: "
-                                    f"{_dotted(path + (key,))}: duplicate key")
-                seen.add(key)
-                lines.setdefault(path + (key,), key_node.start_mark.line + 1)
-                _walk(value_node, path + (key,), lines, problems, budget, inner)
-        else:
-            for i, item in enumerate(node.value):
-                _walk(item, path + (i,), lines, problems, budget, inner)
+    if id(node) in path_ids:
+        budget.refuse(node, "a recursive alias (a node that contains itself); refused")
+    known = budget.walked.get(id(node))
+    if known:           # an alias of a tree walked already: counted again, not walked again
+        budget.count(node, known[0], len(path) + known[1])   # (a bomb costs microseconds)
+        return known[1]
+    before = budget.nodes
+    budget.count(node, 1, len(path))
+    if not isinstance(node, yaml.MappingNode | yaml.SequenceNode):
+        return 0
+    inner, height = path_ids | {id(node)}, 0
+    if isinstance(node, yaml.MappingNode):
+        seen = set()
+        for key_node, value_node in node.value:
+            if not isinstance(key_node, yaml.ScalarNode):
+                what = "list" if isinstance(key_node, yaml.SequenceNode) else "mapping"
+                problems.append(f"{budget.name}:{key_node.start_mark.line + 1}: "
+                                f"{_dotted(path)}: a key must be a name, not a {what}")
+                continue
+            key = key_node.value
+            if key in seen:
+                problems.append(f"{budget.name}:{key_node.start_mark.line + 1}: "
+                                f"{_dotted(path + (key,))}: duplicate key")
+            seen.add(key)
+            lines.setdefault(path + (key,), key_node.start_mark.line + 1)
+            height = max(height, 1 + _walk(value_node, path + (key,), lines, problems, budget,
+                                           inner))
+    else:
+        for i, item in enumerate(node.value):
+            height = max(height, 1 + _walk(item, path + (i,), lines, problems, budget, inner))
+    budget.walked[id(node)] = (budget.nodes - before, height)
+    return height
 
 
 def parse_yaml(text: str | bytes, name: str, document: bool = True) -> tuple[Any, Source]:
