@@ -9,7 +9,9 @@ arguments, not by the source of the functions inlined into it, so editing a plan
 leave stale machine code in the cache. The cache therefore lives in a directory named by a
 hash of the sources that are compiled (the modules that import this one, and this one), so
 that editing ``cli.py`` recompiles nothing: ``~/.cache/ilcbench/numba-<hash>``, or
-``$ILCBENCH_CACHE/numba-<hash>``. Plugin plants run an uncached copy of the kernel.
+``$ILCBENCH_CACHE/numba-<hash>``. A plugin's functions (a plant, feedback or law outside
+the package) are covered by a hash of their own files instead, in the name of the kernel
+they are specialised into (:func:`specialise`): an edited plugin compiles again.
 
 The global state this module sets, on import: ``numba.config.CACHE_DIR``, unless
 ``NUMBA_CACHE_DIR`` is set in the environment (then numba's own setting wins); it then keeps
@@ -268,7 +270,7 @@ def keep_alive(typingctx, owner):
 _SPECIALISED: dict = {}
 
 
-def specialise(template, cache: bool = True, **functions):
+def specialise(template, **functions):
     """Compile ``template`` with ``functions`` bound as its *globals*, not its arguments.
 
     A compiled function that receives jitted functions as arguments cannot be cached across
@@ -276,16 +278,21 @@ def specialise(template, cache: bool = True, **functions):
     template, under a name unique to the combination, gives a cache entry of its own per
     combination that a new process finds again. An ``int`` bound so is a compile-time
     constant (numba freezes globals): a loop over it has a trip count the compiler knows.
+    The name holds a hash of a plugin function's files (:func:`source_stamp`), so an edited
+    plugin is a new name (compiled again), not its old machine code; a function defined
+    without a file (in ``__main__``, a notebook) is compiled each process, uncached.
     """
-    def label(name, value):
-        if isinstance(value, int):
-            return f"{name}={value}"
-        return f"{name}={value.py_func.__module__}.{value.py_func.__qualname__}"
-
-    key = (template, cache) + tuple(sorted(
+    key = (template,) + tuple(sorted(
         (k, v if isinstance(v, int) else id(v)) for k, v in functions.items()))
     if key not in _SPECIALISED:
-        labels = sorted(label(k, v) for k, v in functions.items())
+        labels, stamps = [], []
+        for k, v in sorted(functions.items()):
+            if isinstance(v, int):
+                labels.append(f"{k}={v}")
+                continue
+            stamp = source_stamp(v.py_func)
+            stamps.append(stamp)
+            labels.append(f"{k}={v.py_func.__module__}.{v.py_func.__qualname__}{stamp or ''}")
         digest = hashlib.sha256("|".join(labels).encode()).hexdigest()[:12]
         name = f"{template.__name__}__{digest}"
         env = dict(template.__globals__)
@@ -295,8 +302,35 @@ def specialise(template, cache: bool = True, **functions):
         fn.__qualname__ = name
         fn.__module__ = template.__module__
         fn.__doc__ = template.__doc__
-        _SPECIALISED[key] = njit(cache=cache, error_model="numpy")(fn)
+        _SPECIALISED[key] = njit(cache=None not in stamps, error_model="numpy")(fn)
     return _SPECIALISED[key]
+
+
+def source_stamp(fn) -> str | None:
+    """What of ``fn``'s source a cached kernel's name must hold: "" for ilcbench's own
+    functions (the cache directory's name hashes their files); for a plugin's, ``@`` and a
+    hash of its module's file and of the files of the compiled functions that module
+    imports (a plugin's helpers); None where a file is missing (nothing to hash: never
+    cached)."""
+    import sys
+
+    module = sys.modules.get(fn.__module__)
+    if fn.__module__.partition(".")[0] == __name__.partition(".")[0]:
+        return ""
+    files = {getattr(module, "__file__", None)}
+    for value in vars(module).values() if module is not None else ():
+        inner = getattr(value, "py_func", None)
+        if isinstance(value, numba.core.dispatcher.Dispatcher) and inner is not None:
+            owner = sys.modules.get(inner.__module__)
+            if inner.__module__.partition(".")[0] != __name__.partition(".")[0]:
+                files.add(getattr(owner, "__file__", None))
+    digest = hashlib.sha256()
+    for path in sorted(files, key=str):
+        try:
+            digest.update(Path(path).read_bytes())
+        except (OSError, TypeError):        # no file, or unreadable
+            return None
+    return "@" + digest.hexdigest()[:12]
 
 
 def call(dispatcher, *args):

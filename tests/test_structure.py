@@ -135,13 +135,14 @@ def test_a_cached_kernel_loads_without_numba_registries_and_compiling_still_work
             "print(out.tolist(), sorted(m for m in ('numba.np.linalg', 'numba.np.npyimpl', "
             "'numba.typed.typeddict', 'numba.np.random.generator_methods') "
             "if m in sys.modules))\n"
+            "if sys.argv[1:] != ['compile']:\n    raise SystemExit\n"
             "from numba import njit, typed\n"
             "@njit\ndef f(a):\n    d = typed.Dict()\n    d[1] = np.linalg.solve(a, np.ones(2))"
             "[0]\n    return d[1] + np.sum(np.cos(a))\n"
             "print(f(2 * np.eye(2)), bool(error_stats.stats.cache_hits))")
-    for _ in range(2):      # the first may compile into the cache; the second loads it
-        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                             cwd=ROOT)
+    for then in ("", "compile"):     # the first may compile into the cache; the second
+        out = subprocess.run([sys.executable, "-c", code, then], capture_output=True,
+                             text=True, cwd=ROOT)     # loads it, then compiles something else
     lines = out.stdout.split("\n")
     assert lines[0] == "[4.0, 3.5355339059327378, 4.0, 3.5355339059327378] []", out.stderr
     value, hit = lines[1].split()
@@ -153,6 +154,37 @@ def test_a_cached_kernel_loads_without_numba_registries_and_compiling_still_work
     assert caching.Cache.load_overload.lazy       # applied once, on import
     ilcbench.jit.lazy_registries()
     assert caching.Cache.load_overload.lazy
+
+
+def test_a_plugin_kernel_is_cached_under_its_files_and_an_edit_compiles_again(tmp_path):
+    """ilcbench.jit.source_stamp: a kernel specialised with a plugin's function is cached
+    (a new process loads it) under a hash of the plugin's file and of the files of the
+    compiled helpers it imports; editing either compiles again, with the new code."""
+    helper = tmp_path / "stamp_helper.py"
+    helper.write_text("from ilcbench.jit import kernel\n@kernel\ndef scale(x):\n"
+                      "    return 2.0 * x\n")
+    plugin = tmp_path / "stamp_plugin.py"
+    plugin.write_text("from ilcbench.jit import kernel\nfrom stamp_helper import scale\n"
+                      "K = 1.0\n@kernel\ndef inertia(x, p):\n    return (K * scale(p[0]),)\n")
+    code = ("import sys; sys.path.insert(0, sys.argv[1]); import numpy as np, stamp_plugin; "
+            "from ilcbench.jit import specialise; from ilcbench.plants.base import inertia_rows; "
+            "f = specialise(inertia_rows, inertia=stamp_plugin.inertia); out = np.empty((1, 1)); "
+            "f(np.zeros((1, 2)), np.array([3.0]), out); "
+            "print(out[0, 0], bool(f.stats.cache_hits))")
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"} | {
+        "ILCBENCH_CACHE": str(tmp_path / "cache")}
+
+    def value_and_hit():
+        out = subprocess.run([sys.executable, "-c", code, tmp_path], capture_output=True,
+                             text=True, env=env, cwd=ROOT)
+        return out.stdout.split() or out.stderr
+    assert value_and_hit() == ["6.0", "False"]        # compiled, into the cache
+    assert value_and_hit() == ["6.0", "True"]         # a new process loads it
+    plugin.write_text(plugin.read_text().replace("K = 1.0", "K = 10.0"))
+    assert value_and_hit() == ["60.0", "False"]       # the plugin edited: compiled again
+    helper.write_text(helper.read_text().replace("2.0 * x", "3.0 * x"))
+    assert value_and_hit() == ["90.0", "False"]       # its helper edited: compiled again
+    assert value_and_hit() == ["90.0", "True"]
 
 
 def test_the_registries_name_what_their_modules_register():

@@ -198,7 +198,7 @@ class Law:
         Mt = np.empty((n1 * nu if with_input else 0, n1 * nu))
         Kt = np.empty(((n1 - 1) * ny, n1 * nu))
         offset = np.empty(n1 * nu)
-        probe = specialise(probe_lifted, cache=":" not in self.kind, update=kernel)
+        probe = specialise(probe_lifted, update=kernel)
         call(probe, u, measured, args, self.Q.kernel_args(), Mt, Kt, offset,
              np.empty(u.shape), np.empty(u.shape))
         return offset, np.ascontiguousarray(Mt.T) if with_input else None, \

@@ -123,7 +123,7 @@ class ModelBasedPDP(Law):
     def compiled_update(self):
         if self.online:        # the on-line part: the drive carries w_l
             return None
-        step = specialise(pdp_step, cache=":" not in self.plant.kind, inertia=self.plant.inertia)
+        step = specialise(pdp_step, inertia=self.plant.inertia)
         return step, (self.plant.p_model, np.ascontiguousarray(self.Lp, dtype=np.float64),
                       np.ascontiguousarray(self.Lv, dtype=np.float64),
                       np.ascontiguousarray(self.gear, dtype=np.float64))

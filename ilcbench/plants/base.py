@@ -348,7 +348,7 @@ class Plant:
 
     def inertia_batch(self, X: np.ndarray, p: np.ndarray) -> np.ndarray:
         """A(q) row by row for every state X[k]: (len(X), npos * npos)."""
-        rows = specialise(inertia_rows, cache=":" not in self.kind, inertia=self.inertia)
+        rows = specialise(inertia_rows, inertia=self.inertia)
         out = np.empty((len(X), self.npos * self.npos))
         call(rows, np.ascontiguousarray(X, dtype=np.float64), p, out)
         return out
@@ -357,7 +357,7 @@ class Plant:
         """u = A(q) qdd + h(q, qd) for every state X[k] (a mechanical plant): the input that
         moves the plant along a trajectory."""
         n = self.npos
-        rows = specialise(bias_rows, cache=":" not in self.kind, bias=self.bias)
+        rows = specialise(bias_rows, bias=self.bias)
         h = np.empty((len(X), n))
         call(rows, np.ascontiguousarray(X, dtype=np.float64), p, h)
         A = self.inertia_batch(X, p).reshape(-1, n, n)

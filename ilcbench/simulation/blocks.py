@@ -200,9 +200,8 @@ class Plan:
         # a discrete linear plant's trial, measurement and metrics in one pass
         fused = plant.map_trial_measured if m.linear and \
             engine.kernel is getattr(plant, "map_trial", None) else None
-        self.kernel = specialise(run_block, cache=engine.cached, trial=fused or specialise(
-            measured_trial, cache=engine.cached, trial=engine.kernel, measure=mkernel),
-            update=update_kernel)
+        self.kernel = specialise(run_block, trial=fused or specialise(
+            measured_trial, trial=engine.kernel, measure=mkernel), update=update_kernel)
         self.exp, self.law = exp, update_args
         self.q = exp.law.Q.kernel_args()
         x0 = exp.x0 + exp.noise.draw("reset", "reset", 0, (nx,))     # 0.0: noise-free

@@ -356,27 +356,22 @@ class Engine:
         self._kernel = None
 
     @property
-    def cached(self) -> bool:
-        """Whether compiled code of this engine may be cached: a plugin's source is not
-        covered by the cache directory's hash, so never for a plugin plant or feedback."""
-        return ":" not in self.plant.kind and ":" not in getattr(self.feedback, "kind", "")
-
-    @property
     def kernel(self):
         """The compiled trial (loaded from numba's cache, or compiled, on first use)."""
         fast = getattr(self.plant, "map_trial", None)   # a linear plant's discrete map
         if self._kernel is None and fast is not None and self.method == METHODS["map"] and \
-                self.cached and self.substeps == 1 and \
+                self.substeps == 1 and \
                 _is(self.plant.rhs, "plants.linear.linear_rhs") and \
                 _is(self.feedback.kernel, "feedback.fb_none") and \
                 _is(self.input_stage, "laws.base.feedforward"):
             self._kernel = fast
         if self._kernel is None:
-            plugin = not self.cached
+            # a plugin's dynamics may write into its state: an array, never a tuple view
+            plugin = ":" in self.plant.kind or ":" in getattr(self.feedback, "kind", "")
             view = _state_array if plugin else STATE_VIEWS.get(self.plant.nx, _state_array)
             sizes = {} if view is _state_array else {"NX": self.plant.nx, "NU": self.plant.nu}
             self._kernel = specialise(
-                simulate, cache=not plugin, rhs=self.plant.rhs, fb=self.feedback.kernel,
+                simulate, rhs=self.plant.rhs, fb=self.feedback.kernel,
                 ff=self.input_stage, inertia=self.plant.inertia, bias=self.plant.bias,
                 state=view, **sizes)
         return self._kernel
