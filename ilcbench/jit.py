@@ -17,8 +17,9 @@ The global state this module sets, on import: ``numba.config.CACHE_DIR``, unless
 ``NUMBA_CACHE_DIR`` is set in the environment (then numba's own setting wins); it then keeps
 the caches of the :data:`KEEP_CACHES` most recently used other versions beside it and removes
 older ones (:func:`prune_caches`). And numba's cache load initialises its runtime alone,
-leaving its registries to the first compilation (:func:`lazy_registries`: a third of a
-second of every run's start). It changes no environment variable.
+leaving its registries to the first compilation, and rebuilds an environment without
+constants without importing its module (:func:`lazy_registries`: 0.4 s of every run's
+start). It changes no environment variable.
 
 The trial kernel is a template specialised per (plant, feedback) pair by :func:`specialise`,
 which binds their functions as globals: passing them as arguments would make numba's cache
@@ -127,15 +128,22 @@ def lazy_registries() -> None:
     call, measured) although machine code read back from the cache needs none of them,
     only the runtime (NRT). Compiling refreshes them anyway (``CompilerBase`` does, and a
     lowering that misses), so the cache load here initialises the runtime alone and a
-    later compilation finds everything as before. A numba without these internals is left
-    alone.
+    later compilation finds everything as before. Each function in the machine code has an
+    environment (the globals and constants object-mode code reads), rebuilt on loading by
+    importing the module it was compiled in: numba's array implementations (np.empty),
+    60-90 ms, measured. Nopython code reads an environment's constants only, so one
+    without constants is rebuilt without its module. A numba without these internals is
+    left alone.
     """
-    from numba.core import caching
+    import sys
+
+    from numba.core import caching, environment
     from numba.core.runtime import nrt
 
     cache = caching.Cache
     if getattr(cache.load_overload, "lazy", False) or not all(
-            hasattr(cache, a) for a in ("_load_overload", "_guard_against_spurious_io_errors")):
+            hasattr(cache, a) for a in ("_load_overload", "_guard_against_spurious_io_errors")) \
+            or not all(hasattr(environment, a) for a in ("_rebuild_env", "lookup_environment")):
         return
 
     def load_overload(self, sig, target_context):
@@ -143,8 +151,18 @@ def lazy_registries() -> None:
         with self._guard_against_spurious_io_errors():
             return self._load_overload(sig, target_context)
 
+    rebuild = environment._rebuild_env
+
+    def rebuild_env(modname, consts, env_name):
+        if consts or modname in sys.modules or environment.lookup_environment(env_name):
+            return rebuild(modname, consts, env_name)
+        env = environment.Environment({"__name__": modname})
+        env.env_name = env_name
+        environment.Environment._memo[env_name] = env
+        return env
+
     load_overload.lazy = True
-    cache.load_overload = load_overload
+    cache.load_overload, environment._rebuild_env = load_overload, rebuild_env
 
 
 blas_alone()

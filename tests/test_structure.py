@@ -125,28 +125,34 @@ def test_numba_finds_its_blas_without_importing_scipy_linalg():
 
 
 def test_a_cached_kernel_loads_without_numba_registries_and_compiling_still_works():
-    """ilcbench.jit.lazy_registries: loading cached machine code (here ``error_stats``,
-    cached by the first process) imports none of numba's implementation registries and
-    gives the same numbers; a compilation afterwards in the same process (arrays, linalg,
+    """ilcbench.jit.lazy_registries: loading cached machine code (here ``error_stats`` and
+    ``apply_sos``, cached by the first process) imports none of numba's implementation
+    registries, nor the array implementations where np.empty was compiled, and gives the
+    same numbers; a compilation afterwards in the same process (arrays, linalg,
     a typed dict: each needs the registries) finds them all."""
     code = ("import sys\nimport numpy as np\nfrom ilcbench.simulation.engine import "
-            "error_stats\nout = np.empty(4)\n"
+            "error_stats\nfrom ilcbench.laws.filters import apply_sos\nout = np.empty(4)\n"
             "error_stats(np.array([[3.0], [-4.0]]), np.zeros(1, dtype=np.int64), out)\n"
-            "print(out.tolist(), sorted(m for m in ('numba.np.linalg', 'numba.np.npyimpl', "
-            "'numba.typed.typeddict', 'numba.np.random.generator_methods') "
-            "if m in sys.modules))\n"
+            "x = np.arange(6.0).reshape(3, 2)\ndef same():\n    y = np.empty_like(x)\n"
+            "    apply_sos(x, np.array([[1.0, 0, 0, 1, 0, 0]]), np.zeros((1, 2)), True, 0, 1, "
+            "False, y)\n    return (y == x).all()\n"
+            "print(out.tolist(), same(), sorted(m for m in ('numba.np.linalg', "
+            "'numba.np.npyimpl', 'numba.typed.typeddict', 'numba.np.random.generator_methods', "
+            "'numba.np.arrayobj') if m in sys.modules))\n"
             "if sys.argv[1:] != ['compile']:\n    raise SystemExit\n"
             "from numba import njit, typed\n"
             "@njit\ndef f(a):\n    d = typed.Dict()\n    d[1] = np.linalg.solve(a, np.ones(2))"
             "[0]\n    return d[1] + np.sum(np.cos(a))\n"
-            "print(f(2 * np.eye(2)), bool(error_stats.stats.cache_hits))")
+            "print(f(2 * np.eye(2)), bool(error_stats.stats.cache_hits), same())")
     for then in ("", "compile"):     # the first may compile into the cache; the second
         out = subprocess.run([sys.executable, "-c", code, then], capture_output=True,
                              text=True, cwd=ROOT)     # loads it, then compiles something else
     lines = out.stdout.split("\n")
-    assert lines[0] == "[4.0, 3.5355339059327378, 4.0, 3.5355339059327378] []", out.stderr
-    value, hit = lines[1].split()
-    assert abs(float(value) - (2.5 + 2 * math.cos(2.0))) < 1e-12 and hit == "True", out.stderr
+    assert lines[0] == "[4.0, 3.5355339059327378, 4.0, 3.5355339059327378] True []", \
+        out.stderr
+    value, hit, same = lines[1].split()
+    assert abs(float(value) - (2.5 + 2 * math.cos(2.0))) < 1e-12 and hit == same == "True", \
+        out.stderr
     from numba.core import caching
 
     import ilcbench.jit
