@@ -88,34 +88,6 @@ def test_error_figure_floor_follows_the_data():
     assert error_floor([0.0, 1e-3, 1.0]) == 1e-3
 
 
-def test_figures_parse_their_mathtext_once_and_draw_the_same_pixels(tmp_path, monkeypatch):
-    """One mathtext parser for every figure: a second figure's labels and decades are not
-    parsed again, and they look the same as when each figure parsed its own."""
-    from matplotlib import _mathtext
-    from matplotlib.image import imread
-
-    from ilcbench.figures import plots
-
-    res = ilcbench.simulate(config("wang_discrete"), ["iterations=5"])
-    plots._plt()
-    parsed, parse = [], _mathtext.Parser.parse
-    monkeypatch.setattr(_mathtext.Parser, "parse",
-                        lambda self, s, *a: parsed.append(s) or parse(self, s, *a))
-    plots._save(plots.convergence_figure(res), tmp_path / "a.png", plots.SINGLE)
-    assert any("e_l" in s for s in parsed), parsed
-    parsed.clear()
-    plots._save(plots.convergence_figure(res), tmp_path / "b.png", plots.SINGLE)
-    assert parsed == []
-    code = ("import sys, ilcbench; from matplotlib.backends import backend_agg; "
-            "backend_agg.RendererAgg._ilcbench_shared_parser = object(); "  # not shared
-            "from ilcbench.figures import plots; "
-            "r = ilcbench.simulate(sys.argv[1], ['iterations=5']); "
-            "plots._save(plots.convergence_figure(r), sys.argv[2], plots.SINGLE)")
-    subprocess.run([sys.executable, "-c", code, config("wang_discrete"), tmp_path / "c.png"],
-                   check=True)
-    assert (imread(tmp_path / "b.png") == imread(tmp_path / "c.png")).all()
-
-
 def test_a_failing_figure_never_costs_the_run(run, monkeypatch):
     from ilcbench.figures import plots
 

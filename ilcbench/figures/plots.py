@@ -40,31 +40,7 @@ def _plt():
     import matplotlib.pyplot as plt
 
     plt.rcParams.update(STYLE)
-    _share_mathtext_parses()
     return plt
-
-
-def _share_mathtext_parses() -> None:
-    """One mathtext parser for every Agg renderer. Each renderer (one per figure saved) makes
-    its own, and the parser caches what it parsed per instance: every figure parsed its
-    labels and log-axis decades ($10^{-6}$) again, 20-50 ms each with pyparsing, a third of
-    a sweep heat map's drawing, measured. A parse depends on the text, dpi, font and
-    hinting, which are its cache's key, not on the renderer: shared, the same pixels."""
-    from matplotlib.backends import backend_agg
-    from matplotlib.mathtext import MathTextParser
-
-    renderer = backend_agg.RendererAgg
-    if getattr(renderer, "_ilcbench_shared_parser", None) is not None:
-        return
-    shared, init = MathTextParser("path"), renderer.__init__
-
-    @functools.wraps(init)
-    def __init__(self, *args, **kwargs):
-        init(self, *args, **kwargs)
-        if isinstance(getattr(self, "mathtext_parser", None), MathTextParser):
-            self.mathtext_parser = shared
-
-    renderer.__init__, renderer._ilcbench_shared_parser = __init__, shared
 
 
 def _unit(units: dict, name: str) -> str:
