@@ -162,7 +162,7 @@ def main(quick: bool = False):
         return time.perf_counter() - t0
 
     walls, imports, loads = [], [], []
-    for _ in range(1 if quick else 3):
+    for _ in range(1 if quick else 5):     # the machine drifts: five of each, alternating
         walls.append(cli_wall(["run", DELCHEV, "--out", tempfile.mkdtemp() + "/r", "-q",
                                "--no-plots"]))
         imports.append(python_wall("import numpy, numba, h5py"))
