@@ -332,16 +332,17 @@ def source_stamp(fn) -> str | None:
     cached)."""
     import sys
 
-    module = sys.modules.get(fn.__module__)
-    if fn.__module__.partition(".")[0] == __name__.partition(".")[0]:
+    name = fn.__module__ or ""
+    if name.partition(".")[0] == __name__.partition(".")[0]:
         return ""
+    module = sys.modules.get(name)
     files = {getattr(module, "__file__", None)}
     for value in vars(module).values() if module is not None else ():
         inner = getattr(value, "py_func", None)
         if isinstance(value, numba.core.dispatcher.Dispatcher) and inner is not None:
-            owner = sys.modules.get(inner.__module__)
-            if inner.__module__.partition(".")[0] != __name__.partition(".")[0]:
-                files.add(getattr(owner, "__file__", None))
+            owner = inner.__module__ or ""
+            if owner.partition(".")[0] != __name__.partition(".")[0]:
+                files.add(getattr(sys.modules.get(owner), "__file__", None))
     digest = hashlib.sha256()
     for path in sorted(files, key=str):
         try:

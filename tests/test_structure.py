@@ -193,6 +193,32 @@ def test_a_plugin_kernel_is_cached_under_its_files_and_an_edit_compiles_again(tm
     assert value_and_hit() == ["90.0", "True"]
 
 
+def test_a_function_without_a_file_is_never_cached():
+    import types
+
+    import numpy as np
+
+    from ilcbench import jit
+    from ilcbench.plants.base import inertia_rows
+
+    namespace: dict = {}
+    exec("def inertia(x, p):\n    return (p[0],)\n", namespace)     # no module at all
+    assert jit.source_stamp(namespace["inertia"]) is None
+    module = types.ModuleType("made_in_a_notebook")                 # a module, no file
+    exec("def inertia(x, p):\n    return (p[0],)\n", module.__dict__)
+    sys.modules[module.__name__] = module
+    try:
+        assert jit.source_stamp(module.inertia) is None
+        f = jit.specialise(inertia_rows, inertia=jit.inlined(module.inertia))
+        assert type(f._cache).__name__ == "NullCache"           # numba's "no cache"
+        out = np.empty((1, 1))
+        f(np.zeros((1, 2)), np.array([4.0]), out)
+        assert out[0, 0] == 4.0
+    finally:
+        del sys.modules[module.__name__]
+    assert jit.source_stamp(inertia_rows) == ""                     # ilcbench's own
+
+
 def test_the_registries_name_what_their_modules_register():
     """``LAWS.ship`` and ``PLANTS.ship`` (kinds known before their modules are imported) list
     exactly what each module registers; a run of one plant and law imports only theirs."""
