@@ -135,3 +135,21 @@ def signals_as_flag(active: bool = True):
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
+
+
+@contextmanager
+def hangup_as_terminated():
+    """SIGHUP (a closed terminal) raises :class:`Terminated` while the block runs, as
+    SIGTERM does: for work whose children are in a process group of their own, which the
+    terminal's hang-up no longer reaches (a rig script run per trial), so that ilcbench
+    ends them."""
+    if not hasattr(signal, "SIGHUP") or threading.current_thread() is not \
+            threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGHUP, _raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGHUP, signal.SIG_DFL if previous is None else previous)
+

@@ -70,7 +70,7 @@ def program_trial(exp, i, drive: np.ndarray):
 def _run(argv: list[str], cwd, timeout: float, label) -> tuple[int, str]:
     """The program's exit status and stderr; it runs in a process group of its own, ended
     whole on a timeout (ProgramFailed) or on a signal to ilcbench (re-raised)."""
-    from ..interrupts import Terminated, _raise_terminated
+    from ..interrupts import Terminated, hangup_as_terminated
 
     try:
         proc = subprocess.Popen(argv, cwd=cwd, stdin=subprocess.DEVNULL,
@@ -79,31 +79,17 @@ def _run(argv: list[str], cwd, timeout: float, label) -> tuple[int, str]:
     except OSError as exc:
         raise ProgramFailed(f"trial {label}: cannot run {argv[0]!r}: "
                             f"{exc.strerror or exc}") from None
-    hangup = _on_hangup(_raise_terminated)
-    try:
-        stderr = proc.communicate(timeout=timeout)[1]
-        return proc.returncode, stderr
-    except subprocess.TimeoutExpired:
-        stderr = _end(proc, signal.SIGTERM)
-        raise ProgramFailed(f"trial {label}: the program did not finish within "
-                            f"{timeout:g} s" + _tail(stderr)) from None
-    except BaseException as exc:      # Ctrl-C or SIGTERM: the program's group gets it too
-        _end(proc, signal.SIGTERM if isinstance(exc, Terminated) else signal.SIGINT)
-        raise
-    finally:
-        _on_hangup(hangup)
-
-
-def _on_hangup(handler):
-    """Set SIGHUP's handler (in the main thread, where there is one), returning the one
-    before: in a group of its own the program no longer gets a closed terminal's SIGHUP,
-    so while it runs a hang-up ends the run as SIGTERM does, which passes it on."""
-    import threading
-
-    if not hasattr(signal, "SIGHUP") or threading.current_thread() is not \
-            threading.main_thread() or handler is None:
-        return None
-    return signal.signal(signal.SIGHUP, handler)
+    with hangup_as_terminated():      # the program's group gets no terminal's hang-up
+        try:
+            stderr = proc.communicate(timeout=timeout)[1]
+            return proc.returncode, stderr
+        except subprocess.TimeoutExpired:
+            stderr = _end(proc, signal.SIGTERM)
+            raise ProgramFailed(f"trial {label}: the program did not finish within "
+                                f"{timeout:g} s" + _tail(stderr)) from None
+        except BaseException as exc:      # Ctrl-C or SIGTERM: the program's group gets it
+            _end(proc, signal.SIGTERM if isinstance(exc, Terminated) else signal.SIGINT)
+            raise
 
 
 def _end(proc, sig: int) -> str:
