@@ -980,6 +980,29 @@ def _swallowed_interrupt(exc: SystemExit) -> bool:
         isinstance(inner.__cause__, KeyboardInterrupt)
 
 
+def _only_the_command(group: typer.Typer, args: list[str]) -> typer.Typer:
+    """``group`` with only the command that ``args`` name (in a subgroup, only its command
+    that the next argument names). typer reads every command's signature and evaluates its
+    annotations before it parses (40 ms for ilcbench's 15 commands, measured), and one
+    invocation needs one. Anything else (an option first, a misspelt or no command) gets
+    the whole group, which answers it (``--help``, a suggestion) as before."""
+    import copy
+
+    from typer.main import get_command_name
+
+    name = args[0] if args else "-"
+    commands = [c for c in group.registered_commands
+                if (c.name or get_command_name(c.callback.__name__)) == name]
+    groups = [copy.copy(g) for g in group.registered_groups if g.name == name]
+    if name.startswith("-") or not commands and not groups:
+        return group
+    for g in groups:
+        g.typer_instance = _only_the_command(g.typer_instance, args[1:])
+    view = copy.copy(group)
+    view.registered_commands, view.registered_groups = commands, groups
+    return view
+
+
 def main() -> None:
     """The console entry point: SIGTERM raises like Ctrl-C does, and an interrupt at any
     moment (even while loading) exits 130 without a traceback."""
@@ -995,7 +1018,7 @@ def main() -> None:
                                     r"encountered")
     signals.install()
     try:
-        app()
+        _only_the_command(app, sys.argv[1:])()
     except KeyboardInterrupt:
         signals.ignore()
         sys.stderr.write("interrupted\n")

@@ -16,10 +16,9 @@ they are specialised into (:func:`specialise`): an edited plugin compiles again.
 The global state this module sets, on import: ``numba.config.CACHE_DIR``, unless
 ``NUMBA_CACHE_DIR`` is set in the environment (then numba's own setting wins); it then keeps
 the caches of the :data:`KEEP_CACHES` most recently used other versions beside it and removes
-older ones (:func:`prune_caches`). And numba's cache load initialises its runtime alone,
-leaving its registries to the first compilation, and rebuilds an environment without
-constants without importing its module (:func:`lazy_registries`: 0.4 s of every run's
-start). It changes no environment variable.
+older ones (:func:`prune_caches`). And it trims numba's start-up to what loading cached
+machine code needs (:mod:`ilcbench.numba_start`: about 0.5 s of every run's start). It
+changes no environment variable.
 
 The trial kernel is a template specialised per (plant, feedback) pair by :func:`specialise`,
 which binds their functions as globals: passing them as arguments would make numba's cache
@@ -39,20 +38,52 @@ import hashlib
 import os
 from pathlib import Path
 
+from .numba_start import blas_alone, cached_runtime, exact_array_typeof, lazy_registries
 
-def kernel_sources() -> list[Path]:
+PACKAGE = Path(__file__).parent
+
+
+def kernel_sources(package: Path = PACKAGE) -> list[Path]:
     """The package's files whose code numba compiles: this module and those importing it."""
-    package = Path(__file__).parent
     marks = ("from ..jit import", "from .jit import", "from ilcbench.jit import")
     return [p for p in sorted(package.rglob("*.py"))
             if p.name == "jit.py" and p.parent == package
             or any(m in p.read_text(encoding="utf-8") for m in marks)]
 
 
-def source_hash() -> str:
+def source_hash(package: Path = PACKAGE) -> str:
+    """A hash of the kernel sources' content (:func:`content_hash`), memoised under the
+    package's place and its files' sizes and modification times (what numba's own cache
+    trusts of a source file): reading and hashing every file took 20-30 ms of each
+    process's start (measured), a stat of each takes 1-4 ms."""
+    from .memo import cache_base
+
+    stamp = hashlib.sha256(repr([str(package)] + [
+        (p.relative_to(package).as_posix(), s.st_size, s.st_mtime_ns)
+        for p in sorted(package.rglob("*.py")) for s in (p.stat(),)]).encode()).hexdigest()
+    memo = cache_base() / "source-hash"
+    try:
+        known, value = memo.read_text(encoding="ascii").split()
+        if known == stamp:
+            return value
+    except (OSError, ValueError):
+        pass
+    value = content_hash(package)
+    try:
+        memo.parent.mkdir(parents=True, exist_ok=True)
+        tmp = memo.with_name(f".{memo.name}.{os.getpid()}.tmp")
+        tmp.write_text(f"{stamp} {value}\n", encoding="ascii")
+        os.replace(tmp, memo)        # whole or not at all; the last writer's stays
+    except OSError:
+        pass
+    return value
+
+
+def content_hash(package: Path = PACKAGE) -> str:
+    """A hash of the kernel sources' names and bytes."""
     digest = hashlib.sha256()
-    for path in kernel_sources():
-        digest.update(path.relative_to(Path(__file__).parent).as_posix().encode())
+    for path in kernel_sources(package):
+        digest.update(path.relative_to(package).as_posix().encode())
         digest.update(path.read_bytes())
     return digest.hexdigest()[:12]
 
@@ -87,84 +118,6 @@ def prune_caches(current: str, keep: int = KEEP_CACHES) -> None:
         shutil.rmtree(stale.path, ignore_errors=True)
 
 
-def blas_alone() -> None:
-    """Load scipy's BLAS and LAPACK pointers (``scipy.linalg.cython_blas``,
-    ``cython_lapack``) on their own, before numba.
-
-    numba's first compilation or cache load checks for a BLAS by importing the first, a
-    kernel using LAPACK imports the second, and Python imports their package first: all of
-    scipy.linalg's Python API (0.1-0.2 s, measured), which no ilcbench run needs to load a
-    kernel. The two extension modules alone take 4 ms beyond ``import scipy``, and numba
-    reaches them the same way (``sys.modules``); a later ``import scipy.linalg`` works as
-    ever (only their attributes on it are missing: ``from scipy.linalg import cython_blas``
-    still finds them). Anything unexpected leaves the normal import to numba.
-    """
-    import importlib.machinery
-    import importlib.util
-    import sys
-
-    if "scipy.linalg" in sys.modules:
-        return
-    for name in ("scipy.linalg.cython_blas", "scipy.linalg.cython_lapack"):
-        if name in sys.modules:
-            continue
-        try:
-            package = importlib.util.find_spec("scipy.linalg")    # imports scipy (light)
-            spec = importlib.machinery.PathFinder.find_spec(name,
-                                                            package.submodule_search_locations)
-            module = importlib.util.module_from_spec(spec)
-            sys.modules[name] = module
-            spec.loader.exec_module(module)
-        except Exception:  # noqa: BLE001 - numba imports it its own way
-            sys.modules.pop(name, None)
-            return
-
-
-def lazy_registries() -> None:
-    """Load cached machine code without numba's registries of implementations.
-
-    Before a cache load numba refreshes its typing and target contexts: it imports every
-    implementation it has (arrays, linalg, random, typed containers: 0.3 s of a 0.5 s first
-    call, measured) although machine code read back from the cache needs none of them,
-    only the runtime (NRT). Compiling refreshes them anyway (``CompilerBase`` does, and a
-    lowering that misses), so the cache load here initialises the runtime alone and a
-    later compilation finds everything as before. Each function in the machine code has an
-    environment (the globals and constants object-mode code reads), rebuilt on loading by
-    importing the module it was compiled in: numba's array implementations (np.empty),
-    60-90 ms, measured. Nopython code reads an environment's constants only, so one
-    without constants is rebuilt without its module. A numba without these internals is
-    left alone.
-    """
-    import sys
-
-    from numba.core import caching, environment
-    from numba.core.runtime import nrt
-
-    cache = caching.Cache
-    if getattr(cache.load_overload, "lazy", False) or not all(
-            hasattr(cache, a) for a in ("_load_overload", "_guard_against_spurious_io_errors")) \
-            or not all(hasattr(environment, a) for a in ("_rebuild_env", "lookup_environment")):
-        return
-
-    def load_overload(self, sig, target_context):
-        nrt.rtsys.initialize(target_context)
-        with self._guard_against_spurious_io_errors():
-            return self._load_overload(sig, target_context)
-
-    rebuild = environment._rebuild_env
-
-    def rebuild_env(modname, consts, env_name):
-        if consts or modname in sys.modules or environment.lookup_environment(env_name):
-            return rebuild(modname, consts, env_name)
-        env = environment.Environment({"__name__": modname})
-        env.env_name = env_name
-        environment.Environment._memo[env_name] = env
-        return env
-
-    load_overload.lazy = True
-    cache.load_overload, environment._rebuild_env = load_overload, rebuild_env
-
-
 blas_alone()
 
 import types  # noqa: E402
@@ -175,6 +128,8 @@ import numpy as np  # noqa: E402
 from numba import njit  # noqa: E402
 
 lazy_registries()
+cached_runtime()
+exact_array_typeof()
 
 if "NUMBA_CACHE_DIR" not in os.environ:
     numba.config.CACHE_DIR = cache_dir()

@@ -4,7 +4,6 @@ only, no global state changed on import, ``--help`` instant."""
 from __future__ import annotations
 
 import ast
-import math
 import os
 import subprocess
 import sys
@@ -90,6 +89,61 @@ def test_compile_cache_is_keyed_by_the_kernel_sources_only():
                         "campaign/sweep.py", "figures/plots.py"}
 
 
+def test_the_source_hash_is_memoised_under_the_files_stat_and_follows_an_edit(tmp_path,
+                                                                              monkeypatch):
+    """ilcbench.jit.source_hash: the content hash, memoised on disk; an edit (size or
+    modification time) or another place of the package hashes the content again, a
+    damaged memo is ignored."""
+    from ilcbench import jit
+
+    monkeypatch.setenv("ILCBENCH_CACHE", str(tmp_path / "cache"))
+    package = tmp_path / "pkg"
+    (package / "plants").mkdir(parents=True)
+    (package / "jit.py").write_text("KERNEL = 1\n")
+    (package / "plants" / "arm.py").write_text("from ..jit import kernel\nK = 2\n")
+    (package / "cli.py").write_text("import typer\n")
+    first = jit.source_hash(package)
+    assert first == jit.content_hash(package)
+    assert jit.source_hash(package) == first
+    memo = tmp_path / "cache" / "source-hash"
+    assert memo.read_text().split()[1] == first
+    (package / "plants" / "arm.py").write_text("from ..jit import kernel\nK = 3\n")
+    edited = jit.source_hash(package)           # same size, a new modification time
+    assert edited != first and edited == jit.content_hash(package)
+    (package / "cli.py").write_text("import typer  # a comment\n")
+    assert jit.source_hash(package) == edited   # not a kernel source: the same hash
+    memo.write_text("damaged")
+    assert jit.source_hash(package) == edited
+    moved = tmp_path / "elsewhere"
+    package.rename(moved)
+    assert jit.source_hash(moved) == edited      # hashed again where it is now
+
+
+def test_only_the_invoked_command_is_built():
+    """ilcbench.cli: typer builds the command line names (in a group, its command); an
+    option first, a misspelt or no command gets the whole app."""
+    from ilcbench import cli
+
+    def names(view):
+        return ([c.callback.__name__ for c in view.registered_commands],
+                [(g.name, [c.callback.__name__ for c in g.typer_instance.registered_commands])
+                 for g in view.registered_groups])
+    assert names(cli._only_the_command(cli.app, ["run", "spec.yaml", "-q"])) == (["run"], [])
+    assert names(cli._only_the_command(cli.app, ["list"])) == (["list_"], [])
+    assert names(cli._only_the_command(cli.app, ["session", "start", "x"])) == (
+        [], [("session", ["session_start"])])
+    whole = len(cli.app.registered_commands)
+    for args in ([], ["--debug", "run"], ["rn"], ["-h"]):
+        assert cli._only_the_command(cli.app, args) is cli.app
+    session = cli._only_the_command(cli.app, ["session", "strt"])
+    assert len(session.registered_commands) == 0 and len(
+        session.registered_groups[0].typer_instance.registered_commands) > 1
+    assert len(cli.app.registered_commands) == whole         # the app itself unchanged
+    out = subprocess.run([sys.executable, "-m", "ilcbench", "session", "rehearse", "--help"],
+                         capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0 and "ilcbench session rehearse [OPTIONS]" in out.stdout, out.stderr
+
+
 def test_importing_changes_no_environment_variable():
     code = ("import os, json; before = dict(os.environ); import ilcbench.api, ilcbench.jit, "
             "ilcbench.spec.load; print(json.dumps(dict(os.environ) == before))")
@@ -106,60 +160,6 @@ def test_help_does_not_import_heavy_libraries():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert "HEAVY []" in out.stdout, out.stdout + out.stderr
     assert "ilcbench run configs/wang_anticipatory.yaml" in out.stdout
-
-
-def test_numba_finds_its_blas_without_importing_scipy_linalg():
-    """ilcbench.jit.blas_alone: a compiled matrix product and solve work (numba's BLAS and
-    LAPACK) with scipy.linalg's Python API not imported, and importing it later works."""
-    code = ("import sys\nimport numpy as np\nimport ilcbench.jit\nfrom numba import njit\n"
-            "f = njit(lambda a, b: (a @ b, np.linalg.solve(a, b)))\n"
-            "p, s = f(2 * np.eye(3), np.ones((3, 3)))\n"
-            "print('scipy.linalg' in sys.modules, p[0, 0], s[0, 0])\n"
-            "import scipy.linalg\nfrom scipy.linalg import cython_blas\n"
-            "print(scipy.linalg.solve(2 * np.eye(2), np.ones(2))[0], cython_blas is "
-            "sys.modules['scipy.linalg.cython_blas'])")
-    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         env=env, cwd=ROOT)
-    assert out.stdout.split("\n")[:2] == ["False 2.0 0.5", "0.5 True"], out.stderr
-
-
-def test_a_cached_kernel_loads_without_numba_registries_and_compiling_still_works():
-    """ilcbench.jit.lazy_registries: loading cached machine code (here ``error_stats`` and
-    ``apply_sos``, cached by the first process) imports none of numba's implementation
-    registries, nor the array implementations where np.empty was compiled, and gives the
-    same numbers; a compilation afterwards in the same process (arrays, linalg,
-    a typed dict: each needs the registries) finds them all."""
-    code = ("import sys\nimport numpy as np\nfrom ilcbench.simulation.engine import "
-            "error_stats\nfrom ilcbench.laws.filters import apply_sos\nout = np.empty(4)\n"
-            "error_stats(np.array([[3.0], [-4.0]]), np.zeros(1, dtype=np.int64), out)\n"
-            "x = np.arange(6.0).reshape(3, 2)\ndef same():\n    y = np.empty_like(x)\n"
-            "    apply_sos(x, np.array([[1.0, 0, 0, 1, 0, 0]]), np.zeros((1, 2)), True, 0, 1, "
-            "False, y)\n    return (y == x).all()\n"
-            "print(out.tolist(), same(), sorted(m for m in ('numba.np.linalg', "
-            "'numba.np.npyimpl', 'numba.typed.typeddict', 'numba.np.random.generator_methods', "
-            "'numba.np.arrayobj') if m in sys.modules))\n"
-            "if sys.argv[1:] != ['compile']:\n    raise SystemExit\n"
-            "from numba import njit, typed\n"
-            "@njit\ndef f(a):\n    d = typed.Dict()\n    d[1] = np.linalg.solve(a, np.ones(2))"
-            "[0]\n    return d[1] + np.sum(np.cos(a))\n"
-            "print(f(2 * np.eye(2)), bool(error_stats.stats.cache_hits), same())")
-    for then in ("", "compile"):     # the first may compile into the cache; the second
-        out = subprocess.run([sys.executable, "-c", code, then], capture_output=True,
-                             text=True, cwd=ROOT)     # loads it, then compiles something else
-    lines = out.stdout.split("\n")
-    assert lines[0] == "[4.0, 3.5355339059327378, 4.0, 3.5355339059327378] True []", \
-        out.stderr
-    value, hit, same = lines[1].split()
-    assert abs(float(value) - (2.5 + 2 * math.cos(2.0))) < 1e-12 and hit == same == "True", \
-        out.stderr
-    from numba.core import caching
-
-    import ilcbench.jit
-
-    assert caching.Cache.load_overload.lazy       # applied once, on import
-    ilcbench.jit.lazy_registries()
-    assert caching.Cache.load_overload.lazy
 
 
 def test_a_plugin_kernel_is_cached_under_its_files_and_an_edit_compiles_again(tmp_path):
