@@ -177,7 +177,8 @@ def run(spec: SpecArg, overrides: OverridesArg = None,
     from .figures.helper import FigureHelper
 
     # loads matplotlib on the idle core while this process loads the run machinery
-    figures = None if no_plots else FigureHelper.start("run")
+    early = _state.pop("figures", None)
+    figures = None if no_plots else early or FigureHelper.start("run")
     try:
         exp = api.prepare(spec, overrides or [])      # validated once here, warnings shown
         _warn(exp.warnings)
@@ -980,6 +981,17 @@ def _swallowed_interrupt(exc: SystemExit) -> bool:
         isinstance(inner.__cause__, KeyboardInterrupt)
 
 
+def _start_figures_early(args: list[str]) -> None:
+    """For ``ilcbench run`` with figures, fork the figure helper before typer parses the
+    command line: the helper's imports and warm-up are a run's critical path, and typer's
+    parse imports pydantic for its parameter types first (0.2 s later, measured). The run
+    command takes it from ``_state``; one it never takes is closed on the way out."""
+    if args[:1] == ["run"] and not {"--no-plots", "-h", "--help"} & set(args):
+        from .figures.helper import FigureHelper
+
+        _state["figures"] = FigureHelper.start("run")
+
+
 def _only_the_command(group: typer.Typer, args: list[str]) -> typer.Typer:
     """``group`` with only the command that ``args`` name (in a subgroup, only its command
     that the next argument names). typer reads every command's signature and evaluates its
@@ -1018,6 +1030,7 @@ def main() -> None:
                                     r"encountered")
     signals.install()
     try:
+        _start_figures_early(sys.argv[1:])
         _only_the_command(app, sys.argv[1:])()
     except KeyboardInterrupt:
         signals.ignore()
@@ -1034,6 +1047,8 @@ def main() -> None:
         sys.exit(143)
     finally:
         signals.ignore()     # the interpreter's shutdown must not die of a late signal
+        if _state.get("figures") is not None:       # the command never took it
+            _state.pop("figures").close()
 
 
 if __name__ == "__main__":

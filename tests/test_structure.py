@@ -144,6 +144,24 @@ def test_only_the_invoked_command_is_built():
     assert out.returncode == 0 and "ilcbench session rehearse [OPTIONS]" in out.stdout, out.stderr
 
 
+def test_a_runs_figure_helper_is_forked_before_the_parse_and_taken_or_closed():
+    """ilcbench.cli._start_figures_early: `run` with figures forks the helper first thing;
+    `--no-plots`, help and other commands do not; one the command never takes is closed."""
+    from ilcbench import cli
+
+    for args in (["run", "s.yaml", "--no-plots"], ["run", "-h"], ["sweep", "s.yaml"], []):
+        cli._start_figures_early(args)
+        assert "figures" not in cli._state, args
+    cli._start_figures_early(["run", "s.yaml", "-q"])
+    helper = cli._state.pop("figures")
+    try:
+        assert helper is None or helper.process.is_alive()
+    finally:
+        if helper is not None:
+            helper.close()
+    assert helper is None or not helper.process.is_alive()
+
+
 def test_importing_changes_no_environment_variable():
     code = ("import os, json; before = dict(os.environ); import ilcbench.api, ilcbench.jit, "
             "ilcbench.spec.load; print(json.dumps(dict(os.environ) == before))")

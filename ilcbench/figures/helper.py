@@ -63,30 +63,33 @@ def _serve(conn, drivers_end, driver: int, kind: str) -> None:
 
 
 def _warm_up(kind: str) -> None:
-    """Draw a throwaway figure with what the real ones use (log axes, mathtext; a sweep's
-    also a colour bar and cell text): font, glyph and mathtext caches filled once here, not
-    in every copy (0.1 s less for a sweep's three figures, measured), while the driver
-    still loads."""
+    """Load pyplot; for a sweep also draw a throwaway figure with what the real ones use
+    (log axes, mathtext, a colour bar and cell text): font, glyph and mathtext caches filled
+    once here, not in every copy (0.1 s less for a sweep's three figures, measured), while
+    the workers run. A run's driver asks for its figures about when pyplot is loaded (a
+    Delchev run: 1.1-1.3 s after the start), so a throwaway figure there only delays them:
+    drawn by 2.13-2.24 s with it, 1.76-1.91 s without (measured)."""
+    from .plots import _plt
+
+    plt = _plt()
+    if kind != "sweep":
+        return
     import io
 
     import numpy as np
     from matplotlib.colors import LogNorm
 
-    from .plots import _plt
-
-    plt = _plt()
-    fig, axes = plt.subplots(1, 2 if kind == "sweep" else 1, figsize=(6, 3), squeeze=False)
+    fig, axes = plt.subplots(1, 2, figsize=(6, 3), squeeze=False)
     a = axes[0, 0]
     a.semilogy([0, 1, 2], [1.0, 1e-3, 1e-6], "o--", label="x")
     a.set_xlabel("iteration $l$")
     a.set_ylabel(r"max tracking error $e_l^{\max}$")
     a.set_title("t", fontsize=8)
     a.legend(fontsize=7)
-    if kind == "sweep":
-        b = axes[0, 1]
-        image = b.imshow(np.array([[1e-8, 1e-5], [1e-6, 1e-7]]), norm=LogNorm(1e-8, 1e-5))
-        b.text(0, 0, "1.9e-08", fontsize=4.5)
-        fig.colorbar(image, ax=b, label="final max error $e^{\\max}$")
+    b = axes[0, 1]
+    image = b.imshow(np.array([[1e-8, 1e-5], [1e-6, 1e-7]]), norm=LogNorm(1e-8, 1e-5))
+    b.text(0, 0, "1.9e-08", fontsize=4.5)
+    fig.colorbar(image, ax=b, label="final max error $e^{\\max}$")
     fig.savefig(io.BytesIO(), format="png")
     plt.close(fig)
 
