@@ -215,11 +215,13 @@ def main(quick: bool = False):
                              "--set", "iterations=40", "--set", "storage.trajectories=none",
                              "--workers", "2", "--out", Path(tmp) / "s"])
 
-    # sweeps and the floor alternate, so that both see the same machine
+    # sweeps and the floor alternate, so that both see the same machine; the floor does the
+    # sweep's work (its trials, half on each core), so that both last as long and a drift of
+    # the machine's speed within seconds weighs on both alike
     sweeps, floors = [], []
     for _ in range(1 if quick else 5):     # the machine drifts: five pairs, not three
         sweeps.append(one_sweep())
-        floors.append(floor_two_cores(40, 4 if not quick else 1))
+        floors.append(floor_two_cores(40, combos // 2))
     sweep_s = statistics.median(sweeps)
     sweep_rate = combos * 41 / sweep_s
     floor_rate = statistics.median(floors)

@@ -69,7 +69,7 @@ def _warm_up(kind: str) -> None:
     the workers run. A run's driver asks for its figures about when pyplot is loaded (a
     Delchev run: 1.1-1.3 s after the start), so a throwaway figure there only delays them:
     drawn by 2.13-2.24 s with it, 1.76-1.91 s without (measured)."""
-    from .plots import _plt
+    from .plots import PNG, _plt
 
     plt = _plt()
     if kind != "sweep":
@@ -90,7 +90,7 @@ def _warm_up(kind: str) -> None:
     image = b.imshow(np.array([[1e-8, 1e-5], [1e-6, 1e-7]]), norm=LogNorm(1e-8, 1e-5))
     b.text(0, 0, "1.9e-08", fontsize=4.5)
     fig.colorbar(image, ax=b, label="final max error $e^{\\max}$")
-    fig.savefig(io.BytesIO(), format="png")
+    fig.savefig(io.BytesIO(), format="png", **PNG)
     plt.close(fig)
 
 

@@ -13,6 +13,8 @@ from ..rundir import layout
 STYLE = {"figure.dpi": 110, "savefig.dpi": 150, "axes.grid": True, "grid.alpha": 0.3,
          "axes.spines.top": False, "axes.spines.right": False, "font.size": 9,
          "legend.frameon": False, "axes.titley": 1.0}
+# zlib's fastest level: a figure's PNG 10 % larger, saved 15-25 % sooner (20-35 ms, measured)
+PNG = {"pil_kwargs": {"compress_level": 1}}
 # margins of the single-axis (5.5 x 3.6 in) and per-channel run figures
 SINGLE = {"left": 0.14, "right": 0.97, "bottom": 0.14, "top": 0.91}
 PANELS = {"left": 0.15, "right": 0.97, "bottom": 0.09, "top": 0.93, "hspace": 0.12}
@@ -189,7 +191,7 @@ def _save(fig, path: Path | None, margins: dict | None = None):
     path = Path(path)
     tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
     try:            # renamed into place: an interrupted figure leaves no half a PNG
-        fig.savefig(tmp)
+        fig.savefig(tmp, **PNG if path.suffix == ".png" else {})
         os.replace(tmp, path)
     finally:
         plt.close(fig)
