@@ -28,7 +28,6 @@ PRELOAD = {"run": ("h5py", "ilcbench.result"), "sweep": ("pandas", "ilcbench.cam
 
 
 def _serve(conn, drivers_end, driver: int, kind: str) -> None:
-    import importlib
     import signal
 
     drivers_end.close()          # else this copy of it would keep the pipe open forever
@@ -39,9 +38,7 @@ def _serve(conn, drivers_end, driver: int, kind: str) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     try:
-        for module in PRELOAD[kind]:
-            importlib.import_module(module)
-        _warm_up(kind)
+        _load(kind)
     except Exception:  # noqa: BLE001 - drawing will say what is missing
         pass
     while True:
@@ -62,36 +59,21 @@ def _serve(conn, drivers_end, driver: int, kind: str) -> None:
             os._exit(0)
 
 
-def _warm_up(kind: str) -> None:
-    """Load pyplot; for a sweep also draw a throwaway figure with what the real ones use
-    (log axes, mathtext, a colour bar and cell text): font, glyph and mathtext caches filled
-    once here, not in every copy (0.1 s less for a sweep's three figures, measured), while
-    the workers run. A run's driver asks for its figures about when pyplot is loaded (a
-    Delchev run: 1.1-1.3 s after the start), so a throwaway figure there only delays them:
-    drawn by 2.13-2.24 s with it, 1.76-1.91 s without (measured)."""
-    from .plots import PNG, _plt
+def _load(kind: str) -> None:
+    """Import what the figures of ``kind`` read with, and pyplot. Nothing is drawn ahead: a
+    throwaway figure (to fill matplotlib's font, glyph and mathtext caches once for the
+    copies) saved 0.1 s of drawing but cost more. A run's driver asks for its figures
+    about when pyplot is loaded, so it only delayed them (a Delchev run's figures drawn by
+    2.13-2.24 s with it, 1.76-1.91 s without); a sweep's workers take every core, and its
+    0.45 s of CPU slowed their runs (the 64-combination sweep of `make bench` 0.3-1.6 s
+    slower with it in 6 of 7 pairs, measured)."""
+    import importlib
 
-    plt = _plt()
-    if kind != "sweep":
-        return
-    import io
+    from .plots import _plt
 
-    import numpy as np
-    from matplotlib.colors import LogNorm
-
-    fig, axes = plt.subplots(1, 2, figsize=(6, 3), squeeze=False)
-    a = axes[0, 0]
-    a.semilogy([0, 1, 2], [1.0, 1e-3, 1e-6], "o--", label="x")
-    a.set_xlabel("iteration $l$")
-    a.set_ylabel(r"max tracking error $e_l^{\max}$")
-    a.set_title("t", fontsize=8)
-    a.legend(fontsize=7)
-    b = axes[0, 1]
-    image = b.imshow(np.array([[1e-8, 1e-5], [1e-6, 1e-7]]), norm=LogNorm(1e-8, 1e-5))
-    b.text(0, 0, "1.9e-08", fontsize=4.5)
-    fig.colorbar(image, ax=b, label="final max error $e^{\\max}$")
-    fig.savefig(io.BytesIO(), format="png", **PNG)
-    plt.close(fig)
+    for module in PRELOAD[kind]:
+        importlib.import_module(module)
+    _plt()
 
 
 def sweep_figures(out: Path, parallel: bool = False) -> list[Path]:
