@@ -162,6 +162,17 @@ def test_a_runs_figure_helper_is_forked_before_the_parse_and_taken_or_closed():
     assert helper is None or not helper.process.is_alive()
 
 
+def test_the_command_collects_garbage_less_often_and_importing_leaves_it_alone():
+    """ilcbench.entry.fewer_collections: the command's young collections every 200,000
+    objects (the older generations as they were); importing ilcbench changes nothing."""
+    code = ("import gc; before = gc.get_threshold(); import ilcbench.api, ilcbench.cli, "
+            "ilcbench.jit; same = gc.get_threshold() == before; from ilcbench import entry; "
+            "entry.fewer_collections(); print(same, gc.get_threshold()[0], "
+            "gc.get_threshold()[1:] == before[1:])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.stdout.split() == ["True", "200000", "True"], out.stderr
+
+
 def test_importing_changes_no_environment_variable():
     code = ("import os, json; before = dict(os.environ); import ilcbench.api, ilcbench.jit, "
             "ilcbench.spec.load; print(json.dumps(dict(os.environ) == before))")
