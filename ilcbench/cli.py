@@ -983,7 +983,7 @@ def _swallowed_interrupt(exc: SystemExit) -> bool:
 
 def _start_figures_early(args: list[str]) -> None:
     """For ``ilcbench run`` with figures, fork the figure helper before typer parses the
-    command line: the helper's imports and warm-up are a run's critical path, and typer's
+    command line: the helper's imports (matplotlib) are a run's critical path, and typer's
     parse imports pydantic for its parameter types first (0.2 s later, measured). The run
     command takes it from ``_state``; one it never takes is closed on the way out."""
     if args[:1] == ["run"] and not {"--no-plots", "-h", "--help"} & set(args):

@@ -66,7 +66,7 @@ def _load(kind: str) -> None:
     about when pyplot is loaded, so it only delayed them (a Delchev run's figures drawn by
     2.13-2.24 s with it, 1.76-1.91 s without); a sweep's workers take every core, and its
     0.45 s of CPU slowed their runs (the 64-combination sweep of `make bench` 0.3-1.6 s
-    slower with it in 6 of 7 pairs, measured)."""
+    slower with it in 5 of 7 pairs, measured)."""
     import importlib
 
     from .plots import _plt
