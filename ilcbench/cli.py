@@ -174,11 +174,11 @@ def run(spec: SpecArg, overrides: OverridesArg = None,
     """
     from . import api
     from . import interrupts as signals
-    from .figures.helper import FigureHelper
 
-    # loads matplotlib on the idle core while this process loads the run machinery
-    early = _state.pop("figures", None)
-    figures = None if no_plots else early or FigureHelper.start("run")
+    # the helper main() forked to load matplotlib on the idle core while this process loads
+    # the run machinery; without one (no fork here, or called other than by main) this
+    # process draws them
+    figures = _state.pop("figures", None)
     try:
         exp = api.prepare(spec, overrides or [])      # validated once here, warnings shown
         _warn(exp.warnings)

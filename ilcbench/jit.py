@@ -56,7 +56,7 @@ def source_hash(package: Path = PACKAGE) -> str:
     package's place and its files' sizes and modification times (what numba's own cache
     trusts of a source file): reading and hashing every file took 20-30 ms of each
     process's start (measured), a stat of each takes 1-4 ms."""
-    from .memo import cache_base
+    from .memo import cache_base, write_whole
 
     stamp = hashlib.sha256(repr([str(package)] + [
         (p.relative_to(package).as_posix(), s.st_size, s.st_mtime_ns)
@@ -69,13 +69,7 @@ def source_hash(package: Path = PACKAGE) -> str:
     except (OSError, ValueError):
         pass
     value = content_hash(package)
-    try:
-        memo.parent.mkdir(parents=True, exist_ok=True)
-        tmp = memo.with_name(f".{memo.name}.{os.getpid()}.tmp")
-        tmp.write_text(f"{stamp} {value}\n", encoding="ascii")
-        os.replace(tmp, memo)        # whole or not at all; the last writer's stays
-    except OSError:
-        pass
+    write_whole(memo, f"{stamp} {value}\n".encode("ascii"))
     return value
 
 

@@ -5,6 +5,7 @@ later process can reuse (:func:`on_disk`: a sampled plant's matrices)."""
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
 from pathlib import Path
@@ -15,6 +16,25 @@ def cache_base() -> Path:
     (``~/.cache/ilcbench``)."""
     return Path(os.environ.get("ILCBENCH_CACHE") or os.path.join(
         os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "ilcbench"))
+
+
+def write_whole(path, data: bytes) -> bool:
+    """``data`` into ``path`` whole or not at all (written beside it, renamed over it: a
+    concurrent writer of the same cache entry leaves one whole file); False where the
+    directory cannot be written, which for a cache only means computing again."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+        return True
+    except OSError:
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+        return False
 
 
 def on_disk(namespace: str, key, compute, sources=()) -> dict:
@@ -34,13 +54,9 @@ def on_disk(namespace: str, key, compute, sources=()) -> dict:
     except Exception:  # noqa: BLE001 - absent or damaged: computed again, below
         pass
     value = compute()
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.npz")
-        np.savez(tmp, **value)
-        os.replace(tmp, path)          # whole or not at all, whoever writes it first
-    except OSError:
-        pass
+    arrays = io.BytesIO()
+    np.savez(arrays, **value)
+    write_whole(path, arrays.getvalue())
     return value
 
 

@@ -175,19 +175,10 @@ def _read_checked(path) -> bytes | None:
 
 
 def _write_checked(path, content: bytes) -> None:
-    """``content`` behind its SHA-256 hash, whole or not at all (a concurrent writer writes
-    the same bytes)."""
-    tmp = f"{path}.{os.getpid()}.tmp"
-    try:
-        os.makedirs(os.path.dirname(path), exist_ok=True)
-        with open(tmp, "wb") as fh:
-            fh.write(hashlib.sha256(content).digest() + content)
-        os.replace(tmp, path)
-    except OSError:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
+    """``content`` behind its SHA-256 hash, whole or not at all."""
+    from .memo import write_whole
+
+    write_whole(path, hashlib.sha256(content).digest() + content)
 
 
 def exact_array_typeof() -> None:
