@@ -176,7 +176,9 @@ def test_ctrl_c_during_start_up_prints_no_traceback(tmp_path, delay):
     proc = long_run(tmp_path / "r")
     time.sleep(delay)
     os.killpg(proc.pid, signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
+    # a Ctrl-C that lands while the kernel compiles waits for it (jit.call): with a cold
+    # cache on a busy machine that took over 60 s; the bound only guards against a hang
+    _, err = proc.communicate(timeout=900)
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "interrupted" in err
 
