@@ -79,7 +79,9 @@ def _timed_condition(exp):
 
 def simulate(spec, overrides: list[str] | None = None, progress=None, keep: bool = True):
     """Run an experiment in memory and write nothing: a :class:`~ilcbench.result.Result`
-    with metrics, summary, condition and (``keep``) every iteration's trajectories."""
+    with metrics, summary, condition and (``keep``) every iteration's trajectories. A
+    command plant's input files and logs live for their trial only, unrecorded (:func:`run`
+    keeps them: :mod:`ilcbench.machine.command`)."""
     from .rundir.reader import channel_info
     from .simulation.loop import TrajectoryKeeper, run_loop
 
@@ -98,7 +100,9 @@ def run(spec, overrides: list[str] | None = None, out: str | Path | None = None,
     ``results_root``); return its :class:`~ilcbench.result.Result` (``result.path``).
     ``experiment``: the already built spec + overrides (the CLI builds it once, to show its
     warnings first). ``figures``: who draws them (the CLI's
-    :class:`~ilcbench.figures.helper.FigureHelper`); this process by default."""
+    :class:`~ilcbench.figures.helper.FigureHelper`); this process by default. A command
+    plant's run keeps each trial's input, log and record there too (the writer attaches the
+    directory to the experiment: :mod:`ilcbench.machine.command`)."""
     from .rundir import writer as storage
     from .rundir.reader import channel_info
     from .simulation.loop import run_loop

@@ -10,61 +10,220 @@ is kept. The program runs in ``plant.cwd`` (default: the spec file's directory),
 process group of its own, so that what it starts ends with it: a timeout sends the group
 SIGTERM, a Ctrl-C or SIGTERM of ilcbench's is passed on to it, and whatever is left of it
 :data:`GRACE` seconds later (time to stop a rig) is killed.
+
+**What a run keeps.** In a run directory (``ilcbench run``, every run of a sweep or a
+tuning study) each trial keeps what a machine session keeps (:class:`TrialRecords`): the
+input sent (``inputs/input_003.csv``, the bytes the program read), the raw log the program
+wrote (``logs/trial_003-<12 hex of its SHA-256>.csv``) and a line of ``machine.jsonl``:
+the files and their SHA-256, how the log was aligned and resampled (ingest's own account:
+t0, how it was found, the resampling method, the log's rate and sample count) and its
+notes.
+A trial that fails keeps its log, if the program wrote one, as
+``logs/failed_trial_003.csv``; its line says why (``status: failed``, ``error``, the
+stderr's last lines) and so does the error that ends the run, naming the kept file.
+A probe experiment's files are named ``003-probe1``. Every file is written whole and
+renamed into place.
+
+How :func:`program_trial` knows where: the run's writer (an observer of the loop,
+:class:`~ilcbench.rundir.writer.RunWriter`) calls :func:`attach_records` with the run
+directory when the run starts and :func:`detach_records` when it ends; this module alone
+reads and sets the experiment's :data:`RECORDS` attribute. In memory
+(``ilcbench.simulate``) nothing is attached: the files live in a temporary directory for
+the trial and are not kept, nor are the records.
 """
 
 from __future__ import annotations
 
+import datetime as dt
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
 
+from ..rundir import layout
+
 GRACE = 3.0        # seconds a program's group has to end after SIGTERM or SIGINT
+RECORDS = "program_records"      # the experiment's attribute: its TrialRecords, or absent
 
 
 class ProgramFailed(Exception):
-    """The trial's program failed; the message says how, with its stderr's last lines."""
+    """The trial's program failed; the message says how, with its stderr's last lines
+    (``reason`` and ``stderr`` apart)."""
+
+    def __init__(self, reason: str, stderr: str = ""):
+        super().__init__(reason + _tail(stderr))
+        self.reason, self.stderr = reason, stderr or ""
+
+
+def _lines(text: str, lines: int) -> list[str]:
+    return [line for line in (text or "").strip().splitlines() if line.strip()][-lines:]
 
 
 def _tail(text: str, lines: int = 8) -> str:
-    kept = [line for line in (text or "").strip().splitlines() if line.strip()][-lines:]
+    kept = _lines(text, lines)
     return ("; its stderr ended:\n  " + "\n  ".join(kept)) if kept else ""
 
 
+class TrialRecords:
+    """What a command plant's run keeps of each trial in its run directory (see the
+    module's text): ``inputs/``, ``logs/`` and ``machine.jsonl``, made at the first trial."""
+
+    def __init__(self, run_dir):
+        self.dir = Path(run_dir)
+        self.lines: list[str] = []
+
+    def input_path(self, name: str) -> Path:
+        """Where trial ``name``'s input is kept (its folder made)."""
+        folder = self.dir / layout.INPUTS
+        folder.mkdir(exist_ok=True)
+        return folder / layout.input_name(name)
+
+    def keep_log(self, src: Path, name: str) -> str:
+        """Copy a log into ``logs/`` as ``name`` (whole, renamed into place); its name
+        relative to the run directory."""
+        from ..rundir.writer import copy_atomic
+
+        folder = self.dir / layout.LOGS
+        folder.mkdir(exist_ok=True)
+        copy_atomic(src, folder / name)
+        return f"{layout.LOGS}/{name}"
+
+    def add(self, entry: dict) -> None:
+        """One trial's line: ``machine.jsonl`` is written again whole (a few hundred bytes
+        a trial, beside a program's run) and renamed into place."""
+        from ..rundir.writer import json_line
+
+        self.lines.append(json_line(entry | {"recorded_at": _now()}))
+        self.flush(durable=False)
+
+    def flush(self, durable: bool = True) -> None:
+        from ..rundir.writer import write_atomic
+
+        if self.lines:
+            write_atomic(self.dir / layout.MACHINE, "".join(self.lines), durable)
+
+
+def attach_records(exp, run_dir) -> None:
+    """The run writer's call at the run's start: a program's trials keep their records in
+    ``run_dir`` (nothing for an experiment whose trials are not a program's)."""
+    if exp.machine is not None and getattr(exp.machine, "runs_program", False):
+        setattr(exp, RECORDS, TrialRecords(run_dir))
+
+
+def detach_records(exp) -> None:
+    """The run writer's call at the run's end: ``machine.jsonl`` written durably, and the
+    experiment keeps nothing more (a later run of it attaches its own directory)."""
+    records = getattr(exp, RECORDS, None)
+    if records is not None:
+        delattr(exp, RECORDS)
+        records.flush(durable=True)
+
+
+def trial_label(i) -> str:
+    """A trial's part of its files' names: ``003``; a probe experiment's ``003-probe1``."""
+    if isinstance(i, tuple):
+        return f"{int(i[0]):03d}-probe{int(i[1])}"
+    return f"{int(i):03d}"
+
+
 def program_trial(exp, i, drive: np.ndarray):
-    """Trial i on the program: (trial data, what the law sees, the measured outputs)."""
-    from .ingest import LogError, ingest, read_log
+    """Trial i on the program: (trial data, what the law sees, the measured outputs).
+    With records attached (:func:`attach_records`), the trial's files and its record are
+    kept, a failed trial's too."""
+    from .ingest import LogError, ingest, read_log, sha256
     from .trial import LoggedTrial, measured, write_input
 
     machine, plant = exp.machine, exp.plant
     spec = machine.spec
+    records = getattr(exp, RECORDS, None)
     u = np.asarray(drive, float)[:, :plant.nu]
     suffix = {"csv": ".csv", "parquet": ".parquet", "hdf5": ".h5"}[spec.log_format]
     label = i if isinstance(i, int) else "-".join(map(str, i))
+    name = trial_label(i)
+    entry = {"trial": int(i if isinstance(i, int) else i[0])}
+    if not isinstance(i, int):
+        entry["probe"] = int(i[1])
+    entry |= {"status": "running", "recorded_at": None, "input": None,
+              "input_sha256": None, "log": None, "log_sha256": None, "alignment": None,
+              "notes": [], "error": ""}
     with tempfile.TemporaryDirectory(prefix="ilcbench-trial-") as tmp:
         inp, out = Path(tmp) / f"input_{label}.csv", Path(tmp) / f"log_{label}{suffix}"
-        write_input(inp, exp.t, u, list(plant.input_names))
+        if records is not None:         # kept first; the program reads a copy of it
+            kept = records.input_path(name)
+            write_input(kept, exp.t, u, list(plant.input_names))
+            shutil.copyfile(kept, inp)
+            entry |= {"input": f"{layout.INPUTS}/{kept.name}", "input_sha256": sha256(kept)}
+        else:
+            write_input(inp, exp.t, u, list(plant.input_names))
         subs = {"{input}": str(inp), "{output}": str(out), "{trial}": str(label),
                 "{python}": sys.executable}
         argv = [_replace(a, subs) for a in spec.run]
-        status, stderr = _run(argv, machine.cwd, spec.timeout, label)
-        if status != 0:
-            raise ProgramFailed(f"trial {label}: the program exited with status "
-                                f"{status}" + _tail(stderr))
         try:
-            got = ingest(read_log(out), exp.t, list(plant.output_names),
-                         list(plant.input_names), plant.units, sent=u,
-                         hold=exp.law.interpolation == "hold")
-        except LogError as exc:
-            raise ProgramFailed(f"trial {label}: its log: {exc}" + _tail(stderr)) \
-                from None
+            started = time.perf_counter()
+            status, stderr = _run(argv, machine.cwd, spec.timeout, label)
+            entry["program_s"] = time.perf_counter() - started
+            if status != 0:
+                raise ProgramFailed(f"trial {label}: the program exited with status {status}",
+                                    stderr)
+            try:
+                log = read_log(out)
+                got = ingest(log, exp.t, list(plant.output_names), list(plant.input_names),
+                             plant.units, sent=u, hold=exp.law.interpolation == "hold")
+            except LogError as exc:
+                text = str(exc)
+                if records is not None and out.is_file():     # the error names the copy
+                    text = text.replace(str(out), _keep_failed(records, out, name, suffix,
+                                                               entry))
+                raise ProgramFailed(f"trial {label}: its log: {text}", stderr) from None
+        except ProgramFailed as exc:
+            if records is None:
+                raise
+            reason = exc.reason
+            if entry["log"] is None and out.is_file():    # a failed program's partial log
+                reason += f" (its log is kept as " \
+                          f"{_keep_failed(records, out, name, suffix, entry)})"
+            entry |= {"status": "failed", "error": reason,
+                      "stderr": "\n".join(_lines(exc.stderr, 40))}
+            records.add(entry)
+            raise ProgramFailed(reason, exc.stderr) from None
+        except BaseException as exc:       # Ctrl-C, SIGTERM, a full disk: the input is kept
+            if records is not None:
+                entry |= {"status": "interrupted" if isinstance(exc, KeyboardInterrupt)
+                          else "failed" if isinstance(exc, Exception) else "terminated",
+                          "error": f"{type(exc).__name__}: {exc}".rstrip(": ")}
+                try:
+                    records.add(entry)
+                except Exception:  # noqa: BLE001 - what ended the trial is what is raised
+                    pass
+            raise
+        if records is not None:
+            entry |= {"status": "ok", "log_sha256": log.sha256,
+                      "log": records.keep_log(out, layout.log_name(name, log.sha256, suffix)),
+                      "alignment": got.describe(), "notes": got.notes}
+            records.add(entry)
     data = LoggedTrial(u, exp)
     data.completed, data.ok = len(exp.t), True
     return data, measured(exp, got.y), got.y
+
+
+def _keep_failed(records, out: Path, name: str, suffix: str, entry: dict) -> str:
+    """A failed trial's log kept under its failed name (``logs/failed_trial_003.csv``),
+    noted in ``entry``; that name."""
+    from .ingest import sha256
+
+    entry |= {"log": records.keep_log(out, layout.failed_log_name(name, suffix)),
+              "log_sha256": sha256(out)}
+    return entry["log"]
+
+
+def _now() -> str:
+    return dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
 
 
 def _run(argv: list[str], cwd, timeout: float, label) -> tuple[int, str]:
@@ -86,7 +245,7 @@ def _run(argv: list[str], cwd, timeout: float, label) -> tuple[int, str]:
         except subprocess.TimeoutExpired:
             stderr = _end(proc, signal.SIGTERM)
             raise ProgramFailed(f"trial {label}: the program did not finish within "
-                                f"{timeout:g} s" + _tail(stderr)) from None
+                                f"{timeout:g} s", stderr) from None
         except BaseException as exc:      # Ctrl-C or SIGTERM: the program's group gets it
             _end(proc, signal.SIGTERM if isinstance(exc, Terminated) else signal.SIGINT)
             raise

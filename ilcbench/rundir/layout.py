@@ -17,7 +17,9 @@ Schema versions (``schema_version`` in ``meta.json`` and in ``trials.h5``'s root
 4. ``trials.h5`` carries HDF5 dimension scales: ``/time``, ``/iteration`` (a copy of
    ``/stored_iterations``) and the channel names ``/input_channel``, ``/output_channel``,
    ``/state_channel``, attached to every trajectory's axes, so that
-   ``xarray.open_datatree(path, engine="h5netcdf")`` names each dimension.
+   ``xarray.open_datatree(path, engine="h5netcdf")`` names each dimension. A command
+   plant's run also keeps ``inputs/``, ``logs/`` and ``machine.jsonl`` (added within
+   version 4: files no reader needs, which an older reader ignores).
 
 A reader reads every version up to :data:`SCHEMA_VERSION` (``tests/data/schema1`` and
 ``schema2`` are directories written by those versions' code) and refuses a newer one with a
@@ -86,6 +88,27 @@ NEXT_INPUT = "next_input.csv"   # what to send to the machine next ...
 NEXT_INPUT_NPY = "next_input.npy"   # ... as one array: t and the inputs, for lab code
 INPUTS = "inputs"               # every input written, by trial: input_KKK.csv
 LOGS = "logs"                   # the raw logs, copied in with their hashes
+
+# --- a command plant's run (plant.kind: command): what a session keeps, per trial --------
+# its inputs in INPUTS, its logs in LOGS (named as a session's), and one JSON line a trial:
+MACHINE = "machine.jsonl"       # files, SHA-256s, alignment and resampling, or the failure
+
+
+def input_name(trial: str) -> str:
+    """A trial's input in INPUTS (``trial``: ``003``): ``input_003.csv``."""
+    return f"input_{trial}.csv"
+
+
+def log_name(trial: str, sha256: str, suffix: str) -> str:
+    """A trial's raw log in LOGS: ``trial_003-<12 hex of its SHA-256>.csv``."""
+    return f"trial_{trial}-{sha256[:12]}{suffix}"
+
+
+def failed_log_name(trial: str, suffix: str) -> str:
+    """The log of a trial that failed (ingest refused it, or the program failed):
+    ``failed_trial_003.csv``."""
+    return f"failed_trial_{trial}{suffix}"
+
 
 STATUS_EXIT = {"completed": 0, "diverged": 1, "failed": 1, "killed": 1} | EXIT_CODES
 

@@ -6,7 +6,9 @@ file consistent on disk after every flush: a run killed with ``kill -9`` leaves 
 holds every iteration flushed before the kill (readers here repair its "open for writing"
 flags, see :func:`read_trials`). Small files are written to a temporary file and renamed,
 so they are either the old or the new version, never half. ``metrics.csv`` is appended and
-flushed one row per iteration; a reader drops a torn last line.
+flushed one row per iteration; a reader drops a torn last line. A command plant's trials
+keep their inputs, logs and ``machine.jsonl`` in the directory the writer attaches to the
+experiment (:mod:`ilcbench.machine.command`).
 
 While a run goes on it holds an exclusive lock on ``.lock`` in its directory; a directory
 whose ``meta.json`` says ``running`` but whose lock is free belongs to a process that is gone:
@@ -64,6 +66,11 @@ def write_json(path: Path, data: dict, durable: bool = True) -> None:
     """Strict JSON: a non-finite number is written as null, never as NaN or Infinity."""
     write_atomic(path, json.dumps(_finite(data), indent=2, default=_jsonable,
                                   allow_nan=False) + "\n", durable)
+
+
+def json_line(data: dict) -> str:
+    """One line of a JSON-lines file, strict as :func:`write_json`'s JSON."""
+    return json.dumps(_finite(data), default=_jsonable, allow_nan=False) + "\n"
 
 
 def _finite(obj):
@@ -227,6 +234,7 @@ class RunWriter(Observer):
         self.metrics = None
         self.probes = None          # probes.csv and probes.h5, opened at the first probe
         self.probe_count = 0
+        self.exp = None
         self.lock = None
         self.last_progress = 0.0
         self.count = 0
@@ -253,6 +261,10 @@ class RunWriter(Observer):
         write_json(self.dir / layout.SUMMARY, self.summarize(self.errors), durable=False)
         write_json(self.dir / layout.META, self.meta, durable=False)
         self.exp = exp
+        if exp.machine is not None:      # a program's trials keep their files here
+            from ..machine.command import attach_records
+
+            attach_records(exp, self.dir)
         self.trials = self._trial_writer(exp, self.dir / layout.TRIALS)
         from ..simulation.metrics import metric_names
 
@@ -338,7 +350,8 @@ class RunWriter(Observer):
         """Close the data files and write summary.json and meta.json, whatever happened;
         the first failure is re-raised after every file was tried."""
         errors = []
-        for close in (self._close_trials, self._close_metrics, self._close_probes):
+        for close in (self._close_trials, self._close_metrics, self._close_probes,
+                      self._close_records):
             try:
                 close()
             except Exception as exc:
@@ -378,6 +391,12 @@ class RunWriter(Observer):
         if self.metrics is not None:
             self.metrics.close()
             self.metrics = None
+
+    def _close_records(self):
+        if self.exp is not None and self.exp.machine is not None:
+            from ..machine.command import detach_records
+
+            detach_records(self.exp)
 
     def _close_probes(self):
         if self.probes is not None:
