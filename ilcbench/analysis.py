@@ -614,15 +614,40 @@ def law_frequency_terms(exp, points: int = 1024):
     """(w, Q, L) of the law as designed on exp's model, at ``points`` frequencies up to
     Nyquist, the spec's learning filter included; None where there is no such form (MIMO or
     nonlinear plants, laws without ``frequency``)."""
+    w = np.linspace(0.0, np.pi / exp.engine.h, points + 1)[1:]
+    terms = law_terms_at(exp, w)
+    return None if terms is None else (w, *terms)
+
+
+def law_terms_at(exp, w: np.ndarray, learning_filter=None):
+    """(Q, L) of the law as designed on exp's model at angular frequencies w [rad/s]:
+    ``law.frequency`` on the model's response, Q with the spec's learning filter (on any
+    law), or ``learning_filter``'s (a :class:`~ilcbench.laws.filters.LearningFilter`: a
+    redesign evaluated in its place); None where there is no such form (MIMO or nonlinear
+    plants, laws without ``frequency``)."""
     plant, law, h = exp.plant, exp.law, exp.engine.h
     if not plant.linear or plant.ny != 1 or plant.nu != 1:
         return None
-    w = np.linspace(0.0, np.pi / h, points + 1)[1:]
+    w = np.asarray(w, float)
     terms = law.frequency(plant.frequency_response(w, h, "model")[:, 0, 0], w)
     if terms is None:
         return None
     Q, L = terms
-    return w, Q * law.Q.response(w), L       # the spec's learning filter, on any law
+    return Q * (law.Q if learning_filter is None else learning_filter).response(w), L
+
+
+def frequency_value(exp, w: np.ndarray, G: np.ndarray, learning_filter=None,
+                    gain: float = 1.0) -> np.ndarray | None:
+    """|Q(e^{jwh}) (1 - L(e^{jwh}) G)| at w [rad/s] for a plant response G there: the
+    frequency test's one definition, Q and L the law's as designed (:func:`law_terms_at`),
+    G the simulated plant's (:func:`frequency_test`) or a measured one
+    (:mod:`ilcbench.machine.measured`); ``learning_filter``, ``gain`` (L scaled): a redesign
+    evaluated on the same G. None where the test does not apply."""
+    terms = law_terms_at(exp, w, learning_filter)
+    if terms is None:
+        return None
+    Q, L = terms
+    return np.abs(Q * (1.0 - gain * L * np.asarray(G)))
 
 
 def frequency_test(exp, points: int = 1024) -> dict | None:
@@ -633,9 +658,9 @@ def frequency_test(exp, points: int = 1024) -> dict | None:
     terms = law_frequency_terms(exp, points)
     if terms is None:
         return None
-    w, Q, L = terms
-    G = exp.plant.frequency_response(w, exp.engine.h, "true")[:, 0, 0]
-    value = np.abs(Q * (1.0 - L * G))
+    w = terms[0]
+    value = frequency_value(exp, w, exp.plant.frequency_response(w, exp.engine.h,
+                                                                  "true")[:, 0, 0])
     f = w / (2 * np.pi)
     sup, i = float(value.max()), int(value.argmax())
     fails = value >= 1.0

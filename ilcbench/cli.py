@@ -552,7 +552,11 @@ def check(spec: SpecArg, overrides: OverridesArg = None,
           box_position: Annotated[float, typer.Option(
               help="half-width of the state box around the reference, positions [rad]")] = 0.2,
           box_rate: Annotated[float, typer.Option(
-              help="half-width of the state box, rates [rad/s]")] = 0.5):
+              help="half-width of the state box, rates [rad/s]")] = 0.5,
+          frf: Annotated[Path | None, typer.Option(
+              "--frf", help="a measured response (CSV: frequency [Hz], real, imag, optional "
+              "std and coherence, as session analyse --frf writes it; or MATLAB .mat): "
+              "evaluate the law's frequency test on it instead of the model")] = None):
     """Evaluate the law's convergence condition for the spec's plant: value, worst point,
     verdict (Wang 1998 (4), Wang 2000 (13)/(43), Delchev (11), lifted systems).
 
@@ -566,6 +570,15 @@ def check(spec: SpecArg, overrides: OverridesArg = None,
     """
     from . import api
 
+    if frf is not None:          # the law's frequency test on a measured response
+        from .machine.measured import check_frf, frf_report
+
+        try:
+            found = check_frf(api.validate(spec, overrides or []), frf)
+        except BaseException as exc:  # noqa: BLE001
+            _fail(exc)
+        typer.echo(json.dumps(found, indent=2) if as_json else frf_report(found, frf))
+        raise typer.Exit(0 if found["holds"] else 1)
     try:
         c = api.check(spec, overrides or [], plot_dir=plot_dir, vary=vary,
                       box_position=box_position,
@@ -912,28 +925,47 @@ def session_status(directory: SessionDir,
 @session_app.command("analyse")
 def session_analyse(directory: SessionDir,
                     as_json: Annotated[bool, typer.Option("--json", help="print as JSON")]
-                    = False):
+                    = False,
+                    frf: Annotated[Path | None, typer.Option(
+                        "--frf", help="write the measured response: CSV (frequency [Hz], "
+                        "real, imag, std, coherence; MIMO: per channel pair) or .mat")] = None,
+                    min_coherence: Annotated[float, typer.Option(
+                        help="frequencies whose coherence is below this are not judged")]
+                    = 0.5):
     """From the recorded trials: the error's trial-invariant and trial-varying parts (what
-    ILC can and cannot remove, per frequency) and the law's frequency test on the plant's
-    response measured from the logs.
+    ILC can and cannot remove, per frequency), the plant's response measured from the
+    changes between trials (every trial averaged, with its coherence and standard error)
+    and the law's frequency test on it, with the law as run (its filter, lookahead, gains);
+    advice only where that test fails.
 
     \b
     Example:
-      ilcbench session analyse results/rig
+      ilcbench session analyse results/rig --frf results/rig/frf.csv
     """
+    from .errors import UsageError
     from .machine import Session
-    from .machine.measured import from_session
+    from .machine.measured import from_session, write_frf
 
     try:
-        found = from_session(Session(directory))
+        session = Session(directory)
+        found = from_session(session, min_coherence=min_coherence)
+        if frf is not None:
+            if found["response"] is None:
+                raise UsageError(f"--frf: no measured response "
+                                 f"({found['frequency']['summary']})")
+            write_frf(frf, found["response"], session.experiment)
     except BaseException as exc:  # noqa: BLE001
         _fail(exc)
     if as_json:
         typer.echo(json.dumps({k: {kk: vv for kk, vv in v.items() if kk != "curve"}
-                               for k, v in found.items()}, indent=2))
+                               for k, v in found.items() if k != "response"}, indent=2))
         return
     typer.echo(f"potential: {found['potential']['summary']}")
     typer.echo(f"frequency: {found['frequency']['summary']}")
+    if found["frequency"].get("advice"):
+        typer.echo(f"advice:    {found['frequency']['advice']}")
+    if frf is not None:
+        typer.echo(f"response:  {frf}")
 
 
 @session_app.command("rehearse")
