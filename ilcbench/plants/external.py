@@ -208,26 +208,74 @@ class FmuSpec(ExternalSpec):
                                       "variable's name, where they differ")
     start: dict[str, float] = Field(default_factory=dict, description="start values of the "
                                     "FMU's parameters (the machine's parameter set)")
+    interface: Literal["auto", "co-simulation", "model-exchange"] = Field(
+        "auto", description="which of the FMU's interfaces runs it (auto: co-simulation if "
+        "it has one, else model exchange)")
+    tolerance: float = Field(1e-8, gt=0, lt=1, description="model exchange: CVode's relative "
+                             "tolerance")
+    step_tolerance: float | None = Field(
+        1e-3, gt=0, description="co-simulation: warn where the step responses at h and at "
+        "h/2 differ by more than this, relative to their peak (null: no step test)")
+
+
+# what `ilcbench list plant fmu` shows: the section needs an FMU file, so it is not a
+# registered example (the tests run every registered example on every law)
+_FMU_EXAMPLE = {
+    "plant": {"kind": "fmu", "path": "servo.fmu", "inputs": ["u"], "outputs": ["y"],
+              "variables": {"u": "force", "y": "pos"}, "start": {"K": 27.5},
+              "model": {"kind": "transfer_function", "num": [25.0], "den": [1.0, 7.0, 25.0],
+                        "h": 0.01}},
+    "reference": _EXAMPLE["reference"], "grid": {"T": 2.0, "h": 0.01}}
 
 
 @PLANTS.register("fmu", example=None)
 class Fmu(External):
-    """An FMI 2 co-simulation FMU (Modelica, Simulink, 20-sim, PythonFMU ...) through FMPy:
+    """An FMI 2 or FMI 3 FMU, co-simulation or model exchange (Modelica, Simulink, 20-sim,
+    PythonFMU ...) through FMPy: checked against its model description when bound,
     instantiated once, reset before each trial; each input held over a sample
     (:mod:`ilcbench.machine.fmu`)."""
 
-    title = "an FMU (FMI 2 co-simulation) run by FMPy, reset per trial"
+    title = "an FMU (FMI 2 or 3, co-simulation or model exchange) run by FMPy, reset per trial"
     source = "plants exported from Modelica, Simulink, 20-sim, PythonFMU"
     Spec = FmuSpec
     runs_program = True
+    listed_example = _FMU_EXAMPLE
 
     def resolved_spec(self):
         return self.spec.model_copy(update={"path": str(self.file)})
 
     def bind_files(self, base_dir) -> None:
+        """The FMU found and checked against the spec (:func:`ilcbench.machine.fmu.check`):
+        every problem an Invalid located in the section."""
+        from ..machine.fmu import check
+
         super().bind_files(base_dir)
         if not self.file.is_file():
             raise Invalid.at("path", f"no FMU at {self.file}")
+        self.binding, problems = check(self.spec, self.file)
+        if problems:
+            raise Invalid(*problems)
+        self._grid_warnings = {}
+
+    def instance(self):
+        """The FMU instantiated (once per experiment; reset by every run)."""
+        from ..machine.fmu import Instance
+
+        if getattr(self, "_instance", None) is None:
+            self._instance = Instance(self.binding, self.file, self.spec.tolerance)
+        return self._instance
+
+    def grid_warnings(self, grid) -> list[str]:
+        """The step test against the grid's h (:func:`ilcbench.machine.fmu.step_warnings`),
+        once per h: a hook for the build, which knows the grid; the first trial runs it
+        otherwise."""
+        from ..machine.fmu import step_warnings
+
+        key = (grid.dt, grid.n)
+        if key not in self._grid_warnings:
+            self._grid_warnings[key] = step_warnings(self, grid.dt, grid.n)
+        self._grid_told = True
+        return self._grid_warnings[key]
 
     @property
     def file(self):
