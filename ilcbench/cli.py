@@ -814,6 +814,7 @@ session_app = typer.Typer(
          "  ilcbench session start configs/machine_rehearsal.yaml --out results/rig\n\n"
          "  ilcbench session record results/rig trial_000.csv --note 'cold start'\n\n"
          "  ilcbench session reject results/rig 3 --why 'door opened'\n\n"
+         "  ilcbench session extend results/rig 5\n\n"
          "  ilcbench session status results/rig\n\n"
          "  ilcbench session rehearse configs/machine_rehearsal.yaml --out results/rehearsal",
     no_args_is_help=True, rich_markup_mode=None)
@@ -835,8 +836,10 @@ def _said(entry: dict) -> str:
 
 def _waiting(session) -> str:
     s = session.status(repair=False)         # the command just wrote it
+    if s["status"] in ("aborted", "failed"):
+        return f"session {s['status']}: {s['reason']}"
     if s["next_input"] is None:
-        return f"session complete: {s['accepted']} of {s['trials']} trial(s) accepted"
+        return f"session complete: {s['accepted']} of {s['planned']} planned trial(s) accepted"
     return f"{s['status']}: send {s['next_input']}"
 
 
@@ -852,12 +855,18 @@ def session_start(spec: SpecArg, overrides: OverridesArg = None,
       ilcbench session start configs/machine_rehearsal.yaml --out results/rig
     """
     from .machine import Session
+    from .machine.gates import GateRefused
 
     try:
         s = Session.start(spec, out=out, overrides=overrides or [], argv=sys.argv)
         _warn(s.experiment.warnings)
         typer.echo(f"session directory: {s.path}")
+        for gate in s.ledger()["pending"].get("gates", []):
+            typer.echo(f"  gate:       {gate['text']}")
         typer.echo(_waiting(s))
+    except GateRefused as exc:
+        typer.echo(f"refused: the first input: {exc}; no session was started", err=True)
+        raise typer.Exit(1) from None
     except BaseException as exc:  # noqa: BLE001
         _fail(exc)
 
@@ -868,25 +877,33 @@ def session_record(directory: SessionDir,
                                                        "HDF5", show_default=False)],
                    note: Annotated[str, typer.Option("--note", help="the operator's note")]
                    = "",
-                   align: Annotated[str, typer.Option(
-                       "--align", help="xcorr (the logged input, or the outputs, against "
-                       "what was sent), trigger (with --trigger COLUMN) or none")] = "xcorr",
+                   align: Annotated[str | None, typer.Option(
+                       "--align", help="where the trial starts on the log's clock: auto (the "
+                       "first evidence the log carries), input (the logged input against the "
+                       "input sent), trigger, start (--t0) or first (the log's first sample); "
+                       "default: plant.log, else auto")] = None,
                    trigger: Annotated[str | None, typer.Option(
-                       "--trigger", help="the trigger column (implies --align trigger)")]
-                   = None,
+                       "--trigger", help="the trigger column: the trial starts at its first "
+                       "sample past half its range")] = None,
+                   t0: Annotated[float | None, typer.Option(
+                       "--t0", help="the trial's start time on the log's clock [s]")] = None,
                    time_column: Annotated[str | None, typer.Option(
                        "--time", help="the log's time column (default: t, time, time_s or "
                        "timestamp)")] = None,
                    force: Annotated[bool, typer.Option(
-                       "--force", help="pass the growth guard")] = False):
+                       "--force", help="pass the growth guard; record a log whose input is "
+                       "the last trial's, or whose samples another trial has")] = False):
     """Ingest one logged trial, learn, gate and write the next input.
 
-    Exit 0 with the next input written, 1 if a safety gate refused it (the trial is kept,
-    next_input.csv is left as it was), 2 for a log that cannot be used (nothing changes).
+    Exit 0 with the next input written, 1 if a safety gate refused it or the outputs are not
+    plausible (the trial is kept, next_input.csv is left as it was), 2 for a log that cannot
+    be used, or whose trial start is ambiguous (nothing changes).
 
     \b
-    Example:
+    Examples:
       ilcbench session record results/rig logs/run_07.csv --note "new belt"
+      ilcbench session record results/rig daq.csv --trigger trial_active
+      ilcbench session record results/rig scope.csv --t0 12.5
     """
     from .machine import Session
     from .machine.gates import GateRefused
@@ -894,16 +911,38 @@ def session_record(directory: SessionDir,
     s = None
     try:
         s = Session(directory)
-        entry = s.record(log, note=note, align="trigger" if trigger else align,
-                         trigger=trigger, time_column=time_column, force=force)
+        entry = s.record(log, note=note, align=align, trigger=trigger, t0=t0,
+                         time_column=time_column, force=force)
     except GateRefused as exc:
-        typer.echo(_said(s.ledger()["trials"][-1]))
+        if s is not None and s.ledger()["trials"]:
+            typer.echo(_said(s.ledger()["trials"][-1]))
         typer.echo(f"refused: {exc}", err=True)
-        typer.echo(f"next_input.csv is left as it was: {_waiting(s)}", err=True)
+        if s is not None:
+            typer.echo(f"next_input.csv is left as it was: {_waiting(s)}", err=True)
         raise typer.Exit(1) from None
     except BaseException as exc:  # noqa: BLE001
         _fail(exc)
     typer.echo(_said(entry))
+    typer.echo(_waiting(s))
+
+
+def _session_change(directory: Path, change, said) -> None:
+    """Run a session command that changes its plan; a gate's refusal exits 1."""
+    from .machine import Session
+    from .machine.gates import GateRefused
+
+    s = None
+    try:
+        s = Session(directory)
+        result = change(s)
+    except GateRefused as exc:
+        typer.echo(f"refused: {exc}", err=True)
+        if s is not None:
+            typer.echo(_waiting(s), err=True)
+        raise typer.Exit(1) from None
+    except BaseException as exc:  # noqa: BLE001
+        _fail(exc)
+    typer.echo(said(result))
     typer.echo(_waiting(s))
 
 
@@ -913,22 +952,65 @@ def session_reject(directory: SessionDir,
                                                         show_default=False)],
                    why: Annotated[str, typer.Option("--why", help="the reason (kept in the "
                                                     "notebook and the report)")] = ""):
-    """Reject an outlier trial: kept on disk and in the report, excluded from learning; the
-    next input is recomputed from the last accepted trial if it came from this one.
+    """Reject an outlier trial: kept on disk and in the report, excluded from learning, and
+    no planned trial used; the next input is learned again from the last accepted trial if
+    it came from this one.
 
     \b
     Example:
       ilcbench session reject results/rig 4 --why "a door was opened"
     """
-    from .machine import Session
+    _session_change(directory, lambda s: s.reject(trial, why),
+                    lambda e: f"trial {trial} rejected: {why}")
 
-    try:
-        s = Session(directory)
-        s.reject(trial, why)
-    except BaseException as exc:  # noqa: BLE001
-        _fail(exc)
-    typer.echo(f"trial {trial} rejected: {why}")
-    typer.echo(_waiting(s))
+
+@session_app.command("accept")
+def session_accept(directory: SessionDir,
+                   trial: Annotated[int, typer.Argument(help="the rejected trial to accept "
+                                                        "back", show_default=False)],
+                   why: Annotated[str, typer.Option("--why", help="the reason")] = "",
+                   force: Annotated[bool, typer.Option("--force", help="pass the growth "
+                                                       "guard")] = False):
+    """Accept a rejected trial back into learning; if it is the last accepted trial, the
+    next input is learned from it.
+
+    \b
+    Example:
+      ilcbench session accept results/rig 4 --why "the door was closed after all"
+    """
+    _session_change(directory, lambda s: s.accept(trial, why, force),
+                    lambda e: f"trial {trial} accepted back")
+
+
+@session_app.command("extend")
+def session_extend(directory: SessionDir,
+                   trials: Annotated[int, typer.Argument(help="how many more accepted trials "
+                                                         "to plan", show_default=False)],
+                   why: Annotated[str, typer.Option("--why", help="the reason")] = ""):
+    """Plan more accepted trials; a completed session waits again.
+
+    \b
+    Example:
+      ilcbench session extend results/rig 5
+    """
+    _session_change(directory, lambda s: s.extend(trials, why),
+                    lambda st: f"{st['planned']} trials planned")
+
+
+@session_app.command("end")
+def session_end(directory: SessionDir,
+                why: Annotated[str, typer.Option("--why", help="the reason (required)")] = "",
+                failed: Annotated[bool, typer.Option("--failed", help="the session failed "
+                                                     "(default: aborted)")] = False):
+    """End a session before its planned trials are done: aborted (or failed), with the
+    reason; no further input is offered.
+
+    \b
+    Example:
+      ilcbench session end results/rig --why "the belt broke" --failed
+    """
+    _session_change(directory, lambda s: s.end(why, failed),
+                    lambda st: f"session {st['status']}: {st['reason']}")
 
 
 @session_app.command("status")
@@ -956,8 +1038,8 @@ def session_status(directory: SessionDir,
     for t in ledger["trials"]:
         typer.echo(f"{t['trial']:>5}  {'yes' if t['accepted'] else 'no':<8} "
                    f"{t['metrics']['max_error']:>11.4e}  {t['note'] or t['rejected_why']}")
-    typer.echo(f"{st['trials']} trial(s) recorded, {st['accepted']} accepted, "
-               f"{st['planned']} planned")
+    typer.echo(f"{st['trials']} trial(s) recorded, {st['accepted']} of {st['planned']} "
+               f"planned accepted")
     if st["refused"]:
         typer.echo(f"last gate decision: refused after trial {st['refused']['trial']}: "
                    f"{st['refused']['why']}")

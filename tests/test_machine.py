@@ -52,18 +52,22 @@ def test_a_rehearsed_session_converges_as_the_simulated_experiment(tmp_path):
     nothing that follows."""
     session = rehearse(SPEC, out=tmp_path / "s", outliers=(4,))
     trials = session.ledger()["trials"]
-    assert [t["accepted"] for t in trials] == [True] * 4 + [False] + [True] * 8
+    # the plan counts accepted trials: the rejected outlier used none of the 13
+    assert [t["accepted"] for t in trials] == [True] * 4 + [False] + [True] * 9
     accepted = [t["metrics"]["max_error"] for t in trials if t["accepted"]]
     sim = ilcbench.simulate(SPEC, [ACTUAL, "safety=null"]).max_errors
-    assert len(accepted) == len(sim) - 1 == 12
-    assert accepted[-1] < 5 * sim[-1] and accepted[-1] < 3e-3 * accepted[0]
-    # trial by trial as the simulation, until the noise floor of the log
+    assert len(accepted) == len(sim) == 13
+    # trial by trial as the simulation while the error is large; then the machine's own
+    # 3 ms delay, which the simulated plant lacks and which is the machine's error, keeps
+    # it near 1e-2
     assert np.allclose(accepted[:6], sim[:6], rtol=0.05)
+    assert accepted[-1] < 1.2e-2 and accepted[-1] > 2 * sim[-1]
     for t in trials[1:]:
         a = t["alignment"]
         assert a["t0"] == pytest.approx(12.5, abs=5e-4)      # the log's clock, found
+        assert a["lag"] == 0.0                                 # nothing removed
         if t["accepted"]:
-            assert a["delay"] == pytest.approx(3e-3, abs=7e-4)   # the transport delay
+            assert a["delay_estimate"] == pytest.approx(3e-3, abs=7e-4)   # reported
         assert "anti-aliased decimation" in a["resampling"]
     assert trials[5]["basis"] == 3                # learned from the last accepted trial
     clean = rehearse(SPEC, out=tmp_path / "clean", trials=5)
@@ -71,9 +75,9 @@ def test_a_rehearsed_session_converges_as_the_simulated_experiment(tmp_path):
         (clean.path / "inputs" / "input_004.csv").read_bytes()
     res = ilcbench.load_result(session.path)
     assert res.status == "completed" and list(res.metrics["accepted"]) == \
-        [1.0] * 4 + [0.0] + [1.0] * 8
+        [1.0] * 4 + [0.0] + [1.0] * 9
     assert res.summary["rejected"] == [4] and res.summary["e_final"] == accepted[-1]
-    assert res.trials["y"].shape == (13, 201, 1)
+    assert res.trials["y"].shape == (14, 201, 1)
     notebook = pd.read_csv(session.path / "notebook.csv")
     assert notebook.loc[4, "rejected_why"].startswith("rehearsal: an outlier")
     assert "growth guard" in notebook.loc[4, "gates"]
@@ -98,7 +102,8 @@ def _log(session, tmp_path, name="trial.csv", seed=0, **change):
      "'y' is not finite at row 41"),
     ({"back": lambda f: f.assign(time=f["time"].where(f.index != 30, 0.0))},
      "time is not strictly increasing at row 31"),
-    ({"short": lambda f: f.iloc[: len(f) // 2]}, "too short: it spans 1.049 s, the trial 2 s"),
+    ({"short": lambda f: f.iloc[: len(f) // 2]},
+     "does not cover the trial: the log spans [12.45, 13.499] s, the trial is [12.5, 14.5] s"),
     ({"units": lambda f: f.rename(columns={"y [mm]": "y [m]"})}, "is in m, the spec says mm"),
     ({"notime": lambda f: f.rename(columns={"time": "clock"})}, "no time column"),
 ])
@@ -119,7 +124,7 @@ def test_the_same_log_twice_and_two_records_at_once_are_refused(tmp_path):
     session = rehearse(SPEC, out=tmp_path / "s", trials=1)
     log = _log(session, tmp_path)
     session.record(log)
-    with pytest.raises(LogError, match="already recorded as trial 1"):
+    with pytest.raises(LogError, match="the same file as trial 1"):
         session.record(log)
     other = _log(session, tmp_path, "other.csv")
     with open(session.path / ".lock", "w") as held:      # a record in progress elsewhere
@@ -341,7 +346,7 @@ def test_parquet_and_hdf5_logs(two_trials, tmp_path, suffix):
     _, u = session.next_input()
     log = Machine(session.experiment).log(u, tmp_path / f"trial{suffix}")
     entry = session.record(log)
-    assert entry["log"].endswith(suffix) and entry["alignment"]["delay"] > 0
+    assert entry["log"].endswith(suffix) and entry["alignment"]["delay_estimate"] > 0
 
 
 def test_an_hdf5_log_of_column_vectors(two_trials, tmp_path):
@@ -364,7 +369,7 @@ def test_an_hdf5_log_of_column_vectors(two_trials, tmp_path):
     log = read_log(path)
     assert sorted(log.columns) == ["time", "u", "y"] and log.units == {"y": "mm"}
     np.testing.assert_array_equal(log.columns["y"], frame["y [mm]"].to_numpy())
-    assert session.record(path)["trial"] == 2
+    assert session.record(path, align="input")["trial"] == 2     # no trigger: the input
 
 
 def test_the_python_api_and_a_trigger_column(tmp_path):
@@ -414,9 +419,10 @@ def test_rejecting_the_trial_whose_next_input_was_refused_clears_the_refusal(tmp
 
 @pytest.mark.parametrize("ledger, words", [
     ({"planned": "x"}, "damaged ('planned' is str)"),
-    ({"trials": [1]}, "damaged (a trial's entry is incomplete)"),
+    ({"entries": [1]}, "damaged (an entry is not a ledger entry)"),
+    ({"entries": [{"kind": "record", "trial": 0}]}, "damaged (trial 0's entry is incomplete)"),
     ({"pending": {"basis": None}}, "damaged (the pending input is not named)"),
-    ({"trials": None}, "damaged ('trials' is NoneType)"),
+    ({"entries": None}, "damaged ('entries' is NoneType)"),
 ])
 def test_a_ledger_of_the_wrong_shape_is_named_damaged(tmp_path, ledger, words):
     """session.json edited by hand or cut short into valid JSON of the wrong shape: every

@@ -3,7 +3,8 @@
 A log is a table with a time column (any name: ``--time COLUMN``, else the first of ``t``,
 ``time``, ``time_s``, ``timestamp``) and a column per output channel (and, often, the input
 the rig applied). CSV, Parquet (pyarrow) and HDF5 (one 1-D dataset, or a (n, 1) or (1, n)
-one, per column, at the root or in a group ``log``) are read; a header ``y [rad]`` gives
+one, per column, at the root or in a group ``log``; or a frame of pandas' ``to_hdf``) are
+read; a header ``y [rad]`` gives
 the column ``y`` the unit ``rad``, which must match the spec's unit, and so does a row of
 units under the header (a DAQ's export: ``time,u,y`` then ``s,V,mm``); time in ``ms``,
 ``us``, ``ns`` or ``min`` is read in seconds, and ISO 8601 date-times (a PLC's or a
@@ -18,19 +19,26 @@ that does not cover the trial, a log sampled more than :data:`COARSEST` grid ste
 (a log at 1 kHz whose time is in ms and whose header does not say so reads as a 1 Hz log:
 learning from it would be learning from three samples).
 
-**Alignment** finds t0, the log's time at the trial's start (``--align``):
+**The trial's start** t0 on the log's clock comes only from evidence on that clock, never
+from the outputs against a model (that shift would absorb the model's error and the plant's
+own delay, and ILC would learn a time-shifted target). ``--align`` (or ``plant.log``):
 
-* ``xcorr`` (default): the input the rig logged beside its outputs is matched against the
-  input that was sent (least squares over every offset, by FFT correlation, refined to a
-  fraction of a log sample): that is the clock. With a model, the outputs are then matched
-  against the model's prediction for that input within a tenth of the trial: what remains
-  is the machine's transport delay (a measurement lag), estimated, reported and removed.
-  Without a logged input, the outputs against the model's prediction (or, without a model,
-  against the previous trial's) give the offset. Where nothing can say anything (the first
-  trial, a zero input), t0 is the log's first time stamp, and the report says so.
-* ``trigger COLUMN``: t0 where the column first crosses half its range (a trigger line).
-* ``none``: t0 is the log's first time stamp (the log starts with the trial).
+* ``auto`` (default): the first evidence the log carries, in this order: a trigger column
+  (declared), a start time (given, or a declared column), the logged input against the input
+  sent (where that input varies), the log's first sample where the log is declared to start
+  with the trial or spans exactly the trial. A log longer than the trial with none of these
+  is ambiguous and refused, saying what to give.
+* ``input``: the logged input matched against the input sent (least squares over every
+  offset, by FFT correlation, refined to a fraction of a log sample).
+* ``trigger``: the first sample where the trigger column is past half its range.
+* ``start``: a start time given with the log (``--t0``, or the first value of a column).
+* ``first``: the log's first sample.
 
+**Delay.** A transport or actuator delay belongs to the plant: the error learned from is the
+machine's error at t0 + t_k. With a model, the outputs' delay against the model's prediction
+is estimated and reported (a diagnostic, and a hint for a law's lookahead), never removed.
+Only a measurement lag the lab declares (``plant.log.lag``: of the sensor or logging chain,
+not of the plant) is removed: the outputs are read at t0 + lag + t_k, and the record says so.
 
 **Resampling** onto the grid t0 + t_k: a log sampled more than twice as fast as the grid is
 low-passed first (a zero-phase 4th-order Butterworth at 0.8 of the grid's Nyquist frequency,
@@ -81,6 +89,32 @@ class Log:
     def t(self) -> np.ndarray:
         return self.columns[self.time]
 
+    def content(self, names: list[str]) -> dict:
+        """What identifies the trial's samples whatever the file's format or column order:
+        the row count and, for the time (in seconds) and each named column the log has, its
+        first, last, mean and spread (compared by :func:`same_samples`)."""
+        stats = {}
+        for key, name in [("time", self.time), *((n, n) for n in names)]:
+            if name in self.columns:
+                v = np.asarray(self.columns[name], float)
+                with np.errstate(all="ignore"):
+                    stats[key] = [float(v[0]), float(v[-1]), float(np.mean(v)),
+                                  float(np.std(v))]
+        return {"rows": len(self.t), "columns": stats}
+
+
+def same_samples(a: dict | None, b: dict | None, rtol: float = 1e-7) -> bool:
+    """Whether two logs' :meth:`Log.content` say they hold the same samples (to ``rtol`` of
+    each column's scale: a CSV of eight or more digits against the Parquet it came from)."""
+    if not a or not b or a["rows"] != b["rows"] or set(a["columns"]) != set(b["columns"]):
+        return False
+    for name, x in a["columns"].items():
+        y = b["columns"][name]
+        scale = max(abs(x[0]), abs(x[1]), abs(x[2]), x[3], 1e-300)
+        if any(not abs(p - q) <= rtol * scale for p, q in zip(x, y, strict=True)):
+            return False
+    return True
+
 
 @dataclass
 class Aligned:
@@ -94,10 +128,12 @@ class Aligned:
     rate_hz: float                    # the log's median sample rate
     samples: int                      # rows of the log
     notes: list[str] = field(default_factory=list)
-    delay: float = 0.0                # the outputs' transport delay, removed [s]
+    delay: float = 0.0                # the outputs' delay against the model, estimated [s]
+    lag: float = 0.0                  # the declared measurement lag, removed [s]
 
     def describe(self) -> dict:
-        return {"t0": self.t0, "delay": self.delay, "alignment": self.alignment,
+        return {"t0": self.t0, "delay_estimate": self.delay, "lag": self.lag,
+                "alignment": self.alignment,
                 "resampling": self.resampling, "log_rate_hz": self.rate_hz,
                 "log_samples": self.samples}
 
@@ -170,6 +206,10 @@ def _read(path: Path, fmt: str) -> dict:
         import h5py
 
         with h5py.File(path, "r") as f:
+            stores = [name for name in ("log", *f) if name in f
+                      and isinstance(f[name], h5py.Group) and "pandas_type" in f[name].attrs]
+            if stores:                 # pandas' to_hdf (PyTables' layout): pandas reads it
+                return _pandas_store(path, stores[0])
             group = f["log"] if "log" in f and isinstance(f["log"], h5py.Group) else f
             # one 1-D dataset per column; a column vector (n, 1) or a row (1, n) is one too
             out = {name: np.ravel(ds[()]) for name, ds in group.items()
@@ -187,6 +227,23 @@ def _read(path: Path, fmt: str) -> dict:
     import pandas as pd
 
     frame = pd.read_csv(path, **_csv_layout(path)) if fmt == "csv" else pd.read_parquet(path)
+    return _units_row(frame)
+
+
+def _pandas_store(path: Path, key: str) -> dict:
+    """A frame written by pandas' ``to_hdf`` (``fixed`` or ``table`` format), read by pandas
+    (which needs PyTables), its columns as a log's."""
+    import pandas as pd
+
+    try:
+        frame = pd.read_hdf(path, key)
+    except ImportError:
+        raise LogError(f"{path}: a pandas HDFStore (written by DataFrame.to_hdf, key "
+                       f"'{key}'); reading it needs PyTables: pip install tables") from None
+    if not isinstance(frame, pd.DataFrame):
+        raise LogError(f"{path}: the pandas store '{key}' is not a table of columns")
+    if frame.index.name and frame.index.name not in frame.columns:
+        frame = frame.reset_index()           # a time index is the time column
     return _units_row(frame)
 
 
@@ -328,24 +385,53 @@ def _varies(values: np.ndarray | None) -> bool:
     return values is not None and float(np.ptp(values)) > 1e-12 * max(1.0, np.abs(values).max())
 
 
+ALIGNS = ("auto", "input", "trigger", "start", "first")
+ALIASES = {"xcorr": "input", "none": "first"}     # the names of earlier versions
+
+
+@dataclass(frozen=True)
+class Clock:
+    """What the lab says about a log's clock: how to find the trial's start (``align``, a
+    ``trigger`` column, a ``start`` time or ``start_column``, ``starts_with_trial``) and a
+    measurement ``lag`` to remove [s] (see the module's text)."""
+
+    align: str = "auto"
+    trigger: str | None = None
+    start: float | None = None
+    start_column: str | None = None
+    starts_with_trial: bool = False
+    lag: float = 0.0
+
+    @classmethod
+    def of(cls, settings=None, align: str | None = None, trigger: str | None = None,
+           start: float | None = None) -> Clock:
+        """The spec's ``plant.log`` settings with a command's options over them."""
+        align = ALIASES.get(align, align) if align else "auto"
+        if align not in ALIGNS:
+            raise LogError(f"--align {align}: choose {', '.join(ALIGNS)}")
+        declared = {name: getattr(settings, name, None) for name in
+                    ("trigger", "start", "starts_with_trial", "lag")}
+        return cls(align, trigger or declared["trigger"], start, declared["start"],
+                   bool(declared["starts_with_trial"]), float(declared["lag"] or 0.0))
+
+
 def ingest(log: Log, t: np.ndarray, outputs: list[str], inputs: list[str],
            units: dict[str, str] | None = None, sent: np.ndarray | None = None,
-           previous: np.ndarray | None = None, align: str = "xcorr",
-           trigger: str | None = None, predicted: np.ndarray | None = None,
+           clock: Clock | None = None, predicted: np.ndarray | None = None,
            max_delay: float | None = None, hold: bool = False) -> Aligned:
-    """The logged trial on the grid ``t`` (from 0 to T): ``sent`` is the input that was sent
-    (N+1, nu), ``previous`` the previous trial's outputs on the grid, ``predicted`` the
-    model's outputs for ``sent`` (for alignment; ``max_delay``: the longest transport delay
-    looked for, default a tenth of the trial); ``hold``: the machine holds the input over
-    each sample (else it interpolates linearly)."""
-    units = units or {}
+    """The logged trial on the grid ``t`` (from 0 to T) at the trial's start on the log's
+    clock: ``sent`` is the input that was sent (N+1, nu), ``clock`` what the lab says of the
+    log's clock, ``predicted`` the model's outputs for ``sent`` (for the delay diagnostic;
+    ``max_delay``: the longest delay looked for, default a tenth of the trial); ``hold``:
+    the machine holds the input over each sample (else it interpolates linearly)."""
+    units, clock = units or {}, clock or Clock()
     _validate(log, outputs, units)
     lt = log.t
     h = float(t[1] - t[0])
     T = float(t[-1])
     step = float(np.median(np.diff(lt)))
     rate = 1.0 / step
-    if step > COARSEST * h:
+    if step > COARSEST * h * (1 + 1e-2):            # a quarter of the grid's rate passes
         raise LogError(f"{log.path}: sampled at {rate:.6g} Hz, {step / h:.3g} times more "
                        f"coarsely than the {1 / h:.6g} Hz grid: it cannot carry the trial "
                        f"(is its time in ms or µs? say so in its header, e.g. "
@@ -356,58 +442,122 @@ def ingest(log: Log, t: np.ndarray, outputs: list[str], inputs: list[str],
         _validate(log, inputs, units)
     U = np.column_stack([log.columns[c] for c in inputs]) if has_u else None
     notes: list[str] = []
-    t0, how = float(lt[0]), "none: t0 is the log's first time stamp"
-    pairs: list = []
-    if align == "trigger":
-        t0, how = _trigger_time(log, trigger)
-    elif align == "xcorr":
-        pairs = [(what, logged, template) for what, logged, template in (
-            ("the logged input against the sent input", U, sent),
-            ("the outputs against the model's prediction", Y, predicted),
-            ("the outputs against the previous trial's", Y, previous))
-            if logged is not None and _varies(template)]
-        if pairs:
-            what, logged, template = pairs[0]
-            if lt[-1] - lt[0] < T - 0.5 * step:
-                raise LogError(f"{log.path}: too short: it spans {lt[-1] - lt[0]:.6g} s, the "
-                               f"trial {T:.6g} s")
-            t0, residual = best_offset(lt, logged, template, h, step,
-                                       hold and template is sent)
-            how = f"xcorr: {what}, offset {t0:.6g} s (relative residual {residual:.3g})"
-            if residual > 0.2:
-                notes.append(f"the alignment's residual is {residual:.3g}: check the log")
-        else:
-            how = ("none: nothing to align on (no logged input and no previous trial, or "
-                   "both constant): t0 is the log's first time stamp")
-    elif align != "none":
-        raise LogError(f"--align {align}: choose xcorr, trigger or none")
-    delay = 0.0
-    if pairs and pairs[0][1] is U and _varies(predicted):
-        # the clock from the input: what is left between the outputs and the model's
-        # prediction is the machine's transport delay (a measurement lag), removed
-        longest = 0.1 * T if max_delay is None else max_delay
-        window = (lt >= t0 - 2 * step) & (lt <= t0 + T + longest + 2 * step)
-        found, residual = best_offset(lt[window], Y[window], predicted, h, step)
-        if -step <= found - t0 <= longest:
-            delay = max(0.0, found - t0)
-            how += f"; output delay {delay * 1e3:.4g} ms against the model's prediction"
-        else:
-            notes.append(f"the outputs' delay against the model ({(found - t0) * 1e3:.4g} ms) "
-                         f"is outside [0, {longest * 1e3:.4g}] ms: not removed")
-        t0 += delay
-    if t0 < lt[0] - 0.5 * step or t0 + T > lt[-1] + 0.5 * step:
+    t0, how, used_input = _start(log, T, h, step, U, sent, clock, hold)
+    if U is not None and not used_input and _varies(sent) and lt[-1] - lt[0] >= T:
+        other, _ = best_offset(lt, U, sent, h, step, hold)
+        if abs(other - t0) > max(step, 0.5 * h):
+            notes.append(f"the logged input says the trial started at {other:.6g} s, "
+                         f"{(other - t0) * 1e3:+.4g} ms from t0: check the log's channels")
+    delay = _delay(lt, Y, predicted, t0 + clock.lag, T, h, step, max_delay, notes)
+    if delay is not None:
+        lookahead = int(np.ceil(delay / h - 1e-9))
+        how += (f"; the outputs lag the model's prediction by {delay * 1e3:.4g} ms (the "
+                f"machine's delay: kept in the error, not removed"
+                + (f"; a lookahead of {lookahead} sample(s) covers it)" if lookahead else ")"))
+    if clock.lag:
+        how += f"; a declared measurement lag of {clock.lag * 1e3:.4g} ms removed"
+    read_at = t0 + clock.lag
+    if t0 < lt[0] - 0.5 * step or read_at + T > lt[-1] + 0.5 * step:
         raise LogError(f"{log.path}: does not cover the trial: the log spans "
-                       f"[{lt[0]:.6g}, {lt[-1]:.6g}] s, the trial is [{t0:.6g}, {t0 + T:.6g}] s "
-                       f"on its clock ({how})")
-    targets = np.clip(t0 + t, lt[0], lt[-1])
-    y, method = resample(lt, Y, targets, step, h)
-    u = resample(lt, U, np.clip(t0 - delay + t, lt[0], lt[-1]), step, h)[0] \
+                       f"[{lt[0]:.6g}, {lt[-1]:.6g}] s, the trial is [{t0:.6g}, "
+                       f"{read_at + T:.6g}] s on its clock ({how})")
+    y, method = resample(lt, Y, np.clip(read_at + t, lt[0], lt[-1]), step, h)
+    u = resample(lt, U, np.clip(t0 + t, lt[0], lt[-1]), step, h)[0] \
         if U is not None else None
-    return Aligned(y, u, t0 - delay, how, method, rate, len(lt), notes, delay)
+    return Aligned(y, u, t0, how, method, rate, len(lt), notes,
+                   0.0 if delay is None else delay, clock.lag)
+
+
+def _evidence(log: Log, T: float, h: float, step: float, U, sent, clock: Clock) -> str:
+    """The alignment ``auto`` takes: the first evidence of the trial's start the clock's
+    settings name or the log carries; ``span`` for a log that spans exactly the trial;
+    LogError for a start that nothing decides."""
+    span = float(log.t[-1] - log.t[0])
+    if clock.trigger:
+        return "trigger"
+    if clock.start is not None or clock.start_column:
+        return "start"
+    if U is not None and _varies(sent):
+        return "input"
+    if clock.starts_with_trial:
+        return "first"
+    if abs(span - T) <= step + 0.5 * h:
+        return "span"
+    raise LogError(
+        f"{log.path}: the trial's start is ambiguous: the log spans {span:.6g} s, "
+        f"the trial {T:.6g} s, and nothing on its clock says where the trial starts "
+        f"({'its input does not vary' if U is not None else 'it logs no input'}). "
+        f"Give one: log the input sent beside the outputs, a trigger column "
+        f"(--trigger COLUMN, or plant.log.trigger), the start time (--t0 SECONDS, "
+        f"or plant.log.start: COLUMN), or say that the log starts with the trial "
+        f"(--align first, or plant.log.starts_with_trial: true)")
+
+
+def _start(log: Log, T: float, h: float, step: float, U, sent, clock: Clock,
+           hold: bool) -> tuple[float, str, bool]:
+    """(t0, how it was found, whether from the logged input): the trial's start on the
+    log's clock, from the evidence ``clock`` names or the log carries (the module's text)."""
+    lt, span = log.t, float(log.t[-1] - log.t[0])
+    mode = clock.align if clock.align != "auto" else _evidence(log, T, h, step, U, sent, clock)
+    if mode == "span":
+        return float(lt[0]), (f"the log spans the trial ({span:.6g} s): t0 is its first "
+                              f"time stamp"), False
+    if mode == "trigger":
+        t0, how = _trigger_time(log, clock.trigger)
+        return t0, how, False
+    if mode == "start":
+        if clock.start is not None:
+            return float(clock.start), f"start: given, {clock.start:.6g} s", False
+        column = clock.start_column
+        if column not in log.columns:
+            raise LogError(f"{log.path}: no start column '{column}'"
+                           f"{suggest(str(column), log.columns)}; columns: "
+                           f"{', '.join(log.columns)}")
+        values = log.columns[column][np.isfinite(log.columns[column])]
+        if not len(values):
+            raise LogError(f"{log.path}: the start column '{column}' holds no number")
+        return float(values[0]), f"start: column '{column}', {values[0]:.6g} s", False
+    if mode == "first":
+        return float(lt[0]), "first: t0 is the log's first time stamp", False
+    if U is None:
+        raise LogError(f"{log.path}: --align input needs the input logged beside the "
+                       f"outputs (columns: {', '.join(log.columns)})")
+    if not _varies(sent):
+        raise LogError(f"{log.path}: --align input: the input sent does not vary, so the "
+                       f"logged input cannot say where the trial starts; give a trigger "
+                       f"column or the start time")
+    if span < T - 0.5 * step:
+        raise LogError(f"{log.path}: too short: it spans {span:.6g} s, the trial {T:.6g} s")
+    t0, residual = best_offset(lt, U, sent, h, step, hold)
+    how = (f"input: the logged input against the sent input, offset {t0:.6g} s (relative "
+           f"residual {residual:.3g})")
+    if residual > 0.2:
+        how += "; the residual is large: check the log"
+    return t0, how, True
+
+
+def _delay(lt, Y, predicted, t0: float, T: float, h: float, step: float,
+           max_delay: float | None, notes: list[str]) -> float | None:
+    """The outputs' delay against the model's prediction from t0 (a diagnostic), or None
+    where there is no prediction to compare with or the log does not reach far enough."""
+    if not _varies(predicted):
+        return None
+    longest = 0.1 * T if max_delay is None else max_delay
+    window = (lt >= t0 - 2 * step) & (lt <= t0 + T + longest + 2 * step)
+    if lt[window][-1] - lt[window][0] < T:
+        return None
+    found, _ = best_offset(lt[window], Y[window], predicted, h, step)
+    if -step <= found - t0 <= longest:
+        return max(0.0, found - t0)
+    notes.append(f"the outputs' delay against the model ({(found - t0) * 1e3:.4g} ms) is "
+                 f"outside [0, {longest * 1e3:.4g}] ms")
+    return None
 
 
 def _trigger_time(log: Log, trigger: str | None) -> tuple[float, str]:
-    """Where the trigger column first crosses half its range (linear between rows)."""
+    """The first sample where the trigger column is past half its range: the first sample
+    at which the trial is seen running (a digital line's edge lies before it, within a
+    sample)."""
     lt = log.t
     if trigger not in log.columns:
         raise LogError(f"{log.path}: no trigger column '{trigger}'"
@@ -418,10 +568,8 @@ def _trigger_time(log: Log, trigger: str | None) -> tuple[float, str]:
         raise LogError(f"{log.path}: the trigger column '{trigger}' never changes")
     level = 0.5 * (line.min() + line.max())
     above = line > level if line[0] <= level else line < level
-    k = int(np.argmax(above))
-    frac = (level - line[k - 1]) / (line[k] - line[k - 1]) if k > 0 else 0.0
-    t0 = float(lt[k - 1] + frac * (lt[k] - lt[k - 1])) if k > 0 else float(lt[0])
-    return t0, f"trigger: '{trigger}' crosses {level:.4g} at {t0:.6g} s"
+    t0 = float(lt[int(np.argmax(above))])
+    return t0, f"trigger: '{trigger}' past {level:.4g} from {t0:.6g} s"
 
 
 def resample(lt, values, targets, step: float, h: float):

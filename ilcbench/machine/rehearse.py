@@ -6,8 +6,10 @@ log's own rate; each trial's input is the session's next input held or interpola
 law says, the output is delayed by ``delay`` (a transport delay of the machine: part of the
 plant, which the learning must cope with), noise of ``noise`` is added, and the log's time
 stamps run on their own clock (``clock_offset``, ``jitter``) from ``lead`` seconds before the
-trial. The log carries the applied input beside the outputs, as rigs log it. It is written
-to a file and recorded through exactly the path a real log takes.
+trial to ``tail`` seconds after it. The log carries the input applied beside the outputs
+(unless ``log_input: false``) and, where the spec declares one (``plant.log.trigger``), a
+trigger column high while the trial runs, as rigs log them. It is written to a file and
+recorded through exactly the path a real log takes.
 """
 
 from __future__ import annotations
@@ -22,14 +24,17 @@ from ..errors import UsageError
 class Machine:
     """The simulated machine of a session's spec (``plant.rehearsal``)."""
 
-    def __init__(self, exp, seed: int = 0):
+    def __init__(self, exp, seed: int = 0, **settings):
+        """``settings``: fields of ``plant.rehearsal`` to change (a stand-in rig's own
+        delay, lead, tail, clock offset, whether it logs the input)."""
         from ..runner import prepare
 
         machine = exp.machine
         if machine is None:
             raise UsageError("a rehearsal needs a plant of kind external (with a model or "
                              "plant.rehearsal.plant)")
-        self.settings = settings = machine.spec.rehearsal
+        self.settings = settings = machine.spec.rehearsal.model_copy(update=settings)
+        self.trigger = machine.spec.log.trigger
         plant = settings.plant or machine.spec.model
         if plant is None:
             raise UsageError("a rehearsal needs a plant to simulate: give plant.model or "
@@ -83,7 +88,11 @@ class Machine:
         from .trial import write_log
 
         columns = {"time": stamps}
-        columns |= {n: ua[:, j] for j, n in enumerate(exp.plant.input_names)}
+        if self.trigger:                      # high while the trial runs
+            columns[self.trigger] = ((t >= -1e-12) & (t <= tf[-1] - s.tail + 1e-12)) \
+                .astype(float)
+        if s.log_input:
+            columns |= {n: ua[:, j] for j, n in enumerate(exp.plant.input_names)}
         columns |= {n: y[:, j] for j, n in enumerate(exp.plant.output_names)}
         write_log(path, columns, exp.plant.units)
         return path
@@ -101,16 +110,18 @@ def _fields(plant: dict) -> set:
 def rehearse(spec, overrides=(), out=None, trials: int | None = None, outliers=(),
              spike: float = 1.0, seed: int = 0, results_root="results", argv=None,
              on_trial=None):
-    """A session of ``spec`` against its simulated machine: start, then for each trial the
-    next input is run on the machine, logged to ``out/rehearsal/`` and recorded; the trials
-    in ``outliers`` get a spike of ``spike`` in their outputs and are rejected as outliers.
-    Returns the :class:`~ilcbench.machine.session.Session`."""
+    """A session of ``spec`` against its simulated machine: start, then until the planned
+    trials are accepted (or ``trials`` are recorded) the next input is run on the machine,
+    logged to ``out/rehearsal/`` and recorded; the trials in ``outliers`` get a spike of
+    ``spike`` in their outputs and are rejected as outliers (so the session records one
+    more trial for each). Returns the :class:`~ilcbench.machine.session.Session`."""
     from ..runner import prepare
     from .gates import GateRefused
     from .session import Session
 
     exp = prepare(spec, list(overrides))       # once: the outliers are checked against it
-    n = exp.spec.iterations + 1 if trials is None else min(trials, exp.spec.iterations + 1)
+    planned = exp.spec.iterations + 1
+    n = planned + len(set(outliers)) if trials is None else trials
     wrong = [k for k in outliers if not 0 <= k < n]
     if wrong:                        # said before any directory is made
         raise UsageError(f"--outlier {wrong[0]}: the rehearsal runs trials 0 to {n - 1}")
@@ -121,6 +132,8 @@ def rehearse(spec, overrides=(), out=None, trials: int | None = None, outliers=(
     folder = session.path / "rehearsal"
     folder.mkdir(exist_ok=True)
     for k in range(n):
+        if session.status(repair=False)["next_input"] is None:
+            break
         _, u = session.next_input()
         log = machine.log(u, folder / f"machine_log_{k:03d}{suffix}",
                           spike=spike if k in outliers else 0.0)

@@ -4,38 +4,37 @@ and logs it, ilcbench ingests the log, learns, gates the next input and keeps th
     s = Session.start("configs/machine_rehearsal.yaml", out="results/rig")
     t, u = s.next_input()                  # what to send: on the grid, one column per input
     ...                                    # run the trial on the machine, log it
-    s.record("trial_0.csv", note="cold start")     # or s.record_arrays(t_log, y_log)
+    s.record("trial_0.csv", note="cold start")     # or s.record_arrays(t_log, y_log, u_log)
     s.reject(3, "a door was opened")       # an outlier: kept, excluded from learning
+    s.accept(3, "it was fine")             # ... and back in
+    s.extend(5)                            # five more accepted trials planned
+    s.end("the belt broke", failed=True)   # or a session completes its planned trials
     s.result                               # the usual Result (metrics, figures, report)
 
 The session directory is a run directory (``spec.yaml``, ``meta.json`` with status
 ``waiting for trial K``, ``summary.json``, ``metrics.csv`` with an ``accepted`` column,
 ``trials.h5``), so ``ilcbench report``, ``load_result``, the figures and ``check`` work
-unchanged. Besides: ``session.json`` (the ledger: every trial, its log, alignment, gates,
-note, accepted or not; the one file a command commits by renaming it into place),
-``notebook.csv`` (the lab notebook, derived from the ledger), ``next_input.csv`` (and
-``.npy``), ``inputs/`` (every input sent, by trial) and ``logs/`` (each raw log copied in,
-named with its hash).
+unchanged. Besides: ``session.json`` (the ledger, :mod:`.ledger`: append-only entries and the
+head; the one file a command commits by renaming it into place), ``notebook.csv`` (the lab
+notebook, derived from the ledger), ``next_input.csv`` (and ``.npy``), ``inputs/`` (every
+input written, by trial) and ``logs/`` (each raw log copied in, named with its hash).
+
+The plan counts accepted trials: ``iterations: 12`` plans 13 accepted trials (0 to 12), a
+rejected trial uses none of them, and ``extend`` plans more. The trial's start and the
+error come from the machine's own clock (:mod:`.ingest`); the learning step is
+:mod:`.learning`; the gates are :mod:`.gates`.
 
 Crash safety: a command holds the directory's lock (a second ``record`` at once is refused);
-it writes the new data first (the log's copy, the trial's row of ``trials.h5`` without
-counting it, the next input's file), then commits ``session.json``, then derives the small
-files. Killed at any moment, the session is as it was before the command or after it; the
-next command trims what was not committed and derives the small files again.
-
-Learning from the last *accepted* trial: the next input is the law's update of the input
-sent in that trial and the error measured then, u_{k+1} = law(u_j, e_j); rejecting it
-recomputes the pending input from the accepted trial before (or u_0). A trial's rates are
-differences of its logged outputs; a mechanical model's state comes from its logged
-positions. Laws with extra experiments per iteration (probes) or an on-line part cannot run
-on a machine and are refused at ``start``.
+it writes the new data first (the log's copy, the trial's row of ``trials.h5``, the next
+input's file), then commits ``session.json``, then derives the small files. Killed at any
+moment, the session is as it was before the command or after it; the next command trims
+what was not committed and derives the small files again.
 """
 
 from __future__ import annotations
 
-import datetime as dt
-import json
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -43,39 +42,18 @@ import numpy as np
 from ..errors import UsageError
 from ..rundir import layout
 from ..rundir.writer import copy_atomic
-from .gates import GateRefused, apply
-from .ingest import LogError, ingest, read_log, sha256
+from .gates import GateRefused
+from .ingest import LogError, read_log, same_samples, sha256
+from .learning import first_input, learn, measure, simulate_model  # noqa: F401
+from .ledger import Ledger, now
 from .trial import LoggedTrial, measured, write_input, write_log  # noqa: F401
 
 NOTEBOOK_COLUMNS = ("trial", "accepted", "recorded_at", "note", "max_error", "rms_error",
                     "log", "log_sha256", "input", "input_sha256", "basis", "t0", "alignment",
                     "resampling", "gates", "rejected_why")
-
-
-# what every command reads of the ledger (session.json), checked before it is used
-LEDGER = {"planned": int, "trials": list, "pending": (dict, type(None)),
-          "refused": (dict, type(None))}
-ENTRY = ("trial", "accepted", "input", "log_sha256", "metrics")
-
-
-def _ledger_problem(ledger: dict) -> str:
-    """What is wrong with a ledger's shape, or ''."""
-    for key, kind in LEDGER.items():
-        if key not in ledger:
-            return f"no '{key}'"
-        if not isinstance(ledger[key], kind) or isinstance(ledger[key], bool):
-            return f"'{key}' is {type(ledger[key]).__name__}"
-    for entry in ledger["trials"]:
-        if not isinstance(entry, dict) or any(k not in entry for k in ENTRY):
-            return "a trial's entry is incomplete"
-    pending = ledger["pending"]
-    if pending is not None and not isinstance(pending.get("input"), str):
-        return "the pending input is not named"
-    return ""
-
-
-def _now() -> str:
-    return dt.datetime.now(dt.UTC).isoformat(timespec="seconds")
+# the files ilcbench writes into logs/ and inputs/ (anything else there is the operator's)
+OWN_LOG = re.compile(r"^trial_\d{3,}-[0-9a-f]{12}\.[a-z0-9]+$|^\.memory-\d+-\d+\.csv$")
+OWN_TMP = re.compile(r"^\..*\.tmp[^/]*$")
 
 
 class Session:
@@ -88,27 +66,31 @@ class Session:
                              f"start one with `ilcbench session start SPEC --out DIR`")
         self._exp = None
 
+    def __repr__(self) -> str:
+        return f"Session({str(self.path)!r})"
+
     # --- starting ---------------------------------------------------------------------------
     @classmethod
     def start(cls, spec, out: str | Path | None = None, overrides=(),
               results_root: str | Path = "results", argv=None, experiment=None) -> Session:
         """A new session of ``spec`` in ``out`` (must not exist or be empty; default
-        ``results_root/<name>/session-<UTC time>``): the first input is written.
-        ``experiment``: ``spec`` already prepared (as :func:`ilcbench.runner.prepare` does)."""
+        ``results_root/<name>/session-<UTC time>``): the first input, gated, is written.
+        ``experiment``: ``spec`` already prepared (as :func:`ilcbench.runner.prepare` does).
+        A first input that a refusing gate refuses is :class:`GateRefused`, before any
+        directory is made."""
         from ..rundir.writer import TrialWriter, campaign_directory, write_atomic, write_json
         from ..runner import _spec_header, prepare, run_metadata
+        from .gates import check
 
         exp = experiment if experiment is not None else prepare(spec, list(overrides))
         _check_law(exp)
-        from .gates import check
-
         check(exp.spec.safety, list(exp.plant.input_names), list(exp.plant.output_names),
               exp.machine is not None and exp.machine.model is not None)
+        gated = first_input(exp)
         out = campaign_directory(None if out is None else Path(out), exp.spec.name, "session",
                                  root=results_root)
-        (out / layout.INPUTS).mkdir(exist_ok=True)
-        (out / layout.LOGS).mkdir(exist_ok=True)
-        (out / layout.PLOTS).mkdir(exist_ok=True)
+        for folder in (layout.INPUTS, layout.LOGS, layout.PLOTS):
+            (out / folder).mkdir(exist_ok=True)
         write_atomic(out / layout.SPEC, _spec_header(spec, list(overrides)) + exp.spec.to_yaml())
         plant = exp.plant
         dims = {"u": plant.nu, "u_fb": plant.nu, "y": plant.ny, "e": plant.ny, "x": plant.nx}
@@ -120,19 +102,17 @@ class Session:
                      "input_channels": info["input_channels"],
                      "state_channels": info["state_channels"],
                      "tracked_channels": info["tracked_channels"],
-                     "units": json.dumps(plant.units), "h": exp.engine.h},
+                     "units": json_text(plant.units), "h": exp.engine.h},
                     units=plant.units).close()
         meta = run_metadata(argv, exp.spec, spec) | {
-            "start": _now(), "channels": info, "warnings": exp.warnings, "kind": "session",
+            "start": now(), "channels": info, "warnings": exp.warnings, "kind": "session",
             "interpolation": exp.law.interpolation}
         write_json(out / layout.META, meta)
         session = cls.__new__(cls)
         session.path, session._exp = out, exp
-        u0 = exp.law.initial_drive()[:, :plant.nu]
-        pending = session._write_input(0, u0)
-        ledger = {"schema_version": layout.SCHEMA_VERSION, "planned": exp.spec.iterations + 1,
-                  "trials": [], "pending": pending | {"basis": None}, "refused": None,
-                  "created": _now()}
+        pending = session._write_input(0, gated.u) | {"basis": None,
+                                                      "gates": gated.decisions}
+        ledger = Ledger.new(exp.spec.iterations + 1, pending, layout.SCHEMA_VERSION)
         session._commit(ledger)
         session._derive(ledger)
         return session
@@ -148,26 +128,27 @@ class Session:
             self._exp = prepare(self.path / layout.SPEC)
         return self._exp
 
-    def ledger(self) -> dict:
-        from ..errors import EnvironmentFailure
+    def _load(self) -> Ledger:
         from ..rundir.reader import read_json
 
-        ledger = read_json(self.path / layout.SESSION)
-        layout.check_schema(ledger.get("schema_version"), self.path / layout.SESSION)
-        problem = _ledger_problem(ledger)
-        if problem:
-            raise EnvironmentFailure(f"{self.path / layout.SESSION}: damaged ({problem})")
-        return ledger
+        data = read_json(self.path / layout.SESSION)
+        layout.check_schema(data.get("schema_version") if isinstance(data, dict) else None,
+                            self.path / layout.SESSION)
+        return Ledger.from_dict(data, self.path / layout.SESSION)
+
+    def ledger(self) -> dict:
+        """The ledger: its head (``planned``, ``pending``, ``refused``, ``status``,
+        ``reason``), its ``entries`` and the ``trials`` they leave (each with
+        ``accepted``)."""
+        return self._load().view()
 
     def next_input(self) -> tuple[np.ndarray, np.ndarray]:
         """(t, u) of the next trial: the grid's times and the input per channel, (N+1, nu).
         Between samples the machine holds or interpolates it as the law says
         (``meta.json``'s ``interpolation``)."""
-        ledger = self.ledger()
-        if ledger["pending"] is None:
-            raise UsageError(f"{self.path}: the session is complete "
-                             f"({ledger['planned']} trials)")
-        return self.experiment.t.copy(), self._read_input(ledger["pending"]["input"])
+        ledger = self._load()
+        _no_input(self.path, ledger)
+        return self.experiment.t.copy(), self._read_input(ledger.pending)
 
     @property
     def result(self):
@@ -181,105 +162,109 @@ class Session:
         ``repair``: first undo what a killed command left (under the lock)."""
         if repair:
             with self._locked():
-                ledger = self.ledger()
+                ledger = self._load()
                 self._sync(ledger)
         else:
-            ledger = self.ledger()
-        trials = ledger["trials"]
-        accepted = [t for t in trials if t["accepted"]]
-        return {"path": str(self.path), "status": _status(ledger), "trials": len(trials),
-                "accepted": len(accepted), "planned": ledger["planned"],
+            ledger = self._load()
+        trials, accepted = ledger.trials, ledger.accepted()
+        return {"path": str(self.path), "status": ledger.describe(),
+                "reason": ledger.head.get("reason", ""), "trials": len(trials),
+                "accepted": len(accepted), "planned": ledger.planned,
                 "e_first": accepted[0]["metrics"]["max_error"] if accepted else None,
                 "e_last": accepted[-1]["metrics"]["max_error"] if accepted else None,
-                "refused": ledger.get("refused"),
+                "refused": ledger.head.get("refused"),
                 "next_input": str(self.path / layout.NEXT_INPUT)
-                if ledger["pending"] else None}
+                if ledger.pending else None}
 
     # --- recording --------------------------------------------------------------------------
-    def record(self, log, y=None, u=None, *, note: str = "", align: str = "xcorr",
-               trigger: str | None = None, time_column: str | None = None,
-               force: bool = False) -> dict:
+    def record(self, log, y=None, u=None, *, note: str = "", align: str | None = None,
+               trigger: str | None = None, t0: float | None = None,
+               time_column: str | None = None, force: bool = False) -> dict:
         """Ingest one logged trial, learn, gate and write the next input; the new trial's
         ledger entry. ``log`` is a file, or the log's times with ``y`` (and ``u``) as
-        arrays (:meth:`record_arrays`). A gate that refuses raises
+        arrays (:meth:`record_arrays`). ``align``, ``trigger``, ``t0``: where the trial
+        starts on the log's clock (over the spec's ``plant.log``; :mod:`.ingest`). A gate
+        that refuses, or outputs that are not plausible, raise
         :class:`~ilcbench.machine.gates.GateRefused` once the trial is recorded."""
         if y is not None:
             return self.record_arrays(log, y, u, note=note, align=align, trigger=trigger,
-                                      force=force)
+                                      t0=t0, force=force)
+        from .learning import clock
+
         with self._locked():
-            ledger = self.ledger()
+            ledger = self._load()
             self._sync(ledger)
-            pending = ledger["pending"]
-            if pending is None:
-                raise UsageError(f"{self.path}: the session is complete "
-                                 f"({ledger['planned']} trials); start a new one")
-            log = read_log(log, time_column)
-            for t in ledger["trials"]:
-                if t["log_sha256"] == log.sha256:
-                    raise LogError(f"{log.path}: already recorded as trial {t['trial']} "
-                                   f"({t['log']}); a log is recorded once")
+            pending = _no_input(self.path, ledger)
             exp = self.experiment
+            spec_log = getattr(exp.machine.spec, "log", None) if exp.machine else None
+            log = read_log(log, time_column or getattr(spec_log, "time", None))
+            content = log.content([*exp.plant.output_names, *exp.plant.input_names])
+            notes = []
+            for t in ledger.records:
+                if t["log_sha256"] == log.sha256 or same_samples(t.get("content"), content):
+                    same = "the same file" if t["log_sha256"] == log.sha256 else \
+                        "the same samples (in another file or format)"
+                    if not force or t["log_sha256"] == log.sha256:
+                        raise LogError(f"{log.path}: {same} as trial {t['trial']} "
+                                       f"({t['log']}); a trial is recorded once"
+                                       + ("" if t["log_sha256"] == log.sha256 else
+                                          " (--force if it really is a new trial)"))
+                    notes.append(f"{same} as trial {t['trial']}: recorded with --force")
             k = pending["trial"]
-            sent = self._read_input(pending["input"])
-            previous = self._last_accepted(ledger)
-            prev_y = self._stored(previous, ledger)["y"] if previous is not None else None
-            model = exp.machine is not None and exp.machine.model is not None
-            predicted = simulate_model(exp, sent) if model else None
-            got = ingest(log, exp.t, list(exp.plant.output_names),
-                         list(exp.plant.input_names), exp.plant.units, sent=sent,
-                         previous=prev_y, align=align, trigger=trigger, predicted=predicted,
-                         hold=exp.law.interpolation == "hold")
-            stale = self._stale_input(ledger, got.u, sent)
+            sent = self._read_input(pending)
+            got = measure(exp, log, k, sent, clock(exp, align, trigger, t0))
+            stale = self._stale_input(ledger, got.aligned.u, sent)
             if stale and not force:
                 raise LogError(f"{log.path}: {stale}: the rig did not play "
                                f"{pending['input']}; play it and record that log (or --force)")
             copy = self.path / layout.LOGS / f"trial_{k:03d}-{log.sha256[:12]}" \
                 f"{log.path.suffix.lower()}"
             copy_atomic(log.path, copy)
-            m = measured(exp, got.y)
-            row = exp.record(k, LoggedTrial(sent, exp), m, got.y).row
-            entry = {"trial": k, "accepted": True, "note": note, "recorded_at": _now(),
-                     "log": str(copy.relative_to(self.path)), "log_sha256": log.sha256,
-                     "source": str(log.path), "input": pending["input"],
-                     "input_sha256": pending["sha256"], "basis": pending["basis"],
-                     "alignment": got.describe(), "notes": got.notes + [stale] * bool(stale),
-                     "metrics": row, "gates": [], "rejected_why": ""}
-            self._append_trajectory(k, sent, got.y, m)
-            trials = ledger["trials"] + [entry]
-            ledger = dict(ledger, trials=trials, refused=None)
-            error = None
-            if len(trials) >= ledger["planned"]:
-                ledger["pending"] = None
+            previous = ledger.last_accepted()
+            self._append_trajectory(ledger, k, sent, got.y)
+            entry = ledger.append(
+                "record", trial=k, note=note, recorded_at=now(),
+                log=str(copy.relative_to(self.path)), log_sha256=log.sha256, content=content,
+                source=str(log.path), input=pending["input"], input_sha256=pending["sha256"],
+                basis=pending["basis"], alignment=got.aligned.describe(),
+                notes=got.aligned.notes + notes + [stale] * bool(stale), metrics=got.row,
+                gates=[])
+            refused = None
+            if got.implausible:
+                ledger.append("reject", trial=k, why=f"not plausible: {got.implausible}")
+                self._replan(ledger, None, force)       # the pending input stays
+                refused = GateRefused(f"trial {k}'s outputs are not plausible: "
+                                      f"{got.implausible}; the trial is recorded and "
+                                      f"rejected, nothing is learned from it", [])
             else:
                 before = previous["metrics"]["max_error"] if previous is not None else None
                 try:
-                    ledger["pending"], entry["gates"] = self._next(
-                        ledger, entry, sent, (row["max_error"], before), force,
-                        model_sent=predicted)
+                    entry["gates"] = self._replan(ledger, (got.row["max_error"], before),
+                                                  force, model_sent=got.predicted)
                 except GateRefused as exc:
-                    entry["gates"] = exc.decisions
-                    ledger["pending"] = dict(pending, trial=k + 1)
-                    ledger["refused"] = {"trial": k, "why": str(exc)}
-                    error = exc
+                    entry["gates"], refused = exc.decisions, exc
+                    self._refuse(ledger, k, exc)
             self._commit(ledger)
             self._derive(ledger)
-            if error is not None:
-                raise error
-            return entry
+            if refused is not None:
+                raise refused
+            return ledger.trial(k)
 
     def record_arrays(self, t, y, u=None, note: str = "", **options) -> dict:
-        """Record a trial logged in memory: times ``t`` (any clock), outputs ``y`` (rows,
-        one column per output channel), optionally the input the machine applied ``u``."""
+        """Record a trial logged in memory: times ``t`` (any clock, (n,)), outputs ``y``
+        ((n, outputs), or (n,) for one output), optionally the input the machine applied
+        ``u`` ((n, inputs))."""
         exp = self.experiment
-        columns = {"time": np.asarray(t, float)}
-        y = np.asarray(y, float).reshape(len(columns["time"]), -1)
-        for j, name in enumerate(exp.plant.output_names):
-            columns[name] = y[:, j]
-        if u is not None:
-            u = np.asarray(u, float).reshape(len(columns["time"]), -1)
-            for j, name in enumerate(exp.plant.input_names):
-                columns[name] = u[:, j]
-        path = self.path / layout.LOGS / f".memory-{os.getpid()}-{len(self.ledger()['trials'])}.csv"
+        time = _column(t, "t", None, None)
+        columns = {"time": time[:, 0]}
+        for name, values, names in (("y", y, exp.plant.output_names),
+                                    ("u", u, exp.plant.input_names)):
+            if values is None:
+                continue
+            values = _column(values, name, len(time), names)
+            columns |= {n: values[:, j] for j, n in enumerate(names)}
+        n = len(self._load().records)
+        path = self.path / layout.LOGS / f".memory-{os.getpid()}-{n}.csv"
         write_log(path, columns)
         try:
             return self.record(path, note=note, **options)
@@ -288,60 +273,133 @@ class Session:
 
     def reject(self, trial: int, why: str, force: bool = False) -> dict:
         """Exclude a recorded trial from learning (it stays on disk and in the report); if
-        the pending input was learned from it, it is recomputed from the accepted trial
-        before (or u_0)."""
+        the pending input was learned from it, it is learned again from the accepted trial
+        before (or is u_0 again), through the gates."""
         if not str(why).strip():
             raise UsageError("give the reason: --why TEXT")
         with self._locked():
-            ledger = self.ledger()
+            ledger = self._load()
             self._sync(ledger)
-            trials = [dict(t) for t in ledger["trials"]]
-            found = [t for t in trials if t["trial"] == trial]
-            if not found:
-                raise UsageError(f"{self.path}: no trial {trial} (recorded: "
-                                 f"{', '.join(str(t['trial']) for t in trials) or 'none'})")
-            entry = found[0]
+            entry = self._trial(ledger, trial)
             if not entry["accepted"]:
                 raise UsageError(f"trial {trial} is already rejected ({entry['rejected_why']})")
-            entry["accepted"], entry["rejected_why"] = False, str(why)
-            ledger = dict(ledger, trials=trials)
-            if (ledger.get("refused") or {}).get("trial") == trial:
-                ledger["refused"] = None       # its gate's refusal went with it
-            pending = ledger["pending"]
-            if pending is not None and pending.get("basis") == trial:
-                basis = self._last_accepted(ledger)
-                k = pending["trial"]
-                if basis is None:
-                    u = self.experiment.law.initial_drive()[:, :self.experiment.plant.nu]
-                    ledger["pending"] = self._write_input(k, u) | {"basis": None}
-                else:
-                    sent = self._read_input(basis["input"])
-                    ledger["pending"], _ = self._next(ledger, basis, sent,
-                                                      (basis["metrics"]["max_error"], None),
-                                                      force, k)
-                ledger["refused"] = None
+            ledger.append("reject", trial=trial, why=str(why))
+            if (ledger.head.get("refused") or {}).get("trial") == trial:
+                ledger.head["refused"] = None       # its gate's refusal went with it
+            self._change(ledger, None, force)
+            return ledger.trial(trial)
+
+    def accept(self, trial: int, why: str = "", force: bool = False) -> dict:
+        """Take a rejected trial back into learning; if it is now the last accepted trial,
+        the pending input is learned from it (through the gates, its growth guard
+        included)."""
+        with self._locked():
+            ledger = self._load()
+            self._sync(ledger)
+            entry = self._trial(ledger, trial)
+            if entry["accepted"]:
+                raise UsageError(f"trial {trial} is already accepted")
+            if ledger.ended:
+                raise UsageError(f"{self.path}: the session has ended ({ledger.status}: "
+                                 f"{ledger.head.get('reason', '')})")
+            before = [t for t in ledger.accepted() if t["trial"] < trial]
+            ledger.append("accept", trial=trial, why=str(why))
+            errors = (entry["metrics"]["max_error"],
+                      before[-1]["metrics"]["max_error"] if before else None)
+            self._change(ledger, errors, force)
+            return ledger.trial(trial)
+
+    def extend(self, trials: int, why: str = "") -> dict:
+        """Plan ``trials`` more accepted trials; a completed session waits again, for the
+        input learned from its last accepted trial. The status."""
+        if int(trials) < 1:
+            raise UsageError(f"extend by {trials}: give a number of trials, 1 or more")
+        with self._locked():
+            ledger = self._load()
+            self._sync(ledger)
+            if ledger.ended:
+                raise UsageError(f"{self.path}: the session has ended ({ledger.status}: "
+                                 f"{ledger.head.get('reason', '')}); start a new one")
+            ledger.head["planned"] = ledger.planned + int(trials)
+            ledger.append("extend", by=int(trials), planned=ledger.planned, why=str(why))
+            self._change(ledger, None, False)
+        return self.status(repair=False)
+
+    def end(self, why: str, failed: bool = False) -> dict:
+        """End the session before its plan is done: ``aborted`` (or ``failed``), with the
+        reason; no further input is offered. The status."""
+        if not str(why).strip():
+            raise UsageError("give the reason: --why TEXT")
+        with self._locked():
+            ledger = self._load()
+            self._sync(ledger)
+            if ledger.ended:
+                raise UsageError(f"{self.path}: the session has ended already "
+                                 f"({ledger.status}: {ledger.head.get('reason', '')})")
+            status = "failed" if failed else "aborted"
+            ledger.append("end", status=status, why=str(why))
+            ledger.head |= {"status": status, "reason": str(why), "pending": None}
             self._commit(ledger)
             self._derive(ledger)
-            return entry
+        return self.status(repair=False)
 
-    # --- the learning step --------------------------------------------------------------------
-    def _next(self, ledger, basis: dict, sent: np.ndarray, errors, force: bool,
-              number: int | None = None, model_sent: np.ndarray | None = None):
-        """(the pending input learned from trial ``basis``, the gates' decisions);
-        ``model_sent``: the model's response to ``sent``, if already simulated."""
+    # --- the plan -----------------------------------------------------------------------------
+    def _change(self, ledger: Ledger, errors, force: bool) -> None:
+        """After a reject, accept or extend: plan again, record a refusal, commit."""
+        refused = None
+        try:
+            self._replan(ledger, errors, force)
+        except GateRefused as exc:
+            self._refuse(ledger, ledger.next_trial() - 1, exc)
+            refused = exc
+        self._commit(ledger)
+        self._derive(ledger)
+        if refused is not None:
+            raise refused
+
+    def _replan(self, ledger: Ledger, errors, force: bool, model_sent=None) -> list[dict]:
+        """The head after the entries changed: completed once the planned trials are
+        accepted; else the pending input is learned from the last accepted trial (or is
+        u_0), unless it already is, or learning from that trial was refused and the refusal
+        stands. The gates' decisions on a new pending input."""
+        if ledger.ended:
+            ledger.head["pending"] = None
+            return []
+        if ledger.complete:
+            ledger.head |= {"pending": None, "status": "completed", "refused": None,
+                            "reason": f"{len(ledger.accepted())} of {ledger.planned} "
+                                      f"planned trials accepted"}
+            return []
+        ledger.head |= {"status": "open", "reason": ""}
+        basis = ledger.last_accepted()
+        number = ledger.next_trial()
+        pending = ledger.pending
+        want = None if basis is None else basis["trial"]
+        refused = ledger.head.get("refused")
+        standing = refused is not None and refused.get("trial") == want
+        if pending is not None and (pending.get("basis") == want or standing):
+            ledger.head["pending"] = dict(pending, trial=number)
+            return []
         exp = self.experiment
-        stored = self._stored(basis, ledger)
-        m = measured(exp, stored["y"])
-        drive = exp.law.update(_drive(exp, sent), m)[:, :exp.plant.nu]
-        predict = None
-        if exp.machine is not None and exp.machine.model is not None:
-            def predict(u):        # the measured output plus the model's response to the change
-                base = model_sent if model_sent is not None else simulate_model(exp, sent)
-                return stored["y"] + simulate_model(exp, u) - base
-        gated = apply(exp.spec.safety, drive, sent, exp.engine.h, list(exp.plant.input_names),
-                      list(exp.plant.output_names), errors, predict, force)
-        k = basis["trial"] + 1 if number is None else number
-        return self._write_input(k, gated.u) | {"basis": basis["trial"]}, gated.decisions
+        if basis is None:
+            gated = first_input(exp)
+        else:
+            sent = self._read_input(basis)
+            y = self._stored(ledger, basis)["y"]
+            gated = learn(exp, y, sent, errors or (basis["metrics"]["max_error"], None),
+                          force, model_sent if errors is not None else None)
+        ledger.head["pending"] = self._write_input(number, gated.u) | {
+            "basis": want, "gates": gated.decisions}
+        ledger.head["refused"] = None
+        return gated.decisions
+
+    def _refuse(self, ledger: Ledger, trial: int, exc: GateRefused) -> None:
+        """A gate refused the input learned from ``trial``: the pending input stays as it
+        was (renumbered for the next trial), and the refusal is an entry and the head's."""
+        ledger.append("refusal", trial=trial, why=str(exc), gates=exc.decisions)
+        ledger.head["refused"] = {"trial": trial, "why": str(exc)}
+        if ledger.pending is not None:
+            ledger.head["pending"] = dict(ledger.pending, trial=ledger.next_trial())
 
     # --- files ------------------------------------------------------------------------------
     def _write_input(self, k: int, u: np.ndarray) -> dict:
@@ -350,14 +408,15 @@ class Session:
         return {"trial": k, "input": str(path.relative_to(self.path)),
                 "sha256": sha256(path)}
 
-    def _stale_input(self, ledger, logged: np.ndarray | None, sent: np.ndarray) -> str:
+    def _stale_input(self, ledger: Ledger, logged: np.ndarray | None, sent: np.ndarray) -> str:
         """Why the logged input says the rig played the last trial's input again instead
         of the one sent (clearly closer to it: half the distance or less), or ''. ILC
         learns from the input it sent: a trial run with another teaches the wrong step."""
-        if logged is None or not ledger["trials"]:
+        records = ledger.records
+        if logged is None or not records:
             return ""
-        last = ledger["trials"][-1]
-        before = self._read_input(last["input"])
+        last = records[-1]
+        before = self._read_input(last)
         scale = float(np.linalg.norm(sent)) or 1.0
         to_sent, to_before = (float(np.linalg.norm(logged - u)) / scale for u in (sent, before))
         if to_before >= 0.5 * to_sent:
@@ -365,85 +424,88 @@ class Session:
         return (f"the logged input is trial {last['trial']}'s input (relative distance "
                 f"{to_before:.3g}) rather than the one sent for this trial ({to_sent:.3g})")
 
-    def _read_input(self, rel: str) -> np.ndarray:
+    def _read_input(self, entry: dict) -> np.ndarray:
+        """The input a ledger entry names (an input file the session wrote, inside the
+        session directory)."""
         import pandas as pd
 
         from ..errors import EnvironmentFailure
 
+        path = (self.path / entry["input"]).resolve()
+        if path.parent != (self.path / layout.INPUTS).resolve():
+            raise EnvironmentFailure(f"{self.path / layout.SESSION}: damaged (it names "
+                                     f"{entry['input']}, not an input file of the session)")
         try:
-            frame = pd.read_csv(self.path / rel)
+            frame = pd.read_csv(path)
             return frame[list(self.experiment.plant.input_names)].to_numpy(float)
         except FileNotFoundError:
-            raise EnvironmentFailure(f"{self.path / rel}: missing (the input the ledger "
-                                     "names; the session directory is damaged)") from None
-        except (KeyError, ValueError) as exc:
-            raise EnvironmentFailure(f"{self.path / rel}: damaged ({type(exc).__name__}: "
+            raise EnvironmentFailure(f"{path}: missing (the input the ledger names; the "
+                                     f"session directory is damaged)") from None
+        except (KeyError, ValueError, UnicodeDecodeError) as exc:
+            raise EnvironmentFailure(f"{path}: damaged ({type(exc).__name__}: "
                                      f"{exc})") from None
 
-    def _last_accepted(self, ledger) -> dict | None:
-        return next((t for t in reversed(ledger["trials"]) if t["accepted"]), None)
+    def _trial(self, ledger: Ledger, trial: int) -> dict:
+        entry = ledger.trial(trial)
+        if entry is None:
+            raise UsageError(f"{self.path}: no trial {trial} (recorded: "
+                             f"{', '.join(str(t['trial']) for t in ledger.trials) or 'none'})")
+        return entry
 
-    def _stored(self, entry: dict, ledger: dict) -> dict:
-        """A recorded trial's trajectories from trials.h5 (its row: its place in the
-        ledger's trials)."""
-        import h5py
+    def _stored(self, ledger: Ledger, entry: dict) -> dict:
+        """A recorded trial's trajectories from trials.h5 (its row: its place among the
+        ledger's records)."""
+        from ..rundir.reader import read_trials
 
-        row = next(i for i, t in enumerate(ledger["trials"]) if t["trial"] == entry["trial"])
-        with h5py.File(self.path / layout.TRIALS, "r", locking=False) as f:
-            grp = f[layout.ITERATIONS]
-            return {name: grp[name][row] for name in ("u", "y", "e")}
+        row = next(i for i, t in enumerate(ledger.records) if t["trial"] == entry["trial"])
+        data = read_trials(self.path / layout.TRIALS)
+        return {name: data[name][row] for name in ("u", "y", "e")}
 
-    def _append_trajectory(self, k: int, u, y, m) -> None:
-        """Trial k's row in trials.h5, not yet counted (``iterations_completed`` is set once
-        the ledger is committed)."""
-        import h5py
+    def _append_trajectory(self, ledger: Ledger, k: int, u, y) -> None:
+        """Trial k's row in trials.h5, after the rows of the trials the ledger records
+        (the next command trims it if the ledger is not committed)."""
+        from ..rundir.writer import TrialWriter
 
-        with h5py.File(self.path / layout.TRIALS, "a", locking=False) as f:
-            count = int(f.attrs.get("iterations_completed", 0))
-            rows = {"u": u, "u_fb": np.zeros_like(u), "y": y, "e": m.e, "x": m.x}
-            for name, value in rows.items():
-                ds = f[layout.ITERATIONS][name]
-                ds.resize(count + 1, axis=0)
-                ds[count] = np.asarray(value, float).reshape(ds.shape[1:])
-            for index in layout.index_datasets(f):
-                index.resize(count + 1, axis=0)
-                index[count] = k
-            f.flush()
+        m = measured(self.experiment, y)
+        writer = TrialWriter.reopen(self.path / layout.TRIALS, len(ledger.records))
+        try:
+            writer.append(k, {"u": u, "u_fb": np.zeros_like(u), "y": y, "e": m.e, "x": m.x},
+                          f"trial {k}")
+        finally:
+            writer.close()
 
-    def _commit(self, ledger: dict) -> None:
+    def _commit(self, ledger: Ledger) -> None:
         from ..rundir.writer import write_json
 
-        ledger["updated"] = _now()
-        write_json(self.path / layout.SESSION, ledger)
+        ledger.head["updated"] = now()
+        write_json(self.path / layout.SESSION, ledger.to_dict())
 
-    def _sync(self, ledger: dict) -> None:
-        """Undo what a killed command did not commit; derive the small files again."""
-        import h5py
+    def _sync(self, ledger: Ledger) -> None:
+        """Undo what a killed command did not commit (a trials.h5 row, a log's copy, a
+        temporary file of ilcbench's); derive the small files again. Files that ilcbench
+        did not write are never touched."""
+        from ..rundir.writer import TrialWriter
 
-        count = len(ledger["trials"])
-        with h5py.File(self.path / layout.TRIALS, "a", locking=False) as f:
-            for ds in layout.row_datasets(f):
-                if ds.shape[0] > count:
-                    ds.resize(count, axis=0)      # its count is set again in _derive
-        keep = {t["log"] for t in ledger["trials"]}
-        for stale in (self.path / layout.LOGS).iterdir():
-            rel = str(stale.relative_to(self.path))
-            if rel not in keep and not stale.name.startswith(".memory-"):
-                stale.unlink(missing_ok=True)
+        TrialWriter.reopen(self.path / layout.TRIALS, len(ledger.records)).close()
+        keep = {t["log"] for t in ledger.records}
+        for folder in (layout.LOGS, layout.INPUTS):
+            for stale in (self.path / folder).iterdir():
+                name = stale.name
+                ours = OWN_TMP.match(name) or (OWN_LOG.match(name) and
+                                               not name.startswith(".memory-"))
+                if ours and stale.is_file() and str(stale.relative_to(self.path)) not in keep:
+                    stale.unlink(missing_ok=True)
         self._derive(ledger)
 
-    def _derive(self, ledger: dict) -> None:
+    def _derive(self, ledger: Ledger) -> None:
         """metrics.csv, notebook.csv, summary.json, meta.json and next_input from the
         ledger, each written whole and renamed into place."""
-        import h5py
-
+        from ..rundir.reader import read_json
         from ..rundir.writer import csv_line, write_atomic, write_json
         from ..simulation.metrics import judged_column, metric_names, summarize
 
         exp = self.experiment
-        trials = ledger["trials"]
-        with h5py.File(self.path / layout.TRIALS, "a", locking=False) as f:
-            f.attrs["iterations_completed"] = len(trials)
+        trials = ledger.trials
         names = metric_names(exp.channels, exp.tracked)
         lines = [",".join([*names, "accepted"]) + "\n"]
         lines += [csv_line([*(t["metrics"].get(n, float("nan")) for n in names),
@@ -454,27 +516,35 @@ class Session:
         accepted = [t["metrics"] for t in trials if t["accepted"]]
         on = exp.spec.metrics.monotone_on
         judged = judged_column(on)
-        summary = summarize(np.asarray([m["max_error"] for m in accepted]), _status(ledger),
+        status = ledger.describe()
+        summary = summarize(np.asarray([m["max_error"] for m in accepted]), status,
                             None, exp.spec.metrics.monotone_tolerance, exp.spec.stop.tolerance,
                             [m.get(judged, m["max_error"]) for m in accepted], on)
         summary |= {"trials_recorded": len(trials), "trials_accepted": len(accepted),
+                    "trials_planned": ledger.planned,
                     "rejected": [t["trial"] for t in trials if not t["accepted"]]}
         write_json(self.path / layout.SUMMARY, summary, durable=False)
-        from ..rundir.reader import read_json
-
         meta = read_json(self.path / layout.META)
-        meta |= {"status": _status(ledger), "iterations_completed": len(trials),
-                 "end": ledger.get("updated"),
-                 "message": (ledger.get("refused") or {}).get("why", "")}
+        meta |= {"status": status, "iterations_completed": len(trials),
+                 "end": ledger.head.get("updated"),
+                 "message": ledger.head.get("reason") or
+                 (ledger.head.get("refused") or {}).get("why", "")}
         write_json(self.path / layout.META, meta, durable=False)
-        pending = ledger["pending"]
+        pending = ledger.pending
         target = self.path / layout.NEXT_INPUT
         if pending is None:
             target.unlink(missing_ok=True)
             (self.path / layout.NEXT_INPUT_NPY).unlink(missing_ok=True)
-        elif not target.exists() or sha256(target) != pending["sha256"]:
-            copy_atomic(self.path / pending["input"], target)
-            u = self._read_input(pending["input"])
+        elif not target.exists() or sha256(target) != pending["sha256"] or \
+                not (self.path / layout.NEXT_INPUT_NPY).exists():
+            source = self.path / pending["input"]
+            if sha256(source) != pending["sha256"]:
+                from ..errors import EnvironmentFailure
+
+                raise EnvironmentFailure(f"{source}: changed since the session wrote it (its "
+                                         f"SHA-256 is not the ledger's): not offered")
+            copy_atomic(source, target)
+            u = self._read_input(pending)
             tmp = self.path / f".next_input.{os.getpid()}.npy"
             np.save(tmp, np.column_stack([exp.t, u]))
             os.replace(tmp, self.path / layout.NEXT_INPUT_NPY)
@@ -486,9 +556,41 @@ class Session:
                                         "it to finish")
 
 
-def _status(ledger: dict) -> str:
-    pending = ledger["pending"]
-    return "completed" if pending is None else f"waiting for trial {pending['trial']}"
+def _no_input(path: Path, ledger: Ledger) -> dict:
+    """The pending input, or the UsageError that says why there is none."""
+    if ledger.ended:
+        raise UsageError(f"{path}: the session has ended ({ledger.status}: "
+                         f"{ledger.head.get('reason', '')}); start a new one")
+    if ledger.pending is None:
+        if ledger.complete:
+            raise UsageError(f"{path}: the session is complete ({len(ledger.accepted())} of "
+                             f"{ledger.planned} planned trials accepted); `ilcbench session "
+                             f"extend {path} N` plans more")
+        raise UsageError(f"{path}: no input is offered: "
+                         f"{(ledger.head.get('refused') or {}).get('why', 'refused')}")
+    return ledger.pending
+
+
+def _column(values, name: str, rows: int | None, names) -> np.ndarray:
+    """``values`` as (rows, len(names)) floats (a 1-D array for one channel); the
+    UsageError naming the shape expected for anything else."""
+    width = 1 if names is None else len(names)
+    what = "(n,)" if names is None else f"({rows}, {width})" + (f" or ({rows},)"
+                                                                 if width == 1 else "")
+    try:
+        array = np.asarray(values, dtype=float)
+    except (TypeError, ValueError):
+        raise UsageError(f"record_arrays: {name} is not numbers (expected an array of shape "
+                         f"{what})") from None
+    if array.ndim == 1 and width == 1:
+        array = array[:, None]
+    if array.ndim != 2 or array.shape[1] != width or (rows is not None and
+                                                      array.shape[0] != rows) or not len(array):
+        channels = "" if names is None else f": rows of samples, a column per channel " \
+                                            f"({', '.join(names)})"
+        raise UsageError(f"record_arrays: {name} has shape {array.shape}, expected {what}"
+                         f"{channels}")
+    return array
 
 
 def _check_law(exp) -> None:
@@ -507,19 +609,10 @@ def _check_law(exp) -> None:
                              f"{', '.join(missing)} is not an output")
 
 
-def _drive(exp, u):
-    return np.asarray(u, float).reshape(len(exp.t), exp.plant.nu)
+def json_text(data) -> str:
+    import json
 
-
-def simulate_model(exp, u: np.ndarray) -> np.ndarray:
-    """The model's outputs for the input u (noise-free, from the nominal initial state)."""
-    plant = exp.plant
-    dist = exp.exogenous if exp.exogenous is not None else np.zeros((exp.engine.N, plant.nx))
-    data = exp.engine.run(_drive(exp, u), exp.x0, dist)
-    if not data.ok:
-        return np.full((len(exp.t), plant.ny), np.inf)
-    return plant.outputs(plant.positions(data.x, data.xdot, data.u + data.u_fb,
-                                         plant.p_true))[0]
+    return json.dumps(data)
 
 
 def write_notebook(path: Path, trials: list[dict]) -> None:

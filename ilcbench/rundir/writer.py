@@ -514,6 +514,43 @@ class TrialWriter:
         self.count = 0
         self.file = None           # (h5py.File, datasets, index), opened at the first append
 
+    @classmethod
+    def reopen(cls, path: Path, keep: int) -> TrialWriter:
+        """A writer appending to an existing trials.h5 after its first ``keep`` rows; rows
+        past them (written by a process that did not commit them) are trimmed and the
+        count set to ``keep``. A missing or damaged file is an EnvironmentFailure naming
+        it (never made anew: what it held would be lost)."""
+        import h5py
+
+        from ..errors import EnvironmentFailure
+        from ..spec.model import Storage
+        from .repair import clear_write_flags
+
+        path = Path(path)
+        if not path.is_file():
+            raise EnvironmentFailure(f"{path}: missing (the trials it held are lost; it is "
+                                     f"not made anew)")
+        clear_write_flags(path)            # left open for writing by a killed command
+        try:
+            with h5py.File(path, "a", libver="latest", locking=False) as f:
+                datasets = [f[layout.ITERATIONS][name] for name in cls.FIELDS]
+                stored = min(ds.shape[0] for ds in datasets)
+                if stored < keep:
+                    raise EnvironmentFailure(f"{path}: damaged (it holds {stored} trial(s), "
+                                             f"the ledger records {keep})")
+                gzip = datasets[0].compression == "gzip"
+                for ds in [*datasets, *layout.index_datasets(f)]:
+                    if ds.shape[0] > keep:
+                        ds.resize(keep, axis=0)
+                f.attrs["iterations_completed"] = keep
+        except (OSError, KeyError, ValueError) as exc:
+            raise EnvironmentFailure(f"{path}: damaged ({exc})") from None
+        self = cls.__new__(cls)
+        self.path, self.file, self.count, self.gzip = path, None, keep, gzip
+        self.storage = Storage(compression="gzip" if gzip else "none")
+        self.select = self.storage.selector()
+        return self
+
     def _image(self, time, reference, dims, attrs, names, units) -> bytes:
         """The new file's bytes, built in memory and kept for the next run of the same
         layout: a sweep's runs differ only in their spec, and writing 30 HDF5 attributes

@@ -1,7 +1,8 @@
 # ILC on a machine, rehearsed: a servo axis (position y [mm] from a voltage u [V]) whose
 # trials run outside ilcbench. The controller believes the model below; the rehearsal's
 # "machine" has 10 % more gain, a 3 ms transport delay, a 1 kHz log on its own clock
-# (starting 12.5 s into its day, jittered by 20 us) and output noise.
+# (starting 12.5 s into its day, jittered by 20 us) and output noise. The rig logs a
+# trigger line, high while the trial runs: the trial's start on the log's clock.
 #
 #   ilcbench session rehearse configs/machine_rehearsal.yaml --out results/rig
 #   ilcbench session start configs/machine_rehearsal.yaml --out results/rig   # the real one
@@ -13,6 +14,7 @@ plant:
   inputs: [u]
   outputs: [y]
   units: {u: V, y: mm}
+  log: {trigger: trigger}     # where the trial starts on the log's clock
   model:
     kind: transfer_function
     num: [25.0]
