@@ -136,7 +136,7 @@ def program_trial(exp, i, drive: np.ndarray):
     """Trial i on the program: (trial data, what the law sees, the measured outputs).
     With records attached (:func:`attach_records`), the trial's files and its record are
     kept, a failed trial's too."""
-    from .ingest import LogError, ingest, read_log, sha256
+    from .ingest import Clock, LogError, ingest, read_log, sha256
     from .trial import LoggedTrial, measured, write_input
 
     machine, plant = exp.machine, exp.plant
@@ -172,9 +172,10 @@ def program_trial(exp, i, drive: np.ndarray):
                 raise ProgramFailed(f"trial {label}: the program exited with status {status}",
                                     stderr)
             try:
-                log = read_log(out)
+                log = read_log(out, spec.log.time)
                 got = ingest(log, exp.t, list(plant.output_names), list(plant.input_names),
-                             plant.units, sent=u, hold=exp.law.interpolation == "hold")
+                             plant.units, sent=u, clock=Clock.of(spec.log),
+                             hold=exp.law.interpolation == "hold")
             except LogError as exc:
                 text = str(exc)
                 if records is not None and out.is_file():     # the error names the copy

@@ -350,8 +350,9 @@ def _uniform(t: np.ndarray, values: np.ndarray, step: float) -> tuple[np.ndarray
 def best_offset(t: np.ndarray, logged: np.ndarray, template: np.ndarray, h: float,
                 step: float, hold: bool = False) -> tuple[float, float]:
     """t0 minimising sum_k |logged(t0 + k h) - template_k|^2 over every offset the log
-    allows (FFT correlation on the log's uniform grid, then a parabola through the least
-    and its neighbours); and the residual relative to the template's energy."""
+    allows (FFT correlation on the log's uniform grid; for a smooth template, the vertex of a
+    parabola through the least and its neighbours); and the residual relative to the
+    template's energy."""
     from scipy.signal import fftconvolve
 
     grid, L = _uniform(t, logged, step)
@@ -372,11 +373,13 @@ def best_offset(t: np.ndarray, logged: np.ndarray, template: np.ndarray, h: floa
         ssd += (sq[n:] - sq[:-n]) - 2 * corr + np.sum(S[:, j] ** 2)
     k = int(np.argmin(ssd))
     shift = 0.0
-    if 0 < k < len(ssd) - 1:
+    # a held input's steps show only at log samples: its start is the first sample that shows
+    # it (to within a log sample, as a trigger's); a smooth one's misfit is a parabola near
+    # its least, whose vertex is the offset to a fraction of a sample
+    if not hold and 0 < k < len(ssd) - 1:
         a, b, c = ssd[k - 1], ssd[k], ssd[k + 1]
-        denom = a - 2 * b + c
-        if denom > 0:
-            shift = 0.5 * (a - c) / denom
+        if a - 2 * b + c > 0:
+            shift = 0.5 * (a - c) / (a - 2 * b + c)
     energy = float(np.sum(S ** 2)) or 1.0
     return float(grid[0] + (k + shift) * step), float(np.sqrt(max(ssd[k], 0.0) / energy))
 
@@ -453,7 +456,8 @@ def ingest(log: Log, t: np.ndarray, outputs: list[str], inputs: list[str],
         lookahead = int(np.ceil(delay / h - 1e-9))
         how += (f"; the outputs lag the model's prediction by {delay * 1e3:.4g} ms (the "
                 f"machine's delay: kept in the error, not removed"
-                + (f"; a lookahead of {lookahead} sample(s) covers it)" if lookahead else ")"))
+                + (f"; a lookahead of {lookahead} sample{'s' * (lookahead > 1)} covers it)"
+                   if lookahead else ")"))
     if clock.lag:
         how += f"; a declared measurement lag of {clock.lag * 1e3:.4g} ms removed"
     read_at = t0 + clock.lag

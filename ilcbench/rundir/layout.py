@@ -110,7 +110,8 @@ def failed_log_name(trial: str, suffix: str) -> str:
     return f"failed_trial_{trial}{suffix}"
 
 
-STATUS_EXIT = {"completed": 0, "diverged": 1, "failed": 1, "killed": 1} | EXIT_CODES
+STATUS_EXIT = {"completed": 0, "diverged": 1, "failed": 1, "killed": 1,
+               "aborted": 1} | EXIT_CODES          # aborted: a session its operator ended
 
 
 def check_schema(version, where) -> int:

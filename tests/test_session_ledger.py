@@ -1,0 +1,156 @@
+"""A session's plan and ledger: iterations count accepted trials, a rejected trial can be
+accepted back, a session is extended or ended with a reason, every change is a new entry,
+and a trial is recorded once whatever file it comes in."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+from conftest import config
+
+from ilcbench.errors import UsageError
+from ilcbench.machine import Session
+from ilcbench.machine.ingest import LogError
+from ilcbench.machine.rehearse import Machine
+
+SPEC = config("machine_rehearsal")
+
+
+def play(session, path, seed=0):
+    """One trial on the stand-in machine, recorded."""
+    _, u = session.next_input()
+    return session.record(Machine(session.experiment, seed).log(u, path))
+
+
+def entries(session) -> list:
+    return json.loads((session.path / "session.json").read_text())["entries"]
+
+
+def test_the_plan_counts_accepted_trials_and_the_ledger_only_grows(tmp_path):
+    """iterations: 2 plans three accepted trials: a reject uses none (four records), a
+    rejected trial accepted back completes the plan early, extend plans more, end stops it;
+    each command appends entries with a uid and a time, never editing one."""
+    session = Session.start(SPEC, out=tmp_path / "s", overrides=["iterations=2"])
+    history = [entries(session)]
+
+    def step(action):
+        action()
+        now = entries(session)
+        assert now[:len(history[-1])] == history[-1]       # append-only
+        history.append(now)
+
+    step(lambda: play(session, tmp_path / "0.csv", 0))
+    step(lambda: play(session, tmp_path / "1.csv", 1))
+    step(lambda: session.reject(1, "a door was opened"))
+    assert session.status()["status"] == "waiting for trial 2"
+    assert session.ledger()["pending"]["basis"] == 0          # learned again from trial 0
+    step(lambda: play(session, tmp_path / "2.csv", 2))
+    step(lambda: play(session, tmp_path / "3.csv", 3))
+    st = session.status()
+    assert (st["trials"], st["accepted"], st["planned"]) == (4, 3, 3)
+    assert st["status"] == "completed" and st["next_input"] is None
+    with pytest.raises(UsageError, match="complete .*extend"):
+        session.next_input()
+    step(lambda: session.reject(3, "a sensor cable was loose"))
+    assert session.status()["status"] == "waiting for trial 4"
+    step(lambda: session.accept(3, "the cable was fine"))
+    assert session.status()["status"] == "completed"
+    step(lambda: session.extend(1, "one more"))
+    pending = session.ledger()["pending"]
+    assert pending["trial"] == 4 and pending["basis"] == 3
+    step(lambda: session.end("the belt broke", failed=True))
+    st = session.status()
+    assert st["status"] == "failed" and st["reason"] == "the belt broke"
+    with pytest.raises(UsageError, match="has ended .*failed: the belt broke"):
+        session.next_input()
+    kinds = [e["kind"] for e in history[-1]]
+    assert kinds == ["record", "record", "reject", "record", "record", "reject", "accept",
+                     "extend", "end"]
+    assert len({e["uid"] for e in history[-1]}) == len(kinds) and all(e["time"]
+                                                                      for e in history[-1])
+    meta = json.loads((session.path / "meta.json").read_text())
+    assert meta["status"] == "failed" and meta["message"] == "the belt broke"
+    res = session.result
+    assert list(res.metrics["accepted"]) == [1, 0, 1, 1]
+
+
+def test_twelve_iterations_and_one_reject_make_thirteen_accepted_trials(tmp_path):
+    """The plan of iterations: 12 is thirteen accepted trials, whatever was rejected."""
+    from ilcbench.machine.rehearse import rehearse
+
+    session = rehearse(SPEC, out=tmp_path / "s", outliers=(2,))
+    st = session.status()
+    assert (st["trials"], st["accepted"], st["planned"]) == (14, 13, 13)
+    assert st["status"] == "completed"
+
+
+def test_the_same_trial_in_another_format_is_found_by_its_samples(tmp_path):
+    """A trial exported again as Parquet is the same trial: refused (exit 2) unless forced,
+    and then noted; a different trial is not taken for it."""
+    session = Session.start(SPEC, out=tmp_path / "s")
+    play(session, tmp_path / "0.csv")
+    pd.read_csv(tmp_path / "0.csv").to_parquet(tmp_path / "0.parquet")
+    with pytest.raises(LogError, match="the same samples .* as trial 0"):
+        session.record(tmp_path / "0.parquet")
+    frame = pd.read_csv(tmp_path / "0.csv")
+    frame.to_csv(tmp_path / "0_rounded.csv", index=False, float_format="%.10g")  # 10 digits
+    with pytest.raises(LogError, match="the same samples"):
+        session.record(tmp_path / "0_rounded.csv")
+    entry = session.record(tmp_path / "0.parquet", force=True)
+    assert any("recorded with --force" in n for n in entry["notes"])
+    play(session, tmp_path / "2.csv", seed=5)            # a new trial is not a duplicate
+
+
+@pytest.mark.parametrize("t, y, u, words", [
+    (np.arange(10.0), np.zeros((10, 2)), None, "y has shape (10, 2), expected (10, 1)"),
+    (np.arange(10.0), np.zeros(9), None, "y has shape (9, 1), expected (10, 1)"),
+    (np.arange(10.0), np.zeros(10), np.zeros((10, 3)), "u has shape (10, 3), expected (10, 1)"),
+    (np.arange(10.0), ["a"] * 10, None, "y is not numbers"),
+    (np.zeros((0,)), np.zeros(0), None, "t has shape (0, 1)"),
+])
+def test_record_arrays_refuses_arrays_of_the_wrong_shape(tmp_path, t, y, u, words):
+    session = Session.start(SPEC, out=tmp_path / "s")
+    with pytest.raises(UsageError) as info:
+        session.record_arrays(t, y, u)
+    assert words in str(info.value), str(info.value)
+    assert session.ledger()["trials"] == []
+
+
+def test_a_ledger_of_an_earlier_version_reads_as_its_entries(tmp_path):
+    """session.json as earlier versions wrote it (trials edited in place) still opens."""
+    session = Session.start(SPEC, out=tmp_path / "s")
+    play(session, tmp_path / "0.csv")
+    play(session, tmp_path / "1.csv", 1)
+    session.reject(1, "old reason")
+    view = session.ledger()
+    old = {k: view[k] for k in ("schema_version", "planned", "pending", "refused")}
+    old["trials"] = view["trials"]
+    (session.path / "session.json").write_text(json.dumps(old))
+    again = Session(session.path)
+    assert [(t["trial"], t["accepted"], t["rejected_why"]) for t in again.ledger()["trials"]] \
+        == [(0, True, ""), (1, False, "old reason")]
+    assert again.status()["status"] == "waiting for trial 2"
+
+
+def test_the_cli_accepts_extends_and_ends(tmp_path):
+    from typer.testing import CliRunner
+
+    from ilcbench.cli import app
+
+    session = Session.start(SPEC, out=tmp_path / "s", overrides=["iterations=0"])
+    play(session, tmp_path / "0.csv")
+    run = CliRunner().invoke
+    d = str(session.path)
+    r = run(app, ["session", "extend", d, "1"])
+    assert r.exit_code == 0 and "2 trials planned" in r.output, r.output
+    r = run(app, ["session", "accept", d, "0"])
+    assert r.exit_code == 2 and "already accepted" in r.output
+    r = run(app, ["session", "end", d])
+    assert r.exit_code == 2 and "give the reason" in r.output
+    r = run(app, ["session", "end", d, "--why", "lunch"])
+    assert r.exit_code == 0 and "session aborted: lunch" in r.output, r.output
+    r = run(app, ["session", "status", d])
+    assert "1 trial(s) recorded, 1 of 2 planned accepted" in r.output
