@@ -596,22 +596,34 @@ def test_a_program_that_outlives_its_timeout_ends_with_all_it_started(tmp_path):
 def test_ctrl_c_or_sigterm_during_a_programs_trial_ends_the_program_too(tmp_path, sig, code):
     """The program runs in a group of its own (a timeout must end all of it), so ilcbench
     passes its Ctrl-C or SIGTERM on (a closed terminal's SIGHUP as SIGTERM): the run ends
-    at once, the program and what it started with it."""
+    at once, the program and what it started with it (the background sleep ignores SIGINT,
+    as a non-interactive shell's background jobs do: it ends by the group's SIGKILL).
+
+    Each step waits for an event, not a moment: the background sleep's pid written whole
+    (a line), ilcbench's exit, the sleep no longer running; the bounds (far below the
+    sleeps' 300 s) only end a hang."""
     spec = _hanging_spec(tmp_path, timeout=600)
+    started = tmp_path / "started"
     proc = subprocess.Popen([sys.executable, "-m", "ilcbench", "run", str(spec), "--out",
                              str(tmp_path / "r"), "--no-plots", "-q"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        while not (tmp_path / "started").exists() or not (tmp_path / "started").read_text():
+        deadline = time.monotonic() + 120
+        while not (started.exists() and started.read_text().endswith("\n")):
             assert proc.poll() is None, proc.communicate()
+            assert time.monotonic() < deadline, "the program never started its sleep"
             time.sleep(0.05)
         proc.send_signal(sig)
-        _, err = proc.communicate(timeout=120)   # the program's sleeps last 300 s
+        _, err = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == code, err
-    assert not _alive(int((tmp_path / "started").read_text()))
+    child = int(started.read_text())
+    deadline = time.monotonic() + 60
+    while _alive(child):
+        assert time.monotonic() < deadline, f"the program's background sleep {child} lives"
+        time.sleep(0.05)
 
 
 SERVO_FMU = '''

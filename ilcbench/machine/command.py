@@ -254,8 +254,11 @@ def _run(argv: list[str], cwd, timeout: float, label) -> tuple[int, str]:
 
 def _end(proc, sig: int) -> str:
     """Send the program's group ``sig``; once its output is closed (all that holds it has
-    ended) or GRACE seconds have passed, SIGKILL what is left of the group. The stderr it
-    wrote."""
+    ended) or GRACE seconds have passed, SIGKILL what is left of the group, and return when
+    the group is gone (:func:`_wait_group_gone`), not only the program: a SIGKILL is
+    delivered when the killed process next runs, so a background child of the program
+    could otherwise outlive ilcbench by a moment (or longer on a busy machine). The stderr
+    it wrote."""
     from ..interrupts import deferred_signals
 
     with deferred_signals(reraise=False):      # a second Ctrl-C does not cut this short
@@ -266,7 +269,61 @@ def _end(proc, sig: int) -> str:
             stderr = ""
         _signal_group(proc, getattr(signal, "SIGKILL", signal.SIGTERM))
         proc.wait()
+        _wait_group_gone(proc.pid)
     return stderr
+
+
+GROUP_GONE = 5.0     # seconds a SIGKILLed group is waited for, at most
+
+
+def _wait_group_gone(pgid: int, timeout: float = GROUP_GONE) -> bool:
+    """Wait until no process of group ``pgid`` runs (True), or ``timeout`` seconds (False).
+
+    The group is gone when ``killpg(pgid, 0)`` finds nobody. A killed member is a zombie
+    until its parent reaps it: one reparented to a PID 1 that never reaps (some
+    containers' init) would keep the group in existence for ever, so where /proc shows the
+    group's members and all of them are zombies (or dead), it is gone too."""
+    deadline = time.monotonic() + timeout
+    delay = 0.001
+    while True:
+        try:
+            os.killpg(pgid, 0)
+        except ProcessLookupError:
+            return True
+        except AttributeError:                  # no process groups (Windows)
+            return True
+        except OSError:                         # a member not ours to signal (nor to kill)
+            return False
+        if _group_runs(pgid) is False:
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(delay)
+        delay = min(2 * delay, 0.05)
+
+
+def _group_runs(pgid: int) -> bool | None:
+    """Whether /proc shows a member of group ``pgid`` that is not a zombie; None where it
+    shows none (no /proc, another PID namespace's, or they have just been reaped)."""
+    try:
+        names = os.listdir("/proc")
+    except OSError:
+        return None
+    found = False
+    for name in names:
+        if not name.isdigit():
+            continue
+        try:
+            with open(f"/proc/{name}/stat", "rb") as fh:
+                fields = fh.read().rsplit(b")", 1)[1].split()   # (comm) may hold anything
+            state, group = fields[0], int(fields[2])
+        except (OSError, IndexError, ValueError):
+            continue                             # ended meanwhile
+        if group == pgid:
+            if state not in (b"Z", b"X", b"x"):
+                return True
+            found = True
+    return False if found else None
 
 
 def _signal_group(proc, sig: int) -> None:
