@@ -4,10 +4,12 @@
 ilcbench does not simulate these; it learns from what they log. Their channels are declared
 (``inputs``, ``outputs``, ``units``); ``model`` is optional and is any plant spec ilcbench can
 simulate: the model-based laws, ``ilcbench check``, the safety gates' output prediction and
-a rehearsal use it. With a model the experiment is built on the model (its channels must be
-the declared ones: a linear, transfer-function or state-space model takes the declared names;
-another must already have them); without one, on a stand-in that only names the channels
-(no dynamics: a law that needs a model says so).
+a rehearsal use it. A ``command`` or ``fmu`` plant's every trial passes the spec's safety
+gates before it runs (:meth:`External.trial`), as a session's next input does. With a
+model the experiment is built on the model (its channels must be the declared ones: a
+linear, transfer-function or state-space model takes the declared names; another must
+already have them); without one, on a stand-in that only names the channels (no dynamics:
+a law that needs a model says so).
 
     plant:
       kind: external
@@ -51,8 +53,26 @@ class Rehearsal(StrictModel):
     jitter: float = Field(0.0, ge=0, description="time-stamp jitter, uniform +- [s]")
     noise: float = Field(0.0, ge=0, description="output noise, uniform +- bound")
     lead: float = Field(0.05, ge=0, description="seconds logged before the trial starts")
+    log_input: bool = Field(True, description="the log carries the input applied beside the "
+                            "outputs")
     tail: float = Field(0.05, ge=0, description="seconds logged after it ends")
     format: Literal["csv", "parquet", "hdf5"] = "csv"
+
+
+class LogSettings(StrictModel):
+    """What the lab says about its logs' clock (``ilcbench session record``'s options
+    override it): where the trial starts on the log's clock, and a lag to remove."""
+
+    time: str | None = Field(None, description="the time column (default: t, time, time_s "
+                             "or timestamp)")
+    trigger: str | None = Field(None, description="a trigger column: the trial starts at its "
+                                "first sample past half its range")
+    start: str | None = Field(None, description="a column holding the trial's start time on "
+                              "the log's clock (its first value)")
+    starts_with_trial: bool = Field(False, description="the log's first sample is the "
+                                    "trial's start")
+    lag: float = Field(0.0, ge=0, description="a measurement lag of the logging chain (not "
+                       "of the plant) removed from the outputs [s]")
 
 
 class ExternalSpec(PlantSpec):
@@ -61,6 +81,7 @@ class ExternalSpec(PlantSpec):
     units: dict[str, str] = Field(default_factory=dict, description="channel -> unit")
     model: dict[str, Any] | None = Field(  # type: ignore[assignment]
         None, description="a plant spec ilcbench can simulate: the model of the machine")
+    log: LogSettings = Field(default_factory=LogSettings)
     rehearsal: Rehearsal = Field(default_factory=Rehearsal)
 
 
@@ -121,6 +142,28 @@ class External(Plant):
     def resolved_spec(self):
         """The section as given: its ``model`` is a plant spec, not a parameter set."""
         return self.spec
+
+    def trial(self, exp, i, drive):
+        """Trial i of a plant ilcbench runs (``runs_program``): the drive passes the safety
+        gates first, here, for every such kind (:class:`~ilcbench.machine.gates.Guard`:
+        clipped where a gate clips; refused, never sent, where one refuses), then
+        :meth:`_trial_impl` runs it, and its measured output is refused if not plausible,
+        before the law learns from it. (data, what the law sees, the measured outputs)."""
+        if exp.spec.safety is None:
+            return self._trial_impl(exp, i, drive)
+        from ..machine.gates import Guard
+
+        guard = getattr(self, "_guard", None)
+        if guard is None or guard.exp is not exp or i == 0:      # a new run
+            guard = self._guard = Guard(exp)
+        data, m, y = self._trial_impl(exp, i, guard.input(i, drive))
+        guard.output(i, m, y)
+        return data, m, y
+
+    def _trial_impl(self, exp, i, drive):
+        """Run trial i with a drive that passed the gates; a session's machine has none."""
+        raise NotImplementedError(f"plant kind '{self.kind}': its trials run outside "
+                                  f"ilcbench (ilcbench session)")
 
     def bind_files(self, base_dir) -> None:
         """Where the spec file is (relative paths of the section resolve there)."""
@@ -196,7 +239,7 @@ class Command(External):
 
         return Path(self.spec.cwd or getattr(self, "base_dir", ".")).resolve()
 
-    def trial(self, exp, i, drive):
+    def _trial_impl(self, exp, i, drive):
         from ..machine.command import program_trial
 
         return program_trial(exp, i, drive)
@@ -285,7 +328,7 @@ class Fmu(External):
         return (path if path.is_absolute() else Path(getattr(self, "base_dir", ".")) / path) \
             .resolve()
 
-    def trial(self, exp, i, drive):
+    def _trial_impl(self, exp, i, drive):
         from ..machine.fmu import fmu_trial
 
         return fmu_trial(exp, i, drive)

@@ -201,6 +201,11 @@ def build(spec: Spec, source: Source, skip: frozenset | set = frozenset()) -> Ex
         problems.collect("plant", lambda: machine.bind_files(source.base_dir))
         problems.raise_if_any()
         plant = machine.model or machine
+    if "safety" not in skip and getattr(spec, "safety", None) is not None:
+        # a command or FMU plant's gates checked; a simulated plant's: a warning
+        from ..machine.gates import at_build
+
+        warnings += problems.collect("safety", lambda: at_build(spec.safety, machine)) or []
 
     steps = spec.grid.n * spec.integrator.substeps
     if steps > MAX_STEPS:   # before anything allocates per step

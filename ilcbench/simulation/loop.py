@@ -252,6 +252,8 @@ def run_loop(exp, observers=(), progress=None, condition=None, timings=None) -> 
         status, message = "failed", _describe(exc)
     finally:
         result.columns = columns = metrics.joined()
+        # what the run noted on the way (a command or FMU plant's safety gates clipping)
+        result.warnings += [w for w in exp.warnings if w not in result.warnings]
         result.status, result.message = status, message
         on = spec.metrics.monotone_on
         result.summary = summarize(np.asarray(columns.get("max_error", [])), status,

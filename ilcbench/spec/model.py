@@ -291,19 +291,30 @@ class SweepSection(StrictModel):
 
 Limit = Annotated[float, Field(gt=0)]
 Limits = Limit | list[Limit] | dict[str, Limit]
+Values = float | list[float] | dict[str, float]          # any finite value (StrictModel)
 
 
 class Safety(StrictModel):
-    """Gates every next input passes before it reaches a machine (``ilcbench session``): a
-    limit per input channel (a number for all, a list in channel order, or channel -> value).
-    A gate named in ``clip`` clips the input to its limit (recorded); the others refuse it
-    (exit 1, the previous next_input left as it was, the trial still recorded)."""
+    """Gates every input passes before it reaches a machine: a session's next input and
+    every trial of a ``command`` or ``fmu`` plant (``run``, ``sweep``, ``tune``); a
+    simulated plant's run ignores them (``validate`` warns). A limit per input channel (a
+    number for all, a list in channel order, or channel -> value). A gate named in ``clip``
+    clips the input to its limit (recorded); the others refuse it (exit 1: a session keeps
+    the trial and its previous next_input; a run ends ``failed``, the input unsent)."""
 
     amplitude: Limits | None = Field(None, description="|u| <= limit")
-    rate: Limits | None = Field(None, description="|du/dt| <= limit [input unit / s]")
-    change: Limits | None = Field(None, description="max over t of |u_{k+1} - u_k| <= limit")
+    rate: Limits | None = Field(None, description="|du/dt| <= limit [input unit / s], the "
+                                "step from rest to u(0) counted as well")
+    change: Limits | None = Field(None, description="max over t of |u_{k+1} - u_k| <= limit; "
+                                  "the first input's change is from rest")
+    rest: Values = Field(0.0, description="the input a machine rests at before a trial "
+                         "(where the rate and the first change are measured from); within "
+                         "the amplitude limit")
     output: Limits | None = Field(None, description="the model's predicted |y| of the next "
                                   "trial <= limit (needs plant.model)")
+    plausible: Limits | None = Field(None, description="a measured |y| above this limit per "
+                                     "output channel is not believed (a sensor fault, a "
+                                     "runaway): the trial is refused, not learned from")
     growth: float | None = Field(None, gt=1, description="refuse the next input if e^max grew "
                                  "by more than this factor over the last accepted trial")
     clip: list[Literal["amplitude", "rate", "change"]] = Field(
