@@ -154,3 +154,42 @@ def test_the_cli_accepts_extends_and_ends(tmp_path):
     assert r.exit_code == 0 and "session aborted: lunch" in r.output, r.output
     r = run(app, ["session", "status", d])
     assert "1 trial(s) recorded, 1 of 2 planned accepted" in r.output
+
+
+def test_the_first_input_is_gated_and_a_tampered_pending_input_is_never_offered(tmp_path):
+    """u_0 = 10 V against amplitude 3 V: clipped and said (a refusing gate would refuse the
+    start); a ledger edited to point its pending input at another file, inside or outside
+    the session, is a damaged session (exit 1), never an input."""
+    from typer.testing import CliRunner
+
+    from ilcbench.cli import app
+    from ilcbench.errors import EnvironmentFailure
+
+    session = Session.start(SPEC, out=tmp_path / "s", overrides=["law.u0=10.0",
+                                                                  "safety.change=null",
+                                                                  "safety.output=null"])
+    _, u = session.next_input()
+    assert np.max(np.abs(u)) == pytest.approx(3.0)
+    assert any(g["gate"] == "amplitude" for g in session.ledger()["pending"]["gates"])
+    r = CliRunner().invoke(app, ["session", "start", str(SPEC), "law.u0=10.0", "safety.change=null",
+                                 "safety.clip=[]", "--out", str(tmp_path / "refused")])
+    assert r.exit_code == 1 and "refused: the first input" in r.output, r.output
+    assert not (tmp_path / "refused").exists()
+    outside = tmp_path / "evil.csv"
+    outside.write_text("t,u\n" + "".join(f"{0.01 * k},1000\n" for k in range(201)))
+    path = session.path / "session.json"
+    data = json.loads(path.read_text())
+    for where in (str(outside), "inputs/../../evil.csv"):
+        data["pending"]["input"] = where
+        path.write_text(json.dumps(data))
+        with pytest.raises(EnvironmentFailure, match="damaged"):
+            session.next_input()
+    import shutil
+    shutil.copy(outside, session.path / "inputs" / "input_009.csv")
+    data["pending"] |= {"input": "inputs/input_009.csv",
+                        "sha256": __import__("ilcbench.machine.ingest",
+                                             fromlist=["sha256"]).sha256(outside)}
+    path.write_text(json.dumps(data))
+    (session.path / "next_input.csv").unlink()
+    with pytest.raises(EnvironmentFailure, match="does not pass the gates"):
+        session.status()

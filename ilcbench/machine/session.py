@@ -33,6 +33,7 @@ what was not committed and derives the small files again.
 
 from __future__ import annotations
 
+import json
 import os
 import re
 from pathlib import Path
@@ -102,7 +103,7 @@ class Session:
                      "input_channels": info["input_channels"],
                      "state_channels": info["state_channels"],
                      "tracked_channels": info["tracked_channels"],
-                     "units": json_text(plant.units), "h": exp.engine.h},
+                     "units": json.dumps(plant.units), "h": exp.engine.h},
                     units=plant.units).close()
         meta = run_metadata(argv, exp.spec, spec) | {
             "start": now(), "channels": info, "warnings": exp.warnings, "kind": "session",
@@ -148,7 +149,7 @@ class Session:
         (``meta.json``'s ``interpolation``)."""
         ledger = self._load()
         _no_input(self.path, ledger)
-        return self.experiment.t.copy(), self._read_input(ledger.pending)
+        return self.experiment.t.copy(), self._offered(ledger)
 
     @property
     def result(self):
@@ -537,17 +538,43 @@ class Session:
             (self.path / layout.NEXT_INPUT_NPY).unlink(missing_ok=True)
         elif not target.exists() or sha256(target) != pending["sha256"] or \
                 not (self.path / layout.NEXT_INPUT_NPY).exists():
-            source = self.path / pending["input"]
-            if sha256(source) != pending["sha256"]:
-                from ..errors import EnvironmentFailure
-
-                raise EnvironmentFailure(f"{source}: changed since the session wrote it (its "
-                                         f"SHA-256 is not the ledger's): not offered")
-            copy_atomic(source, target)
-            u = self._read_input(pending)
+            u = self._offered(ledger)
+            copy_atomic(self.path / pending["input"], target)
             tmp = self.path / f".next_input.{os.getpid()}.npy"
             np.save(tmp, np.column_stack([exp.t, u]))
             os.replace(tmp, self.path / layout.NEXT_INPUT_NPY)
+
+    def _offered(self, ledger: Ledger) -> np.ndarray:
+        """The pending input, as it may be offered to the machine: a file the session wrote,
+        with the SHA-256 the ledger recorded, that passes the input gates as it stands
+        (amplitude, rate and change from its basis' input, or from rest); anything else is
+        a damaged session (EnvironmentFailure naming the file), never an input."""
+        from ..errors import EnvironmentFailure
+        from .gates import apply
+
+        pending = ledger.pending
+        source = self.path / pending["input"]
+        u = self._read_input(pending)
+        if sha256(source) != pending["sha256"]:
+            raise EnvironmentFailure(f"{source}: changed since the session wrote it (its "
+                                     f"SHA-256 is not the ledger's): not offered")
+        exp, safety = self.experiment, self.experiment.spec.safety
+        if safety is not None:
+            basis = ledger.trial(pending["basis"]) if pending.get("basis") is not None \
+                else None
+            last = self._read_input(basis) if basis is not None else None
+            own = safety.model_copy(update={"output": None, "growth": None})
+            try:
+                moved = float(np.max(np.abs(apply(
+                    own, u, last, exp.engine.h, list(exp.plant.input_names),
+                    list(exp.plant.output_names), (0.0, None)).u - u), initial=0.0))
+                if moved > 1e-9 * max(1.0, float(np.max(np.abs(u), initial=0.0))):
+                    raise GateRefused(f"a gate would clip it by {moved:.4g}", [])
+            except GateRefused as exc:
+                raise EnvironmentFailure(f"{source}: does not pass the gates as the session "
+                                         f"would have written it ({exc}): not offered; the "
+                                         f"session directory is damaged") from None
+        return u
 
     def _locked(self):
         from ..rundir.writer import DirectoryLock
@@ -607,12 +634,6 @@ def _check_law(exp) -> None:
         if missing:
             raise UsageError(f"a mechanical model needs every position logged; "
                              f"{', '.join(missing)} is not an output")
-
-
-def json_text(data) -> str:
-    import json
-
-    return json.dumps(data)
 
 
 def write_notebook(path: Path, trials: list[dict]) -> None:
