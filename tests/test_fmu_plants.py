@@ -616,13 +616,14 @@ def test_an_fmu_written_by_others_runs_and_is_checked(tmp_path):
     shutil.copy(src, fmu)
     spec = tmp_path / "osc.yaml"
     spec.write_text(OSCILLATOR.format(path=fmu.name))
-    exp = api.prepare(spec)
-    try:
-        warned = exp.machine.grid_warnings(exp.spec.grid)
-    except Exception as exc:  # noqa: BLE001 - its Python side missing here
-        pytest.skip(f"the FMU does not instantiate here: {exc}")
-    assert warned == [], warned
-    result = api.run(spec, out=tmp_path / "run", plots=False)
+    # in processes of their own: an FMU exported by PythonFMU embeds an interpreter that
+    # one process can hold for one such FMU only
+    r = cli("validate", spec)
+    if "the step test at h" in r.stderr and "failed" in r.stderr:
+        pytest.skip(f"the FMU does not instantiate here: {r.stderr}")
+    assert r.returncode == 0 and "warning" not in r.stderr, r.stderr     # no step warning
+    r = cli("run", spec, "--out", tmp_path / "run", "--no-plots", "-q")
+    result = ilcbench.load_result(tmp_path / "run")
     assert result.status == "completed", result.message
     native = tmp_path / "native.yaml"
     native.write_text(OSCILLATOR_NATIVE)

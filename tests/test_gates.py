@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import cli
 from typer.testing import CliRunner
 
 import ilcbench
@@ -373,6 +374,13 @@ def _fmu_inputs(record: Path) -> np.ndarray:
         else np.zeros(0)
 
 
+def _run_apart(spec: Path, out: Path):
+    """``ilcbench run`` in a process of its own, read back: an FMU exported by PythonFMU
+    embeds an interpreter that one process can hold for one such FMU only."""
+    cli("run", spec, "--out", out, "--no-plots", "-q")
+    return ilcbench.load_result(out)
+
+
 def test_an_fmu_plant_passes_the_same_gates(tmp_path, servo_fmu):
     """The FMU's learned input reaches 7.8 at trial 2: against amplitude 6 refusing, the
     run fails there and the FMU never gets more than 6; clipping, every trial runs on the
@@ -380,20 +388,17 @@ def test_an_fmu_plant_passes_the_same_gates(tmp_path, servo_fmu):
     step, is below the limit.)"""
     fmu, record = servo_fmu
     record.unlink(missing_ok=True)
-    res = api.run(_fmu_spec(tmp_path, fmu, "{amplitude: 6.0, clip: []}"), out=tmp_path / "r",
-                  plots=False)
+    res = _run_apart(_fmu_spec(tmp_path, fmu, "{amplitude: 6.0, clip: []}"), tmp_path / "r")
     assert res.status == "failed" and res.exit_code == 1, res.message
     assert "trial 2: the safety gates refused its input, which was not sent: amplitude: u " \
         "exceeds 6" in res.message and len(res.max_errors) == 2
     sent = _fmu_inputs(record)
     assert len(sent) and 1.5 < np.abs(sent).max() <= 6.0        # trial 1's input, not 2's
     record.unlink(missing_ok=True)
-    res = api.run(_fmu_spec(tmp_path, fmu, "{amplitude: 6.0}"), out=tmp_path / "c",
-                  plots=False)
+    res = _run_apart(_fmu_spec(tmp_path, fmu, "{amplitude: 6.0}"), tmp_path / "c")
     assert res.status == "completed", res.message
     sent = _fmu_inputs(record)
     assert np.abs(sent).max() == pytest.approx(6.0) and np.abs(res.trials["u"]).max() <= 6.0
     assert any(w.startswith("safety: the amplitude gate clipped") for w in res.warnings)
-    r = CliRunner().invoke(app, ["validate", str(_fmu_spec(tmp_path, fmu,
-                                                            "{rate: {force: 1}}"))])
-    assert r.exit_code == 2 and "safety.rate.force: 'force' is not a channel" in r.output
+    r = cli("validate", _fmu_spec(tmp_path, fmu, "{rate: {force: 1}}"))
+    assert r.returncode == 2 and "safety.rate.force: 'force' is not a channel" in r.stderr

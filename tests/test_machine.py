@@ -694,7 +694,10 @@ plant:
 plant: {kind: transfer_function, num: [27.5], den: [1.0, 7.0, 25.0], model_num: [25.0],
         model_den: [1.0, 7.0, 25.0], h: 0.01, inputs: [u], outputs: [y]}
 """ + common)
-    fmu = api.run(tmp_path / "fmu.yaml", out=tmp_path / "f", plots=False)
+    # in a process of its own: an FMU exported by PythonFMU embeds an interpreter that one
+    # process can hold for one such FMU only
+    cli("run", tmp_path / "fmu.yaml", "--out", tmp_path / "f", "--no-plots", "-q")
+    fmu = ilcbench.load_result(tmp_path / "f")
     native = ilcbench.simulate(tmp_path / "native.yaml")
     assert fmu.status == "completed", fmu.message
     np.testing.assert_allclose(fmu.max_errors, native.max_errors, rtol=1e-6)

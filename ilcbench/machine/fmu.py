@@ -262,7 +262,7 @@ class Instance:
         self.out_refs = [r for r, _ in binding.outputs]
         self.in_type = _one_type(binding.inputs)
         self.out_type = _one_type(binding.outputs)
-        weakref.finalize(self, _free, self.fmu, self.dir)
+        self.free = weakref.finalize(self, _free, self.fmu, self.dir)
 
     # typed access: a channel set is one real type (checked in _one_type), start values any
     def _set(self, refs, type_, values) -> None:
@@ -447,6 +447,8 @@ def step_warnings(machine, h: float, samples: int) -> list[str]:
     except Exception as exc:  # noqa: BLE001 - the FMU's own failure, said as a warning
         return [f"plant.path: the step test at h = {h:g} s and h/2 failed: "
                 f"{type(exc).__name__}: {exc}"]
+    finally:      # the trials get an instance of their own: some FMUs reset poorly
+        machine.drop_instance()
     if rel <= spec.step_tolerance:
         return []
     channel = spec.outputs[j]
@@ -464,9 +466,6 @@ def fmu_trial(exp, i, drive):
 
     machine, plant = exp.machine, exp.plant
     instance = machine.instance()
-    if not getattr(machine, "_grid_told", False):     # the step test, once per experiment
-        exp.warnings += [w for w in machine.grid_warnings(exp.spec.grid)
-                         if w not in exp.warnings]
     u = np.asarray(drive, float)[:, :plant.nu]
     try:
         y = instance.run(u, exp.engine.h)

@@ -35,14 +35,11 @@ def has_model(exp) -> bool:
 
 
 def simulate_model(exp, u: np.ndarray) -> np.ndarray:
-    """The model's outputs for the input u (noise-free, from the nominal initial state)."""
-    plant = exp.plant
-    dist = exp.exogenous if exp.exogenous is not None else np.zeros((exp.engine.N, plant.nx))
-    data = exp.engine.run(_drive(exp, u), exp.x0, dist)
-    if not data.ok:
-        return np.full((len(exp.t), plant.ny), np.inf)
-    return plant.outputs(plant.positions(data.x, data.xdot, data.u + data.u_fb,
-                                         plant.p_true))[0]
+    """The model's outputs for the input u (noise-free, from the nominal initial state):
+    what the output gate predicts with (:func:`~ilcbench.machine.gates.model_outputs`)."""
+    from .gates import model_outputs
+
+    return model_outputs(exp, _drive(exp, u))
 
 
 def clock(exp, align: str | None = None, trigger: str | None = None,

@@ -143,6 +143,11 @@ class External(Plant):
         """The section as given: its ``model`` is a plant spec, not a parameter set."""
         return self.spec
 
+    def grid_warnings(self, grid) -> list[str]:
+        """Warnings about running this machine on ``grid`` (the build adds them to the
+        run's): none here; an FMU tests its own step against the grid's."""
+        return []
+
     def trial(self, exp, i, drive):
         """Trial i of a plant ilcbench runs (``runs_program``): the drive passes the safety
         gates first, here, for every such kind (:class:`~ilcbench.machine.gates.Guard`:
@@ -308,16 +313,21 @@ class Fmu(External):
             self._instance = Instance(self.binding, self.file, self.spec.tolerance)
         return self._instance
 
+    def drop_instance(self) -> None:
+        """Free the instance now (not from the garbage collector, where some FMUs' own
+        interpreters crash): the next trial instantiates anew."""
+        instance, self._instance = getattr(self, "_instance", None), None
+        if instance is not None:
+            instance.free()
+
     def grid_warnings(self, grid) -> list[str]:
         """The step test against the grid's h (:func:`ilcbench.machine.fmu.step_warnings`),
-        once per h: a hook for the build, which knows the grid; the first trial runs it
-        otherwise."""
+        once per h."""
         from ..machine.fmu import step_warnings
 
         key = (grid.dt, grid.n)
         if key not in self._grid_warnings:
             self._grid_warnings[key] = step_warnings(self, grid.dt, grid.n)
-        self._grid_told = True
         return self._grid_warnings[key]
 
     @property

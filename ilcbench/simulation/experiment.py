@@ -200,6 +200,7 @@ def build(spec: Spec, source: Source, skip: frozenset | set = frozenset()) -> Ex
         machine = plant
         problems.collect("plant", lambda: machine.bind_files(source.base_dir))
         problems.raise_if_any()
+        warnings += machine.grid_warnings(spec.grid)      # e.g. an FMU's own step too coarse
         plant = machine.model or machine
     if "safety" not in skip and getattr(spec, "safety", None) is not None:
         # a command or FMU plant's gates checked; a simulated plant's: a warning
