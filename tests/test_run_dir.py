@@ -1,4 +1,4 @@
-"""The run directory of DESIGN.md section 3, and bit-for-bit reproducibility."""
+"""The run directory (docs/run-directory.md), and bit-for-bit reproducibility."""
 
 from __future__ import annotations
 

@@ -2,8 +2,7 @@
 draws its figures.
 
 Figures need matplotlib: 0.35-0.6 s of imports, measured, before they take about as long
-again to draw; a sweep's also pandas (0.3 s more, on the path of a run's figures when it
-was loaded for them too: a run of the Delchev design with figures 2.0-2.3 -> 1.7-1.8 s).
+again to draw; a sweep's also pandas (0.3 s more, kept off the path of a run's figures).
 ``ilcbench run`` and ``ilcbench sweep`` fork this helper first thing, while the driver
 imports the run machinery on one core and the other is idle: the imports happen there.
 When the work is done the driver names its directory; the helper reads it back, draws the

@@ -8,7 +8,7 @@ Dynamics (motor side), as printed in both papers::
 State x = (thm, thm') [rad, rad/s]; input u: motor torque [N m]; outputs y = (thl, thl') =
 x / n (58), i.e. link angle [rad] and link rate [rad/s].
 
-Known reading of the texts (``../shared/papers/README.md``):
+Known reading of the texts (docs/papers.md):
 
 * The papers say the link starts "vertically upwards", yet the gravity term ``+Mgl/n sin``
   is that of a hanging pendulum (stable at 0). ilcbench implements the equation as printed.
