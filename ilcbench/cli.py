@@ -835,6 +835,10 @@ def _said(entry: dict) -> str:
 
 
 def _waiting(session) -> str:
+    from .rundir.reader import REPAIRS
+
+    _warn(REPAIRS)                           # what the command repaired (a killed one's file)
+    REPAIRS.clear()
     s = session.status(repair=False)         # the command just wrote it
     if s["status"] in ("aborted", "failed"):
         return f"session {s['status']}: {s['reason']}"

@@ -420,7 +420,8 @@ def test_rejecting_the_trial_whose_next_input_was_refused_clears_the_refusal(tmp
 @pytest.mark.parametrize("ledger, words", [
     ({"planned": "x"}, "damaged ('planned' is str)"),
     ({"entries": [1]}, "damaged (an entry is not a ledger entry)"),
-    ({"entries": [{"kind": "record", "trial": 0}]}, "damaged (trial 0's entry is incomplete)"),
+    ({"entries": [{"kind": "record", "trial": 0}]},
+     "damaged (trial 0's entry is incomplete: no input"),
     ({"pending": {"basis": None}}, "damaged (the pending input is not named)"),
     ({"entries": None}, "damaged ('entries' is NoneType)"),
 ])

@@ -193,3 +193,112 @@ def test_the_first_input_is_gated_and_a_tampered_pending_input_is_never_offered(
     (session.path / "next_input.csv").unlink()
     with pytest.raises(EnvironmentFailure, match="does not pass the gates"):
         session.status()
+
+
+def test_a_law_whose_update_overflows_refuses_the_next_input_cleanly(tmp_path, monkeypatch):
+    """The law's update is not finite: the trial is recorded, the refusal is an entry, the
+    pending input is the one before, exit 1 and no internal error."""
+    from typer.testing import CliRunner
+
+    from ilcbench.cli import app
+
+    session = Session.start(SPEC, out=tmp_path / "s")
+    before = (session.path / "next_input.csv").read_bytes()
+    _, u = session.next_input()
+    log = Machine(session.experiment).log(u, tmp_path / "0.csv")
+    law = type(session.experiment.law)
+    monkeypatch.setattr(law, "_update_impl", lambda self, u, m: np.full_like(u, np.inf))
+    r = CliRunner().invoke(app, ["session", "record", str(session.path), str(log)])
+    assert r.exit_code == 1 and "the learning law's update is not finite" in r.output, r.output
+    assert "internal error" not in r.output
+    again = Session(session.path)
+    assert [e["kind"] for e in again.ledger()["entries"]] == ["record", "refusal"]
+    assert (session.path / "next_input.csv").read_bytes() == before
+
+
+@pytest.mark.parametrize("damage, words", [
+    (lambda s: (s / "trials.h5").unlink(), "trials.h5: missing"),
+    (lambda s: (s / "trials.h5").write_bytes((s / "trials.h5").read_bytes()[:600]),
+     "trials.h5: damaged"),
+    (lambda s: _edit_entry(s, lambda e: e.update(metrics={})), "its metrics are not numbers"),
+    (lambda s: _edit_entry(s, lambda e: e.pop("alignment")), "incomplete: no alignment"),
+])
+def test_a_damaged_session_file_is_named_and_never_made_anew(tmp_path, damage, words):
+    """trials.h5 deleted or cut short, a ledger entry damaged: every command says which
+    file and what (exit 1), and trials.h5 is never recreated empty."""
+    from typer.testing import CliRunner
+
+    from ilcbench.cli import app
+
+    session = Session.start(SPEC, out=tmp_path / "s")
+    play(session, tmp_path / "0.csv")
+    damage(session.path)
+    for args in (["status"], ["record", str(tmp_path / "0.csv")], ["reject", "0", "--why",
+                                                                    "x"]):
+        r = CliRunner().invoke(app, ["session", args[0], str(session.path), *args[1:]])
+        assert r.exit_code == 1 and words in r.output and "internal" not in r.output, r.output
+    if "missing" in words:
+        assert not (session.path / "trials.h5").exists()
+
+
+def _edit_entry(path, change):
+    data = json.loads((path / "session.json").read_text())
+    change(data["entries"][0])
+    (path / "session.json").write_text(json.dumps(data))
+
+
+def test_derived_files_are_made_again_and_operator_files_are_kept(tmp_path):
+    """A damaged notebook.csv (bytes that are not UTF-8) and a deleted next_input.npy are
+    derived again by the next command; a log the operator keeps under logs/ is recorded
+    from there and never deleted; temporary files a killed command left are cleaned."""
+    session = Session.start(SPEC, out=tmp_path / "s")
+    _, u = session.next_input()
+    mine = session.path / "logs" / "my_trial_0.csv"
+    Machine(session.experiment).log(u, mine)
+    session.record(mine)
+    (session.path / "notebook.csv").write_bytes(b"\xff\xfe\x00garbage")
+    (session.path / "next_input.npy").unlink()
+    stale = session.path / "inputs" / ".input_001.csv.123.456.tmp"
+    stale.write_text("half")
+    session.status()
+    assert pd.read_csv(session.path / "notebook.csv")["trial"].tolist() == [0]
+    assert np.load(session.path / "next_input.npy").shape == (201, 2)
+    assert mine.exists() and not stale.exists()
+
+
+def test_a_disk_that_fills_during_record_is_one_line_and_the_session_as_before(tmp_path):
+    """The session's disk is full when a trial is recorded: exit 1 with one line naming the
+    file, no traceback; once there is room the same log records."""
+    import subprocess
+
+    from typer.testing import CliRunner
+
+    from ilcbench.cli import app
+
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(disk)],
+                      capture_output=True).returncode != 0:
+        pytest.skip("cannot mount a small filesystem here")
+    try:
+        session = Session.start(SPEC, out=disk / "s")
+        _, u = session.next_input()
+        log = Machine(session.experiment).log(u, tmp_path / "0.csv")
+        filler = disk / "filler"
+        with open(filler, "wb") as fh:       # every byte left
+            try:
+                while True:
+                    fh.write(b"\0" * 65536)
+                    fh.flush()
+            except OSError:
+                pass
+        r = CliRunner().invoke(app, ["session", "record", str(session.path), str(log)])
+        assert r.exit_code == 1, r.output
+        lines = [line for line in r.output.splitlines() if line.strip()]
+        assert len(lines) == 1 and str(disk) in lines[0] and "Traceback" not in r.output, \
+            r.output
+        filler.unlink()
+        assert Session(session.path).ledger()["trials"] == []
+        assert Session(session.path).record(log)["trial"] == 0
+    finally:
+        subprocess.run(["umount", str(disk)], capture_output=True)

@@ -21,12 +21,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..errors import IlcbenchError
+
 INPUT_LIMITS = ("amplitude", "rate", "change", "rest")     # one value per input channel
 OUTPUT_LIMITS = ("output", "plausible")                    # one value per output channel
 
 
-class GateRefused(Exception):
+class GateRefused(IlcbenchError):
     """A gate refused the next input (exit 1); ``decisions`` says which and why."""
+
+    exit_code = 1
 
     def __init__(self, message: str, decisions: list[dict]):
         super().__init__(message)

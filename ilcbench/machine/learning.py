@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .gates import Gated, apply
+from .gates import Gated, GateRefused, apply
 from .ingest import Aligned, Clock, Log, ingest
 from .trial import LoggedTrial, measured
 
@@ -71,7 +71,15 @@ def learn(exp, y: np.ndarray, sent: np.ndarray, errors: tuple[float, float | Non
     """The next input learned from a trial that sent ``sent`` and measured ``y``, gated;
     ``errors``: (that trial's e^max, the e^max of the accepted trial before it, or None:
     no growth guard); ``model_sent``: the model's response to ``sent``, if simulated."""
-    drive = exp.law.update(_drive(exp, sent), measured(exp, y))[:, :exp.plant.nu]
+    from ..laws.base import NonFiniteUpdate
+
+    try:
+        drive = exp.law.update(_drive(exp, sent), measured(exp, y))[:, :exp.plant.nu]
+    except NonFiniteUpdate as exc:      # nothing to send: refused as a gate refuses
+        raise GateRefused(f"the learning law's update is not finite ({exc}): the next input "
+                          f"is refused", [{"gate": "finite", "action": "refused",
+                                           "text": f"the law's update is not finite: {exc}"}]) \
+            from None
     predict = None
     if has_model(exp):
         def predict(u):        # the measured output plus the model's response to the change

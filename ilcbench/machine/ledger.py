@@ -27,8 +27,10 @@ from ..errors import EnvironmentFailure
 
 KINDS = ("record", "reject", "accept", "refusal", "extend", "end")
 ENDED = ("aborted", "failed")
-# what a record entry must carry (checked before it is used)
-RECORD = ("trial", "input", "log_sha256", "metrics")
+# what a record entry must carry (checked before it is used), and its alignment record
+RECORD = ("trial", "input", "input_sha256", "log", "log_sha256", "metrics", "alignment",
+          "gates", "note", "recorded_at", "basis")
+ALIGNMENT = ("t0", "alignment", "resampling")
 
 
 def now() -> str:
@@ -160,9 +162,21 @@ def _problem(data: dict) -> str:
         if not isinstance(entry, dict) or entry.get("kind") not in KINDS:
             return "an entry is not a ledger entry"
         if entry["kind"] == "record":
-            if any(k not in entry for k in RECORD) or not isinstance(entry["metrics"], dict) \
-                    or "max_error" not in entry["metrics"]:
-                return f"trial {entry.get('trial', '?')}'s entry is incomplete"
+            what = f"trial {entry.get('trial', '?')}'s entry"
+            missing = [k for k in RECORD if k not in entry]
+            if missing:
+                return f"{what} is incomplete: no {', '.join(missing)}"
+            metrics, alignment = entry["metrics"], entry["alignment"]
+            if not isinstance(entry["trial"], int) or isinstance(entry["trial"], bool):
+                return f"{what}: its trial number is not a whole number"
+            if not isinstance(metrics, dict) or not all(
+                    isinstance(metrics.get(k), int | float) for k in ("max_error", "rms_error")):
+                return f"{what}: its metrics are not numbers (max_error, rms_error)"
+            if not isinstance(alignment, dict) or any(k not in alignment for k in ALIGNMENT):
+                return f"{what}: its alignment record is incomplete"
+            if not isinstance(entry["gates"], list) or not all(
+                    isinstance(g, dict) and "text" in g for g in entry["gates"]):
+                return f"{what}: its gates' decisions are damaged"
         elif entry["kind"] in ("reject", "accept") and not isinstance(entry.get("trial"), int):
             return f"a {entry['kind']} entry names no trial"
     pending = data["pending"]

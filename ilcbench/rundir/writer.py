@@ -54,11 +54,13 @@ def write_atomic(path: Path, text: str, durable: bool = True) -> None:
                 fh.flush()
                 os.fsync(fh.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         try:
             os.unlink(tmp)
         except OSError:
             pass
+        if isinstance(exc, OSError) and exc.filename is None:   # say which file it was
+            raise OSError(exc.errno, exc.strerror, str(path)) from None
         raise
 
 
@@ -530,7 +532,11 @@ class TrialWriter:
         if not path.is_file():
             raise EnvironmentFailure(f"{path}: missing (the trials it held are lost; it is "
                                      f"not made anew)")
-        clear_write_flags(path)            # left open for writing by a killed command
+        if clear_write_flags(path):        # left open for writing by a killed command
+            from .reader import REPAIRS
+
+            REPAIRS.append(f"{path}: left open for writing by a process that is gone; "
+                           f"repaired (its write flags cleared)")
         try:
             with h5py.File(path, "a", libver="latest", locking=False) as f:
                 datasets = [f[layout.ITERATIONS][name] for name in cls.FIELDS]
