@@ -758,3 +758,60 @@ def test_a_bad_safety_section_is_refused_before_the_first_trial(tmp_path, overri
             "law": {"kind": "one_step", "gains": {"L": 0.5}}, "safety": {"output": 1.0}}
     with pytest.raises(UsageError, match="safety.output needs a model"):
         Session.start(data, out=tmp_path / "n")
+
+
+STRAY = '''import csv, os, subprocess, sys
+rows = list(csv.DictReader(open(sys.argv[1])))
+# a child in a session of its own that ignores SIGTERM, holding the program's stderr
+child = subprocess.Popen([sys.executable, "-c", "import os, signal, time; "
+                          "signal.signal(signal.SIGTERM, signal.SIG_IGN); "
+                          "open(os.environ['PIDS'], 'a').write(f'{os.getpid()} '); "
+                          "time.sleep(600)"], start_new_session=True)
+while not os.path.exists(os.environ["PIDS"]) or \\
+        str(child.pid) not in open(os.environ["PIDS"]).read().split():
+    pass                                        # the child is deaf to SIGTERM by now
+with open(sys.argv[2], "w") as f:
+    f.write("time,u,y\\n")
+    x1 = x2 = 0.0
+    for r in rows:
+        u = float(r["u"])
+        f.write(f"{r['t']},{u!r},{x1!r}\\n")
+        x1, x2 = 0.6 * x1 + 0.1 * x2 + 0.2 * u, -0.1 * x1 + 0.6 * x2 + 0.1 * u
+'''
+
+
+def _running(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0] not in ("Z", "X")
+    except OSError:
+        return False
+
+
+def test_what_a_program_starts_in_a_session_of_its_own_ends_with_its_trial(tmp_path):
+    """The program leaves a child in a new session, deaf to SIGTERM, holding its stderr:
+    the trial still ends when the program does (no waiting on the child's pipe), and the
+    child is ended with it (ilcbench is its subreaper), every trial."""
+    if not sys.platform.startswith("linux"):
+        pytest.skip("a subreaper is Linux's")
+    (tmp_path / "prog.py").write_text(STRAY)
+    spec = tmp_path / "spec.yaml"
+    spec.write_text("""name: strays
+plant:
+  kind: command
+  inputs: [u]
+  outputs: [y]
+  run: ["{python}", prog.py, "{input}", "{output}"]
+  model: {kind: linear, time: discrete, A: [[0.6, 0.1], [-0.1, 0.6]], B: [[0.2], [0.1]],
+          C: [[1.0, 0.0]]}
+reference: {kind: expression, position: ["sin(pi*t)**2"]}
+grid: {T: 1.0, h: 0.05}
+law: {kind: p_type, gains: {L: 1.0}}
+iterations: 1
+""")
+    pids = tmp_path / "pids"
+    r = cli("run", spec, "--out", tmp_path / "r", "--no-plots", "-q",
+            env=os.environ | {"PIDS": str(pids)}, timeout=120)
+    assert r.returncode == 0, r.stderr
+    started = [int(p) for p in pids.read_text().split()]
+    assert len(started) == 2 and not any(_running(p) for p in started)

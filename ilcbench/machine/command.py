@@ -229,54 +229,143 @@ def _now() -> str:
 
 def _run(argv: list[str], cwd, timeout: float, label) -> tuple[int, str]:
     """The program's exit status and stderr; it runs in a process group of its own, ended
-    whole on a timeout (ProgramFailed) or on a signal to ilcbench (re-raised)."""
+    whole on a timeout (ProgramFailed) or on a signal to ilcbench (re-raised), and what it
+    started and left running is ended with it (:func:`_end_strays`). Its stderr goes to a
+    file, not a pipe: a process it leaves behind holding the pipe would keep a reader
+    waiting after the program has ended."""
     from ..interrupts import Terminated, hangup_as_terminated
 
-    try:
-        proc = subprocess.Popen(argv, cwd=cwd, stdin=subprocess.DEVNULL,
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                start_new_session=True)
-    except OSError as exc:
-        raise ProgramFailed(f"trial {label}: cannot run {argv[0]!r}: "
-                            f"{exc.strerror or exc}") from None
-    with hangup_as_terminated():      # the program's group gets no terminal's hang-up
+    reaper = _subreaper()
+    known = _children() if reaper else set()
+    with tempfile.TemporaryFile() as err:
         try:
-            stderr = proc.communicate(timeout=timeout)[1]
-            return proc.returncode, stderr
-        except subprocess.TimeoutExpired:
-            stderr = _end(proc, signal.SIGTERM)
-            raise ProgramFailed(f"trial {label}: the program did not finish within "
-                                f"{timeout:g} s", stderr) from None
-        except BaseException as exc:      # Ctrl-C or SIGTERM: the program's group gets it
-            _end(proc, signal.SIGTERM if isinstance(exc, Terminated) else signal.SIGINT)
-            raise
+            proc = subprocess.Popen(argv, cwd=cwd, stdin=subprocess.DEVNULL,
+                                    stdout=subprocess.DEVNULL, stderr=err,
+                                    start_new_session=True)
+        except OSError as exc:
+            raise ProgramFailed(f"trial {label}: cannot run {argv[0]!r}: "
+                                f"{exc.strerror or exc}") from None
+
+        def stderr() -> str:
+            err.seek(0)
+            return err.read().decode("utf-8", "replace")
+
+        with hangup_as_terminated():      # the program's group gets no terminal's hang-up
+            try:
+                proc.wait(timeout=timeout)
+                return proc.returncode, stderr()
+            except subprocess.TimeoutExpired:
+                _end(proc, signal.SIGTERM)
+                raise ProgramFailed(f"trial {label}: the program did not finish within "
+                                    f"{timeout:g} s", stderr()) from None
+            except BaseException as exc:      # Ctrl-C or SIGTERM: the program's group too
+                _end(proc, signal.SIGTERM if isinstance(exc, Terminated) else signal.SIGINT)
+                raise
+            finally:        # what the program started and left behind goes with the trial
+                if reaper:
+                    _end_strays(known | {proc.pid})
 
 
-def _end(proc, sig: int) -> str:
-    """Send the program's group ``sig``; once its output is closed (all that holds it has
-    ended) or GRACE seconds have passed, SIGKILL what is left of the group, and return when
-    the group is gone (:func:`_wait_group_gone`), not only the program: a SIGKILL is
-    delivered when the killed process next runs, so a background child of the program
-    could otherwise outlive ilcbench by a moment (or longer on a busy machine). The stderr
-    it wrote."""
+def _end(proc, sig: int) -> None:
+    """Send the program's group ``sig``; once the group has ended or GRACE seconds have
+    passed, SIGKILL what is left of it, and return when the group is gone
+    (:func:`_wait_group_gone`), not only the program: a SIGKILL is delivered when the
+    killed process next runs, so a background child of the program could otherwise
+    outlive ilcbench by a moment (or longer on a busy machine)."""
     from ..interrupts import deferred_signals
 
     with deferred_signals(reraise=False):      # a second Ctrl-C does not cut this short
         _signal_group(proc, sig)
-        try:
-            stderr = proc.communicate(timeout=GRACE)[1] or ""
-        except subprocess.TimeoutExpired:
-            stderr = ""
+        _wait_group_gone(proc.pid, GRACE, proc)
         _signal_group(proc, getattr(signal, "SIGKILL", signal.SIGTERM))
         proc.wait()
         _wait_group_gone(proc.pid)
-    return stderr
+
+
+def _subreaper() -> bool:
+    """Make this process the subreaper of its descendants (Linux's
+    PR_SET_CHILD_SUBREAPER): a process the program starts that leaves its group (a new
+    session, a double fork) is then reparented to ilcbench instead of init, so it can be
+    found and ended with the trial. False where the OS has no such thing (then only the
+    program's group is ended; docs/machine.md says so)."""
+    global _REAPER
+    if _REAPER is None:
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            _REAPER = sys.platform.startswith("linux") and libc.prctl(36, 1, 0, 0, 0) == 0
+        except (OSError, AttributeError):
+            _REAPER = False
+    return _REAPER
+
+
+_REAPER: bool | None = None
+
+
+def _children() -> set[int]:
+    """The pids whose parent is this process (from /proc)."""
+    me, found = os.getpid(), set()
+    try:
+        names = os.listdir("/proc")
+    except OSError:
+        return found
+    for name in names:
+        if name.isdigit():
+            try:
+                with open(f"/proc/{name}/stat", "rb") as fh:
+                    if int(fh.read().rsplit(b")", 1)[1].split()[1]) == me:
+                        found.add(int(name))
+            except (OSError, IndexError, ValueError):
+                continue                          # ended meanwhile
+    return found
+
+
+def _end_strays(known: set[int]) -> None:
+    """End the processes reparented to this subreaper since ``known`` was taken: what a
+    trial's program started and left running (SIGTERM to each and its group, GRACE
+    seconds, then SIGKILL), each reaped; again for what they leave in turn."""
+    from ..interrupts import deferred_signals
+
+    with deferred_signals(reraise=False):
+        for _ in range(100):                     # a chain of orphans, one generation a pass
+            strays = _children() - known
+            if not strays:
+                return
+            for sig in (signal.SIGTERM, signal.SIGKILL):
+                for pid in strays:
+                    for kill in (os.kill, _killpg_of):
+                        try:
+                            kill(pid, sig)
+                        except OSError:
+                            pass
+                deadline = time.monotonic() + (GRACE if sig == signal.SIGTERM else GROUP_GONE)
+                while strays and time.monotonic() < deadline:
+                    strays = {pid for pid in strays if not _reaped(pid)}
+                    time.sleep(0.01)
+            for pid in strays:
+                _reaped(pid)
+            known = known | strays
+
+
+def _killpg_of(pid: int, sig: int) -> None:
+    group = os.getpgid(pid)
+    if group != os.getpgrp():                    # never ilcbench's own group
+        os.killpg(group, sig)
+
+
+def _reaped(pid: int) -> bool:
+    """Whether child ``pid`` has ended (and is reaped now)."""
+    try:
+        return os.waitpid(pid, os.WNOHANG)[0] == pid
+    except ChildProcessError:
+        return True
 
 
 GROUP_GONE = 5.0     # seconds a SIGKILLed group is waited for, at most
 
 
-def _wait_group_gone(pgid: int, timeout: float = GROUP_GONE) -> bool:
+def _wait_group_gone(pgid: int, timeout: float = GROUP_GONE, proc=None) -> bool:
     """Wait until no process of group ``pgid`` runs (True), or ``timeout`` seconds (False).
 
     The group is gone when ``killpg(pgid, 0)`` finds nobody. A killed member is a zombie
@@ -286,6 +375,8 @@ def _wait_group_gone(pgid: int, timeout: float = GROUP_GONE) -> bool:
     deadline = time.monotonic() + timeout
     delay = 0.001
     while True:
+        if proc is not None:
+            proc.poll()                         # the program itself is reaped as it ends
         try:
             os.killpg(pgid, 0)
         except ProcessLookupError:
