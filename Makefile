@@ -23,9 +23,13 @@ bytecode: $(STAMP)
 run: bytecode
 	$(BIN)/ilcbench run configs/wang_anticipatory.yaml
 
+# then a smoke part with numba stock (ilcbench/numba_start.py's start-up patches off): what
+# a user who turns them off gets still works (15-30 s with the cache the first run filled)
 test: bytecode
 	$(BIN)/ruff check ilcbench tests benchmarks examples
 	$(BIN)/python -m pytest
+	ILCBENCH_NUMBA_PATCHES=0 $(BIN)/python -m pytest -n 0 -m "not slow" \
+		tests/test_numba_start.py tests/test_engine.py
 
 # everything but the long fault-injection and fuzz tests (marker `slow`)
 test-fast: bytecode

@@ -17,8 +17,8 @@ The global state this module sets, on import: ``numba.config.CACHE_DIR``, unless
 ``NUMBA_CACHE_DIR`` is set in the environment (then numba's own setting wins); it then keeps
 the caches of the :data:`KEEP_CACHES` most recently used other versions beside it and removes
 older ones (:func:`prune_caches`). And it trims numba's start-up to what loading cached
-machine code needs (:mod:`ilcbench.numba_start`: about 0.5 s of every run's start). It
-changes no environment variable.
+machine code needs (:mod:`ilcbench.numba_start`: about 0.5 s of every run's start;
+``ILCBENCH_NUMBA_PATCHES=0`` leaves numba stock). It changes no environment variable.
 
 The trial kernel is a template specialised per (plant, feedback) pair by :func:`specialise`,
 which binds their functions as globals: passing them as arguments would make numba's cache
@@ -38,7 +38,7 @@ import hashlib
 import os
 from pathlib import Path
 
-from .numba_start import blas_alone, cached_runtime, exact_array_typeof, lazy_registries
+from .numba_start import cached_runtime, exact_array_typeof, lazy_registries
 
 PACKAGE = Path(__file__).parent
 
@@ -111,8 +111,6 @@ def prune_caches(current: str, keep: int = KEEP_CACHES) -> None:
     for stale in others[keep:]:
         shutil.rmtree(stale.path, ignore_errors=True)
 
-
-blas_alone()
 
 import types  # noqa: E402
 

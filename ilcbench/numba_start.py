@@ -8,56 +8,67 @@ applies them all on import. Nothing here changes what is compiled, so this modul
 one of the kernel sources whose hash names the compile cache (editing it recompiles
 nothing).
 
-- :func:`blas_alone`: numba's BLAS without scipy.linalg's Python API (0.1-0.2 s).
 - :func:`lazy_registries`: a cache load without numba's registries of implementations
-  (0.3 s) and without importing the modules its environments came from (60-90 ms).
+  (0.3-0.5 s) and without importing the modules its environments came from (numba's
+  array implementations, 60-80 ms, where a cached kernel allocates).
 - :func:`cached_runtime`: numba's runtime (NRT) read back as machine code instead of
-  compiled by LLVM in every process (40-60 ms).
+  compiled by LLVM in every process (50-55 ms of CPU compiled, 31-36 read back).
 - :func:`exact_array_typeof`: the first call's typing of a plain ndarray without
-  importing numpy.ma (20 ms).
+  importing numpy.ma (23-27 ms of a run's imports).
+
+(``blas_alone``, which loaded scipy's BLAS and LAPACK modules ahead of numba to spare it
+scipy.linalg's Python API, is gone: with the registries loaded lazily a warm run never
+reaches scipy's BLAS, so it only cost, 5-17 ms and scipy's OpenBLAS threads spinning.)
+
+``ILCBENCH_NUMBA_PATCHES=0`` (or ``off``, ``no``, ``false``) in the environment applies
+none of them: numba runs stock, everything works as before, a run only starts slower. A
+comma-separated list of their names applies only those (to measure one, or to find one
+that a new numba breaks). :data:`APPLIED` names those this process applied. pyproject.toml
+bounds numba and llvmlite above at the newest versions these were tested on.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 import pickle
 import sys
 
-
-def blas_alone() -> None:
-    """Load scipy's BLAS and LAPACK pointers (``scipy.linalg.cython_blas``,
-    ``cython_lapack``) on their own, before numba.
-
-    numba's first compilation or cache load checks for a BLAS by importing the first, a
-    kernel using LAPACK imports the second, and Python imports their package first: all of
-    scipy.linalg's Python API (0.1-0.2 s, measured), which no ilcbench run needs to load a
-    kernel. The two extension modules alone take 4 ms beyond ``import scipy``, and numba
-    reaches them the same way (``sys.modules``); a later ``import scipy.linalg`` works as
-    ever (only their attributes on it are missing: ``from scipy.linalg import cython_blas``
-    still finds them). Anything unexpected leaves the normal import to numba.
-    """
-    import importlib.machinery
-    import importlib.util
-
-    if "scipy.linalg" in sys.modules:
-        return
-    for name in ("scipy.linalg.cython_blas", "scipy.linalg.cython_lapack"):
-        if name in sys.modules:
-            continue
-        try:
-            package = importlib.util.find_spec("scipy.linalg")    # imports scipy (light)
-            spec = importlib.machinery.PathFinder.find_spec(name,
-                                                            package.submodule_search_locations)
-            module = importlib.util.module_from_spec(spec)
-            sys.modules[name] = module
-            spec.loader.exec_module(module)
-        except Exception:  # noqa: BLE001 - numba imports it its own way
-            sys.modules.pop(name, None)
-            return
+ENV = "ILCBENCH_NUMBA_PATCHES"
+PATCHES: list[str] = []
+"""The patches' names, in the order :mod:`ilcbench.jit` applies them."""
+APPLIED: list[str] = []
+"""The patches this process applied (one whose internals of numba were not as expected,
+or that :data:`ENV` opts out of, is not)."""
 
 
-def lazy_registries() -> None:
+def wanted(name: str, environ=None) -> bool:
+    """Whether :data:`ENV` lets patch ``name`` apply: unset, empty or 1, all do; 0, off,
+    no or false, none; a comma-separated list of names, those named."""
+    value = (os.environ if environ is None else environ).get(ENV, "").strip().lower()
+    if value in ("", "1", "on", "yes", "true"):
+        return True
+    if value in ("0", "off", "no", "false"):
+        return False
+    return name in {v.strip() for v in value.split(",")}
+
+
+def _patch(change):
+    """The patch ``change`` (True where it changed numba) applied unless :data:`ENV` opts
+    out of it, and recorded in :data:`APPLIED`."""
+    name = change.__name__
+    PATCHES.append(name)
+
+    @functools.wraps(change)
+    def apply() -> None:
+        if wanted(name) and change() and name not in APPLIED:
+            APPLIED.append(name)
+    return apply
+
+
+@_patch
+def lazy_registries() -> bool:
     """Load cached machine code without numba's registries of implementations.
 
     Before a cache load numba refreshes its typing and target contexts: it imports every
@@ -79,7 +90,7 @@ def lazy_registries() -> None:
     if getattr(cache.load_overload, "lazy", False) or not all(
             hasattr(cache, a) for a in ("_load_overload", "_guard_against_spurious_io_errors")) \
             or not all(hasattr(environment, a) for a in ("_rebuild_env", "lookup_environment")):
-        return
+        return False
 
     def load_overload(self, sig, target_context):
         nrt.rtsys.initialize(target_context)
@@ -98,6 +109,7 @@ def lazy_registries() -> None:
 
     load_overload.lazy = True
     cache.load_overload, environment._rebuild_env = load_overload, rebuild_env
+    return True
 
 
 
@@ -107,7 +119,8 @@ RUNTIME_FILE: str | None = None
 needed)."""
 
 
-def cached_runtime() -> None:
+@_patch
+def cached_runtime() -> bool:
     """Read numba's runtime back as machine code instead of compiling it in every process.
 
     Before the first kernel runs, numba compiles its runtime (NRT: reference counts,
@@ -126,7 +139,7 @@ def cached_runtime() -> None:
             not hasattr(nrtdynmod, "create_nrt_module") or \
             not all(hasattr(codegen.CPUCodeLibrary, a) for a in (
                 "enable_object_caching", "serialize_using_object_code")):
-        return
+        return False
 
     def compile_nrt_functions(ctx):
         global RUNTIME_FILE
@@ -150,6 +163,7 @@ def cached_runtime() -> None:
 
     compile_nrt_functions.cached = True
     nrtdynmod.compile_nrt_functions = compile_nrt_functions
+    return True
 
 
 def _runtime_path(directory, generator, module) -> str | None:
@@ -181,7 +195,8 @@ def _write_checked(path, content: bytes) -> None:
     write_whole(path, hashlib.sha256(content).digest() + content)
 
 
-def exact_array_typeof() -> None:
+@_patch
+def exact_array_typeof() -> bool:
     """Type a plain ndarray at a compiled function's first call without importing numpy.ma.
 
     numba's typing of an array argument first asks whether it is a masked array, and
@@ -198,7 +213,7 @@ def exact_array_typeof() -> None:
     numba_typeof = typing.typeof_impl.dispatch(np.ndarray)
     if getattr(numba_typeof, "exact", False) or numba_typeof.__module__ != typing.__name__ \
             or not all(hasattr(numpy_support, f) for f in ("from_dtype", "map_layout")):
-        return
+        return False
 
     def typeof_array(val, c):
         if type(val) is not np.ndarray:
@@ -212,3 +227,4 @@ def exact_array_typeof() -> None:
 
     typeof_array.exact = True
     typing.typeof_impl.register(np.ndarray)(typeof_array)
+    return True

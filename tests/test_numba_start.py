@@ -1,7 +1,10 @@
 """ilcbench.numba_start: numba's start-up trimmed, and everything still works: numba's BLAS
-without scipy.linalg, a cached kernel loaded without numba's registries, its runtime read
+and LAPACK, a cached kernel loaded without numba's registries, its runtime read
 back from the cache (and compiled again where the file is damaged), a plain array typed
-without numpy.ma."""
+without numpy.ma; with ILCBENCH_NUMBA_PATCHES=0 none of it, numba stock, the same numbers.
+
+``make test`` runs this file again with the patches off (and tests/test_engine.py): the
+tests of a patch skip there, the others run against stock numba."""
 
 from __future__ import annotations
 
@@ -14,27 +17,37 @@ import numpy as np
 import pytest
 from conftest import ROOT
 
+from ilcbench import numba_start
+
 
 def _env(**extra):
     return {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"} | extra
 
 
-def test_numba_finds_its_blas_without_importing_scipy_linalg():
-    """blas_alone: a compiled matrix product and solve work (numba's BLAS and
-    LAPACK) with scipy.linalg's Python API not imported, and importing it later works."""
+def patch(*names):
+    """A test of these patches: skipped where the environment turns them off."""
+    return pytest.mark.skipif(not all(numba_start.wanted(n) for n in names),
+                              reason=f"{numba_start.ENV} turns {', '.join(names)} off")
+
+
+@patch("lazy_registries")
+def test_numba_finds_its_blas_and_lapack():
+    """A compiled matrix product and solve work (numba's BLAS and LAPACK, which it finds
+    in scipy, with its registries loaded lazily), and scipy.linalg works beside them."""
     code = ("import sys\nimport numpy as np\nimport ilcbench.jit\nfrom numba import njit\n"
             "f = njit(lambda a, b: (a @ b, np.linalg.solve(a, b)))\n"
             "p, s = f(2 * np.eye(3), np.ones((3, 3)))\n"
-            "print('scipy.linalg' in sys.modules, p[0, 0], s[0, 0])\n"
+            "print(p[0, 0], s[0, 0])\n"
             "import scipy.linalg\nfrom scipy.linalg import cython_blas\n"
             "print(scipy.linalg.solve(2 * np.eye(2), np.ones(2))[0], cython_blas is "
             "sys.modules['scipy.linalg.cython_blas'])")
     env = _env()
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          env=env, cwd=ROOT)
-    assert out.stdout.split("\n")[:2] == ["False 2.0 0.5", "0.5 True"], out.stderr
+    assert out.stdout.split("\n")[:2] == ["2.0 0.5", "0.5 True"], out.stderr
 
 
+@patch("lazy_registries", "exact_array_typeof")
 def test_a_cached_kernel_loads_without_numba_registries_and_compiling_still_works():
     """lazy_registries: loading cached machine code (here ``error_stats`` and
     ``apply_sos``, cached by the first process) imports none of numba's implementation
@@ -85,6 +98,7 @@ print(total, twice.tolist(), numba_start.RUNTIME_FILE is not None)
 """
 
 
+@patch("cached_runtime")
 def test_numbas_runtime_is_read_back_from_the_cache_and_compiled_where_damaged(tmp_path):
     """cached_runtime: the first process compiles numba's runtime and keeps it; the next
     reads it back and compiles (and runs) array code with it; a damaged file is noticed,
@@ -106,6 +120,7 @@ def test_numbas_runtime_is_read_back_from_the_cache_and_compiled_where_damaged(t
     assert run() == "3.0 [0.0, 2.0, 4.0] True"
 
 
+@patch("exact_array_typeof")
 def test_a_plain_array_is_typed_as_numba_types_it():
     """exact_array_typeof: every kind of plain ndarray gets numba's own type; a masked
     array, a subclass and a dtype numba refuses go to numba as before."""
@@ -133,3 +148,62 @@ def test_a_plain_array_is_typed_as_numba_types_it():
         typing.typeof(np.ma.masked_array([1.0, 2.0]))
     with pytest.raises(errors.NumbaValueError, match="dtype"):
         typing.typeof(np.zeros(2, "V8"))
+
+
+STOCK_CODE = """
+import gc
+import sys
+import numpy as np
+import ilcbench
+res = ilcbench.simulate("configs/linear_discrete.yaml", ["iterations=5"], keep=False)
+from numba.core import caching
+from numba.core.dispatcher import Dispatcher
+from numba.core.runtime import nrtdynmod
+from numba.core.typing import typeof
+from ilcbench import numba_start
+ran = any(d.overloads for d in gc.get_objects() if isinstance(d, Dispatcher))
+patched = [getattr(caching.Cache.load_overload, "lazy", False),
+           getattr(nrtdynmod.compile_nrt_functions, "cached", False),
+           getattr(typeof.typeof_impl.dispatch(np.ndarray), "exact", False),
+           numba_start.RUNTIME_FILE is not None]
+print(res.max_errors.tolist(), ran, numba_start.APPLIED, patched)
+"""
+
+
+def test_with_the_patches_off_numba_runs_stock_and_the_numbers_are_the_same():
+    """ILCBENCH_NUMBA_PATCHES=0: a fresh process imports ilcbench and runs a compiled
+    experiment with none of the patches applied (numba's own functions in place, no
+    runtime read back) and gets the numbers a patched process gets."""
+    def run(value):
+        out = subprocess.run([sys.executable, "-c", STOCK_CODE], capture_output=True,
+                             text=True, env=_env(ILCBENCH_NUMBA_PATCHES=value), cwd=ROOT)
+        assert out.returncode == 0, out.stderr
+        return out.stdout.strip()
+
+    stock, patched = run("0"), run("1")
+    errors = stock.split("]")[0] + "]"
+    assert stock == f"{errors} True [] [False, False, False, False]"
+    assert patched == (f"{errors} True ['lazy_registries', 'cached_runtime', "
+                       "'exact_array_typeof'] [True, True, True, True]")
+
+
+def test_this_process_applied_what_the_environment_asks():
+    """The process running the tests: every patch its environment allows, or none (make
+    test's run with the patches off)."""
+    import ilcbench.jit  # noqa: F401 - applies them
+
+    assert numba_start.APPLIED == [p for p in numba_start.PATCHES if numba_start.wanted(p)]
+
+
+def test_the_environment_variable_reads_as_documented():
+    def wanted(value):
+        return [p for p in numba_start.PATCHES if numba_start.wanted(p, {numba_start.ENV:
+                                                                       value})]
+    assert numba_start.PATCHES == ["lazy_registries", "cached_runtime", "exact_array_typeof"]
+    for on in ("", "1", "on", "yes", "true", " TRUE "):
+        assert wanted(on) == numba_start.PATCHES
+    for off in ("0", "off", "no", "false", "Off"):
+        assert wanted(off) == []
+    assert wanted("exact_array_typeof, lazy_registries") == ["lazy_registries",
+                                                             "exact_array_typeof"]
+    assert numba_start.wanted("cached_runtime", {}) is True
