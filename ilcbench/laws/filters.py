@@ -131,15 +131,28 @@ def _sections(spec: FilterSpec, h: float, where) -> tuple[np.ndarray, np.ndarray
     if spec.h is not None and not np.isclose(spec.h, h, rtol=1e-9, atol=0):
         raise bad("h", f"the filter was designed for h = {spec.h:g} s; the trial's sample "
                        f"interval is {h:g} s (a discrete filter's frequencies scale with h)")
-    sos, b, a = _DESIGNS[design](spec, h, bad)
+    field = {"cutoff": "cutoff", "s": "s", "sos": "sos", "fir": "fir"}.get(design, "a")
+    try:
+        with np.errstate(all="ignore"):
+            sos, b, a = _DESIGNS[design](spec, h, bad)
+    except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
+        raise bad(field, f"the filter cannot be designed at h = {h:g} s: {exc}") from None
+    if not (np.all(np.isfinite(sos)) and np.all(np.isfinite(b)) and np.all(np.isfinite(a))):
+        raise bad(design, "the filter's coefficients are not finite once normalised (a[0] = 1):"
+                          " coefficients of very different scales? scale them together")
     poles = np.concatenate([np.roots(row[3:]) for row in sos])
     if poles.size and np.max(np.abs(poles)) >= 1:
-        field = {"s": "s", "sos": "sos", "fir": "fir"}.get(design, "a")
+        hint = " (the cut-off is too low for h: its poles round to the unit circle)" \
+            if design == "cutoff" else ""
         raise bad(field, f"the filter is unstable at h = {h:g} s: a pole at |z| = "
-                         f"{np.max(np.abs(poles)):.6g} >= 1")
-    if not np.all(np.isfinite(sos)):
-        raise bad(design, "the filter's coefficients are not finite")
+                         f"{np.max(np.abs(poles)):.6g} >= 1{hint}")
     return sos, np.atleast_1d(b), np.atleast_1d(a)
+
+
+def _negligible(c: np.ndarray) -> bool:
+    """No coefficient one can use: all zero, or subnormal (below the smallest normal float:
+    1/c overflows, c carries no precision)."""
+    return not np.any(np.abs(c) >= np.finfo(float).tiny)
 
 
 def _butterworth(spec, h, bad):
@@ -159,9 +172,12 @@ def _continuous(spec, h, bad):
 
     num = np.trim_zeros(np.asarray(spec.s.num, float), "f")
     den = np.trim_zeros(np.asarray(spec.s.den, float), "f")
-    if den.size == 0 or num.size == 0:
+    if den.size == 0 or num.size == 0 or _negligible(num):
         raise bad("s", "the numerator and the denominator must not be zero (Q = 0 learns "
                        "nothing)")
+    if _negligible(den[:1]):
+        raise bad("s", f"the denominator's leading coefficient {den[0]:g} is subnormal: too "
+                       f"small to divide by; scale num and den together")
     if num.size > den.size:
         raise bad("s", f"Q(s) is improper (numerator degree {num.size - 1} > denominator "
                        f"degree {den.size - 1}): it cannot be sampled")
@@ -181,8 +197,12 @@ def _sections_given(spec, h, bad):
     if sos.ndim != 2 or sos.shape[1] != 6 or len(sos) == 0:
         raise bad("sos", f"second-order sections are rows of 6 numbers [b0, b1, b2, a0, a1, a2];"
                          f" got shape {sos.shape}")
-    if np.any(sos[:, 3] == 0):
-        raise bad("sos", "a section's a0 must be non-zero")
+    small = [i for i, a0 in enumerate(sos[:, 3]) if _negligible(a0)]
+    if small:
+        raise bad("sos", f"a section's a0 must be non-zero (and not subnormal: too small to "
+                         f"divide by); section {small[0]} has a0 = {sos[small[0], 3]:g}")
+    if _negligible(sos[:, :3]):
+        raise bad("sos", "the numerators are zero: Q = 0 learns nothing")
     return (sos, *signal.sos2tf(sos))
 
 
@@ -190,10 +210,12 @@ def _discrete(spec, h, bad):
     fir = spec.design == "fir"
     b = np.asarray(spec.fir if fir else spec.b, float)
     a = np.asarray([1.0] if fir or spec.a is None else spec.a, float)
-    if b.size == 0 or not np.any(b):
+    if b.size == 0 or _negligible(b):
         raise bad("fir" if fir else "b", "the numerator is empty or zero: Q = 0 learns nothing")
-    if a.size == 0 or a[0] == 0:
-        raise bad("a", "a[0] must be non-zero")
+    if a.size == 0 or _negligible(a[:1]):
+        raise bad("a", f"a[0] must be non-zero and not subnormal (too small to divide by); "
+                       f"got {a[0] if a.size else 'an empty list'}: scale b and a together "
+                       f"(a[0] = 1 is usual)")
     return _tf2sos(b, a), b, a
 
 

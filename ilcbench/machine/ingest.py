@@ -182,6 +182,7 @@ def read_log(path, time_column: str | None = None) -> Log:
                        f"{suggest(time_column, named)}; columns: {', '.join(named)}")
     columns = {}
     for key, values in named.items():
+        _refuse_complex(path, key, values)
         try:
             columns[key] = np.asarray(values, dtype=float)
         except (TypeError, ValueError):
@@ -199,6 +200,24 @@ def read_log(path, time_column: str | None = None) -> Log:
         columns[time_column] = columns[time_column] * TIME_UNITS[unit]
         units[time_column] = "s"
     return Log(path, sha256(path), columns, units, time_column)
+
+
+def _refuse_complex(path, key: str, values) -> None:
+    """A complex-valued column (a complex dtype, or complex numbers among objects) is a bad
+    log naming it and its first row with an imaginary part (numpy would keep the real part,
+    with a ComplexWarning)."""
+    array = np.asarray(values)
+    row = None
+    if array.dtype.kind == "c":
+        rows = np.flatnonzero(array.imag != 0)
+        row = int(rows[0]) if rows.size else 0
+    elif array.dtype.kind == "O":
+        row = next((i for i, v in enumerate(array)
+                    if isinstance(v, complex | np.complexfloating)), None)
+    if row is not None:
+        raise LogError(f"{path}: column '{key}' is complex-valued (row {row + 1}: "
+                       f"{complex(array[row])}); a log's columns are real numbers (log the "
+                       f"measured signal itself, or its parts as columns of their own)")
 
 
 def _read(path: Path, fmt: str) -> dict:

@@ -30,7 +30,7 @@ from ..simulation.engine import (
     stats_sample,
     stats_start,
 )
-from ..spec.model import PlantSpec
+from ..spec.model import PlantSpec, field_errors
 from .base import PLANTS, Plant
 
 
@@ -171,25 +171,103 @@ class LinearSpec(ChannelNames):
 
     @model_validator(mode="after")
     def _shapes(self):
-        A = np.atleast_2d(np.asarray(self.A, float))
-        nx = A.shape[0]
-        if A.shape != (nx, nx):
-            raise ValueError(f"A must be square (got shape {A.shape})")
-        B = _as_matrix(self.B, rows=nx)
-        if B.shape[0] != nx:
-            raise ValueError(f"B must have {nx} rows like A (got shape {B.shape})")
-        C = np.atleast_2d(np.asarray(self.C, float))
-        if C.shape[1] != nx:
-            raise ValueError(f"C must have {nx} columns like A (got shape {C.shape})")
-        D = np.asarray(self.D, float)
-        if D.ndim and D.size > 1 and np.atleast_2d(D).shape != (C.shape[0], B.shape[1]):
-            raise ValueError(f"D must be {C.shape[0]}x{B.shape[1]} (got shape {D.shape})")
-        for name in ("model_A", "model_B"):
-            value = getattr(self, name)
-            ref = A if name == "model_A" else B
-            if value is not None and _as_matrix(value, rows=nx).shape != ref.shape:
-                raise ValueError(f"{name} must have the shape of {name[-1]} {ref.shape}")
+        problems = shape_problems({k: getattr(self, k) for k in
+                                   ("A", "B", "C", "D", "model_A", "model_B")})
+        if problems:
+            raise field_errors("linear", problems)
         return self
+
+
+def _described(value) -> str:
+    """A matrix as the spec gives it: '2x3', 'a number', 'a list of 3', 'rows of 2, 1'."""
+    if isinstance(value, int | float):
+        return "a number"
+    if isinstance(value, list):
+        if not value:
+            return "an empty list"
+        if all(isinstance(r, list) for r in value):
+            lengths = [len(r) for r in value]
+            return f"{len(value)}x{lengths[0]}" if len(set(lengths)) == 1 else \
+                f"rows of {', '.join(map(str, lengths))} entries"
+        if not any(isinstance(r, list) for r in value):
+            return f"a list of {len(value)}"
+    return "a mix of numbers and lists"
+
+
+def _as_2d(value, rows: int | None = None) -> np.ndarray | None:
+    """value as a 2-D matrix (:func:`_as_matrix`'s reading of a number or a list), None
+    where it is not one (ragged rows, an empty matrix)."""
+    if isinstance(value, list) and any(isinstance(r, list) for r in value) and (
+            not all(isinstance(r, list) for r in value) or len({len(r) for r in value}) > 1):
+        return None
+    M = np.asarray(value, float)
+    M = _as_matrix(M, rows) if rows is not None and M.ndim < 2 else np.atleast_2d(M)
+    return M if M.ndim == 2 and M.size else None
+
+
+def shape_problems(given: dict) -> list[tuple[str, str]]:
+    """``(field, message)`` for every matrix of a linear plant (A, B, C, D, model_A, model_B
+    and, where the spec has them, model_C and Br) whose shape does not fit the others: the
+    field, what it is and what it must be. With ``model_C`` among the fields the model may
+    have another number of states (its own model_A, model_B, model_C)."""
+    out = []
+
+    def wrong(name, expected):
+        out.append((name, f"must be {expected}; got {_described(given[name])}"))
+
+    A = _as_2d(given["A"])
+    if A is None or A.shape[0] != A.shape[1]:
+        wrong("A", "a non-empty square matrix, states x states")
+        return out
+    nx = A.shape[0]
+    B = _as_2d(given["B"], nx)
+    if B is None or B.shape[0] != nx:
+        wrong("B", f"{nx} x inputs (a row for each of A's {nx} states)")
+        B = None
+    C = _as_2d(given["C"])
+    if C is None or C.shape[1] != nx:
+        wrong("C", f"outputs x {nx} (a column for each of A's {nx} states)")
+        C = None
+    if B is None or C is None:
+        return out
+    ny, nu = C.shape[0], B.shape[1]
+    D = _as_2d(given["D"])
+    if D is None or D.size != 1 and D.shape != (ny, nu):
+        wrong("D", f"{ny}x{nu} (C's {ny} outputs x B's {nu} inputs), or a number for every "
+                   f"entry")
+    out += _model_problems(given, nx, ny, nu)
+    if given.get("Br") is not None and getattr(_as_2d(given["Br"]), "shape", None) != (nx, ny):
+        wrong("Br", f"{nx}x{ny} (A's {nx} states x C's {ny} outputs: the reference r is the "
+                    f"desired output)")
+    return out
+
+
+def _model_problems(given: dict, nx: int, ny: int, nu: int) -> list[tuple[str, str]]:
+    """:func:`shape_problems` of the model's matrices (model_A, model_B, model_C)."""
+    out = []
+    free = "model_C" in given          # the model may have its own order
+    nxm = nx
+    if given.get("model_A") is not None:
+        Am = _as_2d(given["model_A"])
+        if free and Am is not None and Am.shape[0] == Am.shape[1]:
+            nxm = Am.shape[0]
+        elif Am is None or Am.shape != (nx, nx):
+            return [("model_A", f"must be {nx}x{nx} like A" + ("" if free else " (the model "
+                     "shares C and D)") + f"; got {_described(given['model_A'])}")]
+    states = f"{'model_A' if nxm != nx else 'A'}'s {nxm} states"
+    for name, expected, what in (("model_B", (nxm, nu), f"{nxm}x{nu} ({states} x B's {nu} "
+                                                        f"inputs)"),
+                                 ("model_C", (ny, nxm), f"{ny}x{nxm} (C's {ny} outputs x "
+                                                        f"{states})")):
+        if name not in given:
+            continue
+        if given[name] is not None:
+            if getattr(_as_2d(given[name], nxm), "shape", None) != expected:
+                out.append((name, f"must be {what}; got {_described(given[name])}"))
+        elif nxm != nx:
+            return [("model_A", f"has {nxm} states, A {nx}: a model of another order needs "
+                                f"its own model_B ({nxm}x{nu}) and model_C ({ny}x{nxm})")]
+    return out
 
 
 def _names(given, prefix: str, n: int, field: str) -> tuple[str, ...]:

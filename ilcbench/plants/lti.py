@@ -37,9 +37,9 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from ..errors import Invalid
-from ..spec.model import Positive
+from ..spec.model import Positive, field_errors
 from .base import PLANTS
-from .linear import ChannelNames, Linear
+from .linear import ChannelNames, Linear, shape_problems
 
 Poly = list[float]
 
@@ -61,15 +61,63 @@ class TransferSpec(ChannelNames):
 
     @model_validator(mode="after")
     def _proper(self):
+        problems = []
         for num, den, where in ((self.num, self.den, ""),
                                 (self.model_num, self.model_den, "model_")):
             if (num is None) != (den is None):
-                raise ValueError(f"give both {where}num and {where}den")
-            if num is not None:
-                _elements(num, den)
-        if self.controller is not None and set(self.controller) != {"num", "den"}:
-            raise ValueError("controller needs num and den")
+                problems.append((f"{where}{'den' if den is None else 'num'}",
+                                 f"give both {where}num and {where}den"))
+            elif num is not None:
+                try:
+                    _elements(num, den)
+                except _Bad as exc:
+                    problems.append((where + exc.field, str(exc)))
+        if self.controller is not None:
+            problems += [(("controller", *loc), message)
+                         for loc, message in _controller_problems(self.controller)]
+        if self.controller is None and self.inject == "reference":
+            problems.append(("inject", "inject: reference puts the learning signal into a "
+                                       "closed loop: give a controller, or drop inject"))
+        if problems:
+            raise field_errors("transfer_function", problems)
         return self
+
+
+class _Bad(ValueError):
+    """A problem of one field of a transfer function (num or den)."""
+
+    def __init__(self, field: str, message: str):
+        super().__init__(message)
+        self.field = field
+
+
+def _controller_problems(controller: dict) -> list[tuple[tuple, str]]:
+    """What a feedback controller C(s) needs: both polynomials, a non-zero numerator (C = 0
+    closes no loop), a denominator with a leading coefficient one can divide by, and no
+    more zeros than poles (an improper C cannot be sampled)."""
+    missing = [k for k in ("num", "den") if k not in controller]
+    if missing:
+        return [((), f"a controller needs num and den (C(s) = num/den in s, highest power "
+                     f"first); {' and '.join(missing)} missing")]
+    out = []
+    num = np.trim_zeros(np.asarray(controller["num"], float), "f")
+    den = np.trim_zeros(np.asarray(controller["den"], float), "f")
+    given = {k: "empty" if not controller[k] else "zero" for k in ("num", "den")}
+    if not num.size:
+        out.append((("num",), f"C(s)'s numerator is {given['num']}: a zero controller closes "
+                              f"no loop (for the open plant drop controller and loop; a "
+                              f"proportional controller is num: [Kp], den: [1])"))
+    if not den.size:
+        out.append((("den",), f"C(s)'s denominator is {given['den']} (a proportional "
+                              f"controller is den: [1])"))
+    elif abs(den[0]) < np.finfo(float).tiny:
+        out.append((("den",), f"the leading coefficient {den[0]:g} is subnormal: too small to "
+                              f"divide by; scale num and den together"))
+    if num.size and den.size and num.size > den.size:
+        out.append((("num",), f"C(s) is improper (numerator degree {num.size - 1} > "
+                              f"denominator degree {den.size - 1}): it cannot be sampled; "
+                              f"filter a derivative, e.g. Kd s/(Tf s + 1)"))
+    return out
 
 
 class StateSpaceSpec(ChannelNames):
@@ -88,23 +136,10 @@ class StateSpaceSpec(ChannelNames):
 
     @model_validator(mode="after")
     def _shapes(self):
-        for prefix in ("", "model_"):
-            A = getattr(self, f"{prefix}A") or self.A
-            B = getattr(self, f"{prefix}B") or self.B
-            C = getattr(self, f"{prefix}C") or self.C
-            nx = len(A)
-            if nx == 0 or any(len(row) != nx for row in A):
-                raise ValueError(f"{prefix}A must be a non-empty square matrix (got "
-                                 f"{[len(r) for r in A] or 'no rows'})")
-            if len(B) != nx or not B[0] or len({len(r) for r in B}) != 1:
-                raise ValueError(f"{prefix}B must have {nx} rows like A, each with one column "
-                                 f"per input")
-            if not C or any(len(row) != nx for row in C):
-                raise ValueError(f"{prefix}C must have {nx} columns like A")
-        if self.Br is not None and (len(self.Br) != len(self.A) or
-                                    any(len(row) != len(self.C) for row in self.Br)):
-            raise ValueError(f"Br must be {len(self.A)} x {len(self.C)} (states x outputs: the "
-                             f"reference is the desired output)")
+        problems = shape_problems({k: getattr(self, k) for k in (
+            "A", "B", "C", "D", "model_A", "model_B", "model_C", "Br")})
+        if problems:
+            raise field_errors("state_space", problems)
         return self
 
 
@@ -113,23 +148,25 @@ def _elements(num, den) -> list[list[tuple[Poly, Poly]]]:
     siso = all(isinstance(c, int | float) for c in num)
     if siso:
         if not all(isinstance(c, int | float) for c in den):
-            raise ValueError("num is SISO (a list of numbers) but den is not")
+            raise _Bad("den", "num is SISO (a list of numbers) but den is not")
         grid = [[(list(num), list(den))]]
     else:
         if len(num) != len(den) or any(len(a) != len(b) for a, b in zip(num, den, strict=False)):
-            raise ValueError("num and den must be matrices of the same shape")
+            raise _Bad("den", "num and den must be matrices of the same shape (outputs x "
+                            "inputs)")
         if len({len(row) for row in num}) != 1 or not num[0]:
-            raise ValueError(f"every row of num and den needs the same number of entries (an "
+            raise _Bad("num", f"every row of num and den needs the same number of entries (an "
                              f"outputs x inputs matrix); the rows have "
                              f"{[len(row) for row in num]}")
         grid = [[(list(n), list(d)) for n, d in zip(rn, rd, strict=True)]
                 for rn, rd in zip(num, den, strict=True)]
     for row in grid:
         for n, d in row:
-            if not d or d[0] == 0:
-                raise ValueError("a denominator's leading coefficient must be non-zero")
+            if not d or abs(d[0]) < np.finfo(float).tiny:
+                raise _Bad("den", "a denominator's leading coefficient must be non-zero "
+                           f"(and not subnormal); got {d or 'an empty list'}")
             if len(np.trim_zeros(n, "f") or [0]) > len(d):
-                raise ValueError(f"{n}/{d} is not proper (numerator degree > denominator's)")
+                raise _Bad("num", f"{n}/{d} is not proper (numerator degree > denominator's)")
     return grid
 
 
@@ -224,7 +261,9 @@ def close_loop(A, B, C, D, controller, h, method, inject):
     continuous loop (A, B, C, D continuous) is closed."""
     Kx, Kb, Kc, Kd = _state_space(controller["num"], controller["den"], h, method)
     if B.shape[1] != 1 or C.shape[0] != 1:
-        raise Invalid.at("controller", "a feedback controller closes SISO loops only")
+        raise Invalid.at("controller", f"a feedback controller closes SISO loops only; the "
+                         f"plant has {B.shape[1]} inputs and {C.shape[0]} outputs (a MIMO loop: "
+                         f"close it inside A of a state_space plant, with Br)")
     if np.any(D != 0):
         raise Invalid.at("controller", "a closed loop needs a strictly proper plant (no "
                          "direct feedthrough from u to y)")
@@ -317,6 +356,9 @@ class TransferFunction(Sampled):
         true = _guarded("num", lambda: realise(spec.num, spec.den, h, spec.discretisation))
         model = true if spec.model_num is None else _guarded("model_num", lambda: realise(
             spec.model_num, spec.model_den, h, spec.discretisation))
+        for system, where in ((true, "den"), (model, "model_den")):
+            if not all(np.all(np.isfinite(m)) for m in system):
+                raise Invalid.at(where, "the sampled plant is not finite")
         Br = None
         if spec.controller is not None:
             def closed(system):
@@ -327,8 +369,10 @@ class TransferFunction(Sampled):
 
             true, Br = _guarded("controller", lambda: closed(true))
             model, _ = _guarded("controller", lambda: closed(model))
-        if not np.all(np.isfinite(true[0])) or not np.all(np.isfinite(model[0])):
-            raise Invalid.at("den", "the sampled plant is not finite")
+        if not all(np.all(np.isfinite(m)) for m in (*true, *model, *([] if Br is None else
+                                                                     [Br]))):
+            raise Invalid.at("controller", "the sampled closed loop is not finite (coefficients "
+                             "of very different scales in num, den and the controller?)")
         return tuple(true), tuple(model), Br
 
     def model_name(self, spec) -> str:

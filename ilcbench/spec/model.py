@@ -29,6 +29,20 @@ def safe_name(value: str) -> str:
         raise ValueError(f"{value[:40]!r} is not a safe name: use 1 to 100 letters, digits, "
                          f"'_', '.' or '-', and not '.' or '..'")
     return value
+
+
+def field_errors(model: str, problems) -> Exception:
+    """``(field or (field, index...), message)`` problems found by a model validator, as the
+    located errors pydantic raises for a field: raised from the validator, the loader names
+    each ``file:line: section.field`` (a ValueError would name the section only)."""
+    from pydantic_core import InitErrorDetails, PydanticCustomError, ValidationError
+
+    return ValidationError.from_exception_data(model, [InitErrorDetails(
+        type=PydanticCustomError("value_error", "{message}", {"message": message}),
+        loc=tuple(loc) if isinstance(loc, tuple | list) else (loc,), input=None)
+        for loc, message in problems])
+
+
 Matrix = float | list[float] | list[list[float]] | list[list[list[float]]]
 
 
