@@ -52,6 +52,23 @@ class Condition:
     def not_applicable(cls, reason: str, name: str = "none", equation: str = "") -> Condition:
         return cls(name=name, equation=equation, verdict="not applicable", reason=reason)
 
+    def __str__(self) -> str:
+        """One line naming what the number is about, with the digits that decide it against
+        1 (as :func:`against_one`: 0.999999988 never prints as 1): "convergence condition
+        lifted ||(1 - gamma) I - P Q|| = 0.650045 < 1 (satisfied)"."""
+        head = f"convergence condition {self.name}" if self.name and self.name != "none" \
+            else "convergence condition"
+        value = self.value
+        if value is None:
+            return f"{head}: {self.verdict}" + (f" ({self.reason})" if self.reason else "")
+        if not np.isfinite(value):
+            return f"{head} = {value} ({self.verdict})"
+        margin = 1.0 - value
+        if margin == 0:
+            return f"{head} = 1 exactly ({self.verdict})"
+        digits = min(17, max(6, int(np.ceil(-np.log10(abs(margin)))) + 2))
+        return f"{head} = {value:.{digits}g} {'<' if value < 1 else '>'} 1 ({self.verdict})"
+
     def __repr__(self) -> str:
         value = "" if self.value is None else f", value {against_one(self.value)}"
         return f"<Condition {self.name}: {self.verdict}{value}>"

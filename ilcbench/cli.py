@@ -197,13 +197,7 @@ def run(spec: SpecArg, overrides: OverridesArg = None,
         typer.echo(_table(result.columns))
     s = result.summary
     if result.status == "completed":
-        trend = "monotone" if s.get("monotone") else (
-            f"not monotone (first rise at iteration {s.get('first_nonmonotone')})")
-        cond = (f", condition {s['condition']:.4g} ({s['condition_verdict']})"
-                if s.get("condition") is not None else "")
-        cyc = "; the error alternates (2-cycle)" if s.get("cycling") else ""
-        typer.echo(f"completed: e0 = {s['e0']:.4e}, e_final = {s['e_final']:.4e}, "
-                   f"{trend}{cond}{cyc}")
+        typer.echo(_run_line(s, result.condition))
         if result.message:
             typer.echo(result.message)
     else:
@@ -211,6 +205,35 @@ def run(spec: SpecArg, overrides: OverridesArg = None,
     _warn(w for w in result.warnings if w not in shown)
     typer.echo(f"run directory: {result.path}")
     raise typer.Exit(result.exit_code)
+
+
+def _run_line(s: dict, condition=None) -> str:
+    """A completed run's line: its errors, what its e^max did (monotone, rising at the end,
+    a 2-cycle) and, apart, the convergence condition (``Condition.__str__``: its own
+    deciding digits; what a condition promises is monotone in its own norm, not e^max)."""
+    on = s.get("monotone_on") or "max"
+    what = "e^max" if on == "max" else f"e^{on}"
+    rising = s.get("rising_since")
+    if not s.get("monotone"):
+        trend = (f"{what} not monotone (first rise at iteration {s.get('first_nonmonotone')}"
+                 + (f", rising since iteration {rising})" if rising is not None and
+                    on == "max" else ")"))
+    else:
+        trend = f"{what} monotone"
+    if rising is not None and (s.get("monotone") or on != "max"):
+        trend += f", e^max rising since iteration {rising}"
+    reach = (f" (e_final_reachable = {s['e_final_reachable']:.4e}: the rest is out of the "
+             f"input's reach)" if s.get("unreachable_dominates")
+             and s.get("e_final_reachable") is not None else "")
+    cyc = "; the error alternates (2-cycle)" if s.get("cycling") else ""
+    if condition is None and s.get("condition") is not None:     # a summary read from disk
+        from .analysis import Condition
+
+        condition = Condition("", s.get("condition_equation") or "",
+                              s.get("condition_verdict") or "not applicable", s["condition"])
+    cond = f"; {condition}" if condition is not None and condition.value is not None else ""
+    return (f"completed: e0 = {s['e0']:.4e}, e_final = {s['e_final']:.4e}{reach}, "
+            f"{trend}{cyc}{cond}")
 
 
 def _combination_labels(rows: list[dict], keys: list[str]) -> tuple[list[str], int]:
@@ -238,10 +261,16 @@ def _sweep_table(rows: list[dict], keys: list[str]) -> str:
     def num(v, fmt="10.3e"):
         return format(v, fmt) if isinstance(v, float) and v == v else "-".rjust(10)
 
+    def rising(r):       # e^max rising at the end (metrics.rising_since): since iteration K
+        k = r.get("rising_since")
+        return "-" if k is None or k == "" or k != k else f"since {int(k)}"
+
     return _labelled_table(
-        rows, keys, f"{'status':<10} {'e0':>10} {'e_final':>10} {'peak/e0':>10} monotone",
+        rows, keys, f"{'status':<10} {'e0':>10} {'e_final':>10} {'peak/e0':>10} monotone "
+                    f"rising",
         lambda r: f"{r['status']:<10} {num(r.get('e0'))} {num(r.get('e_final'))} "
-                  f"{num(r.get('peak_ratio'), '10.3f')} {r.get('monotone')}")
+                  f"{num(r.get('peak_ratio'), '10.3f')} {str(r.get('monotone')):<8} "
+                  f"{rising(r)}")
 
 
 def _replicates_table(rows: list[dict], keys: list[str]) -> str:

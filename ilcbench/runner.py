@@ -77,6 +77,44 @@ def _timed_condition(exp):
     return condition, time.perf_counter() - t0
 
 
+def _reach_observer():
+    """An observer that keeps the last iteration's error and, at the end, adds to the
+    summary e^max over the samples an input can reach (``e_final_reachable``) and the
+    number of leading samples none can (``unreachable_samples``), with a warning when those
+    decide e_final (a plant at rest tracking y_d(0) != 0): it finishes before the writer,
+    so summary.json and meta.json have them."""
+    import numpy as np
+
+    from .simulation import metrics
+    from .simulation.loop import Observer
+
+    class Reach(Observer):
+        def start(self, exp):
+            self.exp, self.last, self.i = exp, None, None
+
+        def iteration(self, record):
+            if record.arrays is not None and "e" in record.arrays:
+                self.last, self.i = np.array(record.arrays["e"]), record.i
+
+        def finish(self, result):
+            s, exp = result.summary, self.exp
+            s["unreachable_samples"] = d = metrics.leading_unreachable(exp)
+            s["e_final_reachable"] = None
+            if self.last is None or self.i != s.get("trials", 0) - 1 - \
+                    s.get("probe_trials", 0) or d is None:
+                return
+            reach, head = metrics.reachable_error(self.last, exp.tracked, d)
+            s["e_final_reachable"] = reach
+            note = metrics.unreachable_note(s, d, head, exp.spec.grid.h) if d else None
+            if note is not None:
+                s["unreachable_dominates"] = True
+                for where in (result.warnings, exp.warnings):    # exp's are meta.json's
+                    if note not in where:
+                        where.append(note)
+
+    return Reach()
+
+
 def simulate(spec, overrides: list[str] | None = None, progress=None, keep: bool = True):
     """Run an experiment in memory and write nothing: a :class:`~ilcbench.result.Result`
     with metrics, summary, condition and (``keep``) every iteration's trajectories. A
@@ -87,7 +125,8 @@ def simulate(spec, overrides: list[str] | None = None, progress=None, keep: bool
 
     exp = _simulable(prepare(spec, overrides))
     condition, seconds = _timed_condition(exp)
-    result = run_loop(exp, [TrajectoryKeeper()] if keep else [], progress=progress,
+    result = run_loop(exp, [_reach_observer()] + ([TrajectoryKeeper()] if keep else []),
+                      progress=progress,
                       condition=condition, timings={"condition_s": seconds})
     result.info = channel_info(exp)
     return result
@@ -118,7 +157,7 @@ def run(spec, overrides: list[str] | None = None, out: str | Path | None = None,
     condition, seconds = _timed_condition(exp)
     writer = storage.RunWriter(run_dir, run_metadata(argv, exp.spec, spec), spec_yaml,
                                condition, header=_spec_header(spec, overrides))
-    result = run_loop(exp, [writer], progress=progress, condition=condition,
+    result = run_loop(exp, [_reach_observer(), writer], progress=progress, condition=condition,
                       timings={"condition_s": seconds})
     result.info = channel_info(exp)
     if plots and len(result.max_errors):

@@ -30,6 +30,7 @@ from pathlib import Path
 
 from ..interrupts import Terminated, signals_as_flag
 from ..rundir.layout import META, SUMMARY
+from .executors import WorkersDied
 
 
 @dataclass
@@ -133,7 +134,9 @@ class Batch:
 
     def poll(self) -> list[tuple[Job, dict]]:
         """The jobs that completed within the poll interval, with their summaries; a
-        signal received meanwhile stops the workers and is raised here."""
+        signal received meanwhile stops the workers and is raised here, and so is
+        :class:`~ilcbench.campaign.executors.WorkersDied` (every local worker died at
+        start-up: a script without ``if __name__ == "__main__":``)."""
         if self._stop:
             self.executor.stop()
             raise KeyboardInterrupt if self._stop[0] == signal.SIGINT else Terminated()
@@ -145,8 +148,8 @@ class Batch:
             job = self._pending.pop(future)
             try:
                 summary = self.executor.result(future)
-            except (KeyboardInterrupt, Terminated):
-                raise
+            except (KeyboardInterrupt, Terminated, WorkersDied):
+                raise        # every worker died at start-up: no row could say why
             except Exception as exc:  # noqa: BLE001 - the backend gave up on it
                 summary = {"status": "failed", "error": f"{type(exc).__name__}: {exc}"}
             out.append((job, summary))

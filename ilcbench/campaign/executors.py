@@ -18,6 +18,8 @@ import signal
 import threading
 import time
 
+from ..errors import EnvironmentFailure
+
 
 class Executor:
     workers: int = 1
@@ -146,6 +148,66 @@ def _worker_init(parent: int) -> None:
         pass
 
 
+class WorkersDied(EnvironmentFailure):
+    """Every local worker process died before it ran anything: with the ``spawn`` (or
+    ``forkserver``) start method the most common cause by far is a script that starts a
+    campaign at module level, without ``if __name__ == "__main__":`` (each worker re-imports
+    the main module, so starts the campaign again, which multiprocessing refuses)."""
+
+    def __init__(self, start: str):
+        super().__init__(died_message(start))
+
+
+def _main_call_site() -> tuple[str, int | None, bool] | None:
+    """(the main script, the line of its frame on the stack now, whether its text has a
+    ``__name__ == "__main__"`` guard); None without a main script file (an interactive
+    session, ``python -c``, a notebook)."""
+    import re
+    import sys
+    import traceback
+
+    main = sys.modules.get("__main__")
+    path = getattr(main, "__file__", None)
+    if not path or getattr(main, "__spec__", None) is not None:   # `python -m`: a module
+        return None
+    real = os.path.realpath(path)
+    line = None
+    for frame in traceback.extract_stack():
+        if os.path.realpath(frame.filename) == real:
+            line = frame.lineno
+    try:
+        with open(path, encoding="utf-8") as f:
+            text = f.read()
+    except OSError:
+        text = ""
+    guarded = re.search(r"""__name__\s*==\s*['"]__main__['"]""", text) is not None
+    return path, line, guarded
+
+
+def died_message(start: str) -> str:
+    """What to say when every worker died at start-up (see :class:`WorkersDied`)."""
+    why = (f"multiprocessing's '{start}' start method re-imports the main module in every "
+           f"worker, so a campaign started at its top level starts again in each worker, "
+           f"which multiprocessing refuses")
+    site = _main_call_site() if start != "fork" else None
+    if site is None:
+        return ("every worker process died at start-up, before running any combination; "
+                + (f"{why}: a script that starts the campaign needs it under "
+                   f"`if __name__ == \"__main__\":`" if start != "fork" else
+                   "see the workers' messages above"))
+    path, line, guarded = site
+    where = f"{path}:{line}" if line else path
+    if guarded:
+        return (f"{where}: every worker process died at start-up, before running any "
+                f"combination (see the workers' messages above); if the campaign is started "
+                f"outside the script's `if __name__ == \"__main__\":` block, move it inside: "
+                f"{why}")
+    return (f"{where}: every worker process died at start-up, before running any "
+            f"combination: the script has no `if __name__ == \"__main__\":` guard; {why}. "
+            f"Put the campaign under it:\n    if __name__ == \"__main__\":\n        "
+            f"sw = api.sweep(...)")
+
+
 class LocalPool(Executor):
     """Worker processes on this machine, started at once and warmed up (while the driver
     plans).
@@ -168,6 +230,8 @@ class LocalPool(Executor):
         # ProcessPoolExecutor starts its workers on demand: one no-op task each starts them
         self.warming = [self.pool.submit(os.getpid) for _ in range(self.workers)]
 
+        self.start = start
+
     def submit(self, fn, arg):
         return self.pool.submit(_in_worker, fn, arg)
 
@@ -176,6 +240,19 @@ class LocalPool(Executor):
 
         done, pending = wait(futures, timeout=timeout, return_when=FIRST_COMPLETED)
         return done, pending
+
+    def result(self, future):
+        """A combination's summary; :class:`WorkersDied` when the pool broke before any
+        worker ever ran a task (every worker died at start-up: nothing a row can say)."""
+        from concurrent.futures.process import BrokenProcessPool
+
+        try:
+            return future.result()
+        except BrokenProcessPool:
+            if not any(w.done() and not w.cancelled() and w.exception() is None
+                       for w in self.warming):
+                raise WorkersDied(self.start) from None
+            raise
 
     def stop(self):
         procs = list((getattr(self.pool, "_processes", None) or {}).values())

@@ -41,7 +41,8 @@ from ..rundir import layout
 FUNCTION = re.compile(r"^\s*(linspace|logspace|range)\s*\((.*)\)\s*$")
 RESULT_COLUMNS = ("seed", "e0", "e_final", "e_peak", "peak_ratio", "monotone",
                   "first_nonmonotone", "cycling", "trials", "iterations",
-                  "iterations_to_tolerance", "status", "condition", "condition_verdict")
+                  "iterations_to_tolerance", "status", "condition", "condition_verdict",
+                  "rising_since")
 MAX_VALUES = 10_000         # values of one key
 MAX_COMBINATIONS = 10_000   # runs of one sweep (each is validated before any runs: ~1 ms each)
 MAX_FAILING = 20            # invalid combinations reported before planning gives up

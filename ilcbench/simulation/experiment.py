@@ -143,7 +143,9 @@ def _sampled(reference, t, N: int, h: float, problems):
 
 
 def _open_loop_warnings(plant, feedback, h: float) -> list[str]:
-    """An open-loop-unstable linear plant with no feedback: each trial's error grows."""
+    """An unstable linear plant with no feedback section: each trial's error grows. With its
+    own ``controller`` (or a loop closed inside A, ``Br``) it is that closed loop which is
+    unstable, and the warning says so."""
     if not plant.linear or getattr(feedback, "kind", "none") != "none":
         return []
     try:
@@ -153,6 +155,18 @@ def _open_loop_warnings(plant, feedback, h: float) -> list[str]:
         return []
     if radius <= 1 + 1e-9:
         return []
+    spec = getattr(plant, "spec", None)
+    if getattr(spec, "controller", None) is not None:
+        return [f"the closed loop of the plant and its controller is unstable (a pole at "
+                f"|z| = {radius:.6g} at h = {h:g} s): plant.controller does not stabilise the "
+                f"plant, so the error grows within every trial and learning alone can hold it only "
+                f"over a short trial (check the controller's gains and sign, and "
+                f"plant.loop)"]
+    if getattr(spec, "Br", None) is not None:
+        return [f"the plant's closed loop (closed inside A, with Br) is unstable (a pole at "
+                f"|z| = {radius:.6g} at h = {h:g} s): its error grows within every trial, "
+                f"and learning alone can hold it only over a short trial (check the loop "
+                f"closed in plant.A)"]
     return [f"the plant is open-loop unstable (a pole at |z| = {radius:.6g} at h = {h:g} s) "
             f"and has no feedback: its error grows within every trial, and learning alone "
             f"can hold it only over a short trial (close a loop: feedback or a controller)"]
