@@ -600,11 +600,17 @@ def check(spec: SpecArg, overrides: OverridesArg = None,
     from . import api
 
     if frf is not None:          # the law's frequency test on a measured response
-        from .machine.measured import check_frf, frf_report
+        from .machine.measured import NotEstablished, check_frf, frf_report
 
         try:
             found = check_frf(api.validate(spec, overrides or []), frf)
-        except BaseException as exc:  # noqa: BLE001
+        except NotEstablished as exc:       # no frequency to judge: not established, exit 1
+            found = {"holds": False, "established": False, "summary": f"not established: {exc}"}
+            typer.echo(json.dumps(found, indent=2) if as_json else
+                       f"frequency: {found['summary']}\nverdict:   not established (on the "
+                       f"measured response {frf})")
+            raise typer.Exit(1) from None
+        except BaseException as exc:  # noqa: BLE001  (an unusable file: exit 2)
             _fail(exc)
         typer.echo(json.dumps(found, indent=2) if as_json else frf_report(found, frf))
         raise typer.Exit(0 if found["holds"] else 1)

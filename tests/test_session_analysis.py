@@ -217,3 +217,88 @@ def test_a_mimo_response_is_estimated_and_named_per_channel_pair(tmp_path):
     assert "coherence y2" in header and "imag y2/u2" in header
     with pytest.raises(ValueError, match="MIMO"):
         read_frf(tmp_path / "mimo.csv")
+
+
+def test_ordinary_learning_data_give_a_well_conditioned_response_and_the_true_verdict():
+    """A Q-filtered law learning on 2.4/((0.12s+1)(0.01s+1)) behind one sample of delay
+    (h = 5 ms, noise 1e-3) from a model 2/(0.1s+1): the input changes are smooth and
+    shrink, which full-length least squares could not use (DC 2.07 +- 1.43, nothing
+    judged); the TC-kernel fit gets DC within its standard error and the law's verdict of
+    the true plant (sup 0.955 at 3.4 Hz, computed here)."""
+    from scipy.signal import cont2discrete, dlsim
+
+    h, n, k = 0.005, 301, 8
+    t = np.arange(n) * h
+    num, den, *_ = cont2discrete(([2.4], np.polymul([0.12, 1], [0.01, 1])), h, "zoh")
+    true = (np.r_[0.0, np.ravel(num)], np.r_[den, 0.0])              # z^-1 G(z)
+    ref = 0.8 * np.sin(np.pi * t / 1.5) ** 2
+    sos = signal.butter(2, 8.0, fs=1 / h, output="sos")
+    rng = np.random.default_rng(3)
+    u, us, ys = np.zeros(n), [], []
+    for _ in range(k):
+        y = dlsim((*true, h), u)[1][:, 0] + rng.normal(0, 1e-3, n)
+        us.append(u.copy())
+        ys.append(y)
+        e = ref - y
+        u = u + signal.sosfiltfilt(sos, 0.4 * np.r_[e[2:], e[-1], e[-1]])
+    r = measured_response(np.array(us), np.array(ys), h)
+    z = np.exp(2j * np.pi * r["hz"] * h)
+    G = np.polyval(true[0], z) / np.polyval(true[1], z)
+    assert abs(r["G"][0, 0, 0].real - 2.4) < max(3 * r["std"][0, 0, 0], 0.01)
+    ok = judged(r)
+    assert ok.sum() >= 3
+    error = np.abs(r["G"][ok, 0, 0] - G[ok])
+    assert np.all(error <= 4 * r["std"][ok, 0, 0] + 0.005 * np.abs(G[ok]))
+    fine = np.linspace(0, 100, 4001)[1:]
+    zf = np.exp(2j * np.pi * fine * h)
+    Q, L = law_terms({"kind": "q_filtered", "filter": {"cutoff": 8.0},
+                      "gains": {"L": 0.4}, "lookahead": 2}, None, h, fine)
+    value = np.abs(Q * (1 - L * np.polyval(true[0], zf) / np.polyval(true[1], zf)))
+    assert value.max() == pytest.approx(0.955, abs=0.002)
+    Qm, Lm = law_terms({"kind": "q_filtered", "filter": {"cutoff": 8.0},
+                        "gains": {"L": 0.4}, "lookahead": 2}, None, h, r["hz"][ok])
+    measured = np.abs(Qm * (1 - Lm * r["G"][ok, 0, 0]))
+    assert measured.max() == pytest.approx(value.max(), abs=0.03)
+
+
+def test_a_response_with_nothing_to_judge_is_not_established_and_a_bad_file_unusable(
+        sessions, found, tmp_path):
+    design = "q_filtered_lookahead_20"
+    bad = dict(found[design]["response"])
+    bad["std"] = np.abs(bad["G"])                 # 100 % standard error everywhere
+    out = write_frf(tmp_path / "vague.csv", bad, sessions[design].experiment)
+    r = cli("check", SPEC, *DESIGNS[design], "--frf", out)
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "not established: no frequency" in r.stdout and "internal error" not in r.stderr
+    assert "verdict:   not established" in r.stdout
+    (tmp_path / "junk.csv").write_text("frequency [Hz],real\n1,abc\n")
+    r = cli("check", SPEC, "--frf", tmp_path / "junk.csv")
+    assert r.returncode == 2 and "not a measured response" in r.stderr, r.stderr
+    r = cli("check", SPEC, "--frf", tmp_path / "none.csv")
+    assert r.returncode == 2 and "no such file" in r.stderr
+
+
+def test_the_potential_names_its_trials_counts_a_rejected_one_and_leaves_out_an_outlier():
+    from ilcbench.machine.measured import _session_potential
+
+    rng = np.random.default_rng(0)
+    exp = SimpleNamespace(tracked=[0], engine=SimpleNamespace(h=0.01))
+    e = 0.1 * np.sin(np.linspace(0, 6, 101))[None, :, None] + rng.normal(0, 1e-3, (6, 101, 1))
+    trials = [{"trial": i, "accepted": True, "input_sha256": f"in{i}", "rejected_why": ""}
+              for i in range(6)]
+    trials[4] |= {"accepted": False, "rejected_why": "repeat-test", "input_sha256": "in5"}
+    rows = {i: i for i in range(6)}
+    got = _session_potential(exp, trials, rows, e)
+    assert got["trials_used"] == [4, 5]
+    assert got["summary"].startswith("trials 4 (rejected: repeat-test), 5, of the same input")
+    assert "a rejected trial counts" in got["summary"] and "(0-3) had other inputs" in got[
+        "summary"]
+    # three of the same input, one far off: left out, and said
+    for t in trials[2:4]:
+        t["input_sha256"] = "in5"
+    e[3] += 0.05
+    got = _session_potential(exp, trials, rows, e)
+    assert got["trials_used"] == [2, 4, 5] and got["left_out"][0]["trial"] == 3
+    assert "left out: trial 3 (an outlier" in got["summary"]
+    trials = [t | {"input_sha256": f"x{t['trial']}"} for t in trials]
+    assert "record two or more trials" in _session_potential(exp, trials, rows, e)["summary"]

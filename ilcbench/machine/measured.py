@@ -32,6 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import IlcbenchError, UsageError
+
 
 def _rms(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.square(x))))
@@ -71,6 +73,17 @@ def potential(errors: np.ndarray, h: float) -> dict:
     return out
 
 
+class NotEstablished(IlcbenchError, ValueError):
+    """The measured test cannot be judged (no frequency good enough, no (Q, L) form): the
+    condition is not established, exit 1."""
+
+    exit_code = 1
+
+
+class UnusableResponse(UsageError, ValueError):
+    """A measured-response file that cannot be read as one: exit 2."""
+
+
 MIN_COHERENCE = 0.5          # gamma^2 below this: the frequency is not judged
 MAX_RELATIVE_ERROR = 0.1     # a standard error of G above 10 % of |G|: not judged
 MAX_TAPS = 600               # the longest impulse response fitted (samples)
@@ -89,71 +102,153 @@ def _changes(u: np.ndarray, y: np.ndarray):
     return du[keep], dy[keep]
 
 
+def _one_thread():
+    """BLAS on one thread: the fit's matrices are small, and OpenBLAS's threads on a busy
+    machine made one Cholesky factorisation of 301 x 301 take 230 ms instead of 3."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:                 # pragma: no cover  (threadpoolctl is optional)
+        from contextlib import nullcontext
+
+        return nullcontext()
+    return threadpool_limits(1, user_api="blas")
+
+
+def _tc_fit(C: np.ndarray, b: np.ndarray, yy: float, nobs: int, nu: int, n: int,
+            sigma2: float | None):
+    """One output's TC-kernel fit (Chen, Ohlsson & Ljung 2012; MATLAB impulseest's default
+    kernel): the prior g_j ~ N(0, c_j P), P_ik = lambda^max(i,k) (the response decays
+    exponentially and smoothly), hyperparameters (c_j per input, lambda shared, and sigma2
+    where it is not given) by the marginal likelihood (empirical Bayes). P = U D U^T, U the
+    upper-triangular ones, D = diag(lambda^k (1 - lambda)) (the last lambda^n), so
+    F = U D^1/2 factors it exactly; ``C`` = U^T A U and ``b`` = U^T Phi^T dy per input
+    block (cumulative sums). Returns (s, chol(M), x): M = sigma2 I + diag(s) C diag(s),
+    x = M^-1 (s b), the estimate g = U (s x), its posterior covariance
+    sigma2 U diag(s) M^-1 diag(s) U^T; and (c, lambda, sigma2)."""
+    from scipy.linalg import solve_triangular
+    from scipy.optimize import minimize
+
+    p = nu * n
+    k = np.arange(1, n + 1)
+    free = sigma2 is None
+
+    def unpack(eta):
+        lam = 1.0 / (1.0 + np.exp(-eta[nu]))
+        d = lam ** k * (1.0 - lam)
+        d[-1] = lam ** n
+        s = np.sqrt(np.concatenate([np.exp(eta[j]) * d for j in range(nu)]))
+        return s, lam, (float(np.exp(eta[nu + 1])) if free else sigma2)
+
+    def factor(eta):
+        s, lam, s2 = unpack(eta)
+        M = s[:, None] * C * s[None, :]
+        M[np.diag_indices(p)] += s2
+        return s, s2, np.linalg.cholesky(M)
+
+    def nll(eta):                    # -2 log p(dy | c, lambda, sigma2) less a constant
+        try:
+            s, s2, R = factor(eta)
+        except np.linalg.LinAlgError:
+            return np.inf
+        z = solve_triangular(R, s * b, lower=True)
+        return ((nobs - p) * np.log(s2) + 2 * np.sum(np.log(np.diag(R)))
+                + max(yy - float(z @ z), 0.0) / s2)
+
+    c0 = max(yy, 1e-300) / max(float(np.trace(C[::n, ::n])), 1e-300)  # g's scale
+    s2_guess = np.log(sigma2 if not free else max(yy / nobs, 1e-300) * 1e-2)
+    starts = []
+    for c in c0 * 10.0 ** np.arange(-3, 4):
+        for lam in (0.5, 0.8, 0.9, 0.95, 0.98, 0.99, 0.995):
+            eta = np.r_[[np.log(c)] * nu, np.log(lam / (1 - lam))]
+            starts.append(np.r_[eta, s2_guess] if free else eta)
+    start = min(starts, key=nll)
+    eta = minimize(nll, start, method="Nelder-Mead",
+                   options={"xatol": 1e-3, "fatol": 1e-6, "maxiter": 400 * len(start)}).x
+    s, s2, R = factor(eta)
+    x = np.linalg.solve(R.T, solve_triangular(R, s * b, lower=True))
+    _, lam, _ = unpack(eta)
+    return s, R, x, (np.exp(eta[:nu]), float(lam), float(s2))
+
+
 def measured_response(u: np.ndarray, y: np.ndarray, h: float, taps: int | None = None,
                       nperseg: int | None = None) -> dict:
     """The plant's response from trials' inputs u (K, N+1, nu) and outputs y (K, N+1, ny)
     (or (K, N+1) for one channel), from the changes between consecutive trials.
 
     The impulse response g (``taps`` samples, default the trial's N+1 up to
-    :data:`MAX_TAPS`: exact, no truncation) solves dy = g * du for every change at once, by
-    least squares (a relative ridge of 1e-12 keeps unexcited directions finite and their
-    variance large);
+    :data:`MAX_TAPS`: exact for changes from rest, no truncation) solves dy = g * du for
+    every change at once, by regularised least squares with a TC ("tuned/correlated")
+    kernel, its hyperparameters by the marginal likelihood (:func:`_tc_fit`: the standard
+    of system identification, MATLAB impulseest's default): the data decide how long the
+    response is, so an input that excites little (learning's smooth, shrinking changes)
+    gives a well-conditioned estimate. Plain least squares of that length had a condition
+    number of 2e5 on such data (DC 2.07 +- 1.43 against a true 2.40). The noise variance
+    comes from plain least squares' residual (exact: unbiased whatever the conditioning)
+    where there are twice as many samples as taps, else from the marginal likelihood too.
     G(f) = sum_k g_k e^{-j 2 pi f k h} on Welch's frequency grid (``nperseg``, default the
     trial up to 256 samples). Returns ``hz`` (F,), ``G`` (F, ny, nu), ``std`` (F, ny, nu)
-    its standard error (the residual's variance through the fit), ``coherence`` (F, ny)
-    gamma^2 = 1 - S_rr / S_yy, ``changes`` (how many trial changes), ``noise_rms`` (ny,)
-    the residual's RMS."""
-    from scipy.linalg import toeplitz
+    its standard error (the posterior's: where the data say little it is the prior's
+    spread, so it is large there, never falsely small), ``coherence`` (F, ny)
+    gamma^2 = 1 - S_rr / S_yy (r the residual, dof-corrected by the effective number of
+    parameters), ``changes`` (how many trial changes), ``noise_rms`` (ny,) the noise's
+    RMS, ``taps``, ``kernel`` (per output: c, lambda, the effective parameters, the decay
+    time lambda^k reaches 1 % in)."""
+    from scipy.linalg import solve_triangular, toeplitz
     from scipy.signal import welch
 
     du, dy = _changes(u, y)
     m, n1, nu = du.shape
     ny = dy.shape[2]
-    top = min(taps or n1, n1, MAX_TAPS)
-    blocks = [np.hstack([toeplitz(du[k, :, j], np.zeros(top)) for j in range(nu)])
-              for k in range(m)]
-    A = sum(T.T @ T for T in blocks)
-    b = sum(T.T @ dy[k] for k, T in enumerate(blocks))
-    # the response as long as the trial: exact for changes from rest. A shorter one (which
-    # Akaike's FPE would pick where the changes are alike) has a bias its standard error
-    # does not show: 14 % at 4 Hz on a rehearsal whose stated error was 7 %
-    lengths = [top]
-    best = None
-    for n in lengths:
-        p = nu * n
-        if m * n1 <= p:
-            continue
-        cols = np.concatenate([np.arange(j * top, j * top + n) for j in range(nu)])
-        s, V = np.linalg.eigh(A[np.ix_(cols, cols)])
-        s = np.maximum(s, 0.0) + 1e-12 * max(float(s.max()), 1e-300)
-        inverse = (V / s) @ V.T
-        g = inverse @ b[cols]                                      # (nu n, ny)
-        r = np.stack([dy[k] - T[:, cols] @ g for k, T in enumerate(blocks)])
-        dof = m * n1 - p
-        sigma2 = np.sum(r ** 2, axis=(0, 1)) / dof                 # (ny,)
-        fpe = float(np.sum(sigma2)) * (1 + p / (m * n1)) / (1 - p / (m * n1))
-        if best is None or fpe < best[0]:
-            best = (fpe, n, inverse, g, r, dof, sigma2)
-    if best is None:
-        raise ValueError(f"{m} trial change(s) of {n1} samples cannot fit a response of "
-                         f"{lengths[0]} samples per input; record more trials")
-    _, n, inverse, g, r, dof, sigma2 = best
-    seg = min(nperseg or min(n1, 256), n1)
-    hz, syy = welch(dy, fs=1.0 / h, nperseg=seg, axis=1)    # (m, F, ny)
-    _, srr = welch(r, fs=1.0 / h, nperseg=seg, axis=1)
-    with np.errstate(all="ignore"):
-        coh = 1.0 - srr.sum(axis=0) * (m * n1 / dof) / syy.sum(axis=0)
+    n = max(1, min(taps or n1, n1, MAX_TAPS))
+    p, nobs = nu * n, m * n1
+    Phi = np.vstack([np.hstack([toeplitz(du[k, :, j], np.zeros(n)) for j in range(nu)])
+                     for k in range(m)])
+    Y = dy.reshape(nobs, ny)
+    with _one_thread():
+        A, B = Phi.T @ Phi, Phi.T @ Y
+        C = np.cumsum(np.cumsum(A.reshape(nu, n, nu, n), axis=1), axis=3).reshape(p, p)
+        Bc = np.cumsum(B.reshape(nu, n, ny), axis=1).reshape(p, ny)
+        sigma2 = [None] * ny
+        if nobs >= 2 * p:
+            g_ls = np.linalg.lstsq(Phi, Y, rcond=None)[0]
+            sigma2 = list(np.sum((Y - Phi @ g_ls) ** 2, axis=0) / (nobs - p))
+        seg = min(nperseg or min(n1, 256), n1)
+        hz, syy = welch(dy, fs=1.0 / h, nperseg=seg, axis=1)    # (m, F, ny)
+        cphi = np.cumsum(np.exp(-1j * np.outer(2 * np.pi * hz * h, np.arange(n))), axis=1)
+        G = np.empty((len(hz), ny, nu), complex)
+        std = np.empty((len(hz), ny, nu))
+        g = np.empty((p, ny))
+        coh = np.empty((len(hz), ny))
+        noise, kernel = np.empty(ny), []
+        for i in range(ny):
+            yy = float(Y[:, i] @ Y[:, i])
+            if yy <= 0 or not np.any(Bc[:, i]):
+                raise ValueError("the outputs never changed between trials")
+            s, R, x, (c, lam, s2) = _tc_fit(C, Bc[:, i], yy, nobs, nu, n, sigma2[i])
+            v = (s * x).reshape(nu, n)
+            g[:, i] = np.cumsum(v[:, ::-1], axis=1)[:, ::-1].ravel()     # U (s x)
+            r = (Y[:, i] - Phi @ g[:, i]).reshape(m, n1)
+            hat = np.linalg.solve(R.T, solve_triangular(R, s[:, None] * C * s[None, :],
+                                                        lower=True))
+            dof = max(nobs - float(np.trace(hat)), 1.0)
+            _, srr = welch(r, fs=1.0 / h, nperseg=seg, axis=1)
+            with np.errstate(all="ignore"):
+                coh[:, i] = 1.0 - srr.sum(axis=0) * (nobs / dof) / syy[:, :, i].sum(axis=0)
+            for j in range(nu):
+                cols = slice(j * n, (j + 1) * n)
+                G[:, i, j] = np.exp(-1j * np.outer(2 * np.pi * hz * h, np.arange(n))) \
+                    @ g[cols, i]
+                W = np.zeros((len(hz), p), complex)
+                W[:, cols] = cphi * s[cols]                          # phi U diag(s)
+                Z = solve_triangular(R, W.T, lower=True)
+                std[:, i, j] = np.sqrt(s2 * np.sum(np.abs(Z) ** 2, axis=0))
+            noise[i] = np.sqrt(s2)
+            kernel.append({"c": c.tolist(), "lambda": lam, "parameters": nobs - dof,
+                           "decay_s": float(np.log(0.01) / np.log(lam) * h)
+                           if 0 < lam < 1 else float("inf")})
     coh = np.clip(np.nan_to_num(coh, nan=0.0), 0.0, 1.0)
-    phi = np.exp(-1j * np.outer(2 * np.pi * hz * h, np.arange(n)))     # (F, n)
-    G = np.empty((len(hz), ny, nu), complex)
-    std = np.empty((len(hz), ny, nu))
-    for j in range(nu):
-        cols = slice(j * n, (j + 1) * n)
-        G[:, :, j] = phi @ g[cols]
-        quad = np.real(np.einsum("fi,ij,fj->f", phi, inverse[cols, cols], phi.conj()))
-        std[:, :, j] = np.sqrt(np.maximum(quad, 0.0))[:, None] * np.sqrt(sigma2)[None]
     return {"hz": hz, "G": G, "std": std, "coherence": coh, "changes": int(m), "taps": n,
-            "noise_rms": np.sqrt(sigma2)}
+            "noise_rms": noise, "kernel": kernel}
 
 
 def judged(response: dict, min_coherence: float = MIN_COHERENCE,
@@ -211,7 +306,7 @@ def measured_test(exp, hz: np.ndarray, G: np.ndarray, ok: np.ndarray | None = No
     ok = (hz > 0) & np.isfinite(G) if ok is None else np.asarray(ok, bool)
     w = 2 * np.pi * hz
     if frequency_value(exp, w[:1] if len(w) else np.ones(1), np.ones(1)) is None:
-        raise ValueError(f"law '{exp.law.kind}' on this plant has no frequency-domain form "
+        raise NotEstablished(f"law '{exp.law.kind}' on this plant has no frequency-domain form "
                          f"(Q, L): the frequency test needs a SISO linear model and a law "
                          f"with one")
     skipped = _ranges(hz, (hz > 0) & ~ok)
@@ -219,9 +314,19 @@ def measured_test(exp, hz: np.ndarray, G: np.ndarray, ok: np.ndarray | None = No
                 "rule": f"coherence < {min_coherence:g} or standard error > "
                         f"{100 * max_relative_error:g} % of |G|"}
     if not ok.any():
-        raise ValueError(f"no frequency where the measured response is good enough to judge "
-                         f"({excluded['rule']} at every one); excite the plant more (larger "
-                         f"input changes, more trials)")
+        said = ""
+        if std is not None:
+            with np.errstate(all="ignore"):
+                rel = np.reshape(std, len(hz)) / np.abs(G)
+            rel = np.where((hz > 0) & np.isfinite(rel), rel, np.inf)
+            if np.isfinite(rel).any():
+                k = int(np.argmin(rel))
+                said = (f"; its smallest standard error is {100 * rel[k]:.3g} % of |G| (at "
+                        f"{hz[k]:.3g} Hz): more trials or larger input changes lower it "
+                        f"(and `session analyse --frf` writes a session's response again "
+                        f"with the current estimator)")
+        raise NotEstablished(f"no frequency where the measured response is good enough to "
+                             f"judge ({excluded['rule']} at every one){said}")
     fo, Go = hz[ok], G[ok]
     value = frequency_value(exp, w[ok], Go)
     fails = value >= 1.0
@@ -382,10 +487,15 @@ def read_frf(path) -> dict:
     coherence where given."""
     path = Path(path)
     if not path.is_file():
-        raise ValueError(f"{path}: no such file")
-    out = _read_mat(path) if path.suffix.lower() == ".mat" else _read_csv(path)
+        raise UnusableResponse(f"{path}: no such file")
+    try:
+        out = _read_mat(path) if path.suffix.lower() == ".mat" else _read_csv(path)
+    except UnusableResponse:
+        raise
+    except (ValueError, OSError, KeyError, IndexError, NotImplementedError) as exc:
+        raise UnusableResponse(f"{path}: not a measured response ({exc})") from None
     if not len(out["hz"]) or not np.all(np.isfinite(out["hz"])):
-        raise ValueError(f"{path}: the frequency vector is empty or not finite")
+        raise UnusableResponse(f"{path}: the frequency vector is empty or not finite")
     out["G"] = out["G"].reshape(-1, 1, 1)
     if "std" in out:
         out["std"] = out["std"].reshape(-1, 1, 1)
@@ -400,8 +510,8 @@ def _first(path, d: dict, names, what):
             return d[name]
     if what is None:
         return None
-    raise ValueError(f"{path}: no {what} (looked for {', '.join(names)}; found "
-                     f"{', '.join(sorted(d))})")
+    raise UnusableResponse(f"{path}: no {what} (looked for {', '.join(names)}; found "
+                           f"{', '.join(sorted(d))})")
 
 
 def _read_mat(path: Path) -> dict:
@@ -412,8 +522,8 @@ def _read_mat(path: Path) -> dict:
                          "frequency vector")).astype(float)
     G = np.asarray(_first(path, raw, ("g", "h", "frf", "txy"), "response"))
     if G.size != hz.size:
-        raise ValueError(f"{path}: the response has {G.size} values, the frequency vector "
-                         f"{hz.size}; give a SISO response (one per frequency)")
+        raise UnusableResponse(f"{path}: the response has {G.size} values, the frequency "
+                               f"vector {hz.size}; give a SISO response (one per frequency)")
     out = {"hz": hz, "G": np.ravel(G).astype(complex)}
     for key, names in (("coherence", ("coherence", "coh", "cxy")), ("std", ("std",))):
         v = _first(path, raw, names, None)
@@ -427,11 +537,11 @@ def _read_csv(path: Path) -> dict:
         header = [c.strip() for c in fh.readline().strip().split(",")]
     data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
     if data.shape[1] != len(header):
-        raise ValueError(f"{path}: {len(header)} column names, {data.shape[1]} columns")
+        raise UnusableResponse(f"{path}: {len(header)} column names, {data.shape[1]} columns")
     cols = {name.lower(): data[:, k] for k, name in enumerate(header)}
     if any(name.startswith("real ") for name in cols):
-        raise ValueError(f"{path}: a MIMO response (columns per channel pair); the frequency "
-                         f"test is for a SISO plant")
+        raise UnusableResponse(f"{path}: a MIMO response (columns per channel pair); the "
+                               f"frequency test is for a SISO plant")
     out = {"hz": _first(path, cols, ("frequency [hz]", "frequency", "f", "hz"),
                         "frequency column"),
            "G": _first(path, cols, ("real",), "column 'real'")
@@ -464,12 +574,78 @@ def check_frf(exp, path, min_coherence: float = MIN_COHERENCE,
                          max_relative_error, std=None if std is None else std[:, 0, 0])
 
 
+OUTLIER = 3.0      # a trial whose spread is this many times the group's median: left out
+
+
+def _session_potential(exp, trials: list[dict], rows: dict, e: np.ndarray) -> dict:
+    """The potential on the largest group of recorded trials sent byte-identical inputs
+    (the same ``input_sha256``), rejected trials included: rejecting a trial keeps it out of
+    learning, so the law sends the same input again (the usual way to repeat one), and the
+    potential is the record's trial-to-trial variation, not learning. In a group of three
+    or more, a trial whose RMS difference from the group's median error (per sample) is
+    over :data:`OUTLIER` times the median trial's is an outlier and left out (with two,
+    neither can be singled out). The summary says which trials it used and why any were left out."""
+    groups: dict[str, list[dict]] = {}
+    for t in trials:
+        groups.setdefault(t["input_sha256"], []).append(t)
+    same = max(groups.values(), key=len) if groups else []
+    if len(same) < 2:
+        return {"summary": "not available: record two or more trials of the same input (e.g. "
+                           "the first input again, or with learning off; a rejected trial "
+                           "counts, and rejecting one makes the law send its input again)",
+                "trials_used": [], "left_out": []}
+    err = np.stack([e[rows[t["trial"]]][:, exp.tracked] for t in same])
+    left: list[dict] = []
+    if len(same) >= 3:
+        middle = np.median(err, axis=0)          # robust: an outlier does not move it
+        spread = np.array([_rms(err[i] - middle) for i in range(len(same))])
+        typical = float(np.median(spread))
+        for i in np.flatnonzero(spread > OUTLIER * max(typical, 1e-300)):
+            left.append({"trial": same[i]["trial"], "why": f"an outlier: its RMS difference from "
+                         f"the group's median error is {spread[i] / typical:.1f} times the "
+                         f"typical trial's"})
+        keep = [i for i in range(len(same)) if same[i]["trial"] not in
+                {d["trial"] for d in left}]
+        same, err = [same[i] for i in keep], err[keep]
+    out = potential(err, exp.engine.h)
+    def name(t):
+        why = f": {t['rejected_why']}" if t.get("rejected_why") else ""
+        return str(t["trial"]) + ("" if t["accepted"] else f" (rejected{why})")
+
+    named = ", ".join(name(t) for t in same)
+    said = f"trials {named}, of the same input"
+    if any(not t["accepted"] for t in same):
+        said += " (a rejected trial counts: it is left out of learning, not of the record)"
+    if left:
+        said += "; left out: " + "; ".join(f"trial {d['trial']} ({d['why']})" for d in left)
+    others = sorted({t["trial"] for g in groups.values() if g is not same for t in g}
+                    - {d["trial"] for d in left} - {t["trial"] for t in same})
+    if others:
+        said += f"; the other trials ({_say_trials(others)}) had other inputs"
+    out["summary"] = f"{said}: {out['summary']}"
+    out["trials_used"] = [t["trial"] for t in same]
+    out["left_out"] = left
+    return out
+
+
+def _say_trials(trials: list[int]) -> str:
+    runs, start = [], None
+    for i, k in enumerate(trials):
+        if start is None:
+            start = k
+        if i == len(trials) - 1 or trials[i + 1] != k + 1:
+            runs.append(str(start) if start == k else f"{start}-{k}")
+            start = None
+    return ", ".join(runs)
+
+
 def from_session(session, min_coherence: float = MIN_COHERENCE,
                  max_relative_error: float = MAX_RELATIVE_ERROR) -> dict:
     """Both analyses on a session's recorded trials: the potential on the largest group of
-    accepted trials that were sent the same input, the measured response from the accepted
-    trials in order (``response``: :func:`measured_response`, None where there is none)
-    and the law's frequency test on it (``frequency``)."""
+    trials that were sent the same input (:func:`_session_potential`: rejected ones too),
+    the measured response from the accepted trials in order (``response``:
+    :func:`measured_response`, None where there is none) and the law's frequency test on
+    it (``frequency``)."""
     import h5py
 
     from ..rundir import layout
@@ -481,16 +657,7 @@ def from_session(session, min_coherence: float = MIN_COHERENCE,
     with h5py.File(session.path / layout.TRIALS, "r", locking=False) as fh:
         grp = fh[layout.ITERATIONS]
         data = {name: grp[name][()] for name in ("u", "y", "e")}
-    out: dict = {}
-    groups: dict[str, list[int]] = {}
-    for t in accepted:
-        groups.setdefault(t["input_sha256"], []).append(rows[t["trial"]])
-    same = max(groups.values(), key=len) if groups else []
-    if len(same) >= 2:
-        out["potential"] = potential(data["e"][same][:, :, exp.tracked], exp.engine.h)
-    else:
-        out["potential"] = {"summary": "not available: record two or more trials of the same "
-                            "input (e.g. the first input again, or with learning off)"}
+    out: dict = {"potential": _session_potential(exp, ledger["trials"], rows, data["e"])}
     order = [rows[t["trial"]] for t in accepted]
     out["response"] = None
     if len(order) < 2:
