@@ -814,12 +814,21 @@ def schema(out: Annotated[Path | None, typer.Option(
     if out is None:
         typer.echo(text)
         return
-    try:
-        out.write_text(text + "\n", encoding="utf-8")
-    except OSError as exc:
-        from .errors import UsageError
+    import errno
 
-        _fail(UsageError(f"--out {out}: {exc.strerror or exc}"))
+    from .errors import EnvironmentFailure, UsageError
+    from .rundir.writer import write_atomic
+
+    # as `run --out`: a missing folder is made; a full disk is the machine's failure (exit 1),
+    # a path that cannot hold the file the user's (exit 2); never half a file left behind
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        write_atomic(out, text + "\n")
+    except OSError as exc:
+        full = exc.errno == errno.ENOSPC
+        _fail((EnvironmentFailure if full else UsageError)(
+            f"cannot write the schema to '{out}': "
+            f"{'no space left on device' if full else exc.strerror or exc}"))
     typer.echo(f"schema: {out}")
 
 

@@ -45,7 +45,9 @@ class Result:
     path: Path | None = None           # the run directory, if written
     experiment: object = None          # the built experiment (in memory only)
     info: dict = field(default_factory=dict)       # channels and units
+    repairs: list = field(default_factory=list)    # what reading a killed run repaired
     _trials: Trajectories | None = None
+    _trial_limit: int | None = None    # trials.h5's rows to read (a killed, read-only run)
 
     # --- what a user reads -------------------------------------------------------------------
     @property
@@ -68,7 +70,12 @@ class Result:
         """The kept trajectories (read from ``trials.h5`` on first use for a run on disk)."""
         if self._trials is None and self.path is not None and \
                 (Path(self.path) / layout.TRIALS).exists():
-            self._trials = read_trials(Path(self.path) / layout.TRIALS)
+            trials = read_trials(Path(self.path) / layout.TRIALS)
+            if self._trial_limit is not None and len(trials.iterations) > self._trial_limit:
+                k = self._trial_limit
+                trials = Trajectories(trials.time, trials.reference, trials.iterations[:k],
+                                      {n: v[:k] for n, v in trials.data.items()}, trials.info)
+            self._trials = trials
         return self._trials
 
     @property
@@ -165,6 +172,11 @@ class Result:
         status = run_status(path, meta)
         spec = read_spec_yaml(path / layout.SPEC)
         columns = read_metrics(path / layout.METRICS)
+        repairs, limit = [], None
+        if status == "killed":        # metrics.csv and trials.h5 agree on one count
+            from .rundir.reader import agree_killed
+
+            columns, limit, repairs = agree_killed(path, columns)
         if status in ("killed", "running"):     # metrics.csv is ahead of the last summary
             from .simulation.metrics import judged_column, summarize
 
@@ -177,8 +189,8 @@ class Result:
         res = cls(spec=spec, status=status,
                   message=meta.get("message", ""), columns=columns,
                   summary=summary | {"status": status}, timings=meta.get("timings", {}),
-                  warnings=meta.get("warnings", []), path=path,
-                  condition=meta.get("condition"))
+                  warnings=meta.get("warnings", []) + repairs, path=path,
+                  condition=meta.get("condition"), repairs=repairs, _trial_limit=limit)
         res.info = meta.get("channels") or {}
         return res
 

@@ -15,6 +15,7 @@ from importlib import metadata
 from pathlib import Path
 
 from .errors import SpecError
+from .interrupts import Terminated
 from .rundir import layout
 from .version import __version__
 
@@ -154,9 +155,20 @@ def run(spec, overrides: list[str] | None = None, out: str | Path | None = None,
     except BaseException:
         _remove_if_empty(run_dir)
         raise
-    condition, seconds = _timed_condition(exp)
+    # the run is a run (meta.json: running) before its condition, which may take long: a
+    # run interrupted or killed there is read as one (interrupted, killed)
     writer = storage.RunWriter(run_dir, run_metadata(argv, exp.spec, spec), spec_yaml,
-                               condition, header=_spec_header(spec, overrides))
+                               None, header=_spec_header(spec, overrides))
+    t0 = time.perf_counter()
+    try:
+        try:
+            writer.begin(exp)
+        except Exception:  # noqa: BLE001 - raised again by the writer's start: a failed run
+            pass
+        condition, seconds = _timed_condition(exp)
+    except (KeyboardInterrupt, Terminated) as stop:
+        return _stopped_before_start(exp, writer, stop, time.perf_counter() - t0)
+    writer.condition = condition
     result = run_loop(exp, [_reach_observer(), writer], progress=progress, condition=condition,
                       timings={"condition_s": seconds})
     result.info = channel_info(exp)
@@ -176,6 +188,32 @@ def run(spec, overrides: list[str] | None = None, out: str | Path | None = None,
             result.warnings.append(f"the figures failed: {type(exc).__name__}: {exc}")
         result.timings["plot_s"] = time.perf_counter() - t0
         _finalise_plots(writer, result)
+    return result
+
+
+def _stopped_before_start(exp, writer, stop, seconds):
+    """A run stopped (Ctrl-C, SIGTERM) before its first iteration, while its condition was
+    computed: its files say so (status interrupted or terminated, no iteration)."""
+    import numpy as np
+
+    from .interrupts import deferred_signals
+    from .result import Result
+    from .simulation.metrics import summarize
+
+    status = "terminated" if isinstance(stop, Terminated) else "interrupted"
+    result = Result(spec=exp.spec, experiment=exp, status=status,
+                    message=f"{status} while the convergence condition was computed, before "
+                            f"the first iteration", timings={"condition_s": seconds},
+                    warnings=list(exp.warnings))
+    m = exp.spec.metrics
+    result.summary = summarize(np.array([]), status, None, m.monotone_tolerance,
+                               exp.spec.stop.tolerance, np.array([]), m.monotone_on)
+    with deferred_signals(reraise=False):
+        if writer.begun is True:
+            writer.finish(result)
+        else:
+            writer.release()
+            result.path = writer.dir
     return result
 
 

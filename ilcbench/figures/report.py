@@ -54,7 +54,7 @@ def build(dirs: list[Path], out: Path) -> tuple[Path, Path]:
         fig_dir = out / f"{i:02d}-{d.name}"
         section = {"run": _run_section, "sweep": _sweep_section, "tune": _tune_section}[k]
         sections.append(section(d, fig_dir))
-    title = "ilcbench report: " + ", ".join(d.name for d in dirs)
+    title = "ilcbench report: " + ", ".join(_user(d.name) for d in dirs)
     html_path, md_path = out / "report.html", out / "report.md"
     from ..rundir.writer import write_atomic
 
@@ -111,7 +111,7 @@ def _verdict(summary: dict) -> str:
         return "no convergence condition was evaluated"
     eq = summary.get("condition_equation") or ""
     shown = f" value {value:.4g}" if isinstance(value, int | float) else ""
-    return f"convergence condition{f' {eq}' if eq else ''}:{shown} {verdict}"
+    return f"convergence condition{f' {_user(eq)}' if eq else ''}:{shown} {_user(verdict)}"
 
 
 def _views(details: dict) -> list[list]:
@@ -142,17 +142,19 @@ def _run_section(run_dir: Path, fig_dir: Path) -> Section:
 
     res = Result.from_dir(run_dir)
     spec, summary = res.spec, res.summary
-    sec = Section(f"Run {spec.get('name')} ({run_dir.name})")
+    sec = Section(f"Run {_user(spec.get('name'))} ({_user(run_dir.name)})")
     if spec.get("description"):
-        sec.paragraphs.append(str(spec["description"]))
+        sec.paragraphs.append(_user(spec["description"]))
     trend = "monotone" if summary.get("monotone") else \
-        f"not monotone (first rise at iteration {summary.get('first_nonmonotone')})"
+        f"not monotone (first rise at iteration {_user(summary.get('first_nonmonotone'))})"
     sec.paragraphs.append(
-        f"Status **{res.status}** after {summary.get('trials')} trials "
-        f"({summary.get('iterations')} learning updates): e0 = {_fmt(summary.get('e0'))}, "
+        f"Status **{_user(res.status)}** after {_user(summary.get('trials'))} trials "
+        f"({_user(summary.get('iterations'))} learning updates): e0 = "
+        f"{_user(_fmt(summary.get('e0')))}, "
         f"final = {_fmt(summary.get('e_final'))}, peak/e0 = {_fmt(summary.get('peak_ratio'))}, "
-        f"{trend} (a rise below {summary.get('monotone_tolerance', 1e-6):g} e0 does not count)"
-        + ("; the error alternates (2-cycle)" if summary.get("cycling") else "")
+        f"{trend} (a rise below {_user(_fmt(summary.get('monotone_tolerance', 1e-6)))} e0 "
+        f"does not count)" + ("; the error alternates (2-cycle)" if summary.get("cycling")
+                              else "")
         + f". {_verdict(summary)}.")
     views = _views((_meta(run_dir).get("condition") or {}).get("details") or {})
     if views:
@@ -168,7 +170,8 @@ def _run_section(run_dir: Path, fig_dir: Path) -> Section:
 
         nb = pd.read_csv(run_dir / layout.NOTEBOOK, keep_default_na=False)
         sec.paragraphs.append(f"A session on a machine: {len(nb)} trial(s) recorded, "
-                              f"{int(nb['accepted'].sum())} accepted; status **{res.status}**.")
+                              f"{int(nb['accepted'].sum())} accepted; status "
+                              f"**{_user(res.status)}**.")
         sec.tables.append(("the lab notebook (each trial: its log, alignment, the gates' "
                            "decisions on the next input, the operator's note)",
                            ["trial", "accepted", "recorded", "max error", "note", "log",
@@ -181,9 +184,9 @@ def _run_section(run_dir: Path, fig_dir: Path) -> Section:
                 "learned feed-forward (and feedback)", "tracking error over the trial"]
     sec.figures += list(zip(captions, figs, strict=False))
     meta = _meta(run_dir)
-    sec.paragraphs.append(f"ilcbench {meta.get('ilcbench_version')}, git "
-                          f"{(meta.get('git') or {}).get('commit') or '-'}; started "
-                          f"{meta.get('start')}.")
+    sec.paragraphs.append(f"ilcbench {_user(meta.get('ilcbench_version'))}, git "
+                          f"{_user((meta.get('git') or {}).get('commit') or '-')}; started "
+                          f"{_user(meta.get('start'))}.")
     return sec
 
 
@@ -200,11 +203,11 @@ def _sweep_section(sweep_dir: Path, fig_dir: Path) -> Section:
     sweep = load_sweep(sweep_dir)
     info, results = sweep.info, sweep.results
     keys = [k for k in info["grid"] if k != "seed"]
-    sec = Section(f"Sweep {sweep_dir.name}: " + ", ".join(keys))
+    sec = Section(f"Sweep {_user(sweep_dir.name)}: " + ", ".join(map(_user, keys)))
     sec.paragraphs.append(
-        f"{len(results)} combinations of {info.get('spec')} "
+        f"{len(results)} combinations of {_user(info.get('spec'))} "
         f"({'zipped' if info.get('zip') else 'full grid'}); fixed overrides: "
-        f"{' '.join(info.get('overrides') or []) or 'none'}.")
+        f"{_user(' '.join(map(str, info.get('overrides') or [])) or 'none')}.")
     cols = [c for c in ["index", *keys, "status", "e0", "e_final", "peak_ratio", "monotone",
                         "first_nonmonotone", "cycling", "condition_verdict"]
             if c in results.columns]
@@ -247,12 +250,15 @@ def _tune_section(tune_dir: Path, fig_dir: Path) -> Section:
     info = read_yaml(tune_dir / layout.TUNE)           # damaged: named, exit 1
     trials = read_table(tune_dir / layout.CANDIDATES)
     keys = [p.partition("=")[0] for p in info.get("space", [])]
-    sec = Section(f"Tuning study {tune_dir.name} ({info.get('method')}): " + ", ".join(keys))
+    sec = Section(f"Tuning study {_user(tune_dir.name)} ({_user(info.get('method'))}): "
+                  + ", ".join(map(_user, keys)))
     sec.paragraphs.append(
-        f"{len(trials)} trials of {info.get('base_name')}; search space "
-        f"{' '.join(info.get('space', []))}; objective(s) {', '.join(info.get('objectives', []))}"
-        f"; constraints {', '.join(info.get('constraints') or []) or 'none'}"
-        + (f"; stages {' | '.join(info.get('stages'))}" if info.get("stages") else "") + ".")
+        f"{len(trials)} trials of {_user(info.get('base_name'))}; search space "
+        f"{_user(' '.join(map(str, info.get('space', []))))}; objective(s) "
+        f"{_user(', '.join(map(str, info.get('objectives', []))))}"
+        f"; constraints {_user(', '.join(map(str, info.get('constraints') or [])) or 'none')}"
+        + (f"; stages {_user(' | '.join(map(str, info.get('stages'))))}"
+           if info.get("stages") else "") + ".")
     objectives = [o for o in info.get("objectives", []) if o in trials.columns]
     if (tune_dir / "best.json").exists():
         best = read_json(tune_dir / "best.json")
@@ -264,7 +270,8 @@ def _tune_section(tune_dir: Path, fig_dir: Path) -> Section:
                          *[_fmt(ref["params"].get(k)) for k in keys],
                          *[_fmt(v) for v in ref["objectives"].values()]])
         sec.tables.append(("the design found (**best.yaml**: ilcbench run "
-                           f"{tune_dir}/best.yaml)", ["", *keys, *best["objectives"]], rows))
+                           f"{_user(tune_dir)}/best.yaml)", ["", *keys, *best["objectives"]],
+                           rows))
     else:
         sec.paragraphs.append("No feasible design was found.")
     if (tune_dir / layout.PATH).exists():
@@ -323,19 +330,44 @@ for(var k=0;k<i.length;k++){if(i[k].complete&&i[k].naturalWidth>0)n++;}
 document.body.setAttribute('data-images-loaded',n+'/'+i.length);});</script>"""
 
 
+# A user's string (a spec's name or description, a note, an override, a file's value) inside
+# our own text, between these marks: each renderer escapes it whole, so none of our markup
+# (**bold**) nor any of Markdown's applies to it.
+_U0, _U1 = "\x02", "\x03"
+
+
+def _user(text) -> str:
+    return _U0 + str(text).replace(_U0, "").replace(_U1, "") + _U1
+
+
+def _segments(text: str):
+    """(ours, text) pieces of a string that may hold :func:`_user` strings."""
+    for k, piece in enumerate(str(text).replace(_U1, _U0).split(_U0)):
+        if piece:
+            yield k % 2 == 0, piece
+
+
+def _h(text) -> str:
+    """Our text for HTML, **bold** ours only; a user's string escaped whole."""
+    return _bold("".join(html.escape(p) if ours else html.escape(p).replace("*", "&#42;")
+                         for ours, p in _segments(text)))
+
+
 def _html(title: str, sections: list[Section]) -> str:
+    plain = "".join(p for _, p in _segments(title))
     parts = [f"<!doctype html><html lang='en'><head><meta charset='utf-8'><title>"
-             f"{html.escape(title)}</title><style>{CSS}</style></head><body>",
-             f"<h1>{html.escape(title)}</h1>"]
+             f"{html.escape(plain)}</title><style>{CSS}</style></head><body>",
+             f"<h1>{_h(title)}</h1>"]
     for sec in sections:
-        parts.append(f"<h2>{html.escape(sec.title)}</h2>")
+        parts.append(f"<h2>{_h(sec.title)}</h2>")
         # every string from a spec or a command line is escaped; **bold** is ours
-        parts += [f"<p>{_bold(html.escape(p))}</p>" for p in sec.paragraphs]
+        parts += [f"<p>{_h(p)}</p>" for p in sec.paragraphs]
         for caption, header, rows in sec.tables:
-            parts.append(f"<table><caption>{html.escape(caption)}</caption><tr>"
-                         + "".join(f"<th>{html.escape(str(h))}</th>" for h in header) + "</tr>")
-            parts += ["<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in row) + "</tr>"
-                      for row in rows]
+            parts.append(f"<table><caption>{_h(caption)}</caption><tr>"
+                         + "".join(f"<th>{html.escape(_plain(h))}</th>" for h in header)
+                         + "</tr>")
+            parts += ["<tr>" + "".join(f"<td>{html.escape(_plain(c))}</td>" for c in row)
+                      + "</tr>" for row in rows]
             parts.append("</table>")
         for caption, path in sec.figures:
             data = base64.b64encode(Path(path).read_bytes()).decode()
@@ -352,23 +384,52 @@ def _bold(text: str) -> str:
     return re.sub(r"\*\*(.+?)\*\*", r"<b>\1</b>", text)
 
 
+def _plain(text) -> str:
+    """A string without the marks of :func:`_user`."""
+    return "".join(p for _, p in _segments(text))
+
+
+# every character Markdown (CommonMark, GitHub's) gives a meaning inside a line: links and
+# images ([ ] ( ) !), emphasis (* _ ~), code (`), HTML and autolinks (< >: escaped as
+# entities, as & is), tables (|), headings (#), escapes (\\); at a line's start also a
+# list's or a rule's mark (- + = and "1." / "1)")
+_MD_SPECIAL = str.maketrans({c: "\\" + c for c in "\\`*_{}[]()!#~|"})
+
+
 def _md(text) -> str:
-    """User text for Markdown: no inline HTML (a renderer would run it), no table breaks."""
+    """A user's text for Markdown, shown as it is (as report.html shows it): every
+    character with a meaning there escaped, so that no link, image, emphasis, inline HTML or
+    table break of its own is live; on one line."""
+    import html
+    import re
+
+    text = _plain(text).replace("\r", " ").replace("\n", " ").strip()
+    text = re.sub(r"^[-+=]", r"\\\g<0>", text.translate(_MD_SPECIAL))
+    text = re.sub(r"^(\d+)\.(?=\s|$)", r"\1\\.", text)
+    return html.escape(text, quote=False)
+
+
+def _m(text) -> str:
+    """Our text for Markdown (its **bold** kept), each user's string in it escaped whole."""
     import html
 
-    return html.escape(str(text), quote=False).replace("|", "\\|").replace("\n", " ")
+    return "".join(html.escape(p, quote=False).replace("|", "\\|").replace("\n", " ")
+                   if ours else _md(p) for ours, p in _segments(text))
 
 
 def _markdown(title: str, sections: list[Section], out: Path) -> str:
-    lines = [f"# {_md(title)}", ""]
+    from urllib.parse import quote
+
+    lines = [f"# {_m(title)}", ""]
     for sec in sections:
-        lines += [f"## {_md(sec.title)}", ""]
-        lines += [_md(p) + "\n" for p in sec.paragraphs]
+        lines += [f"## {_m(sec.title)}", ""]
+        lines += [_m(p) + "\n" for p in sec.paragraphs]
         for caption, header, rows in sec.tables:
-            lines += [f"**{_md(caption)}**", "", "| " + " | ".join(map(_md, header)) + " |",
+            lines += [f"**{_m(caption)}**", "", "| " + " | ".join(map(_md, header)) + " |",
                       "|" + "---|" * len(header)]
             lines += ["| " + " | ".join(_md(c) for c in row) + " |" for row in rows]
             lines.append("")
-        for caption, path in sec.figures:
-            lines += [f"![{_md(caption)}]({Path(path).relative_to(out)})", ""]
+        for caption, path in sec.figures:      # a folder named after a run: percent-encoded
+            lines += [f"![{_md(caption)}]({quote(Path(path).relative_to(out).as_posix())})",
+                      ""]
     return "\n".join(lines)

@@ -38,6 +38,11 @@ class ModelLaw(Law):
     default_interpolation = "hold"
 
     MAX_LIFTED = 3000          # rows/columns of a lifted model a law may build (N^2 memory)
+    # samples x channels up to which the lifted check runs on the iteration as an operator
+    # (analysis.structured_condition): Lanczos and Arnoldi take up to ~10^4 applications, each
+    # a sweep over the trial, so 10^4 N in all: a minute at 10^4 samples where the top
+    # singular values cluster, hours at 10^6. Past it the check is the frequency test's.
+    MAX_OPERATOR = 50_000
     uses_lifted = True         # the update needs the lifted matrix P (not only the model)
 
     def __init__(self, spec, plant, grid):
@@ -85,6 +90,20 @@ class ModelLaw(Law):
 
     def bind(self, exp) -> None:
         self._exp = exp
+
+    def operator_check(self) -> bool:
+        """Whether the lifted check may run on the iteration as an operator (``lifted_operators``):
+        up to :attr:`MAX_OPERATOR` samples x channels; past it the experiment is warned that
+        its condition is the frequency test alone (the run itself is O(N))."""
+        size = self.N * max(self.plant.ny, self.plant.nu)
+        if size <= self.MAX_OPERATOR:
+            return True
+        note = (f"the convergence condition is the frequency test only: the lifted check on "
+                f"the iteration as an operator (Lanczos, up to ~10^4 sweeps over the trial) is "
+                f"run up to {self.MAX_OPERATOR} samples x channels, here {size}")
+        if self._exp is not None and note not in self._exp.warnings:
+            self._exp.warnings.append(note)
+        return False
 
     @property
     def P(self) -> np.ndarray:
@@ -276,7 +295,7 @@ class NormOptimal(ModelLaw):
     def lifted_operators(self):
         """u+ = M u + K e with H = P'WP + (r + s) I: K = H^{-1} P'W, M = I - s H^{-1}, both
         by the Riccati sweep (H^{-1} symmetric, so M' = M and K' = W P H^{-1})."""
-        if not self.recursive or self.Q.active:
+        if not self.recursive or self.Q.active or not self.operator_check():
             return None
         from ..lifted import NormOptimal as Riccati
         from ..lifted import adjoint, apply
@@ -332,7 +351,7 @@ class Gradient(ModelLaw):
         return np.ones_like(G), self.spec.beta * np.conj(G)
 
     def lifted_operators(self):
-        if not self.linear or self.Q.active:
+        if not self.linear or self.Q.active or not self.operator_check():
             return None
         from ..lifted import apply
 

@@ -196,6 +196,69 @@ def read_trials(path: Path) -> Trajectories:
                   info | {"attrs": attrs})
 
 
+def agree_killed(run_dir: Path, columns: dict) -> tuple[dict, int | None, list[str]]:
+    """A killed run's metrics.csv and trials.h5 brought to one count, on load: the writer
+    stores an iteration's trajectories before its metrics row, so a kill between the two (or
+    inside a compiled block, whose rows follow all of its trajectories) leaves trials.h5 a
+    stored iteration ahead. trials.h5 is repaired in place (its write flags cleared, every
+    row dataset trimmed to the agreed count, ``iterations_completed`` set to it); with
+    ``storage: all`` the count is the smaller of the whole rows of metrics.csv and
+    ``iterations_completed``, otherwise the stored iterations that metrics.csv has a row for.
+
+    Returns (the metrics columns cut to the agreed count, the count of trials.h5's rows to
+    read where the file could not be changed (read-only; else None), what was done, for the
+    result's ``repairs``)."""
+    import h5py
+
+    from .repair import clear_write_flags, write_flags
+
+    path = Path(run_dir) / layout.TRIALS
+    if not path.is_file():
+        return columns, None, []
+    done: list[str] = []
+    rows = len(columns.get("iteration", []))
+    try:
+        if write_flags(path) and clear_write_flags(path):
+            done.append(f"{path}: left open for writing by a process that is gone; its "
+                        f"write flags cleared")
+    except OSError as exc:
+        done.append(f"{path}: left open for writing; not repaired ({exc.strerror or exc})")
+    try:
+        writable = True
+        try:
+            f = h5py.File(path, "a", libver="latest", locking=False)
+        except OSError:
+            writable, f = False, _open_read(path)
+        with f:
+            stored = min([ds.shape[0] for ds in layout.row_datasets(f)]
+                         + [int(f.attrs.get("iterations_completed", 10**12))])
+            index = f[layout.STORED][:stored] if layout.STORED in f else np.arange(stored)
+            everything = f.attrs.get("storage", "all") in ("all", b"all")
+            if everything:
+                keep = min(rows, stored)
+            else:                   # the stored iterations metrics.csv has a row for
+                last = int(columns["iteration"][-1]) if rows else -1
+                keep = int(np.searchsorted(index, last, side="right"))
+            trimmed = [ds for ds in layout.row_datasets(f) if ds.shape[0] > keep]
+            if writable and (trimmed or int(f.attrs.get("iterations_completed", -1)) != keep):
+                for ds in trimmed:
+                    ds.resize(keep, axis=0)
+                f.attrs["iterations_completed"] = keep
+    except (OSError, KeyError, ValueError) as exc:
+        raise EnvironmentFailure(f"{path}: damaged ({exc})") from None
+    if keep < stored:
+        what = "trimmed" if writable else "read (the file cannot be changed)"
+        done.append(f"{path}: {what} to the {keep} stored iteration(s) metrics.csv has rows "
+                    f"for (it held {stored}: killed between an iteration's trajectories and "
+                    f"its metrics row)")
+    if everything and rows > keep:
+        columns = {k: v[:keep] for k, v in columns.items()}
+        done.append(f"{path.parent / layout.METRICS}: read to its first {keep} row(s), the "
+                    f"iterations trials.h5 holds whole (it has {rows})")
+    REPAIRS.extend(d for d in done if d not in REPAIRS)      # the command line says so
+    return columns, None if writable else keep, done
+
+
 def _open_read(path: Path):
     """The file for reading, without HDF5's file lock (a read-only or network filesystem may
     refuse it); where this process already holds it open with the lock (xarray's file

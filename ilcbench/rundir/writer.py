@@ -240,8 +240,29 @@ class RunWriter(Observer):
         self.lock = None
         self.last_progress = 0.0
         self.count = 0
+        self.begun = None      # begin's outcome: True, or the exception it raised
+
+    def begin(self, exp):
+        """The run directory a run from its first moment: the lock, spec.yaml, meta.json
+        (status ``running``), summary.json, the header of metrics.csv and trials.h5 (no
+        iteration yet), written before the convergence condition is computed (which may take
+        long), so that a run interrupted or killed there is a run every reader reads. An
+        exception here is raised again by :meth:`start` (the loop's failure)."""
+        if self.begun is None:
+            try:
+                self._begin(exp)
+                self.begun = True
+            except Exception as exc:
+                self.begun = exc
+                raise
 
     def start(self, exp):
+        if self.begun is None:
+            self.begin(exp)
+        elif self.begun is not True:
+            raise self.begun
+
+    def _begin(self, exp):
         from ..simulation.metrics import judged_column, summarize
         from .reader import channel_info
 
