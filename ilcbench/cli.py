@@ -948,9 +948,15 @@ def session_record(directory: SessionDir,
     be used, or whose trial start is ambiguous (nothing changes).
 
     \b
-    Examples:
+    Example:
       ilcbench session record results/rig logs/run_07.csv --note "new belt"
+
+    \b
+    A log with a trigger line (high while the trial runs):
       ilcbench session record results/rig daq.csv --trigger trial_active
+
+    \b
+    A log whose trial started at a known time on its clock:
       ilcbench session record results/rig scope.csv --t0 12.5
     """
     from .machine import Session

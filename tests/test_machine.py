@@ -103,7 +103,8 @@ def _log(session, tmp_path, name="trial.csv", seed=0, **change):
     ({"back": lambda f: f.assign(time=f["time"].where(f.index != 30, 0.0))},
      "time is not strictly increasing at row 31"),
     ({"short": lambda f: f.iloc[: len(f) // 2]},
-     "does not cover the trial: the log spans [12.45, 13.499] s, the trial is [12.5, 14.5] s"),
+     "does not cover the trial: the log spans [12.449995, 13.498993] s, the trial is "
+     "[12.499984, 14.499984] s"),
     ({"units": lambda f: f.rename(columns={"y [mm]": "y [m]"})}, "is in m, the spec says mm"),
     ({"notime": lambda f: f.rename(columns={"time": "clock"})}, "no time column"),
 ])
@@ -319,11 +320,11 @@ def test_a_trial_run_with_the_last_input_again_is_refused_unless_forced(tmp_path
     before = {p.name: p.read_bytes() for p in session.path.iterdir() if p.is_file()}
     stale = machine.log(old, tmp_path / "t4.csv")
     r = cli("session", "record", session.path, stale)
-    assert r.returncode == 2 and "the logged input is trial 3's input" in r.stderr, r.stderr
-    assert "did not play inputs/input_004.csv" in r.stderr
+    assert r.returncode == 2 and "the logged input is the previous trial's input" in r.stderr, r.stderr
+    assert "did not play the input it was sent" in r.stderr
     assert {p.name: p.read_bytes() for p in session.path.iterdir() if p.is_file()} == before
     entry = session.record(stale, force=True)
-    assert entry["trial"] == 4 and any("trial 3's input" in n for n in entry["notes"])
+    assert entry["trial"] == 4 and any("the previous trial's input" in n for n in entry["notes"])
     _, new = session.next_input()
     played = session.record(machine.log(new, tmp_path / "t5.csv"))    # the right one: no word
     assert not any("input" in n for n in played["notes"])

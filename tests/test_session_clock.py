@@ -133,3 +133,23 @@ def test_the_rig_script_takes_the_stand_ins_options(tmp_path):
     assert entry["alignment"]["t0"] == pytest.approx(9.0, abs=1e-4)
     with pytest.raises(LogError, match="the same file"):
         session.record(log)
+
+
+@pytest.mark.parametrize("start", [0.1, 0.1003, 0.10071, 0.1011])
+def test_a_held_inputs_start_is_found_to_a_fraction_of_a_log_sample(start):
+    """A 730 Hz log of an input held on a 200 Hz grid, starting between two log samples:
+    the start is found to well within a log sample (1.37 ms), from where the input's steps
+    fall among the log's samples."""
+    from ilcbench.machine.ingest import best_offset, held_start
+
+    h, n = 0.005, 301
+    t = np.arange(n) * h
+    rng = np.random.default_rng(1)
+    sent = np.cumsum(rng.normal(size=(n, 1)), axis=0) * 0.01 + 0.3 * np.sin(2 * np.pi * t)[:, None]
+    step = 1 / 730
+    lt = 0.00037 + np.arange(int(2.4 * 730)) * step
+    k = np.floor((lt - start) / h + 1e-9).astype(int)
+    logged = np.where((k < 0)[:, None], 0.0, sent[np.clip(k, 0, n - 1)])
+    near, _ = best_offset(lt, logged, sent, h, step, True)
+    assert held_start(lt, logged, sent, near, h, step, np.zeros(1)) == \
+        pytest.approx(start, abs=0.1 * step)

@@ -245,8 +245,9 @@ def _read(path: Path, fmt: str) -> dict:
         return out
     import pandas as pd
 
-    frame = pd.read_csv(path, **_csv_layout(path)) if fmt == "csv" else pd.read_parquet(path)
-    return _units_row(frame)
+    layout = _csv_layout(path) if fmt == "csv" else {}
+    frame = pd.read_csv(path, **layout) if fmt == "csv" else pd.read_parquet(path)
+    return _units_row(frame, layout.get("decimal", "."))
 
 
 def _pandas_store(path: Path, key: str) -> dict:
@@ -292,10 +293,11 @@ def _csv_layout(path: Path) -> dict:
     return options
 
 
-def _units_row(frame) -> dict:
+def _units_row(frame, decimal: str = ".") -> dict:
     """The columns of a table, a row of units under its header (the first row's fields
     words or empty, every later row numbers) moved into the names: ``u`` over ``V`` is
-    ``u [V]``; an empty field is a column without a unit."""
+    ``u [V]``; an empty field is a column without a unit. ``decimal``: the numbers' decimal
+    mark (pandas leaves a column that held the units row as text, a decimal comma in it)."""
     import pandas as pd
 
     plain = {name: frame[name].to_numpy() for name in frame.columns}
@@ -305,9 +307,15 @@ def _units_row(frame) -> dict:
     if not any(words) or any(HEADER.match(n) for n in names) or \
             not all(w or pd.isna(v) for w, v in zip(words, first, strict=True)):
         return plain
+    def numbers(column):
+        values = frame[column].iloc[1:]
+        if decimal != "." and not pd.api.types.is_numeric_dtype(values):
+            values = values.str.replace(decimal, ".", regex=False)
+        return pd.to_numeric(values).to_numpy()
+
     try:
-        rest = [pd.to_numeric(frame[c].iloc[1:]).to_numpy() for c in frame.columns]
-    except (TypeError, ValueError):
+        rest = [numbers(c) for c in frame.columns]
+    except (TypeError, ValueError, AttributeError):
         return plain
     return {(f"{n} [{u.strip()}]" if w and u.strip() else n): v
             for n, u, w, v in zip(names, first, words, rest, strict=True)}
@@ -437,15 +445,23 @@ class Clock:
                    bool(declared["starts_with_trial"]), float(declared["lag"] or 0.0))
 
 
+MISMATCH = 0.05     # the logged input this far from the input sent (relative RMS): refused
+STALE_FLOOR = 1e-3  # ... or closer to the previous trial's by half, once this far from it
+
+
 def ingest(log: Log, t: np.ndarray, outputs: list[str], inputs: list[str],
            units: dict[str, str] | None = None, sent: np.ndarray | None = None,
            clock: Clock | None = None, predicted: np.ndarray | None = None,
-           max_delay: float | None = None, hold: bool = False) -> Aligned:
+           max_delay: float | None = None, hold: bool = False, rest=None,
+           previous: np.ndarray | None = None, force: bool = False) -> Aligned:
     """The logged trial on the grid ``t`` (from 0 to T) at the trial's start on the log's
     clock: ``sent`` is the input that was sent (N+1, nu), ``clock`` what the lab says of the
     log's clock, ``predicted`` the model's outputs for ``sent`` (for the delay diagnostic;
     ``max_delay``: the longest delay looked for, default a tenth of the trial); ``hold``:
-    the machine holds the input over each sample (else it interpolates linearly)."""
+    the machine holds the input over each sample (else it interpolates linearly);
+    ``rest``: the input before the trial (default 0). A logged input that does not match
+    the input sent at the trial's start (:data:`MISMATCH`; ``previous``: the input sent
+    before, named if it is what the log holds) is refused unless ``force``."""
     units, clock = units or {}, clock or Clock()
     _validate(log, outputs, units)
     lt = log.t
@@ -463,18 +479,18 @@ def ingest(log: Log, t: np.ndarray, outputs: list[str], inputs: list[str],
     if has_u:
         _validate(log, inputs, units)
     U = np.column_stack([log.columns[c] for c in inputs]) if has_u else None
+    rest = np.zeros(len(inputs)) if rest is None else np.broadcast_to(
+        np.asarray(rest, float), (len(inputs),))
     notes: list[str] = []
-    t0, how, used_input = _start(log, T, h, step, U, sent, clock, hold)
-    if U is not None and not used_input and _varies(sent) and lt[-1] - lt[0] >= T:
-        other, _ = best_offset(lt, U, sent, h, step, hold)
-        if abs(other - t0) > max(step, 0.5 * h):
-            notes.append(f"the logged input says the trial started at {other:.6g} s, "
-                         f"{(other - t0) * 1e3:+.4g} ms from t0: check the log's channels")
+    t0, how = _start(log, T, h, step, U, sent, clock, hold, rest)
+    if U is not None and sent is not None and float(np.max(np.abs(sent), initial=0.0)) > 0:
+        _check_input(log, U, sent, t0, T, h, step, hold, previous, force, notes)
     delay = _delay(lt, Y, predicted, t0 + clock.lag, T, h, step, max_delay, notes)
     if delay is not None:
         lookahead = int(np.ceil(delay / h - 1e-9))
         how += (f"; the outputs lag the model's prediction by {delay * 1e3:.4g} ms (the "
-                f"machine's delay: kept in the error, not removed"
+                f"machine's delay and how its dynamics differ from the model's: kept in the "
+                f"error, not removed"
                 + (f"; a lookahead of {lookahead} sample{'s' * (lookahead > 1)} covers it)"
                    if lookahead else ")"))
     if clock.lag:
@@ -482,8 +498,8 @@ def ingest(log: Log, t: np.ndarray, outputs: list[str], inputs: list[str],
     read_at = t0 + clock.lag
     if t0 < lt[0] - 0.5 * step or read_at + T > lt[-1] + 0.5 * step:
         raise LogError(f"{log.path}: does not cover the trial: the log spans "
-                       f"[{lt[0]:.6g}, {lt[-1]:.6g}] s, the trial is [{t0:.6g}, "
-                       f"{read_at + T:.6g}] s on its clock ({how})")
+                       f"[{stamp(lt[0])}, {stamp(lt[-1])}] s, the trial is [{stamp(t0)}, "
+                       f"{stamp(read_at + T)}] s on its clock ({how})")
     y, method = resample(lt, Y, np.clip(read_at + t, lt[0], lt[-1]), step, h)
     u = resample(lt, U, np.clip(t0 + t, lt[0], lt[-1]), step, h)[0] \
         if U is not None else None
@@ -491,7 +507,55 @@ def ingest(log: Log, t: np.ndarray, outputs: list[str], inputs: list[str],
                    0.0 if delay is None else delay, clock.lag)
 
 
-def _evidence(log: Log, T: float, h: float, step: float, U, sent, clock: Clock) -> str:
+def stamp(t: float) -> str:
+    """A time on a log's clock, to the microsecond (a clock may count from 1970)."""
+    return f"{t:.6f}".rstrip("0").rstrip(".")
+
+
+def input_residual(lt, U, template, t0: float, h: float, step: float, hold: bool) -> float:
+    """The logged input against ``template`` (the input sent, on the grid) from t0 on the
+    log's own samples: the relative RMS of their difference over the trial."""
+    n = int(np.floor((len(template) - 1) * h / step + 1e-9)) + 1
+    fine = np.arange(n) * step
+    if hold:
+        S = template[np.minimum(np.floor(fine / h + 1e-9).astype(int), len(template) - 1)]
+    else:
+        S = np.column_stack([np.interp(fine, np.arange(len(template)) * h, template[:, j])
+                             for j in range(template.shape[1])])
+    L = np.column_stack([np.interp(t0 + fine, lt, U[:, j]) for j in range(U.shape[1])])
+    energy = float(np.sum(S ** 2)) or 1.0
+    return float(np.sqrt(np.sum((L - S) ** 2) / energy))
+
+
+def _check_input(log: Log, U, sent, t0, T, h, step, hold, previous, force, notes) -> None:
+    """Refuse (LogError) a logged input that is not the input sent, from t0: the rig did
+    not play it (the previous trial's input again, named where ``previous`` fits), or the
+    log holds another signal (an actuator's delayed one). Noted instead with ``force``."""
+    lt = log.t
+    if lt[-1] - lt[0] < T - 0.5 * step:
+        return                                    # the coverage check says what is wrong
+    residual = input_residual(lt, U, sent, t0, h, step, hold)
+    before = None
+    if previous is not None and lt[-1] - lt[0] >= T and residual > STALE_FLOOR:
+        before = best_offset(lt, U, previous, h, step, hold)[1]
+    if before is not None and before <= 0.5 * residual:
+        why = (f"the logged input is the previous trial's input (relative residual "
+               f"{before:.3g}) rather than the one sent ({residual:.3g})")
+    elif residual > MISMATCH:
+        why = (f"the logged input is not the input sent (relative residual {residual:.3g} "
+               f"from t0 = {stamp(t0)} s, more than {MISMATCH:g})")
+    else:
+        return
+    if not force:
+        raise LogError(f"{log.path}: {why}: the rig did not play the input it was sent, or "
+                       f"its log holds another signal (log the input as commanded, not an "
+                       f"actuator's delayed signal); play the input sent and record that log "
+                       f"(or --force)")
+    notes.append(f"{why}: recorded with --force")
+
+
+def _evidence(log: Log, T: float, h: float, step: float, U, sent, clock: Clock,
+              rest) -> str:
     """The alignment ``auto`` takes: the first evidence of the trial's start the clock's
     settings name or the log carries; ``span`` for a log that spans exactly the trial;
     LogError for a start that nothing decides."""
@@ -502,14 +566,17 @@ def _evidence(log: Log, T: float, h: float, step: float, U, sent, clock: Clock) 
         return "start"
     if U is not None and _varies(sent):
         return "input"
+    if U is not None and sent is not None and np.any(np.abs(sent[0] - rest) > 1e-12):
+        return "edge"                      # a constant input: its step from rest starts it
     if clock.starts_with_trial:
         return "first"
     if abs(span - T) <= step + 0.5 * h:
         return "span"
+    why = "the input sent is its rest value throughout" if U is not None else "it logs no input"
     raise LogError(
         f"{log.path}: the trial's start is ambiguous: the log spans {span:.6g} s, "
         f"the trial {T:.6g} s, and nothing on its clock says where the trial starts "
-        f"({'its input does not vary' if U is not None else 'it logs no input'}). "
+        f"({why}). "
         f"Give one: log the input sent beside the outputs, a trigger column "
         f"(--trigger COLUMN, or plant.log.trigger), the start time (--t0 SECONDS, "
         f"or plant.log.start: COLUMN), or say that the log starts with the trial "
@@ -517,20 +584,30 @@ def _evidence(log: Log, T: float, h: float, step: float, U, sent, clock: Clock) 
 
 
 def _start(log: Log, T: float, h: float, step: float, U, sent, clock: Clock,
-           hold: bool) -> tuple[float, str, bool]:
-    """(t0, how it was found, whether from the logged input): the trial's start on the
-    log's clock, from the evidence ``clock`` names or the log carries (the module's text)."""
+           hold: bool, rest) -> tuple[float, str]:
+    """(t0, how it was found): the trial's start on the log's clock, from the evidence
+    ``clock`` names or the log carries (the module's text)."""
     lt, span = log.t, float(log.t[-1] - log.t[0])
-    mode = clock.align if clock.align != "auto" else _evidence(log, T, h, step, U, sent, clock)
+    mode = clock.align if clock.align != "auto" else \
+        _evidence(log, T, h, step, U, sent, clock, rest)
     if mode == "span":
         return float(lt[0]), (f"the log spans the trial ({span:.6g} s): t0 is its first "
-                              f"time stamp"), False
+                              f"time stamp")
     if mode == "trigger":
-        t0, how = _trigger_time(log, clock.trigger)
-        return t0, how, False
+        return _trigger_time(log, clock.trigger)
+    if mode == "edge":
+        j = int(np.argmax(np.abs(sent[0] - rest)))
+        level = 0.5 * (rest[j] + sent[0, j])
+        past = U[:, j] > level if sent[0, j] > rest[j] else U[:, j] < level
+        if not past.any():
+            raise LogError(f"{log.path}: the logged input never leaves its rest "
+                           f"{rest[j]:g} for the {sent[0, j]:g} sent")
+        t0 = float(lt[int(np.argmax(past))])
+        return t0, (f"input: the logged input's step from rest {rest[j]:g} to "
+                    f"{sent[0, j]:g}, at {stamp(t0)} s")
     if mode == "start":
         if clock.start is not None:
-            return float(clock.start), f"start: given, {clock.start:.6g} s", False
+            return float(clock.start), f"start: given, {stamp(clock.start)} s"
         column = clock.start_column
         if column not in log.columns:
             raise LogError(f"{log.path}: no start column '{column}'"
@@ -539,9 +616,9 @@ def _start(log: Log, T: float, h: float, step: float, U, sent, clock: Clock,
         values = log.columns[column][np.isfinite(log.columns[column])]
         if not len(values):
             raise LogError(f"{log.path}: the start column '{column}' holds no number")
-        return float(values[0]), f"start: column '{column}', {values[0]:.6g} s", False
+        return float(values[0]), f"start: column '{column}', {stamp(values[0])} s"
     if mode == "first":
-        return float(lt[0]), "first: t0 is the log's first time stamp", False
+        return float(lt[0]), "first: t0 is the log's first time stamp"
     if U is None:
         raise LogError(f"{log.path}: --align input needs the input logged beside the "
                        f"outputs (columns: {', '.join(log.columns)})")
@@ -552,11 +629,31 @@ def _start(log: Log, T: float, h: float, step: float, U, sent, clock: Clock,
     if span < T - 0.5 * step:
         raise LogError(f"{log.path}: too short: it spans {span:.6g} s, the trial {T:.6g} s")
     t0, residual = best_offset(lt, U, sent, h, step, hold)
-    how = (f"input: the logged input against the sent input, offset {t0:.6g} s (relative "
-           f"residual {residual:.3g})")
-    if residual > 0.2:
-        how += "; the residual is large: check the log"
-    return t0, how, True
+    if hold:
+        t0 = held_start(lt, U, sent, t0, h, step, rest)
+    return t0, (f"input: the logged input against the sent input, offset {stamp(t0)} s "
+                f"(relative residual {residual:.3g})")
+
+
+def held_start(lt, U, sent, near: float, h: float, step: float, rest) -> float:
+    """The start of a held input to a fraction of a log sample, near ``near``: each log
+    sample shows the value held at its time, u[floor((tau - t0) / h)] (the rest value
+    before t0), so the misfit over the log's own samples changes wherever a sample of the
+    log and a step of the input swap order; where the two clocks' rates do not divide each
+    other those swaps fall at many fractions of a sample. The latest start of the least
+    misfit (the first sample that shows a step, as a trigger's)."""
+    T = (len(sent) - 1) * h
+    keep = (lt >= near - 2 * step - h) & (lt <= near + 2 * step + T)
+    tau, logged = lt[keep], U[keep]
+    best, found = np.inf, near
+    for t0 in near + np.linspace(-1.5, 1.5, 61) * step:
+        k = np.floor((tau - t0) / h + 1e-9).astype(int)
+        held = np.where((k < 0)[:, None], rest, sent[np.clip(k, 0, len(sent) - 1)])
+        inside = (tau >= t0 - h) & (tau <= t0 + T)
+        misfit = float(np.sum((logged[inside] - held[inside]) ** 2))
+        if misfit <= best * (1 + 1e-9) + 1e-300:
+            best, found = min(best, misfit), t0
+    return float(found)
 
 
 def _delay(lt, Y, predicted, t0: float, T: float, h: float, step: float,
@@ -592,7 +689,7 @@ def _trigger_time(log: Log, trigger: str | None) -> tuple[float, str]:
     level = 0.5 * (line.min() + line.max())
     above = line > level if line[0] <= level else line < level
     t0 = float(lt[int(np.argmax(above))])
-    return t0, f"trigger: '{trigger}' past {level:.4g} from {t0:.6g} s"
+    return t0, f"trigger: '{trigger}' past {level:.4g} from {stamp(t0)} s"
 
 
 def resample(lt, values, targets, step: float, h: float):

@@ -49,20 +49,40 @@ def clock(exp, align: str | None = None, trigger: str | None = None,
     return Clock.of(settings, align, trigger, t0)
 
 
-def measure(exp, log: Log, k: int, sent: np.ndarray, log_clock: Clock) -> Measurement:
+def rest(exp) -> np.ndarray:
+    """The input before a trial (``safety.rest``, default 0), per input channel."""
+    from .gates import per_channel
+
+    safety = exp.spec.safety
+    names = list(exp.plant.input_names)
+    if safety is None or getattr(safety, "rest", None) is None:
+        return np.zeros(len(names))
+    return per_channel(safety.rest, names, "rest")
+
+
+def measure(exp, log: Log, k: int, sent: np.ndarray, log_clock: Clock,
+            previous: np.ndarray | None = None, force: bool = False) -> Measurement:
     """Trial k's log onto the grid (the trial's start from the log's own clock), and what
-    the law and the metrics see of it."""
+    the law and the metrics see of it; ``previous``: the input sent in the trial before
+    (named if the log holds it instead of ``sent``); ``force``: record a logged input
+    that is not ``sent``, noted. The outputs' plausibility is judged on the raw log's
+    samples over the trial, before any filter."""
     from .gates import check_measured
 
     plant = exp.plant
     predicted = simulate_model(exp, sent) if has_model(exp) else None
     got = ingest(log, exp.t, list(plant.output_names), list(plant.input_names), plant.units,
                  sent=sent, clock=log_clock, predicted=predicted,
-                 hold=exp.law.interpolation == "hold")
+                 hold=exp.law.interpolation == "hold", rest=rest(exp), previous=previous,
+                 force=force)
     m = measured(exp, got.y)
     row = exp.record(k, LoggedTrial(sent, exp), m, got.y).row
-    implausible = check_measured(exp.spec.safety, got.y, list(plant.output_names),
-                                 exp.engine.h)
+    start = got.t0 + got.lag
+    window = (log.t >= start - 1e-12) & (log.t <= start + float(exp.t[-1]) + 1e-12)
+    raw = np.column_stack([log.columns[c][window] for c in plant.output_names])
+    implausible = check_measured(exp.spec.safety, raw, list(plant.output_names))
+    if implausible:
+        implausible += " (the raw log's sample, as logged)"
     return Measurement(got, got.y, row, implausible, predicted)
 
 

@@ -213,11 +213,9 @@ class Session:
                     notes.append(f"{same} as trial {t['trial']}: recorded with --force")
             k = pending["trial"]
             sent = self._read_input(pending)
-            got = measure(exp, log, k, sent, clock(exp, align, trigger, t0))
-            stale = self._stale_input(ledger, got.aligned.u, sent)
-            if stale and not force:
-                raise LogError(f"{log.path}: {stale}: the rig did not play "
-                               f"{pending['input']}; play it and record that log (or --force)")
+            records = ledger.records
+            previous = self._read_input(records[-1]) if records else None
+            got = measure(exp, log, k, sent, clock(exp, align, trigger, t0), previous, force)
             copy = self.path / layout.LOGS / f"trial_{k:03d}-{log.sha256[:12]}" \
                 f"{log.path.suffix.lower()}"
             copy_atomic(log.path, copy)
@@ -228,7 +226,7 @@ class Session:
                 log=str(copy.relative_to(self.path)), log_sha256=log.sha256, content=content,
                 source=str(log.path), input=pending["input"], input_sha256=pending["sha256"],
                 basis=pending["basis"], alignment=got.aligned.describe(),
-                notes=got.aligned.notes + notes + [stale] * bool(stale), metrics=got.row,
+                notes=got.aligned.notes + notes, metrics=got.row,
                 gates=[])
             refused = None
             if got.implausible:
@@ -408,22 +406,6 @@ class Session:
         write_input(path, self.experiment.t, u, list(self.experiment.plant.input_names))
         return {"trial": k, "input": str(path.relative_to(self.path)),
                 "sha256": sha256(path)}
-
-    def _stale_input(self, ledger: Ledger, logged: np.ndarray | None, sent: np.ndarray) -> str:
-        """Why the logged input says the rig played the last trial's input again instead
-        of the one sent (clearly closer to it: half the distance or less), or ''. ILC
-        learns from the input it sent: a trial run with another teaches the wrong step."""
-        records = ledger.records
-        if logged is None or not records:
-            return ""
-        last = records[-1]
-        before = self._read_input(last)
-        scale = float(np.linalg.norm(sent)) or 1.0
-        to_sent, to_before = (float(np.linalg.norm(logged - u)) / scale for u in (sent, before))
-        if to_before >= 0.5 * to_sent:
-            return ""
-        return (f"the logged input is trial {last['trial']}'s input (relative distance "
-                f"{to_before:.3g}) rather than the one sent for this trial ({to_sent:.3g})")
 
     def _read_input(self, entry: dict) -> np.ndarray:
         """The input a ledger entry names (an input file the session wrote, inside the
