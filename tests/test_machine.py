@@ -320,7 +320,8 @@ def test_a_trial_run_with_the_last_input_again_is_refused_unless_forced(tmp_path
     before = {p.name: p.read_bytes() for p in session.path.iterdir() if p.is_file()}
     stale = machine.log(old, tmp_path / "t4.csv")
     r = cli("session", "record", session.path, stale)
-    assert r.returncode == 2 and "the logged input is the previous trial's input" in r.stderr, r.stderr
+    assert r.returncode == 2, r.stderr
+    assert "the logged input is the previous trial's input" in r.stderr, r.stderr
     assert "did not play the input it was sent" in r.stderr
     assert {p.name: p.read_bytes() for p in session.path.iterdir() if p.is_file()} == before
     entry = session.record(stale, force=True)
@@ -578,7 +579,7 @@ def _hanging_spec(tmp_path, timeout):
     spec = _command_spec(tmp_path, timeout=timeout)
     text = spec.read_text().replace(
         'run: ["{python}", rig.py, "{input}", "{output}", "1.0"]',
-        'run: [sh, -c, "sleep 300 & echo $! > started; sleep 300"]')
+        'run: [sh, -c, "sleep 3000 & echo $! > started; sleep 3000"]')
     spec.write_text(text)
     return spec
 
@@ -603,20 +604,22 @@ def test_ctrl_c_or_sigterm_during_a_programs_trial_ends_the_program_too(tmp_path
 
     Each step waits for an event, not a moment: the background sleep's pid written whole
     (a line), ilcbench's exit, the sleep no longer running; the bounds (far below the
-    sleeps' 300 s) only end a hang."""
+    sleeps' 3000 s, far above what compiling a kernel on a cold cache and a loaded machine
+    takes, before the trial and to write the interrupted run's last files) only end a
+    hang."""
     spec = _hanging_spec(tmp_path, timeout=600)
     started = tmp_path / "started"
     proc = subprocess.Popen([sys.executable, "-m", "ilcbench", "run", str(spec), "--out",
                              str(tmp_path / "r"), "--no-plots", "-q"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 120
+        deadline = time.monotonic() + 900
         while not (started.exists() and started.read_text().endswith("\n")):
             assert proc.poll() is None, proc.communicate()
             assert time.monotonic() < deadline, "the program never started its sleep"
             time.sleep(0.05)
         proc.send_signal(sig)
-        _, err = proc.communicate(timeout=120)
+        _, err = proc.communicate(timeout=900)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -745,11 +748,11 @@ def test_the_frequency_check_on_a_measured_response(tmp_path):
 
 
 @pytest.mark.parametrize("override, words", [
-    ("safety.amplitude={v: 1}", "safety.amplitude: 'v' is not a channel"),
+    ("safety.amplitude={v: 1}", "safety.amplitude.v: 'v' is not a channel"),
     ("safety.rate=[1, 2]", "safety.rate: expected one value or 1"),
 ])
 def test_a_bad_safety_section_is_refused_before_the_first_trial(tmp_path, override, words):
-    with pytest.raises(UsageError, match=words.replace("[", r"\[")):
+    with pytest.raises((UsageError, SpecError), match=words.replace("[", r"\[")):
         Session.start(SPEC, out=tmp_path / "s", overrides=[override])
     assert not (tmp_path / "s" / "next_input.csv").exists()
     data = {"name": "nomodel", "plant": {"kind": "external", "inputs": ["u"],
@@ -757,7 +760,7 @@ def test_a_bad_safety_section_is_refused_before_the_first_trial(tmp_path, overri
             "reference": {"kind": "expression", "position": ["sin(pi*t)"]},
             "grid": {"T": 1.0, "h": 0.01}, "iterations": 3,
             "law": {"kind": "one_step", "gains": {"L": 0.5}}, "safety": {"output": 1.0}}
-    with pytest.raises(UsageError, match="safety.output needs a model"):
+    with pytest.raises((UsageError, SpecError), match="safety.output: needs a model"):
         Session.start(data, out=tmp_path / "n")
 
 

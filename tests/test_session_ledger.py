@@ -302,3 +302,23 @@ def test_a_disk_that_fills_during_record_is_one_line_and_the_session_as_before(t
         assert Session(session.path).record(log)["trial"] == 0
     finally:
         subprocess.run(["umount", str(disk)], capture_output=True)
+
+
+def test_every_input_written_is_kept_and_validate_checks_a_sessions_safety(tmp_path):
+    """A pending input learned again after a reject gets a file of its own (the one it
+    replaces stays); `validate` names a bad safety field of a session's spec, as `session
+    start` would refuse it."""
+    from typer.testing import CliRunner
+
+    from ilcbench.cli import app
+
+    session = Session.start(SPEC, out=tmp_path / "s")
+    play(session, tmp_path / "0.csv")
+    first = (session.path / "inputs" / "input_001.csv").read_bytes()
+    session.reject(0, "again")
+    pending = session.ledger()["pending"]["input"]
+    assert pending == "inputs/input_001-2.csv"
+    assert (session.path / "inputs" / "input_001.csv").read_bytes() == first
+    r = CliRunner().invoke(app, ["validate", str(SPEC), "safety.amplitude={w: 1}"])
+    assert r.exit_code == 2 and "safety.amplitude.w: 'w' is not a channel" in r.output, \
+        r.output

@@ -126,11 +126,20 @@ def check(safety, inputs: list[str], outputs: list[str], has_model: bool) -> Non
         raise UsageError(f"safety.{loc[0]}: {message}")
 
 
+# what to do about a refusal that the same input would meet again at every trial
+HINTS = {name: f" (the same input meets it again: lower the law's gain or its learning "
+               f"filter's cutoff, raise safety.{name}, or let the gate clip: safety.clip)"
+         for name in ("change", "rate", "amplitude")}
+HINTS["output"] = (" (the same input meets it again: lower the law's gain or its learning "
+                   "filter's cutoff, or raise safety.output)")
+
+
 def at_build(safety, machine) -> list[str]:
     """The spec's check of its safety section (:func:`~ilcbench.simulation.experiment.build`):
     for a command or FMU plant, :class:`~ilcbench.errors.Invalid` with every problem
     (located in the section); for a simulated plant the warning that ``run`` does not gate
-    it; nothing for a session's machine (``kind: external``: checked at session start)."""
+    it. A session's machine (``kind: external``) is checked the same way, so that
+    ``validate`` says what ``session start`` would refuse."""
     from ..errors import Invalid
 
     if safety is None:
@@ -139,11 +148,10 @@ def at_build(safety, machine) -> list[str]:
         return ["safety: a simulated plant's trials are not gated (the gates guard what "
                 "reaches a machine: `ilcbench session`, plant kinds command and fmu); "
                 "`run`, `sweep` and `tune` ignore the section here"]
-    if getattr(machine, "runs_program", False):
-        found = problems(safety, list(machine.input_names), list(machine.output_names),
-                         machine.model is not None)
-        if found:
-            raise Invalid(*found)
+    found = problems(safety, list(machine.input_names), list(machine.output_names),
+                     machine.model is not None)
+    if found:
+        raise Invalid(*found)
     return []
 
 
@@ -229,7 +237,7 @@ def apply(safety, u_next: np.ndarray, u_last: np.ndarray | None, h: float,
             return
         decisions.append({"gate": name, "action": "refused", "channel": channel,
                           "text": text})
-        raise GateRefused(text + "; the next input is refused", decisions)
+        raise GateRefused(text + "; the next input is refused" + HINTS[name], decisions)
 
     change = per_channel(safety.change, inputs, "change")
     rate = per_channel(safety.rate, inputs, "rate")
@@ -267,7 +275,8 @@ def apply(safety, u_next: np.ndarray, u_last: np.ndarray | None, h: float,
                     f"{np.max(np.abs(y[:, worst])):.4g}, above the limit {lim[worst]:g}")
             decisions.append({"gate": "output", "action": "refused",
                               "channel": outputs[worst], "text": text})
-            raise GateRefused(text + "; the next input is refused", decisions)
+            raise GateRefused(text + "; the next input is refused" + HINTS["output"],
+                              decisions)
     return Gated(u, decisions)
 
 

@@ -402,7 +402,14 @@ class Session:
 
     # --- files ------------------------------------------------------------------------------
     def _write_input(self, k: int, u: np.ndarray) -> dict:
-        path = self.path / layout.INPUTS / f"input_{k:03d}.csv"
+        """A new input file for trial k: ``input_KKK.csv``, or ``input_KKK-2.csv`` ... where
+        one was written for trial k before (learned again after a reject): none is
+        overwritten, every input written is kept."""
+        folder = self.path / layout.INPUTS
+        path, n = folder / f"input_{k:03d}.csv", 1
+        while path.exists():
+            n += 1
+            path = folder / f"input_{k:03d}-{n}.csv"
         write_input(path, self.experiment.t, u, list(self.experiment.plant.input_names))
         return {"trial": k, "input": str(path.relative_to(self.path)),
                 "sha256": sha256(path)}
