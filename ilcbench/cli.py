@@ -722,6 +722,7 @@ def list_(section: Annotated[str | None, typer.Argument(
 def _list_fields(section: str, kind: str | None, as_json: bool) -> None:
     from .errors import UsageError
     from .spec.load import SECTIONS
+    from .spec.schema import fields
 
     if section not in SECTIONS:
         _fail(UsageError(f"'{section}' is not a section with kinds; give one of "
@@ -739,7 +740,7 @@ def _list_fields(section: str, kind: str | None, as_json: bool) -> None:
                                                           if near else "")
                          + f"; allowed: {', '.join(registry)}"))
     cls = registry.get(kind)
-    rows = _field_rows(cls.Spec)
+    rows = fields(cls.Spec)
     example = cls.example if cls.example is not None else getattr(cls, "listed_example", None)
     if as_json:
         typer.echo(json.dumps(rows, indent=2, default=str))
@@ -762,39 +763,6 @@ def _list_fields(section: str, kind: str | None, as_json: bool) -> None:
         text = yaml.safe_dump(shown, sort_keys=False, default_flow_style=None, width=88)
         for line in text.splitlines():
             typer.echo(f"  {line}")
-
-
-def _field_rows(model, prefix: str = "") -> list[dict]:
-    """The rows of ``spec.schema.fields`` (name, type, default, description; nested
-    sections dotted), tolerant of a field typed as any mapping: the machines' ``model:
-    dict[str, Any]``, whose JSON Schema says ``additionalProperties: true``, which
-    ``fields`` cannot read (``ilcbench list plant external`` ended in a TypeError)."""
-    from pydantic import BaseModel
-
-    from .spec.schema import _model_of, _type_text
-
-    def tolerant(node):
-        if isinstance(node, dict):
-            return {k: {} if v is True and k in ("additionalProperties", "items")
-                    else tolerant(v) for k, v in node.items()}
-        if isinstance(node, list):
-            return [tolerant(v) for v in node]
-        return node
-
-    props = tolerant(model.model_json_schema())["properties"]
-    rows = []
-    for name, info in model.model_fields.items():
-        if name == "kind":
-            continue
-        dotted = f"{prefix}{name}"
-        default = "(required)" if info.is_required() else (
-            "(computed)" if info.default_factory is not None else info.default)
-        rows.append({"field": dotted, "type": _type_text(props.get(name, {})),
-                     "default": default, "description": info.description or ""})
-        nested = _model_of(info.annotation)
-        if nested is not None and issubclass(nested, BaseModel):
-            rows += _field_rows(nested, dotted + ".")
-    return rows
 
 
 @app.command()

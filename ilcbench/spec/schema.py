@@ -70,7 +70,10 @@ def fields(model, prefix: str = "") -> list[dict]:
 
 
 def _type_text(prop: dict) -> str:
-    """A JSON Schema property as a short type: number | list[number] | 'a'|'b' | Name."""
+    """A JSON Schema property as a short type: number | list[number] | 'a'|'b' | Name
+    (``true``, JSON Schema's "anything", as ``any``: a mapping of any values)."""
+    if not isinstance(prop, dict):
+        return "any"
     if "enum" in prop:
         return "|".join(str(v) for v in prop["enum"])
     if "const" in prop:
