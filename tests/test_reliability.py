@@ -265,7 +265,8 @@ def test_a_deep_dict_and_a_string_as_overrides():
 @pytest.mark.parametrize("args, words", [
     (["plant={kind: transfer_function, num: [[[1], [1]], [[1]]], den: [[[1, 1], [1, 1]], "
       "[[1, 1]]], h: 0.05}"], "the same number of entries"),
-    (["plant={kind: state_space, A: [], B: [], C: [], h: 0.05}"], "plant.A: must be a non-empty square matrix"),
+    (["plant={kind: state_space, A: [], B: [], C: [], h: 0.05}"],
+     "plant.A: must be a non-empty square matrix"),
 ])
 def test_shapes_a_user_can_type_are_exit_2(args, words):
     r = cli("validate", config("linear_discrete"), *args)
