@@ -321,11 +321,11 @@ def test_a_trial_run_with_the_last_input_again_is_refused_unless_forced(tmp_path
     stale = machine.log(old, tmp_path / "t4.csv")
     r = cli("session", "record", session.path, stale)
     assert r.returncode == 2, r.stderr
-    assert "the logged input is the previous trial's input" in r.stderr, r.stderr
+    assert "the logged input is trial 3's input" in r.stderr, r.stderr
     assert "did not play the input it was sent" in r.stderr
     assert {p.name: p.read_bytes() for p in session.path.iterdir() if p.is_file()} == before
     entry = session.record(stale, force=True)
-    assert entry["trial"] == 4 and any("the previous trial's input" in n for n in entry["notes"])
+    assert entry["trial"] == 4 and any("trial 3's input" in n for n in entry["notes"])
     _, new = session.next_input()
     played = session.record(machine.log(new, tmp_path / "t5.csv"))    # the right one: no word
     assert not any("input" in n for n in played["notes"])

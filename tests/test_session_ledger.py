@@ -322,3 +322,14 @@ def test_every_input_written_is_kept_and_validate_checks_a_sessions_safety(tmp_p
     r = CliRunner().invoke(app, ["validate", str(SPEC), "safety.amplitude={w: 1}"])
     assert r.exit_code == 2 and "safety.amplitude.w: 'w' is not a channel" in r.output, \
         r.output
+
+
+def test_a_log_of_an_input_two_trials_old_is_named(tmp_path):
+    """The rig played trial 1's input at trial 3: refused, naming trial 1."""
+    session = Session.start(SPEC, out=tmp_path / "s")
+    machine = Machine(session.experiment, 3)
+    for k in range(3):
+        play(session, tmp_path / f"{k}.csv", seed=k)
+    old = pd.read_csv(session.path / "inputs" / "input_001.csv")[["u"]].to_numpy()
+    with pytest.raises(LogError, match="the logged input is trial 1's input"):
+        session.record(machine.log(old, tmp_path / "stale.csv"))

@@ -453,15 +453,15 @@ def ingest(log: Log, t: np.ndarray, outputs: list[str], inputs: list[str],
            units: dict[str, str] | None = None, sent: np.ndarray | None = None,
            clock: Clock | None = None, predicted: np.ndarray | None = None,
            max_delay: float | None = None, hold: bool = False, rest=None,
-           previous: np.ndarray | None = None, force: bool = False) -> Aligned:
+           previous: list | None = None, force: bool = False) -> Aligned:
     """The logged trial on the grid ``t`` (from 0 to T) at the trial's start on the log's
     clock: ``sent`` is the input that was sent (N+1, nu), ``clock`` what the lab says of the
     log's clock, ``predicted`` the model's outputs for ``sent`` (for the delay diagnostic;
     ``max_delay``: the longest delay looked for, default a tenth of the trial); ``hold``:
     the machine holds the input over each sample (else it interpolates linearly);
     ``rest``: the input before the trial (default 0). A logged input that does not match
-    the input sent at the trial's start (:data:`MISMATCH`; ``previous``: the input sent
-    before, named if it is what the log holds) is refused unless ``force``."""
+    the input sent at the trial's start (:data:`MISMATCH`; ``previous``: (name, input) of
+    inputs sent before, the one the log holds named) is refused unless ``force``."""
     units, clock = units or {}, clock or Clock()
     _validate(log, outputs, units)
     lt = log.t
@@ -529,18 +529,20 @@ def input_residual(lt, U, template, t0: float, h: float, step: float, hold: bool
 
 def _check_input(log: Log, U, sent, t0, T, h, step, hold, previous, force, notes) -> None:
     """Refuse (LogError) a logged input that is not the input sent, from t0: the rig did
-    not play it (the previous trial's input again, named where ``previous`` fits), or the
-    log holds another signal (an actuator's delayed one). Noted instead with ``force``."""
+    not play it (an earlier trial's input again, named where one of ``previous`` fits it
+    twice as well), or the log holds another signal (an actuator's delayed one). Noted
+    instead with ``force``."""
     lt = log.t
     if lt[-1] - lt[0] < T - 0.5 * step:
         return                                    # the coverage check says what is wrong
     residual = input_residual(lt, U, sent, t0, h, step, hold)
-    before = None
-    if previous is not None and lt[-1] - lt[0] >= T and residual > STALE_FLOOR:
-        before = best_offset(lt, U, previous, h, step, hold)[1]
-    if before is not None and before <= 0.5 * residual:
-        why = (f"the logged input is the previous trial's input (relative residual "
-               f"{before:.3g}) rather than the one sent ({residual:.3g})")
+    fits = []                              # (residual, name) of the inputs sent before
+    if previous and lt[-1] - lt[0] >= T and residual > STALE_FLOOR:
+        fits = sorted((best_offset(lt, U, u, h, step, hold)[1], name)
+                      for name, u in previous)
+    if fits and fits[0][0] <= 0.5 * residual:
+        why = (f"the logged input is {fits[0][1]}'s input (relative residual "
+               f"{fits[0][0]:.3g}) rather than the one sent ({residual:.3g})")
     elif residual > MISMATCH:
         why = (f"the logged input is not the input sent (relative residual {residual:.3g} "
                f"from t0 = {stamp(t0)} s, more than {MISMATCH:g})")

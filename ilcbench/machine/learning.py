@@ -61,11 +61,11 @@ def rest(exp) -> np.ndarray:
 
 
 def measure(exp, log: Log, k: int, sent: np.ndarray, log_clock: Clock,
-            previous: np.ndarray | None = None, force: bool = False) -> Measurement:
+            previous: list | None = None, force: bool = False) -> Measurement:
     """Trial k's log onto the grid (the trial's start from the log's own clock), and what
-    the law and the metrics see of it; ``previous``: the input sent in the trial before
-    (named if the log holds it instead of ``sent``); ``force``: record a logged input
-    that is not ``sent``, noted. The outputs' plausibility is judged on the raw log's
+    the law and the metrics see of it; ``previous``: (name, input) of the inputs sent in
+    the trials before (named if the log holds one instead of ``sent``); ``force``: record
+    a logged input that is not ``sent``, noted. The outputs' plausibility is judged on the raw log's
     samples over the trial, before any filter."""
     from .gates import check_measured
 
@@ -82,7 +82,7 @@ def measure(exp, log: Log, k: int, sent: np.ndarray, log_clock: Clock,
     raw = np.column_stack([log.columns[c][window] for c in plant.output_names])
     implausible = check_measured(exp.spec.safety, raw, list(plant.output_names))
     if implausible:
-        implausible += " (the raw log's sample, as logged)"
+        implausible += " (judged on the raw log's samples over the trial, counted from its start)"
     return Measurement(got, got.y, row, implausible, predicted)
 
 

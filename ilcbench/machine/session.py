@@ -55,6 +55,7 @@ NOTEBOOK_COLUMNS = ("trial", "accepted", "recorded_at", "note", "max_error", "rm
 # the files ilcbench writes into logs/ and inputs/ (anything else there is the operator's)
 OWN_LOG = re.compile(r"^trial_\d{3,}-[0-9a-f]{12}\.[a-z0-9]+$|^\.memory-\d+-\d+\.csv$")
 OWN_TMP = re.compile(r"^\..*\.tmp[^/]*$")
+STALE_TRIALS = 3       # a log holding one of the inputs of this many trials before is named
 
 
 class Session:
@@ -213,8 +214,8 @@ class Session:
                     notes.append(f"{same} as trial {t['trial']}: recorded with --force")
             k = pending["trial"]
             sent = self._read_input(pending)
-            records = ledger.records
-            previous = self._read_input(records[-1]) if records else None
+            previous = [(f"trial {t['trial']}", self._read_input(t))     # the last few
+                        for t in ledger.records[-STALE_TRIALS:]]
             got = measure(exp, log, k, sent, clock(exp, align, trigger, t0), previous, force)
             copy = self.path / layout.LOGS / f"trial_{k:03d}-{log.sha256[:12]}" \
                 f"{log.path.suffix.lower()}"
