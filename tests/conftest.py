@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -12,6 +13,12 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIGS = ROOT / "configs"
+
+# A suite started in the background (a shell's `cmd &`) inherits SIGINT ignored, and so
+# would every process a test starts, where the Ctrl-C tests need the interrupt to arrive:
+# a handled signal is reset to its default in a child, an ignored one stays ignored.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def config(name: str) -> Path:
