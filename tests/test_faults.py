@@ -471,7 +471,7 @@ def test_report_escapes_every_user_string(tmp_path):
     html = (tmp_path / "rep" / "report.html").read_text()
     assert evil not in html and "&lt;img src=x onerror=alert(1)&gt;" in html
     markdown = (tmp_path / "rep" / "report.md").read_text()       # no inline HTML there
-    assert evil not in markdown and "&lt;img src=x onerror=alert(1)&gt;" in markdown
+    assert evil not in markdown and r"&lt;img src=x onerror=alert\(1\)&gt;" in markdown
 
 
 @pytest.mark.parametrize("args, words", [

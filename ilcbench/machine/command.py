@@ -26,7 +26,8 @@ renamed into place.
 
 How :func:`program_trial` knows where: the run's writer (an observer of the loop,
 :class:`~ilcbench.rundir.writer.RunWriter`) calls :func:`attach_records` with the run
-directory when the run starts and :func:`detach_records` when it ends; this module alone
+directory when the run starts and :func:`detach_records` when it ends (through the plant's
+``keep_records``, so that the writer imports nothing of this module); this module alone
 reads and sets the experiment's :data:`RECORDS` attribute. In memory
 (``ilcbench.simulate``) nothing is attached: the files live in a temporary directory for
 the trial and are not kept, nor are the records.

@@ -148,6 +148,11 @@ class External(Plant):
         run's): none here; an FMU tests its own step against the grid's."""
         return []
 
+    def keep_records(self, exp, run_dir) -> None:
+        """Where a run keeps its trials' files: the run writer's call with its directory at
+        the run's start and with None at its end. Nothing here; a command plant keeps each
+        trial's input, log and record (:func:`ilcbench.machine.command.attach_records`)."""
+
     def trial(self, exp, i, drive):
         """Trial i of a plant ilcbench runs (``runs_program``): the drive passes the safety
         gates first, here, for every such kind (:class:`~ilcbench.machine.gates.Guard`:
@@ -232,6 +237,14 @@ class Command(External):
     source = "ILC on a real machine: trials run by a program ilcbench starts"
     Spec = CommandSpec
     runs_program = True
+
+    def keep_records(self, exp, run_dir) -> None:
+        from ..machine.command import attach_records, detach_records
+
+        if run_dir is None:
+            detach_records(exp)
+        else:
+            attach_records(exp, run_dir)
 
     def resolved_spec(self):
         """The section with the directory the program runs in, absolute (a sweep's workers

@@ -285,9 +285,7 @@ class RunWriter(Observer):
         write_json(self.dir / layout.META, self.meta, durable=False)
         self.exp = exp
         if exp.machine is not None:      # a program's trials keep their files here
-            from ..machine.command import attach_records
-
-            attach_records(exp, self.dir)
+            exp.machine.keep_records(exp, self.dir)
         self.trials = self._trial_writer(exp, self.dir / layout.TRIALS)
         from ..simulation.metrics import metric_names
 
@@ -417,9 +415,7 @@ class RunWriter(Observer):
 
     def _close_records(self):
         if self.exp is not None and self.exp.machine is not None:
-            from ..machine.command import detach_records
-
-            detach_records(self.exp)
+            self.exp.machine.keep_records(self.exp, None)
 
     def _close_probes(self):
         if self.probes is not None:
