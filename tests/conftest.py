@@ -21,6 +21,16 @@ if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
     signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
+@pytest.fixture
+def keep_signal_handlers():
+    """The CLI run in-process ignores late signals once its files are final: the test
+    process's handlers are put back after each test that uses this."""
+    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    yield
+    for s, h in saved.items():
+        signal.signal(s, h)
+
+
 def config(name: str) -> Path:
     return CONFIGS / f"{name}.yaml"
 

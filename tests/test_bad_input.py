@@ -4,8 +4,6 @@ traceback or a run of something else than what was written."""
 
 from __future__ import annotations
 
-import signal
-
 import numpy as np
 import pytest
 from conftest import config
@@ -53,13 +51,7 @@ iterations: 2
 FILTERED = LINEAR.replace("    L: 3.0\n", "    L: 3.0\n  filter:\n    cutoff: 5.0\n")
 
 
-@pytest.fixture(autouse=True)
-def keep_signal_handlers():
-    """The CLI ignores late signals once its files are final; not in the test process."""
-    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    yield
-    for s, h in saved.items():
-        signal.signal(s, h)
+pytestmark = pytest.mark.usefixtures("keep_signal_handlers")
 
 
 def invoke(*args):

@@ -5,7 +5,6 @@ message; never an internal error, a traceback or a hang."""
 from __future__ import annotations
 
 import os
-import signal
 import time
 
 import pytest
@@ -32,13 +31,7 @@ def examples(n: int) -> settings:
     return settings(SETTINGS, max_examples=FRESH or n)
 
 
-@pytest.fixture(autouse=True)
-def keep_signal_handlers():
-    """The CLI ignores late signals once its files are final; not in the test process."""
-    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    yield
-    for s, h in saved.items():
-        signal.signal(s, h)
+pytestmark = pytest.mark.usefixtures("keep_signal_handlers")
 
 
 def invoke(*args, codes=(0, 1, 2)):
