@@ -204,3 +204,13 @@ def test_a_result_in_memory_converts_to_xarray():
                                                        "storage.trajectories=none"])
     empty = none.to_xarray()          # no trajectories kept: the grid and the reference
     assert empty.sizes["iteration"] == 0 and empty["reference"].shape == res.trials.reference.shape
+
+
+def test_to_xarray_without_xarray_names_the_extra(tmp_path, monkeypatch):
+    """A plain install has no xarray: to_xarray says which extra brings it."""
+    from ilcbench.errors import UsageError
+
+    res = ilcbench.simulate(config("linear_discrete"), ["iterations=1"])
+    monkeypatch.setitem(sys.modules, "xarray", None)          # as if not installed
+    with pytest.raises(UsageError, match=r"pip install 'ilcbench\[xarray\]'"):
+        res.to_xarray()

@@ -42,8 +42,15 @@ class Trajectories:
         [s] and a channel dimension per signal family (``output_channel`` for y, e and the
         reference, ``input_channel`` for u and u_fb, ``state_channel`` for x), each channel's
         unit a coordinate beside its name: the names ``trials.h5`` gives its dimension
-        scales, so ``xarray.open_datatree(path, engine="h5netcdf")`` reads the same."""
-        import xarray as xr
+        scales, so ``xarray.open_datatree(path, engine="h5netcdf")`` reads the same.
+        Without xarray installed: a UsageError naming the extra that brings it."""
+        try:
+            import xarray as xr
+        except ImportError:
+            from ..errors import UsageError
+
+            raise UsageError("to_xarray needs xarray: pip install 'ilcbench[xarray]'") \
+                from None
 
         units = self.info.get("units", {})
         channels = {"output_channel": self.info.get("output_channels", []),
