@@ -300,8 +300,7 @@ class Session:
             if entry["accepted"]:
                 raise UsageError(f"trial {trial} is already accepted")
             if ledger.ended:
-                raise UsageError(f"{self.path}: the session has ended ({ledger.status}: "
-                                 f"{ledger.head.get('reason', '')})")
+                raise _ended(self.path, ledger)
             before = [t for t in ledger.accepted() if t["trial"] < trial]
             ledger.append("accept", trial=trial, why=str(why))
             errors = (entry["metrics"]["max_error"],
@@ -318,8 +317,7 @@ class Session:
             ledger = self._load()
             self._sync(ledger)
             if ledger.ended:
-                raise UsageError(f"{self.path}: the session has ended ({ledger.status}: "
-                                 f"{ledger.head.get('reason', '')}); start a new one")
+                raise _ended(self.path, ledger)
             ledger.head["planned"] = ledger.planned + int(trials)
             ledger.append("extend", by=int(trials), planned=ledger.planned, why=str(why))
             self._change(ledger, None, False)
@@ -334,8 +332,7 @@ class Session:
             ledger = self._load()
             self._sync(ledger)
             if ledger.ended:
-                raise UsageError(f"{self.path}: the session has ended already "
-                                 f"({ledger.status}: {ledger.head.get('reason', '')})")
+                raise _ended(self.path, ledger)
             status = "failed" if failed else "aborted"
             ledger.append("end", status=status, why=str(why))
             ledger.head |= {"status": status, "reason": str(why), "pending": None}
@@ -573,11 +570,16 @@ class Session:
                                         "it to finish")
 
 
+def _ended(path: Path, ledger: Ledger) -> UsageError:
+    """What a command says to a session its operator has ended."""
+    return UsageError(f"{path}: the session has ended ({ledger.status}: "
+                      f"{ledger.head.get('reason', '')}); start a new one")
+
+
 def _no_input(path: Path, ledger: Ledger) -> dict:
     """The pending input, or the UsageError that says why there is none."""
     if ledger.ended:
-        raise UsageError(f"{path}: the session has ended ({ledger.status}: "
-                         f"{ledger.head.get('reason', '')}); start a new one")
+        raise _ended(path, ledger)
     if ledger.pending is None:
         if ledger.complete:
             raise UsageError(f"{path}: the session is complete ({len(ledger.accepted())} of "
